@@ -1,0 +1,375 @@
+"""The data catalog: declared datasets over versioned Delta Lake tables and content-addressed files.
+
+Layout under the root URI (a local path or an object-store URI; both go through
+the same code path, pyarrow's filesystem layer for files and delta-rs for tables):
+
+    <root>/tables/<name>/            Delta Lake table, one atomic commit per write
+    <root>/files/<name>/<aa>/<digest>.<ext>   content-addressed files
+
+Every table commit carries the writer's lineage (producer, code version, config
+hash, input dataset versions, prompt hashes) as commit metadata, so ``history``
+and ``show`` can say where each version came from. Readers always see one whole
+committed version: Delta writes data files first and makes them visible with a
+single atomic log entry, so a writer that dies mid-write leaves only
+unreferenced files behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+import pyarrow as pa
+import pyarrow.dataset as pads
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+from deltalake import CommitProperties, DeltaTable, write_deltalake
+
+import data_catalog
+from clap.catalog_spec import CatalogSpec, DatasetSpec
+from clap.errors import CatalogError
+from clap.hashing import bytes_digest
+
+DEFAULT_ROOT = "./data"
+_LINEAGE_KEY = "clap_lineage"
+
+
+@dataclass(frozen=True, slots=True)
+class Lineage:
+    """Where a committed version came from; stored as JSON in the Delta commit."""
+
+    producer: str  # "tasks.ingest.commit_ingest"
+    code_version: str
+    config_hash: str
+    inputs: Mapping[str, Any] = field(default_factory=dict)  # dataset name -> version, or source -> fingerprint
+    prompt_hashes: Mapping[str, str] = field(default_factory=dict)
+    content_key: str = ""  # hash of everything that determines the written rows; equal keys mean equal data
+    partition: Mapping[str, str] = field(default_factory=dict)  # the partition this commit replaced, if any
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "Lineage":
+        return cls(**json.loads(text))
+
+
+@dataclass(frozen=True, slots=True)
+class CommitRecord:
+    version: int
+    timestamp: datetime
+    operation: str
+    mode: str
+    predicate: str | None
+    rows_added: int | None
+    lineage: Lineage | None
+
+
+@dataclass(frozen=True, slots=True)
+class FileRef:
+    """A content-addressed file: ``path`` is relative to the catalog root."""
+
+    dataset: str
+    path: str
+    digest: str  # sha256 of the bytes
+    size: int
+
+
+@dataclass(frozen=True, slots=True)
+class DatasetSummary:
+    name: str
+    kind: str
+    version: int | None
+    rows: int | None
+    description: str
+
+
+def _normalise_root(root: str | os.PathLike) -> str:
+    text = os.fspath(root)
+    if "://" in text:
+        return text.rstrip("/")
+    return str(Path(text).expanduser().resolve())
+
+
+class Catalog:
+    """Declared datasets at one root URI."""
+
+    def __init__(
+        self,
+        root: str | os.PathLike = DEFAULT_ROOT,
+        spec: CatalogSpec | None = None,
+        storage_options: Mapping[str, str] | None = None,
+    ) -> None:
+        self.root = _normalise_root(root)
+        self.spec = spec if spec is not None else CatalogSpec.load(str(data_catalog.spec_path()))
+        self.storage_options = dict(storage_options or {})
+        self._fs, self._fs_root = pafs.FileSystem.from_uri(self.root)
+
+    # ------------------------------------------------------------------ tables
+    def table_uri(self, name: str) -> str:
+        self._table_spec(name)
+        return f"{self.root}/tables/{name}"
+
+    def _table_spec(self, name: str) -> DatasetSpec:
+        spec = self.spec.get(name)
+        if spec.kind != "table":
+            raise CatalogError(f"dataset {name!r} is declared as {spec.kind}, not a table")
+        return spec
+
+    def _delta(self, name: str, version: int | None = None) -> DeltaTable | None:
+        uri = self.table_uri(name)
+        if not DeltaTable.is_deltatable(uri, storage_options=self.storage_options or None):
+            if version is not None:
+                raise CatalogError(f"dataset {name!r} has no versions yet; cannot read version {version}")
+            return None
+        try:
+            return DeltaTable(uri, version=version, storage_options=self.storage_options or None)
+        except Exception as exc:  # delta-rs raises its own error types for a missing version
+            latest = DeltaTable(uri, storage_options=self.storage_options or None).version()
+            raise CatalogError(f"dataset {name!r} has no version {version} (latest is {latest}): {exc}") from None
+
+    def version(self, name: str) -> int | None:
+        """Latest committed version, or None when the table was never written."""
+        table = self._delta(name)
+        return None if table is None else table.version()
+
+    def write_table(
+        self,
+        name: str,
+        data: pa.Table | pa.RecordBatchReader | Iterable[pa.RecordBatch],
+        lineage: Lineage,
+        *,
+        mode: Literal["overwrite", "append"] = "overwrite",
+        replace_where: Mapping[str, str] | None = None,
+    ) -> int:
+        """Write ``data`` as one atomic commit and return the new version.
+
+        ``replace_where`` (``{"split": "trainval"}``) replaces only the rows of
+        that partition; the rest of the table is kept. Columns must be exactly
+        the declared ones; they are cast to the declared types.
+        """
+        spec = self._table_spec(name)
+        reader = self._validated_reader(spec, data)
+        predicate = None
+        if replace_where:
+            if mode != "overwrite":
+                raise CatalogError("replace_where needs mode='overwrite'")
+            unknown = set(replace_where) - set(spec.column_names)
+            if unknown:
+                raise CatalogError(f"dataset {name!r}: replace_where names undeclared columns {sorted(unknown)}")
+            predicate = " AND ".join(f"{k} = '{_sql_str(v)}'" for k, v in sorted(replace_where.items()))
+        write_deltalake(
+            self.table_uri(name),
+            reader,
+            partition_by=list(spec.partition_by) or None,
+            mode=mode,
+            predicate=predicate,
+            storage_options=self.storage_options or None,
+            commit_properties=CommitProperties(custom_metadata={_LINEAGE_KEY: lineage.to_json()}),
+        )
+        version = self.version(name)
+        assert version is not None
+        return version
+
+    def _validated_reader(self, spec: DatasetSpec, data) -> pa.RecordBatchReader:
+        if isinstance(data, pa.Table):
+            schema, batches = data.schema, data.to_batches()
+        elif isinstance(data, pa.RecordBatchReader):
+            schema, batches = data.schema, data
+        else:
+            iterator = iter(data)
+            try:
+                first = next(iterator)
+            except StopIteration:
+                raise CatalogError(f"dataset {spec.name!r}: no batches given; pass an empty pa.Table for no rows") from None
+            schema = first.schema
+            batches = _chain([first], iterator)
+        given = list(schema.names)
+        undeclared = [c for c in given if c not in spec.column_names]
+        if undeclared:
+            raise CatalogError(
+                f"dataset {spec.name!r}: undeclared columns {undeclared}; declare them in data_catalog/catalog.yaml"
+            )
+        missing = [c for c in spec.column_names if c not in given]
+        if missing:
+            raise CatalogError(f"dataset {spec.name!r}: missing declared columns {missing}")
+        target = spec.schema
+        required = [c.name for c in spec.columns if not c.nullable]
+
+        def cast_batches() -> Iterator[pa.RecordBatch]:
+            for batch in batches:
+                batch = batch.select(list(spec.column_names))
+                for col in required:
+                    nulls = batch.column(col).null_count
+                    if nulls:
+                        raise CatalogError(f"dataset {spec.name!r}: column {col!r} has {nulls} nulls but is declared non-nullable")
+                yield batch.cast(target)
+
+        return pa.RecordBatchReader.from_batches(target, cast_batches())
+
+    def scan(self, name: str, version: int | None = None) -> pads.Dataset:
+        """A pyarrow dataset over one whole version (streamable, filterable)."""
+        table = self._delta(name, version)
+        if table is None:
+            raise CatalogError(f"dataset {name!r} has not been written yet under {self.root}")
+        # to_pyarrow_dataset, not to_pyarrow_table: with deltalake 1.7 the latter's
+        # default engine aborts the interpreter at exit (see docs/design.md).
+        return table.to_pyarrow_dataset()
+
+    def read_table(
+        self,
+        name: str,
+        version: int | None = None,
+        columns: list[str] | None = None,
+        filter: pads.Expression | None = None,
+    ) -> pa.Table:
+        spec = self._table_spec(name)
+        table = self.scan(name, version).to_table(columns=columns, filter=filter)
+        wanted = columns or list(spec.column_names)
+        return table.select(wanted).cast(pa.schema([spec.schema.field(c) for c in wanted]))
+
+    def history(self, name: str) -> list[CommitRecord]:
+        """Commits, newest first."""
+        table = self._delta(name)
+        if table is None:
+            return []
+        records = []
+        for entry in table.history():
+            raw = entry.get(_LINEAGE_KEY)
+            params = entry.get("operationParameters") or {}
+            metrics = entry.get("operationMetrics") or {}
+            records.append(
+                CommitRecord(
+                    version=int(entry["version"]),
+                    timestamp=datetime.fromtimestamp(entry["timestamp"] / 1000, tz=timezone.utc),
+                    operation=str(entry.get("operation", "")),
+                    mode=str(params.get("mode", "")),
+                    predicate=params.get("predicate"),
+                    rows_added=metrics.get("num_added_rows"),
+                    lineage=Lineage.from_json(raw) if raw else None,
+                )
+            )
+        return sorted(records, key=lambda r: r.version, reverse=True)
+
+    def lineage(self, name: str, version: int | None = None) -> Lineage | None:
+        history = self.history(name)
+        if not history:
+            raise CatalogError(f"dataset {name!r} has not been written yet under {self.root}")
+        wanted = history[0].version if version is None else version
+        for record in history:
+            if record.version == wanted:
+                return record.lineage
+        raise CatalogError(f"dataset {name!r} has no version {version} (latest is {history[0].version})")
+
+    def latest_commit_for(self, name: str, partition: Mapping[str, str]) -> CommitRecord | None:
+        """The newest commit that replaced exactly ``partition`` (for idempotent reruns)."""
+        for record in self.history(name):
+            if record.lineage is not None and dict(record.lineage.partition) == dict(partition):
+                return record
+        return None
+
+    def export(self, name: str, out: str | os.PathLike, version: int | None = None) -> int:
+        """Write one version as a plain Parquet file (atomically); returns the row count."""
+        spec = self._table_spec(name)
+        dataset = self.scan(name, version)
+        out_path = Path(out).expanduser().resolve()
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out_path.with_name(f".{out_path.name}.{uuid.uuid4().hex}.tmp")
+        rows = 0
+        try:
+            with pq.ParquetWriter(tmp, spec.schema) as writer:
+                for batch in dataset.to_batches(columns=list(spec.column_names)):
+                    writer.write_batch(batch.cast(spec.schema))
+                    rows += batch.num_rows
+            os.replace(tmp, out_path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return rows
+
+    def summaries(self) -> list[DatasetSummary]:
+        out = []
+        for name, spec in sorted(self.spec.datasets.items()):
+            version = rows = None
+            if spec.kind == "table":
+                table = self._delta(name)
+                if table is not None:
+                    version = table.version()
+                    rows = table.to_pyarrow_dataset().count_rows()
+            out.append(DatasetSummary(name, spec.kind, version, rows, spec.description))
+        return out
+
+    # ---------------------------------------------------------------- identity
+    def instance_id(self) -> str:
+        """A random id made when the catalog root is first used.
+
+        Cache keys include it, so a cached task never hands out references to
+        files of a catalog that was deleted and created again at the same URI.
+        """
+        path = f"{self._fs_root}/_clap_catalog_id"
+        try:
+            with self._fs.open_input_stream(path) as stream:
+                return stream.read().decode().strip()
+        except FileNotFoundError:
+            pass
+        self._fs.create_dir(self._fs_root, recursive=True)
+        tmp = f"{path}.{uuid.uuid4().hex}.tmp"
+        with self._fs.open_output_stream(tmp) as stream:
+            stream.write(uuid.uuid4().hex.encode())
+        if self._fs.get_file_info(path).type == pafs.FileType.NotFound:
+            self._fs.move(tmp, path)
+        else:  # another process created it first; theirs stands
+            self._fs.delete_file(tmp)
+        with self._fs.open_input_stream(path) as stream:
+            return stream.read().decode().strip()
+
+    # ------------------------------------------------------------------- files
+    def _files_spec(self, dataset: str) -> DatasetSpec:
+        spec = self.spec.get(dataset)
+        if spec.kind != "files":
+            raise CatalogError(f"dataset {dataset!r} is declared as {spec.kind}, not files")
+        return spec
+
+    def put_file(self, dataset: str, data: bytes, ext: str) -> FileRef:
+        """Store ``data`` at its content address; writing the same bytes twice is a no-op."""
+        self._files_spec(dataset)
+        digest = bytes_digest(data)
+        rel = f"files/{dataset}/{digest[:2]}/{digest}.{ext.lstrip('.')}"
+        final = f"{self._fs_root}/{rel}"
+        if self._fs.get_file_info(final).type == pafs.FileType.NotFound:
+            parent = final.rsplit("/", 1)[0]
+            self._fs.create_dir(parent, recursive=True)
+            tmp = f"{parent}/.{digest}.{uuid.uuid4().hex}.tmp"
+            with self._fs.open_output_stream(tmp) as stream:
+                stream.write(data)
+            # Rename is atomic on a local filesystem; on object stores the final
+            # name only ever holds these exact bytes, so a racing copy is harmless.
+            self._fs.move(tmp, final)
+        return FileRef(dataset=dataset, path=rel, digest=digest, size=len(data))
+
+    def read_file(self, ref: FileRef) -> bytes:
+        path = f"{self._fs_root}/{ref.path}"
+        try:
+            with self._fs.open_input_stream(path) as stream:
+                return stream.read()
+        except FileNotFoundError:
+            raise CatalogError(f"catalog file {ref.path} (dataset {ref.dataset!r}) is missing under {self.root}") from None
+
+    def has_file(self, ref: FileRef) -> bool:
+        return self._fs.get_file_info(f"{self._fs_root}/{ref.path}").type == pafs.FileType.File
+
+
+def _chain(first: list, rest: Iterator) -> Iterator:
+    yield from first
+    yield from rest
+
+
+def _sql_str(value: str) -> str:
+    return str(value).replace("'", "''")

@@ -1,0 +1,136 @@
+"""Declarations of the catalog's datasets, read from ``data_catalog/catalog.yaml``.
+
+The spec is the single place a dataset's shape is written down; the catalog
+uses it to refuse undeclared datasets and columns and to cast every write to
+the declared Arrow schema.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import pyarrow as pa
+import yaml
+
+from clap.errors import CatalogError
+
+_SCALARS: dict[str, pa.DataType] = {
+    "string": pa.string(),
+    "bool": pa.bool_(),
+    "int32": pa.int32(),
+    "int64": pa.int64(),
+    "float32": pa.float32(),
+    "float64": pa.float64(),
+}
+_LIST = re.compile(r"^list<(.+)>$")
+
+
+def arrow_type(type_name: str) -> pa.DataType:
+    """Arrow type of a spec type name such as ``float64`` or ``list<list<float64>>``."""
+    name = type_name.strip()
+    if name in _SCALARS:
+        return _SCALARS[name]
+    match = _LIST.match(name)
+    if match:
+        return pa.list_(arrow_type(match.group(1)))
+    raise CatalogError(f"unknown column type {type_name!r}; expected one of {sorted(_SCALARS)} or list<T>")
+
+
+@dataclass(frozen=True, slots=True)
+class ColumnSpec:
+    name: str
+    type: str
+    nullable: bool = True
+    doc: str = ""
+
+    def __post_init__(self) -> None:
+        arrow_type(self.type)
+
+    @property
+    def arrow(self) -> pa.Field:
+        return pa.field(self.name, arrow_type(self.type), nullable=self.nullable)
+
+
+@dataclass(frozen=True, slots=True)
+class DatasetSpec:
+    name: str
+    kind: Literal["table", "files"]
+    description: str
+    producer: str
+    columns: tuple[ColumnSpec, ...] = ()
+    partition_by: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("table", "files"):
+            raise CatalogError(f"dataset {self.name!r}: kind must be 'table' or 'files', not {self.kind!r}")
+        if self.kind == "table" and not self.columns:
+            raise CatalogError(f"dataset {self.name!r}: a table must declare its columns")
+        names = [c.name for c in self.columns]
+        if len(set(names)) != len(names):
+            raise CatalogError(f"dataset {self.name!r}: duplicate column names in {names}")
+        for p in self.partition_by:
+            if p not in names:
+                raise CatalogError(f"dataset {self.name!r}: partition column {p!r} is not a declared column")
+
+    @property
+    def schema(self) -> pa.Schema:
+        return pa.schema([c.arrow for c in self.columns])
+
+    @property
+    def column_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.columns)
+
+
+_DATASET_KEYS = {"kind", "description", "producer", "columns", "partition_by"}
+_COLUMN_KEYS = {"name", "type", "nullable", "doc"}
+
+
+@dataclass(frozen=True, slots=True)
+class CatalogSpec:
+    datasets: dict[str, DatasetSpec]
+
+    def get(self, name: str) -> DatasetSpec:
+        try:
+            return self.datasets[name]
+        except KeyError:
+            raise CatalogError(unknown_name_message("dataset", name, self.datasets)) from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> "CatalogSpec":
+        text = Path(path).read_text()
+        raw = yaml.safe_load(text)
+        if not isinstance(raw, dict) or not isinstance(raw.get("datasets"), dict):
+            raise CatalogError(f"{path}: expected a mapping with a 'datasets' mapping")
+        datasets = {}
+        for name, body in raw["datasets"].items():
+            if not isinstance(body, dict):
+                raise CatalogError(f"{path}: dataset {name!r} must be a mapping")
+            extra = set(body) - _DATASET_KEYS
+            if extra:
+                raise CatalogError(f"{path}: dataset {name!r} has unknown keys {sorted(extra)}; allowed {sorted(_DATASET_KEYS)}")
+            columns = []
+            for col in body.get("columns", []) or []:
+                if not isinstance(col, dict) or set(col) - _COLUMN_KEYS or "name" not in col or "type" not in col:
+                    raise CatalogError(f"{path}: dataset {name!r}: bad column entry {col!r}; expected keys {sorted(_COLUMN_KEYS)}")
+                columns.append(ColumnSpec(**col))
+            datasets[name] = DatasetSpec(
+                name=name,
+                kind=body.get("kind", ""),
+                description=str(body.get("description", "")),
+                producer=str(body.get("producer", "")),
+                columns=tuple(columns),
+                partition_by=tuple(body.get("partition_by", []) or []),
+            )
+        return cls(datasets=datasets)
+
+
+def unknown_name_message(what: str, name: str, known) -> str:
+    """``unknown dataset 'frame'; did you mean 'frames'?`` (or the list of known names)."""
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    if close:
+        return f"unknown {what} {name!r}; did you mean {close[0]!r}?"
+    return f"unknown {what} {name!r}; known: {', '.join(sorted(known))}"

@@ -1,0 +1,152 @@
+"""Stage one log's rows as content-addressed shards, then commit a split's shards as table versions.
+
+Staging lets the per-log work be cached and retried on its own: a per-log task
+returns only a ``StagedLog`` reference, and the commit streams the shards one
+log at a time into Delta, so memory stays bounded by one log.
+
+The commit is idempotent: each table commit records a content key (the shard
+digests, config hash and code version); when a table's newest commit for this
+partition already has that key, nothing is written. A crash between two table
+commits is mended by the next run, which writes only the tables still behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from clap.catalog import Catalog, FileRef, Lineage
+from clap.hashing import combine, stable_hash
+from clap.navsim.discover import LogRef
+from clap.navsim.ingest import LogTables, ingest_log
+from clap.navsim.roadblocks import RoadblockStrategy
+from clap.navsim.settings import IngestSettings
+
+INGEST_TABLES = ("quarantine", "frames", "samples", "routes")
+SHARD_DATASET = "ingest_shards"
+
+
+@dataclass(frozen=True, slots=True)
+class StagedLog:
+    log_name: str
+    fingerprint: str
+    shards: tuple[tuple[str, FileRef], ...]  # (table name, shard file)
+    n_raw_frames: int
+    n_frames: int
+    n_samples: int
+    n_routes: int
+    n_quarantined: int
+
+    def shard(self, table: str) -> FileRef:
+        return dict(self.shards)[table]
+
+
+@dataclass(frozen=True, slots=True)
+class IngestCommit:
+    split: str
+    content_key: str
+    versions: dict[str, int]  # table -> version holding this split's rows
+    written: tuple[str, ...]  # tables that got a new version in this call (empty on an unchanged rerun)
+    n_logs: int
+    n_raw_frames: int
+    n_frames: int
+    n_samples: int
+    n_routes: int
+    n_quarantined: int
+
+
+def ingest_config_hash(settings: IngestSettings, strategy: RoadblockStrategy) -> str:
+    """Settings that shape the rows; the geofence enters by content, not by path."""
+    fields = dataclasses.asdict(settings)
+    fields.pop("geofence")
+    return stable_hash(fields, strategy.fingerprint())
+
+
+def _parquet_bytes(table: pa.Table) -> bytes:
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    return sink.getvalue().to_pybytes()
+
+
+def stage_tables(catalog: Catalog, log: LogRef, tables: LogTables) -> StagedLog:
+    shards = tuple((name, catalog.put_file(SHARD_DATASET, _parquet_bytes(t), "parquet")) for name, t in tables.items().items())
+    return StagedLog(
+        log_name=log.log_name,
+        fingerprint=log.fingerprint,
+        shards=shards,
+        n_raw_frames=tables.n_raw_frames,
+        n_frames=tables.frames.num_rows,
+        n_samples=tables.samples.num_rows,
+        n_routes=tables.routes.num_rows,
+        n_quarantined=tables.quarantine.num_rows,
+    )
+
+
+def stage_log(catalog: Catalog, log: LogRef, settings: IngestSettings, strategy: RoadblockStrategy) -> StagedLog:
+    """Ingest one log and store its rows as shards in the catalog."""
+    tables = ingest_log(log.path, Path(log.navsim_root), settings, strategy)
+    return stage_tables(catalog, log, tables)
+
+
+def _shard_batches(catalog: Catalog, staged: list[StagedLog], table: str, schema: pa.Schema) -> Iterator[pa.RecordBatch]:
+    for log in staged:
+        data = catalog.read_file(log.shard(table))
+        shard = pq.read_table(pa.BufferReader(data)).select(schema.names).cast(schema)
+        yield from shard.to_batches()
+
+
+def commit_ingest(
+    catalog: Catalog,
+    staged: list[StagedLog],
+    settings: IngestSettings,
+    config_hash: str,
+    code_version: str,
+    navsim_root: str,
+) -> IngestCommit:
+    staged = sorted(staged, key=lambda s: s.log_name)
+    content_key = combine(
+        [config_hash, code_version] + [f"{s.log_name}:{d.digest}" for s in staged for _, d in s.shards]
+    )
+    inputs = {f"navsim_logs/{settings.split}": combine(f"{s.log_name}:{s.fingerprint}" for s in staged)}
+    counts = dict(
+        n_logs=len(staged),
+        n_raw_frames=sum(s.n_raw_frames for s in staged),
+        n_frames=sum(s.n_frames for s in staged),
+        n_samples=sum(s.n_samples for s in staged),
+        n_routes=sum(s.n_routes for s in staged),
+        n_quarantined=sum(s.n_quarantined for s in staged),
+    )
+    versions, written = {}, []
+    for table in INGEST_TABLES:
+        partition = {"split": settings.split}
+        if table == "quarantine":
+            partition = {"stage": "ingest", "split": settings.split}
+        previous = catalog.latest_commit_for(table, partition)
+        if previous is not None and previous.lineage.content_key == content_key:
+            versions[table] = previous.version
+            continue
+        lineage = Lineage(
+            producer="tasks.ingest.commit_ingest",
+            code_version=code_version,
+            config_hash=config_hash,
+            inputs=inputs,
+            content_key=content_key,
+            partition=partition,
+            extra={"navsim_root": navsim_root, "strategy": settings.strategy, **counts},
+        )
+        schema = _shard_schema(catalog.spec.get(table).schema)
+        reader = pa.RecordBatchReader.from_batches(schema, _shard_batches(catalog, staged, table, schema))
+        versions[table] = catalog.write_table(table, reader, lineage, replace_where=partition)
+        written.append(table)
+    return IngestCommit(split=settings.split, content_key=content_key, versions=versions, written=tuple(written), **counts)
+
+
+def _shard_schema(declared: pa.Schema) -> pa.Schema:
+    # Shards are written from the same column builders as the declaration, but
+    # Parquet round trips drop non-null flags; compare on names and types only.
+    return pa.schema([pa.field(f.name, f.type) for f in declared])

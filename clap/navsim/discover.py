@@ -1,0 +1,66 @@
+"""Find a split's log pickles and fingerprint them for cache keys.
+
+A log's fingerprint covers the pickle's bytes and the listing of its camera
+folders: downloading a missing image changes what ingestion produces (a frame
+leaves quarantine) without touching the pickle.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from clap.errors import ClapError
+from clap.hashing import combine, file_digest
+from clap.navsim import CAMERAS
+
+
+@dataclass(frozen=True, slots=True)
+class LogRef:
+    """A reference to one log file, small enough to be a task parameter."""
+
+    navsim_root: str  # absolute
+    split: str
+    log_name: str
+    fingerprint: str
+
+    @property
+    def path(self) -> Path:
+        return Path(self.navsim_root) / "navsim_logs" / self.split / f"{self.log_name}.pkl"
+
+    @property
+    def source(self) -> str:
+        return f"navsim_logs/{self.split}/{self.log_name}.pkl"
+
+
+def log_paths(navsim_root: Path, split: str) -> list[Path]:
+    folder = navsim_root / "navsim_logs" / split
+    if not folder.is_dir():
+        raise ClapError(f"{folder} does not exist; expected <navsim-root>/navsim_logs/<split>/*.pkl")
+    paths = sorted(folder.glob("*.pkl"))
+    if not paths:
+        raise ClapError(f"{folder} holds no .pkl log files")
+    return paths
+
+
+def fingerprint_log(navsim_root: Path, split: str, log_name: str) -> str:
+    pickle_path = navsim_root / "navsim_logs" / split / f"{log_name}.pkl"
+    parts = [file_digest(pickle_path)]
+    sensor_dir = navsim_root / "sensor_blobs" / split / log_name
+    for cam in CAMERAS:
+        try:
+            with os.scandir(sensor_dir / cam) as entries:
+                names = sorted(e.name for e in entries)
+        except FileNotFoundError:
+            names = []
+        parts.append(f"{cam}:{len(names)}:" + combine(names))
+    return combine(parts)
+
+
+def discover_logs(navsim_root: str | Path, split: str) -> list[LogRef]:
+    root = Path(navsim_root).expanduser().resolve()
+    return [
+        LogRef(str(root), split, p.stem, fingerprint_log(root, split, p.stem))
+        for p in log_paths(root, split)
+    ]

@@ -1,0 +1,30 @@
+"""Settings of the ingestion stage: one frozen record, hashed into cache keys."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from clap.errors import ClapError
+
+
+@dataclass(frozen=True, slots=True)
+class IngestSettings:
+    split: str
+    strategy: Literal["geofence", "navsim-route"] = "navsim-route"
+    geofence: str | None = None  # GeoJSON path; its content digest, not the path, enters the cache key
+    max_gap_s: float = 0.75  # consecutive frames further apart than this start a new run (2 Hz -> 0.5 s)
+    max_route_frames: int = 14  # the paper's 6-7 s route unit at 2 Hz
+    trusted_pickle: bool = False  # allow arbitrary globals in log pickles (only for files you made)
+
+    def __post_init__(self) -> None:
+        if not self.split or "/" in self.split:
+            raise ClapError(f"split {self.split!r} must be a plain folder name such as 'trainval'")
+        if self.strategy not in ("geofence", "navsim-route"):
+            raise ClapError(f"unknown roadblock strategy {self.strategy!r}; expected 'geofence' or 'navsim-route'")
+        if (self.strategy == "geofence") != (self.geofence is not None):
+            raise ClapError("the geofence strategy needs a geofence file, and only it takes one")
+        if not 0.5 < self.max_gap_s < 2.0:
+            raise ClapError(f"max_gap_s {self.max_gap_s} must lie between the 0.5 s frame period and 2 s")
+        if self.max_route_frames < 2:
+            raise ClapError("max_route_frames must be at least 2")

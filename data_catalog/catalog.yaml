@@ -1,0 +1,97 @@
+# Every dataset the pipeline reads or writes, declared once.
+# The catalog refuses to write a dataset or a column that is not declared here.
+#
+# kind: table  -> a Delta Lake table under <root>/tables/<name>; one atomic commit per write
+# kind: files  -> content-addressed files under <root>/files/<name>/<aa>/<digest>.<ext>
+# column types: string, bool, int32, int64, float32, float64, list<T>
+version: 1
+datasets:
+  frames:
+    kind: table
+    description: One row per NAVSIM frame whose pose is usable, with its assigned roadblock and camera paths.
+    producer: flows.ingest.ingest_flow / tasks.ingest.commit
+    partition_by: [split]
+    columns:
+      - {name: token, type: string, nullable: false, doc: "frame token (16 hex)"}
+      - {name: log_name, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: source, type: string, nullable: false, doc: "log pickle path relative to the NAVSIM root"}
+      - {name: scene_token, type: string, nullable: false}
+      - {name: frame_idx, type: int64, nullable: false, doc: "index within the nuPlan scene"}
+      - {name: timestamp_us, type: int64, nullable: false}
+      - {name: x, type: float64, nullable: false, doc: "global x, metres"}
+      - {name: y, type: float64, nullable: false, doc: "global y, metres"}
+      - {name: heading, type: float64, nullable: false, doc: "global yaw, rad, from the (w,x,y,z) quaternion"}
+      - {name: vx, type: float64, nullable: false, doc: "ego frame, m/s"}
+      - {name: vy, type: float64, nullable: false}
+      - {name: ax, type: float64, nullable: false, doc: "ego frame, m/s^2"}
+      - {name: ay, type: float64, nullable: false}
+      - {name: speed, type: float64, nullable: false, doc: "hypot(vx, vy)"}
+      - {name: heading_change, type: float64, nullable: true, doc: "wrapped yaw change since the previous frame; null at the start of a contiguous run"}
+      - {name: driving_command, type: int32, nullable: false, doc: "0 left, 1 straight, 2 right, 3 unknown"}
+      - {name: roadblock_ids, type: "list<string>", nullable: false, doc: "the nuPlan scene's route"}
+      - {name: roadblock_id, type: string, nullable: true, doc: "assigned by the roadblock strategy; null when none applies"}
+      - {name: map_location, type: string, nullable: false}
+      - {name: sensor_root, type: string, nullable: false, doc: "absolute sensor_blobs/<split> directory the camera paths are relative to"}
+      - {name: cam_f0, type: string, nullable: false, doc: "CAM_F0 data_path, relative to sensor_root"}
+      - {name: cam_l0, type: string, nullable: false}
+      - {name: cam_l1, type: string, nullable: false}
+      - {name: cam_l2, type: string, nullable: false}
+      - {name: cam_r0, type: string, nullable: false}
+      - {name: cam_r1, type: string, nullable: false}
+      - {name: cam_r2, type: string, nullable: false}
+      - {name: cam_b0, type: string, nullable: false}
+      - {name: lidar_path, type: string, nullable: true}
+      - {name: missing_cameras, type: "list<string>", nullable: false, doc: "cameras whose image file does not exist"}
+      - {name: run_index, type: int32, nullable: false, doc: "index of the gap-free run within the log"}
+      - {name: is_sample, type: bool, nullable: false, doc: "3 earlier and 8 later frames without a gap, and every camera present"}
+
+  samples:
+    kind: table
+    description: Planner samples, one per frame with a full gap-free window; trajectories in the current ego frame.
+    producer: flows.ingest.ingest_flow / tasks.ingest.commit
+    partition_by: [split]
+    columns:
+      - {name: token, type: string, nullable: false}
+      - {name: log_name, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: route_id, type: string, nullable: true, doc: "null when the frame has no roadblock"}
+      - {name: roadblock_id, type: string, nullable: true}
+      - {name: timestamp_us, type: int64, nullable: false}
+      - {name: history, type: "list<list<float64>>", nullable: false, doc: "(4, 3) x, y, heading of frames c-3..c relative to c; last row zeros"}
+      - {name: future, type: "list<list<float64>>", nullable: false, doc: "(8, 3) x, y, heading of frames c+1..c+8 relative to c (0.5..4.0 s)"}
+
+  routes:
+    kind: table
+    description: Contiguous traversals of one roadblock in one log, cut into pieces of at most 14 frames.
+    producer: flows.ingest.ingest_flow / tasks.ingest.commit
+    partition_by: [split]
+    columns:
+      - {name: route_id, type: string, nullable: false, doc: "<log_name>:<first token>"}
+      - {name: log_name, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: tokens, type: "list<string>", nullable: false, doc: "frame tokens in time order"}
+      - {name: start_us, type: int64, nullable: false}
+      - {name: end_us, type: int64, nullable: false}
+      - {name: n_frames, type: int32, nullable: false}
+
+  quarantine:
+    kind: table
+    description: Input that a stage could not use, with the reason; every stage appends its own rows.
+    producer: "every stage; ingestion: tasks.ingest.commit"
+    partition_by: [stage, split]
+    columns:
+      - {name: stage, type: string, nullable: false, doc: "ingest, labeling, ..."}
+      - {name: split, type: string, nullable: false}
+      - {name: source, type: string, nullable: false, doc: "path relative to the NAVSIM root"}
+      - {name: log_name, type: string, nullable: true}
+      - {name: frame_index, type: int64, nullable: true, doc: "position of the frame in the log pickle"}
+      - {name: token, type: string, nullable: true}
+      - {name: action, type: string, nullable: false, doc: "dropped_file, dropped_frame or kept_pose_only"}
+      - {name: reason, type: string, nullable: false, doc: "names the file, the frame and what was expected"}
+
+  ingest_shards:
+    kind: files
+    description: Per-log staged Parquet shards of frames, samples, routes and quarantine, committed together by the ingest flow.
+    producer: tasks.ingest.ingest_log

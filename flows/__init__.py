@@ -1,0 +1,1 @@
+"""Prefect flows: each composes the tasks of one pipeline stage."""

@@ -1,0 +1,1 @@
+"""Thin Prefect tasks: orchestration policy on the decorator, one call into ``clap``."""
