@@ -148,15 +148,19 @@ class Catalog:
         *,
         mode: Literal["overwrite", "append"] = "overwrite",
         replace_where: Mapping[str, str] | None = None,
+        target_file_size: int | None = None,
     ) -> int:
         """Write ``data`` as one atomic commit and return the new version.
 
         ``replace_where`` (``{"split": "trainval"}``) replaces only the rows of
         that partition; the rest of the table is kept. Columns must be exactly
         the declared ones; they are cast to the declared types.
+        ``target_file_size`` (bytes) bounds each data file; delta-rs flushes a
+        file whenever it reaches that size.
         """
         spec = self._table_spec(name)
-        reader = self._validated_reader(spec, data)
+        problems: list[CatalogError] = []
+        reader = self._validated_reader(spec, data, problems)
         predicate = None
         if replace_where:
             if mode != "overwrite":
@@ -165,20 +169,31 @@ class Catalog:
             if unknown:
                 raise CatalogError(f"dataset {name!r}: replace_where names undeclared columns {sorted(unknown)}")
             predicate = " AND ".join(f"{k} = '{_sql_str(v)}'" for k, v in sorted(replace_where.items()))
+        try:
+            self._write_delta(name, spec, reader, mode, predicate, target_file_size, lineage)
+        except Exception:
+            # A refusal raised while streaming reaches us wrapped in a DeltaError;
+            # the caller should see the refusal itself. Nothing was committed.
+            if problems:
+                raise problems[0] from None
+            raise
+        version = self.version(name)
+        assert version is not None
+        return version
+
+    def _write_delta(self, name, spec, reader, mode, predicate, target_file_size, lineage) -> None:
         write_deltalake(
             self.table_uri(name),
             reader,
             partition_by=list(spec.partition_by) or None,
             mode=mode,
             predicate=predicate,
+            target_file_size=target_file_size,
             storage_options=self.storage_options or None,
             commit_properties=CommitProperties(custom_metadata={_LINEAGE_KEY: lineage.to_json()}),
         )
-        version = self.version(name)
-        assert version is not None
-        return version
 
-    def _validated_reader(self, spec: DatasetSpec, data) -> pa.RecordBatchReader:
+    def _validated_reader(self, spec: DatasetSpec, data, problems: list[CatalogError]) -> pa.RecordBatchReader:
         if isinstance(data, pa.Table):
             schema, batches = data.schema, data.to_batches()
         elif isinstance(data, pa.RecordBatchReader):
@@ -209,8 +224,14 @@ class Catalog:
                 for col in required:
                     nulls = batch.column(col).null_count
                     if nulls:
-                        raise CatalogError(f"dataset {spec.name!r}: column {col!r} has {nulls} nulls but is declared non-nullable")
-                yield batch.cast(target)
+                        problems.append(CatalogError(
+                            f"dataset {spec.name!r}: column {col!r} has {nulls} nulls but is declared non-nullable"))
+                        raise problems[-1]
+                try:
+                    yield batch.cast(target)
+                except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                    problems.append(CatalogError(f"dataset {spec.name!r}: cannot cast to the declared types: {exc}"))
+                    raise problems[-1] from None
 
         return pa.RecordBatchReader.from_batches(target, cast_batches())
 

@@ -131,7 +131,7 @@ def commit_ingest(
             versions[table] = previous.version
             continue
         lineage = Lineage(
-            producer="tasks.ingest.commit_ingest",
+            producer="tasks.ingest.commit",
             code_version=code_version,
             config_hash=config_hash,
             inputs=inputs,

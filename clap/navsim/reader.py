@@ -202,7 +202,7 @@ def read_log(path: Path, navsim_root: Path, split: str, *, trusted_pickle: bool 
         dyn = np.array([f["ego_dynamic_state"] for _, f in candidates], dtype=np.float64).reshape(-1, 4)
         cmd = np.array([f["driving_command"] for _, f in candidates], dtype=np.float64).reshape(-1, 4)
         bad_pose = ~np.isfinite(trans).all(1) | ~np.isfinite(rot).all(1)
-        bad_rot = np.linalg.norm(np.nan_to_num(rot), axis=1) < 1e-6
+        bad_rot = np.linalg.norm(np.where(np.isfinite(rot), rot, 1.0), axis=1) < 1e-6
         bad_dyn = ~np.isfinite(dyn).all(1)
         one_hot = (np.isin(cmd, (0.0, 1.0)).all(1)) & (cmd.sum(1) == 1.0)
         keep = np.ones(len(candidates), dtype=bool)

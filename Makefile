@@ -1,0 +1,30 @@
+# Two entry points: `make demo` (set up, then run the main job on the embedded
+# default) and `make test`. Either may come first on a fresh machine.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.clap-installed
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	# torch first, pinned: this wheel is the CPU build that lies on the machine;
+	# an unpinned torch would pull a multi-GB CUDA build.
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --workdir demo_data
+
+# pytest exits 5 when it collected nothing: say so, and fail.
+test: $(STAMP)
+	@$(PY) -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
+
+bench: $(STAMP)
+	$(PY) benchmarks/ingest.py
+
+clean:
+	rm -rf demo_data .prefect .pytest_cache

@@ -1,0 +1,44 @@
+"""Shared fixtures. Prefect settings are fixed here, before anything imports Prefect."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+_PREFECT_HOME = tempfile.mkdtemp(prefix="clap-prefect-home-")
+os.environ.update(
+    {
+        "DO_NOT_TRACK": "1",
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        "PREFECT_HOME": _PREFECT_HOME,
+        "PREFECT_RESULTS_LOCAL_STORAGE_PATH": os.path.join(_PREFECT_HOME, "results"),
+        "PREFECT_LOGGING_LEVEL": "WARNING",
+    }
+)
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+from clap.navsim.sample import SampleDataset, write_sample  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def prefect_harness():
+    """One Prefect test server for every flow test (starting one costs seconds)."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=90):
+        yield
+
+
+@pytest.fixture(scope="session")
+def sample_readonly(tmp_path_factory) -> SampleDataset:
+    """The demo's NAVSIM sample, written once; tests must not modify it."""
+    return write_sample(tmp_path_factory.mktemp("navsim-sample"))
+
+
+@pytest.fixture
+def sample(tmp_path: Path) -> SampleDataset:
+    """A private copy of the NAVSIM sample that a test may modify."""
+    return write_sample(tmp_path / "navsim")

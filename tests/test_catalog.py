@@ -1,0 +1,222 @@
+"""The catalog: versions, time travel, atomic writes under a killed writer, lineage, refusals."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from clap.catalog import Catalog, Lineage
+from clap.catalog_spec import CatalogSpec, arrow_type
+from clap.errors import CatalogError
+
+SPEC_YAML = """
+version: 1
+datasets:
+  events:
+    kind: table
+    description: toy table
+    producer: tests
+    partition_by: [split]
+    columns:
+      - {name: split, type: string, nullable: false}
+      - {name: id, type: int64, nullable: false}
+      - {name: value, type: float64}
+      - {name: tags, type: "list<string>"}
+  blobs:
+    kind: files
+    description: toy files
+    producer: tests
+"""
+
+
+@pytest.fixture
+def spec_path(tmp_path) -> Path:
+    path = tmp_path / "catalog.yaml"
+    path.write_text(SPEC_YAML)
+    return path
+
+
+@pytest.fixture
+def cat(tmp_path, spec_path) -> Catalog:
+    return Catalog(tmp_path / "data", spec=CatalogSpec.load(spec_path))
+
+
+def rows(split: str, ids, value=1.0) -> pa.Table:
+    ids = list(ids)
+    return pa.table({"split": [split] * len(ids), "id": ids, "value": [value] * len(ids), "tags": [["a"]] * len(ids)})
+
+
+def lineage(**kw) -> Lineage:
+    base = dict(producer="tests.writer", code_version="0.1.0+abc", config_hash="cfg1", inputs={"frames": 3})
+    base.update(kw)
+    return Lineage(**base)
+
+
+def test_versions_increase_and_old_versions_stay_readable(cat):
+    assert cat.version("events") is None
+    assert cat.write_table("events", rows("a", range(3)), lineage()) == 0
+    assert cat.write_table("events", rows("a", range(5), 2.0), lineage()) == 1
+    assert cat.write_table("events", rows("b", range(2)), lineage(), mode="append") == 2
+    assert cat.version("events") == 2
+    assert cat.read_table("events", 0).num_rows == 3
+    assert cat.read_table("events", 1)["value"].to_pylist() == [2.0] * 5
+    assert cat.read_table("events").num_rows == 7
+    with pytest.raises(CatalogError, match="no version 9"):
+        cat.read_table("events", 9)
+
+
+def test_replace_where_rewrites_one_partition_only(cat):
+    cat.write_table("events", pa.concat_tables([rows("a", range(3)), rows("b", range(4))]), lineage())
+    cat.write_table("events", rows("a", [10]), lineage(partition={"split": "a"}), replace_where={"split": "a"})
+    table = cat.read_table("events")
+    assert sorted(zip(table["split"].to_pylist(), table["id"].to_pylist())) == [("a", 10)] + [("b", i) for i in range(4)]
+
+
+def test_reads_return_the_declared_schema(cat):
+    cat.write_table("events", rows("a", range(2)).select(["tags", "id", "value", "split"]), lineage())
+    table = cat.read_table("events")
+    assert table.schema.names == ["split", "id", "value", "tags"]
+    assert table.schema.field("tags").type == pa.list_(pa.string())
+
+
+def test_lineage_is_recorded_per_version_and_shown_in_history(cat):
+    cat.write_table("events", rows("a", range(3)), lineage(config_hash="first", prompt_hashes={"labeling": "p1"}))
+    cat.write_table("events", rows("a", range(3)), lineage(config_hash="second", inputs={"frames": 4}))
+    assert cat.lineage("events", 0).config_hash == "first"
+    assert cat.lineage("events", 0).prompt_hashes == {"labeling": "p1"}
+    assert cat.lineage("events").inputs == {"frames": 4}
+    history = cat.history("events")
+    assert [h.version for h in history] == [1, 0]
+    assert [h.lineage.config_hash for h in history] == ["second", "first"]
+    assert history[0].rows_added == 3 and history[0].lineage.producer == "tests.writer"
+
+
+def test_undeclared_dataset_fails_with_a_suggestion(cat):
+    with pytest.raises(CatalogError, match="unknown dataset 'event'; did you mean 'events'"):
+        cat.write_table("event", rows("a", [1]), lineage())
+    with pytest.raises(CatalogError, match="unknown dataset 'zzz'; known: blobs, events"):
+        cat.read_table("zzz")
+
+
+def test_undeclared_and_missing_columns_are_refused(cat):
+    with pytest.raises(CatalogError, match=r"undeclared columns \['extra'\]"):
+        cat.write_table("events", rows("a", [1]).append_column("extra", pa.array([1])), lineage())
+    with pytest.raises(CatalogError, match=r"missing declared columns \['tags'\]"):
+        cat.write_table("events", rows("a", [1]).drop_columns(["tags"]), lineage())
+    assert cat.version("events") is None
+
+
+def test_nulls_in_a_non_nullable_column_are_refused(cat):
+    bad = pa.table({"split": ["a"], "id": pa.array([None], pa.int64()), "value": [1.0], "tags": [[]]})
+    with pytest.raises(CatalogError, match="'id' has 1 nulls but is declared non-nullable"):
+        cat.write_table("events", bad, lineage())
+    assert cat.version("events") is None
+
+
+def test_values_that_do_not_cast_to_the_declared_type_are_refused(cat):
+    bad = pa.table({"split": ["a"], "id": ["seven"], "value": [1.0], "tags": [[]]})
+    with pytest.raises(CatalogError, match="cannot cast to the declared types"):
+        cat.write_table("events", bad, lineage())
+    assert cat.version("events") is None
+
+
+def test_kind_mismatch_is_refused(cat):
+    with pytest.raises(CatalogError, match="declared as files, not a table"):
+        cat.write_table("blobs", rows("a", [1]), lineage())
+    with pytest.raises(CatalogError, match="declared as table, not files"):
+        cat.put_file("events", b"x", "bin")
+
+
+def test_export_writes_plain_parquet_of_a_chosen_version(cat, tmp_path):
+    cat.write_table("events", rows("a", range(3)), lineage())
+    cat.write_table("events", rows("a", range(6)), lineage())
+    out = tmp_path / "out" / "events_v0.parquet"
+    assert cat.export("events", out, version=0) == 3
+    table = pq.read_table(out)
+    assert table.num_rows == 3 and table.schema.names == ["split", "id", "value", "tags"]
+    assert not list(out.parent.glob(".*tmp"))
+
+
+def test_files_are_content_addressed_and_idempotent(cat):
+    a = cat.put_file("blobs", b"hello", "txt")
+    b = cat.put_file("blobs", b"hello", "txt")
+    c = cat.put_file("blobs", b"other", "txt")
+    assert a == b and a.path != c.path and a.path.startswith(f"files/blobs/{a.digest[:2]}/")
+    assert cat.read_file(a) == b"hello" and cat.has_file(c)
+    leftovers = [p for p in Path(cat.root, "files").rglob("*") if p.name.endswith(".tmp")]
+    assert leftovers == []
+
+
+def test_instance_id_is_stable_and_new_after_the_catalog_is_deleted(cat):
+    import shutil
+
+    first = cat.instance_id()
+    assert Catalog(cat.root, spec=cat.spec).instance_id() == first
+    shutil.rmtree(cat.root)
+    assert Catalog(cat.root, spec=cat.spec).instance_id() != first
+
+
+def test_a_writer_killed_mid_write_leaves_the_previous_version_intact(cat, spec_path):
+    cat.write_table("events", rows("a", range(3)), lineage(config_hash="before"))
+    data_dir = Path(cat.root) / "tables" / "events"
+    files_before = set(data_dir.rglob("*.parquet"))
+    # The child streams large batches with a small target file size, so delta-rs
+    # flushes data files, and then dies (SIGKILL-like os._exit) before it commits.
+    script = textwrap.dedent(
+        f"""
+        import os
+        import numpy as np, pyarrow as pa
+        from clap.catalog import Catalog, Lineage
+        from clap.catalog_spec import CatalogSpec
+        cat = Catalog({cat.root!r}, spec=CatalogSpec.load({str(spec_path)!r}))
+        def batches():
+            rng = np.random.default_rng(0)
+            for k in range(200):
+                n = 50_000
+                yield pa.RecordBatch.from_pydict({{
+                    "split": ["a"] * n, "id": np.arange(n) + k * n, "value": rng.random(n),
+                    "tags": [["x"]] * n}})
+                if k == 20:
+                    os._exit(9)
+        cat.write_table("events", batches(), Lineage("killed", "v", "during"), target_file_size=256 * 1024)
+        """
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 9, result.stderr[-2000:]
+    orphans = set(data_dir.rglob("*.parquet")) - files_before
+    assert orphans, "the killed writer flushed no data file, so this test did not exercise a partial write"
+    reopened = Catalog(cat.root, spec=cat.spec)
+    assert reopened.version("events") == 0
+    assert reopened.read_table("events")["id"].to_pylist() == [0, 1, 2]
+    assert reopened.lineage("events").config_hash == "before"
+    assert reopened.write_table("events", rows("a", [7]), lineage()) == 1
+
+
+def test_spec_parsing_rejects_bad_declarations(tmp_path):
+    def load(text):
+        path = tmp_path / "c.yaml"
+        path.write_text(text)
+        return CatalogSpec.load(path)
+
+    with pytest.raises(CatalogError, match="unknown keys"):
+        load("datasets:\n  t: {kind: table, colums: []}\n")
+    with pytest.raises(CatalogError, match="must declare its columns"):
+        load("datasets:\n  t: {kind: table}\n")
+    with pytest.raises(CatalogError, match="unknown column type"):
+        load("datasets:\n  t: {kind: table, columns: [{name: a, type: decimal}]}\n")
+    with pytest.raises(CatalogError, match="partition column 'b'"):
+        load("datasets:\n  t: {kind: table, partition_by: [b], columns: [{name: a, type: string}]}\n")
+    assert arrow_type("list<list<float64>>") == pa.list_(pa.list_(pa.float64()))
+
+
+def test_the_shipped_catalog_declares_the_ingestion_tables():
+    spec = Catalog.__init__.__globals__["data_catalog"]
+    loaded = CatalogSpec.load(str(spec.spec_path()))
+    for name in ("frames", "samples", "routes", "quarantine", "ingest_shards"):
+        assert name in loaded.datasets

@@ -1,0 +1,113 @@
+"""The clap command line: help everywhere, one-line errors, ingest summaries, catalog commands."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from flows.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def _all_command_paths():
+    group = typer.main.get_command(app)
+    paths = [[]]
+
+    def walk(cmd, prefix):
+        for name, sub in getattr(cmd, "commands", {}).items():
+            paths.append(prefix + [name])
+            walk(sub, prefix + [name])
+
+    walk(group, [])
+    return paths
+
+
+@pytest.mark.parametrize("path", _all_command_paths(), ids=lambda p: " ".join(p) or "clap")
+def test_every_command_has_help(path):
+    result = invoke(*path, "--help")
+    assert result.exit_code == 0, result.output
+    assert "Usage" in result.output
+
+
+def test_expected_commands_exist():
+    names = {" ".join(p) for p in _all_command_paths()}
+    assert {"catalog list", "catalog show", "catalog history", "catalog export", "ingest", "demo"} <= names
+
+
+def test_errors_are_one_line_with_a_non_zero_exit(tmp_path):
+    result = invoke("catalog", "show", "frame", "--catalog", tmp_path)
+    assert result.exit_code == 1
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert lines == ["error: unknown dataset 'frame'; did you mean 'frames'?"]
+    assert "Traceback" not in result.output
+
+
+def test_debug_flag_lets_the_traceback_through(tmp_path):
+    result = invoke("--debug", "catalog", "show", "frame", "--catalog", tmp_path)
+    assert result.exit_code != 0 and result.exception is not None
+    assert "did you mean 'frames'" in str(result.exception)
+
+
+def test_ingest_with_a_bad_root_is_one_line(tmp_path):
+    result = invoke("ingest", "--navsim-root", tmp_path / "missing", "--split", "mini", "--catalog", tmp_path / "cat")
+    assert result.exit_code == 1 and "is not a directory" in result.output and "Traceback" not in result.output
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_ingest_then_inspect_the_catalog(sample, tmp_path):
+    cat = tmp_path / "cat"
+    result = invoke("ingest", "--navsim-root", sample.root, "--split", sample.split,
+                    "--roadblocks", sample.geofence, "--catalog", cat)
+    assert result.exit_code == 0, result.output
+    assert "3 logs (0 cached, 3 read), 92 of 92 frames, 47 samples, 8 routes, 1 quarantined" in result.output
+    assert "kept_pose_only" in result.output and "CAM_F0" in result.output
+
+    again = invoke("ingest", "--navsim-root", sample.root, "--split", sample.split,
+                   "--roadblocks", sample.geofence, "--catalog", cat)
+    assert "3 cached" in again.output and "unchanged: nothing committed" in again.output
+
+    listing = invoke("catalog", "list", "--catalog", cat)
+    assert listing.exit_code == 0 and "frames" in listing.output and "92" in listing.output
+
+    shown = invoke("catalog", "show", "frames", "--catalog", cat, "--version", 0)
+    assert shown.exit_code == 0, shown.output
+    assert "92 rows" in shown.output and "tasks.ingest.commit" in shown.output and "navsim_logs/mini" in shown.output
+
+    history = invoke("catalog", "history", "samples", "--catalog", cat)
+    assert history.exit_code == 0 and "Overwrite" in history.output
+
+    out = tmp_path / "routes.parquet"
+    exported = invoke("catalog", "export", "routes", "--out", out, "--catalog", cat)
+    assert exported.exit_code == 0 and pq.read_table(out).num_rows == 8
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_ingest_exits_non_zero_only_when_nothing_could_be_ingested(sample, tmp_path):
+    logs = Path(sample.root) / "navsim_logs" / sample.split
+    first, *rest = sorted(logs.glob("*.pkl"))
+    first.write_bytes(b"truncated")
+    partial = invoke("ingest", "--navsim-root", sample.root, "--split", sample.split, "--catalog", tmp_path / "c1")
+    assert partial.exit_code == 0 and "dropped_file" in partial.output
+    for path in rest:
+        path.write_bytes(pickle.dumps({"not": "a log"}))
+    nothing = invoke("ingest", "--navsim-root", sample.root, "--split", sample.split, "--catalog", tmp_path / "c2")
+    assert nothing.exit_code == 1
+    assert "error: nothing could be ingested" in nothing.output
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_demo_runs_the_main_job(tmp_path):
+    result = invoke("demo", "--workdir", tmp_path / "demo")
+    assert result.exit_code == 0, result.output
+    assert "47 samples" in result.output and "catalog summary" in result.output
+    assert (tmp_path / "demo" / "catalog" / "tables" / "frames").is_dir()

@@ -1,0 +1,114 @@
+"""The library layer never imports Prefect (or the layers above it) and reads no environment at import time."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+LIB_FILES = sorted((REPO / "clap").rglob("*.py"))
+FORBIDDEN_IMPORTS = ("prefect", "tasks", "flows")
+
+
+def _imports(tree: ast.AST) -> list[tuple[int, str]]:
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.append((node.lineno, node.module))
+        elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("import_module", "__import__"):
+            if node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
+                found.append((node.lineno, node.args[0].value))
+    return found
+
+
+def test_library_files_exist():
+    assert len(LIB_FILES) > 10
+
+
+def test_clap_never_imports_prefect_or_upper_layers():
+    offenders = []
+    for path in LIB_FILES:
+        for line, name in _imports(ast.parse(path.read_text())):
+            if name.split(".")[0] in FORBIDDEN_IMPORTS:
+                offenders.append(f"{path.relative_to(REPO)}:{line} imports {name}")
+    assert not offenders, "\n".join(offenders)
+
+
+def _module_level_env_reads(tree: ast.Module) -> list[int]:
+    """Line numbers of os.environ / os.getenv uses outside any function body."""
+    lines = []
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            in_function = True
+        if not in_function:
+            if isinstance(node, ast.Attribute) and node.attr in ("environ", "getenv", "environb"):
+                lines.append(node.lineno)
+            if isinstance(node, ast.Name) and node.id in ("environ", "getenv"):
+                lines.append(node.lineno)
+        for child in ast.iter_child_nodes(node):
+            visit(child, in_function)
+
+    visit(tree, False)
+    return lines
+
+
+def test_no_environment_reads_at_module_level_in_source():
+    offenders = [
+        f"{path.relative_to(REPO)}:{line}"
+        for path in LIB_FILES
+        for line in _module_level_env_reads(ast.parse(path.read_text()))
+    ]
+    assert not offenders, "environment read at import time: " + ", ".join(offenders)
+
+
+def test_the_source_check_catches_a_module_level_read():
+    bad = ast.parse("import os\nLEVEL = os.environ.get('X')\ndef ok():\n    return os.getenv('Y')\n")
+    assert _module_level_env_reads(bad) == [2]
+
+
+def test_importing_every_library_module_reads_no_environment():
+    # Import third-party dependencies first (they may read the environment),
+    # then record every environment access made while clap's modules import.
+    modules = [
+        ".".join(p.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__") for p in LIB_FILES
+    ]
+    script = textwrap.dedent(
+        f"""
+        import ast, importlib, os, sys, traceback
+        from pathlib import Path
+        repo = Path({str(REPO)!r})
+        third_party = set()
+        for p in (repo / "clap").rglob("*.py"):
+            for node in ast.walk(ast.parse(p.read_text())):
+                if isinstance(node, ast.Import):
+                    third_party |= {{a.name for a in node.names}}
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    third_party.add(node.module)
+        for name in sorted(third_party):
+            if name.split(".")[0] not in ("clap", "data_catalog"):
+                importlib.import_module(name)
+        hits = []
+        real = os.environ
+        class Spy(dict):
+            def _note(self):
+                for frame in traceback.extract_stack()[:-2]:
+                    if "/clap/" in frame.filename and str(repo) in frame.filename:
+                        hits.append(f"{{frame.filename}}:{{frame.lineno}}")
+            def __getitem__(self, k): self._note(); return real[k]
+            def get(self, k, d=None): self._note(); return real.get(k, d)
+            def __contains__(self, k): self._note(); return k in real
+        os.environ = Spy(real)
+        for m in {modules!r}:
+            importlib.import_module(m)
+        print("HITS", hits)
+        """
+    )
+    result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "HITS []" in result.stdout, result.stdout[-3000:]
