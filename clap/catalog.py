@@ -29,7 +29,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
-from deltalake import CommitProperties, DeltaTable, write_deltalake
+from deltalake import CommitProperties, DeltaTable, WriterProperties, write_deltalake
 
 import data_catalog
 from clap.catalog_spec import CatalogSpec, DatasetSpec
@@ -149,14 +149,17 @@ class Catalog:
         mode: Literal["overwrite", "append"] = "overwrite",
         replace_where: Mapping[str, str] | None = None,
         target_file_size: int | None = None,
+        max_row_group_rows: int | None = None,
     ) -> int:
         """Write ``data`` as one atomic commit and return the new version.
 
         ``replace_where`` (``{"split": "trainval"}``) replaces only the rows of
         that partition; the rest of the table is kept. Columns must be exactly
         the declared ones; they are cast to the declared types.
-        ``target_file_size`` (bytes) bounds each data file; delta-rs flushes a
-        file whenever it reaches that size.
+        ``target_file_size`` (bytes of Parquet) and ``max_row_group_rows`` bound
+        what the writer buffers: delta-rs keeps a file's open row group in
+        memory until one of them is reached, and text columns compress so well
+        that 100 MiB of Parquet can be a whole split's worth of rows.
         """
         spec = self._table_spec(name)
         problems: list[CatalogError] = []
@@ -170,7 +173,7 @@ class Catalog:
                 raise CatalogError(f"dataset {name!r}: replace_where names undeclared columns {sorted(unknown)}")
             predicate = " AND ".join(f"{k} = '{_sql_str(v)}'" for k, v in sorted(replace_where.items()))
         try:
-            self._write_delta(name, spec, reader, mode, predicate, target_file_size, lineage)
+            self._write_delta(name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage)
         except Exception:
             # A refusal raised while streaming reaches us wrapped in a DeltaError;
             # the caller should see the refusal itself. Nothing was committed.
@@ -181,7 +184,7 @@ class Catalog:
         assert version is not None
         return version
 
-    def _write_delta(self, name, spec, reader, mode, predicate, target_file_size, lineage) -> None:
+    def _write_delta(self, name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage) -> None:
         write_deltalake(
             self.table_uri(name),
             reader,
@@ -189,6 +192,7 @@ class Catalog:
             mode=mode,
             predicate=predicate,
             target_file_size=target_file_size,
+            writer_properties=WriterProperties(max_row_group_size=max_row_group_rows) if max_row_group_rows else None,
             storage_options=self.storage_options or None,
             commit_properties=CommitProperties(custom_metadata={_LINEAGE_KEY: lineage.to_json()}),
         )

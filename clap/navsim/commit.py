@@ -29,6 +29,12 @@ from clap.navsim.settings import IngestSettings
 
 INGEST_TABLES = ("quarantine", "frames", "samples", "routes")
 SHARD_DATASET = "ingest_shards"
+# delta-rs keeps a data file's open row group in memory until the file reaches
+# its target size. Frame rows are mostly paths that compress ~10x, so the default
+# (100 MiB of Parquet) buffers a whole split; these bounds keep the commit's peak
+# flat as the split grows (docs/benchmarks.md: 341 MiB at 20k frames, 355 at 100k).
+COMMIT_ROW_GROUP_ROWS = 8192
+COMMIT_FILE_BYTES = 4 * 2**20
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,7 +147,10 @@ def commit_ingest(
         )
         schema = _shard_schema(catalog.spec.get(table).schema)
         reader = pa.RecordBatchReader.from_batches(schema, _shard_batches(catalog, staged, table, schema))
-        versions[table] = catalog.write_table(table, reader, lineage, replace_where=partition)
+        versions[table] = catalog.write_table(
+            table, reader, lineage, replace_where=partition,
+            target_file_size=COMMIT_FILE_BYTES, max_row_group_rows=COMMIT_ROW_GROUP_ROWS,
+        )
         written.append(table)
     return IngestCommit(split=settings.split, content_key=content_key, versions=versions, written=tuple(written), **counts)
 

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from clap.errors import InputFormatError
+from clap.gcpause import gc_paused
 from clap.navsim import CAMERAS
 
 CAMERA_SET = frozenset(CAMERAS)
@@ -121,19 +122,22 @@ class SensorIndex:
 
     def __init__(self, sensor_root: Path) -> None:
         self.sensor_root = sensor_root
-        self._listings: dict[str, frozenset[str]] = {}
+        self._folders: set[str] = set()
+        self._files: set[str] = set()  # data paths, relative to sensor_root
 
     def exists(self, data_path: str) -> bool:
-        folder, _, name = data_path.rpartition("/")
-        listing = self._listings.get(folder)
-        if listing is None:
-            try:
-                with os.scandir(self.sensor_root / folder) as entries:
-                    listing = frozenset(e.name for e in entries if e.is_file())
-            except (FileNotFoundError, NotADirectoryError):
-                listing = frozenset()
-            self._listings[folder] = listing
-        return name in listing
+        if data_path in self._files:
+            return True
+        folder = data_path.rpartition("/")[0]
+        if folder in self._folders:
+            return False
+        self._folders.add(folder)
+        try:
+            with os.scandir(self.sensor_root / folder) as entries:
+                self._files.update(f"{folder}/{e.name}" for e in entries if e.is_file())
+        except (FileNotFoundError, NotADirectoryError):
+            pass
+        return data_path in self._files
 
 
 def load_log_pickle(path: Path, *, trusted: bool = False) -> Any:
@@ -172,6 +176,11 @@ def _as_frame_list(raw: Any) -> tuple[list[Any], str]:
 
 def read_log(path: Path, navsim_root: Path, split: str, *, trusted_pickle: bool = False) -> LogReadResult:
     """Parse and validate one log pickle; never raises for bad content, only for I/O errors."""
+    with gc_paused():
+        return _read_log(path, navsim_root, split, trusted_pickle)
+
+
+def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -> LogReadResult:
     source = _relative(path, navsim_root)
     log_name = path.stem
     try:
@@ -283,6 +292,10 @@ def read_log(path: Path, navsim_root: Path, split: str, *, trusted_pickle: bool 
     return LogReadResult(frames, quarantine, n_raw_frames=len(raw))
 
 
+_SHAPES = (("ego2global_translation", (3,)), ("ego2global_rotation", (4,)),
+           ("ego_dynamic_state", (4,)), ("driving_command", (4,)))
+
+
 def _structure_problem(frame: Any) -> str | None:
     """Why a frame's structure is unusable, or None."""
     if not isinstance(frame, dict):
@@ -294,12 +307,15 @@ def _structure_problem(frame: Any) -> str | None:
         return f"token {frame['token']!r} is not a non-empty string"
     if not isinstance(frame["timestamp"], (int, np.integer)) or isinstance(frame["timestamp"], bool):
         return f"timestamp {frame['timestamp']!r} is not an integer; expected Unix time in microseconds"
-    for key, shape in (("ego2global_translation", (3,)), ("ego2global_rotation", (4,)),
-                       ("ego_dynamic_state", (4,)), ("driving_command", (4,))):
-        try:
-            got = np.shape(frame[key])
-        except Exception:
-            got = None
+    for key, shape in _SHAPES:
+        value = frame[key]
+        if type(value) is np.ndarray:  # the common case, without np.shape's overhead
+            got = value.shape
+        else:
+            try:
+                got = np.shape(value)
+            except Exception:
+                got = None
         if got != shape:
             return f"{key} has shape {got}; expected {shape}"
     roadblocks = frame["roadblock_ids"]
