@@ -12,6 +12,8 @@ run, each phase in its own subprocess so that its peak RSS is its own:
   library  the whole library pipeline: fingerprints, parse, staged shards,
            streaming Delta commit of the four tables
   flow     the Prefect flow (ephemeral server start included), same work
+  flow_rerun  the flow run a second time in the same process on unchanged logs:
+           every log task Cached, nothing committed (time of the second run only)
 
 Usage: python benchmarks/ingest.py [--logs 100] [--frames 1000] [--out DIR] [--repeat 3]
 """
@@ -33,7 +35,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-PHASES = ("raw", "raw_nogc", "parse", "library", "flow")
+PHASES = ("raw", "raw_nogc", "parse", "library", "flow", "flow_rerun")
 
 
 def generate(root: Path, n_logs: int, n_frames: int) -> None:
@@ -94,13 +96,23 @@ def phase(name: str, root: Path, work: Path) -> dict:
         staged = [stage_log(catalog, ref, settings, strategy) for ref in discover_logs(root, "trainval")]
         result = commit_ingest(catalog, staged, settings, ingest_config_hash(settings, strategy), "bench", str(root))
         frames = result.n_frames
-    elif name == "flow":
+    elif name in ("flow", "flow_rerun"):
         os.environ.update(PREFECT_HOME=str(work / "prefect"), DO_NOT_TRACK="1",
                           PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_LOGGING_LEVEL="WARNING")
         from clap.navsim.settings import IngestSettings
         from flows.ingest import ingest_flow
 
-        run = ingest_flow(str(root), IngestSettings(split="trainval"), str(work / "catalog-flow"), show_progress=False)
+        def go():
+            return ingest_flow(str(root), IngestSettings(split="trainval"), str(work / f"catalog-{name}"),
+                               show_progress=False)
+
+        if name == "flow_rerun":
+            go()
+            t0 = time.perf_counter()
+            run = go()
+            assert run.cached == len(logs) and not run.commit.written, "the rerun was not a no-op"
+        else:
+            run = go()
         frames = run.commit.n_frames
     seconds = time.perf_counter() - t0
     return {"phase": name, "seconds": seconds, "frames": frames,

@@ -220,3 +220,13 @@ def test_the_shipped_catalog_declares_the_ingestion_tables():
     loaded = CatalogSpec.load(str(spec.spec_path()))
     for name in ("frames", "samples", "routes", "quarantine", "ingest_shards"):
         assert name in loaded.datasets
+
+
+def test_a_uri_root_goes_through_the_same_code_path(tmp_path, spec_path):
+    cat = Catalog(f"file://{tmp_path}/uri-catalog", spec=CatalogSpec.load(spec_path))
+    assert cat.root.startswith("file://")
+    assert cat.write_table("events", rows("a", range(4)), lineage()) == 0
+    ref = cat.put_file("blobs", b"payload", "bin")
+    assert (tmp_path / "uri-catalog" / ref.path).read_bytes() == b"payload"
+    assert (tmp_path / "uri-catalog" / "tables" / "events" / "_delta_log").is_dir()
+    assert Catalog(tmp_path / "uri-catalog", spec=cat.spec).read_table("events").num_rows == 4

@@ -1,0 +1,1 @@
+"""Versioned prompt text (labeling, edit instructions, notice hints), shipped as package data."""
