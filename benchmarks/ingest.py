@@ -11,6 +11,8 @@ run, each phase in its own subprocess so that its peak RSS is its own:
            checks, poses, windows, routes, Arrow tables
   library  the whole library pipeline: fingerprints, parse, staged shards,
            streaming Delta commit of the four tables
+  library_fifth  the same on the first fifth of the logs: its peak RSS beside
+           library's shows whether memory grows with the split or stays per log
   flow     the Prefect flow (ephemeral server start included), same work
   flow_rerun  the flow run a second time in the same process on unchanged logs:
            every log task Cached, nothing committed (time of the second run only)
@@ -35,7 +37,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-PHASES = ("raw", "raw_nogc", "parse", "library", "flow", "flow_rerun")
+PHASES = ("raw", "raw_nogc", "parse", "library_fifth", "library", "flow", "flow_rerun")
 
 
 def generate(root: Path, n_logs: int, n_frames: int) -> None:
@@ -84,7 +86,7 @@ def phase(name: str, root: Path, work: Path) -> dict:
         settings, strategy = IngestSettings(split="trainval"), make_strategy("navsim-route")
         for path in logs:
             frames += ingest_log(path, root, settings, strategy).frames.num_rows
-    elif name == "library":
+    elif name in ("library", "library_fifth"):
         from clap.catalog import Catalog
         from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
         from clap.navsim.discover import discover_logs
@@ -92,8 +94,11 @@ def phase(name: str, root: Path, work: Path) -> dict:
         from clap.navsim.settings import IngestSettings
 
         settings, strategy = IngestSettings(split="trainval"), make_strategy("navsim-route")
-        catalog = Catalog(work / "catalog-library")
-        staged = [stage_log(catalog, ref, settings, strategy) for ref in discover_logs(root, "trainval")]
+        catalog = Catalog(work / f"catalog-{name}")
+        refs = discover_logs(root, "trainval")
+        if name == "library_fifth":
+            refs = refs[: max(1, len(refs) // 5)]
+        staged = [stage_log(catalog, ref, settings, strategy) for ref in refs]
         result = commit_ingest(catalog, staged, settings, ingest_config_hash(settings, strategy), "bench", str(root))
         frames = result.n_frames
     elif name in ("flow", "flow_rerun"):
@@ -136,6 +141,7 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--phase", choices=PHASES)
+    parser.add_argument("--phases", default=",".join(PHASES), help="comma-separated subset to run")
     args = parser.parse_args()
 
     if args.phase:
@@ -151,9 +157,13 @@ def main() -> None:
     size = sum(p.stat().st_size for p in (root / "navsim_logs").rglob("*.pkl")) / 2**20
     run_phase("raw", root, work)  # warm the page cache
 
-    results = {name: [] for name in PHASES}
+    phases = [p for p in args.phases.split(",") if p]
+    unknown = set(phases) - set(PHASES)
+    if unknown or "raw" not in phases:
+        parser.error(f"--phases must include raw and name only {PHASES}; got {sorted(unknown)}")
+    results = {name: [] for name in phases}
     for _ in range(args.repeat):  # interleaved, so drift on a shared machine hits every phase alike
-        for name in PHASES:
+        for name in phases:
             results[name].append(run_phase(name, root, work))
     best = {name: min(rs, key=lambda r: r["seconds"]) for name, rs in results.items()}
     raw = best["raw"]["seconds"]
@@ -162,7 +172,7 @@ def main() -> None:
           f"best of {args.repeat}")
     print(f"| phase | seconds | frames/s | x raw unpickle | peak RSS MiB |")
     print(f"|---|---|---|---|---|")
-    for name in PHASES:
+    for name in phases:
         r = best[name]
         print(f"| {name} | {r['seconds']:.2f} | {r['frames'] / r['seconds']:,.0f} | {r['seconds'] / raw:.2f} | {r['peak_rss_mb']:.0f} |")
 

@@ -1,0 +1,44 @@
+"""World presets: sizes only. The scenario parameters live in clap/sim/scenarios.py and are fixed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from clap.errors import ClapError
+
+
+@dataclass(frozen=True, slots=True)
+class WorldPreset:
+    name: str
+    scenario_roadblocks_per_type: int  # on the main road, each followed by an ordinary roadblock
+    suburb_roadblocks: int  # an ordinary-only road that only pretraining logs drive
+    pretrain_logs: int
+    pretrain_main_fraction: float  # share of pretraining logs that drive the main road (the long tail)
+    pretrain_log_roadblocks: tuple[int, int]  # a pretraining log crosses this many roadblocks (inclusive)
+    trainval_traversals: int  # per scenario roadblock
+    test_traversals: int
+    width: int = 128
+    height: int = 72
+
+    def __post_init__(self) -> None:
+        if self.width < 32 or self.height < 18:
+            raise ClapError(f"image size {self.width}x{self.height} is too small; use at least 32x18")
+
+
+PRESETS = {
+    "tiny": WorldPreset("tiny", 1, 4, 4, 0.25, (2, 3), 1, 1, width=64, height=36),
+    "demo": WorldPreset("demo", 1, 24, 64, 0.07, (3, 6), 3, 5),
+    "bench": WorldPreset("bench", 7, 60, 240, 0.07, (3, 6), 3, 5),
+}
+
+
+def preset(name: str, width: int | None = None, height: int | None = None) -> WorldPreset:
+    try:
+        base = PRESETS[name]
+    except KeyError:
+        raise ClapError(f"unknown world preset {name!r}; expected one of {sorted(PRESETS)}") from None
+    if width is None and height is None:
+        return base
+    from dataclasses import replace
+
+    return replace(base, width=width or base.width, height=height or base.height)
