@@ -12,9 +12,9 @@ class WorldPreset:
     name: str
     scenario_roadblocks_per_type: int  # on the main road, each followed by an ordinary roadblock
     suburb_roadblocks: int  # an ordinary-only road that only pretraining logs drive
-    pretrain_logs: int
-    pretrain_main_fraction: float  # share of pretraining logs that drive the main road (the long tail)
-    pretrain_log_roadblocks: tuple[int, int]  # a pretraining log crosses this many roadblocks (inclusive)
+    pretrain_logs: int  # suburb logs: ordinary driving only
+    pretrain_traversals: int  # per scenario roadblock: the long tail the planner sees in pretraining
+    pretrain_log_roadblocks: tuple[int, int]  # a suburb log crosses this many roadblocks (inclusive)
     trainval_traversals: int  # per scenario roadblock
     test_traversals: int
     width: int = 128
@@ -26,9 +26,9 @@ class WorldPreset:
 
 
 PRESETS = {
-    "tiny": WorldPreset("tiny", 1, 4, 4, 0.25, (2, 3), 1, 1, width=64, height=36),
-    "demo": WorldPreset("demo", 1, 24, 64, 0.07, (3, 6), 3, 5),
-    "bench": WorldPreset("bench", 7, 60, 240, 0.07, (3, 6), 3, 5),
+    "tiny": WorldPreset("tiny", 1, 4, 4, 1, (2, 3), 1, 1, width=64, height=36),
+    "demo": WorldPreset("demo", 1, 24, 60, 2, (3, 6), 3, 5),
+    "bench": WorldPreset("bench", 7, 60, 240, 2, (3, 6), 3, 5),
 }
 
 

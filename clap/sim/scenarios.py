@@ -94,16 +94,17 @@ class Layout:
 
 
 def _landmarks(rng: np.random.Generator) -> tuple[Box, ...]:
-    """Roadside buildings in colours of this roadblock's own: its visual identity."""
-    palette = rng.integers(40, 230, size=(3, 3))
+    """Roadside buildings in a two-colour palette of this roadblock's own: its visual identity."""
+    palette = rng.integers(30, 240, size=(2, 3))
     boxes = []
-    for k in range(int(rng.integers(4, 7))):
+    n = int(rng.integers(8, 12))
+    for k in range(n):
         side = -1 if k % 2 == 0 else 1
-        d = -9.0 - rng.uniform(0, 6) if side < 0 else LANE_WIDTH + 9.0 + rng.uniform(0, 6)
-        colour = tuple(int(c) for c in palette[k % 3])
-        boxes.append(Box(s=float(rng.uniform(5, ROADBLOCK_LENGTH - 5)), d=float(d), length=float(rng.uniform(8, 18)),
-                         width=float(rng.uniform(6, 12)), height=float(rng.uniform(4, 14)), colour=colour,
-                         name="generic_object"))
+        d = -7.5 - rng.uniform(0, 4) if side < 0 else LANE_WIDTH + 7.5 + rng.uniform(0, 4)
+        colour = tuple(int(c) for c in palette[k % 2])
+        boxes.append(Box(s=float((k + rng.uniform(0.1, 0.9)) * ROADBLOCK_LENGTH / n), d=float(d),
+                         length=float(rng.uniform(6, 12)), width=float(rng.uniform(5, 9)),
+                         height=float(rng.uniform(6, 16)), colour=colour, name="generic_object"))
     return tuple(boxes)
 
 
@@ -180,6 +181,6 @@ class Dynamics:
             pedestrian_speed=float(rng.uniform(1.0, 1.6)),
             bus_start=float(rng.uniform(28.0, 40.0)),
             lateral_bias=float(rng.uniform(-0.15, 0.15)),
-            brightness=float(rng.uniform(0.75, 1.15)),
+            brightness=float(rng.uniform(0.85, 1.1)),
             traffic=tuple((float(rng.uniform(-20, 60)), float(rng.uniform(8, 14))) for _ in range(n_traffic)),
         )

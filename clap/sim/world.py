@@ -26,7 +26,7 @@ from clap.progress import progress
 from clap.sim.drive import PlacedRoadblock, Trace, simulate
 from clap.sim.oracle import CHALLENGE_ADE, nominal_deviation, phases
 from clap.sim.presets import WorldPreset
-from clap.sim.render import Camera, box_quads, render, rig
+from clap.sim.render import box_quads, render, rig
 from clap.sim.road import LEFT_EDGE, RIGHT_EDGE, Road
 from clap.sim.scenarios import ROADBLOCK_LENGTH, SCENARIO_TYPES, Box, Dynamics, make_layout
 
@@ -130,14 +130,13 @@ def plan_logs(preset: WorldPreset, seed: int, world: dict[str, RoadScene]) -> li
     main = world["main"].blocks
     scenario_idx = [i for i, b in enumerate(main) if b.layout.kind != "ordinary"]
     lo, hi = preset.pretrain_log_roadblocks
+    n_suburb = len(world["suburb"].blocks)
     for k in range(preset.pretrain_logs):
-        road = "main" if rng.random() < preset.pretrain_main_fraction else "suburb"
-        n_blocks = len(world[road].blocks)
         span = int(rng.integers(lo, hi + 1))
-        first = int(rng.integers(0, max(1, n_blocks - span + 1)))
-        plans.append(LogPlan("pretrain", k, road, first, min(n_blocks - 1, first + span - 1)))
-    for split, count in (("trainval", preset.trainval_traversals), ("test", preset.test_traversals)):
-        k = 0
+        first = int(rng.integers(0, max(1, n_suburb - span + 1)))
+        plans.append(LogPlan("pretrain", k, "suburb", first, min(n_suburb - 1, first + span - 1)))
+    for split, count, k in (("pretrain", preset.pretrain_traversals, preset.pretrain_logs),
+                            ("trainval", preset.trainval_traversals, 0), ("test", preset.test_traversals, 0)):
         for i in scenario_idx:
             for _ in range(count):
                 plans.append(LogPlan(split, k, "main", i - 1, min(len(main) - 1, i + 1)))
@@ -199,24 +198,46 @@ def _command(road: Road, s: float) -> int:
     return 0 if turn > 0.35 else 2 if turn < -0.35 else 1
 
 
-def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> list[dict]:
-    """Simulate, render and write one log; return its oracle rows."""
-    world = _world(preset, seed)
-    scene = world[plan.road]
+def _trace(preset: WorldPreset, seed: int, plan: LogPlan) -> tuple[RoadScene, list[PlacedRoadblock], Dynamics, Trace]:
+    scene = _world(preset, seed)[plan.road]
     blocks = scene.blocks[plan.first:plan.last + 1]
     dyn = Dynamics.draw(np.random.default_rng([seed, 3, SPLITS.index(plan.split), plan.index]))
-    trace: Trace = simulate(scene.road, blocks, dyn)
-    root = Path(out)
-    calib = {cam: camera_calibration(cam, preset.width, preset.height) for cam in CAMERAS}
-    cams = [c for c in rig(CAMERAS, preset.width, preset.height) if c.name in RENDERED]
-    plain = _plain_jpeg(preset.width, preset.height)
-    route = [b.roadblock_id for b in blocks]
+    return scene, blocks, dyn, simulate(scene.road, blocks, dyn)
+
+
+def oracle_rows(preset: WorldPreset, seed: int, plan: LogPlan, trace: Trace | None = None) -> list[dict]:
+    """The oracle labels of one log (simulation only, no rendering)."""
+    scene = _world(preset, seed)[plan.road]
+    if trace is None:
+        trace = _trace(preset, seed, plan)[3]
     deviation = nominal_deviation(scene.road, trace)
     phase = phases(trace)
+    rows = []
+    for i in range(len(trace.t)):
+        block = trace.roadblock[i]
+        challenging = bool(deviation[i] > CHALLENGE_ADE) if np.isfinite(deviation[i]) else False
+        rows.append({
+            "token": token_for(seed, plan.split, plan.index, i), "split": plan.split, "roadblock_id": block.roadblock_id,
+            "scenario": block.layout.kind, "phase": phase[i], "is_challenging": challenging,
+            "fine_label": block.layout.fine_label if challenging and block.layout.fine_label else None,
+            "nominal_ade": float(deviation[i]) if np.isfinite(deviation[i]) else None,
+        })
+    return rows
+
+
+def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> list[dict]:
+    """Simulate, render and write one log; return its oracle rows."""
+    scene, blocks, dyn, trace = _trace(preset, seed, plan)
+    root = Path(out)
+    calib = {cam: camera_calibration(cam, preset.width, preset.height) for cam in CAMERAS}
+    cams = {c.name: c for c in rig(CAMERAS, preset.width, preset.height) if c.name in RENDERED}
+    plain = _plain_jpeg(preset.width, preset.height)
+    route = [b.roadblock_id for b in blocks]
     n = len(trace.t)
     tokens = [token_for(seed, plan.split, plan.index, i) for i in range(n)]
-    frames, rows = [], []
     sky = tuple(int(min(255, c * dyn.brightness)) for c in SKY)
+    base = root / "sensor_blobs" / plan.split
+    frames = []
     for i in range(n):
         s_ego = float(trace.s[i])
         sel_g = (scene.ground_s > s_ego - 24) & (scene.ground_s < s_ego + 100)
@@ -234,27 +255,17 @@ def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> lis
             calibration=calib, anns=_annotations(scene, trace.pose[i], s_ego, trace.movers[i]),
         )
         frames.append(frame)
-        base = root / "sensor_blobs" / plan.split
         for cam in CAMERAS:
             target = base / frame["cams"][cam]["data_path"]
             if cam in RENDERED:
-                img = render(next(c for c in cams if c.name == cam), trace.pose[i], ground, solids, sky, GRASS,
-                             dyn.brightness)
+                img = render(cams[cam], trace.pose[i], ground, solids, sky, GRASS, dyn.brightness)
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
                 data = buf.tobytes()
             else:
                 data = plain
             atomic_write_bytes(target, data)
-        block = trace.roadblock[i]
-        challenging = bool(deviation[i] > CHALLENGE_ADE) if np.isfinite(deviation[i]) else False
-        rows.append({
-            "token": tokens[i], "split": plan.split, "roadblock_id": block.roadblock_id,
-            "scenario": block.layout.kind, "phase": phase[i], "is_challenging": challenging,
-            "fine_label": block.layout.fine_label if challenging and block.layout.fine_label else None,
-            "nominal_ade": float(deviation[i]) if np.isfinite(deviation[i]) else None,
-        })
     write_log(root, plan.split, plan.log_name, frames)
-    return rows
+    return oracle_rows(preset, seed, plan, trace)
 
 
 ORACLE_SCHEMA = pa.schema([

@@ -1,0 +1,1 @@
+"""Planner backbones: the Backbone protocol CLAP trains prompts against, and the reference planner."""

@@ -1,0 +1,62 @@
+"""The Backbone protocol: what CLAP needs from a frozen planner.
+
+Sequence layout at the transformer input (docs/method.md, readout section):
+
+    [prefix: system + visual rows] [prompt slot: P_A, P_B, ...] [suffix: command, ego status,
+                                                                 history, hint tokens, trajectory queries]
+
+The prefix never depends on the prompts (causal attention), so it is embedded
+once per frame. The readout h is the mean over the suffix rows (every row after
+the prompts) of the output of decoder block ``layer`` (Hugging Face
+``hidden_states[layer + 1]``), in fp32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+
+@dataclass(frozen=True)
+class Embedded:
+    """One batch embedded up to the prompt slot, plus its suffix rows."""
+
+    prefix: torch.Tensor  # (B, P, d) system + visual rows
+    suffix: torch.Tensor  # (B, S, d) command, ego status, history, hints, queries
+    n_queries: int  # the last n_queries suffix rows are the trajectory queries
+    base: torch.Tensor  # (B, 8, 3) trajectory prior the head's output is added to
+
+
+@dataclass(frozen=True)
+class BackboneOutput:
+    trajectory: torch.Tensor  # (B, 8, 3) x, y, heading in the current ego frame
+    readout: torch.Tensor  # (B, d) mean over the suffix rows at the chosen layer, fp32
+    visual: torch.Tensor  # (B, d) mean over the visual rows at the chosen layer (probes, ablations)
+
+
+class Backbone(Protocol):
+    d_model: int
+    n_layers: int
+
+    def weights_hash(self) -> str:
+        """A stable hash of the frozen weights; asserted unchanged around every run."""
+        ...
+
+    def embed(self, batch: dict[str, torch.Tensor]) -> Embedded:
+        ...
+
+    def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
+            masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+        """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix.
+
+        ``masked_prompts`` names prompts (by index) whose attention columns are
+        masked for every query while all position ids stay those of the full
+        sequence: the same as dropping them with unchanged positions.
+        """
+        ...
+
+    def notice(self, batch: dict[str, torch.Tensor], words: list[str]) -> dict[str, torch.Tensor]:
+        """The batch with an explicit notice (scene words as hint tokens) inserted in the suffix."""
+        ...

@@ -1,0 +1,200 @@
+"""The reference planner: a small VLA-shaped transformer over four cameras.
+
+Patch embeddings of CAM_F0 (full size) and CAM_L0/R0/B0 (half size) form the
+visual rows after one learned system row; a causal transformer with rotary
+positions (so inserted rows need no position table) reads them, the prompt
+slot, and the suffix; 8 trajectory queries at the end feed a head that
+predicts the residual of an (8, 3) trajectory over constant velocity.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clap.planner.backbone import BackboneOutput, Embedded
+
+SCENE_WORDS = ("none", "clear", "construction", "stop_sign", "blocked_lane", "crosswalk", "sharp_curve", "slow_bus")
+N_HINTS = 2  # hint rows in the suffix; id 0 ("none") fills unused ones
+SUFFIX_FIXED = 1 + 1 + 4  # command, ego status, 4 history poses
+
+
+@dataclass(frozen=True, slots=True)
+class PlannerConfig:
+    d_model: int = 64
+    n_layers: int = 3
+    n_heads: int = 4
+    mlp_ratio: int = 4
+    front_hw: tuple[int, int] = (64, 128)
+    side_hw: tuple[int, int] = (32, 64)
+    patch: int = 16
+    filler_vocab: int = 256  # "text" tokens whose embeddings fill the prompt slot in pretraining
+    max_filler: int = 16
+    n_queries: int = 8
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.n_heads or (self.d_model // self.n_heads) % 2:
+            raise ValueError("d_model / n_heads must be an even integer (rotary pairs)")
+        for h, w in (self.front_hw, self.side_hw):
+            if h % self.patch or w % self.patch:
+                raise ValueError(f"image size {h}x{w} must be a multiple of the patch size {self.patch}")
+
+    @property
+    def n_visual(self) -> int:
+        (fh, fw), (sh, sw), p = self.front_hw, self.side_hw, self.patch
+        return (fh // p) * (fw // p) + 3 * (sh // p) * (sw // p)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _rotate(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Rotary embedding. x: (B, H, T, hd); pos: (T,) float positions."""
+    hd = x.shape[-1]
+    inv = 1.0 / (10000 ** (torch.arange(0, hd, 2, dtype=torch.float32) / hd))
+    ang = pos[:, None].float() * inv[None, :]  # (T, hd/2)
+    cos, sin = ang.cos(), ang.sin()
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    out = torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+    return out.flatten(-2)
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.n_heads = cfg.n_heads
+        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, cfg.mlp_ratio * d), nn.GELU(), nn.Linear(cfg.mlp_ratio * d, d))
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        b, t, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, t, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
+        q, k = _rotate(q, pos), _rotate(k, pos)
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # mask: (T, T) bool, True = may attend
+        x = x + self.proj(att.transpose(1, 2).reshape(b, t, d))
+        return x + self.mlp(self.ln2(x))
+
+
+class ReferencePlanner(nn.Module):
+    """Implements ``clap.planner.backbone.Backbone``."""
+
+    def __init__(self, cfg: PlannerConfig = PlannerConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d, p = cfg.d_model, cfg.patch
+        self.d_model, self.n_layers = d, cfg.n_layers
+        self.patch_front = nn.Conv2d(3, d, p, p)
+        self.patch_side = nn.Conv2d(3, d, p, p)
+        self.camera = nn.Parameter(torch.randn(4, d) * 0.02)
+        fh, fw = cfg.front_hw[0] // p, cfg.front_hw[1] // p
+        sh, sw = cfg.side_hw[0] // p, cfg.side_hw[1] // p
+        self.pos_front = nn.Parameter(torch.randn(fh * fw, d) * 0.02)
+        self.pos_side = nn.Parameter(torch.randn(sh * sw, d) * 0.02)
+        self.system = nn.Parameter(torch.randn(1, d) * 0.02)
+        self.command = nn.Embedding(4, d)
+        self.ego = nn.Linear(4, d)
+        self.history = nn.Linear(3, d)
+        self.history_index = nn.Parameter(torch.randn(4, d) * 0.02)
+        self.hint = nn.Embedding(len(SCENE_WORDS), d)
+        self.filler = nn.Embedding(cfg.filler_vocab, d)
+        self.queries = nn.Parameter(torch.randn(cfg.n_queries, d) * 0.02)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, 3)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    # ------------------------------------------------------------ Backbone
+    def weights_hash(self) -> str:
+        h = hashlib.sha256()
+        for name, tensor in sorted(self.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()[:16]
+
+    def embed(self, batch: dict[str, torch.Tensor]) -> Embedded:
+        front = batch["front"].float() / 255.0 - 0.5  # (B, 3, H, W)
+        side = batch["side"].float() / 255.0 - 0.5  # (B, 3 cams, 3, h, w)
+        b = front.shape[0]
+        f = self.patch_front(front).flatten(2).transpose(1, 2) + self.pos_front + self.camera[0]
+        s = self.patch_side(side.flatten(0, 1)).flatten(2).transpose(1, 2)  # (B*3, n, d)
+        s = (s + self.pos_side).view(b, 3, -1, self.d_model) + self.camera[1:, None, :]
+        prefix = torch.cat([self.system.expand(b, 1, -1), f, s.flatten(1, 2)], dim=1)
+        ego = batch["ego"].float()  # (B, 4) vx, vy, ax, ay
+        ego_scaled = ego / torch.tensor([10.0, 2.0, 3.0, 3.0])
+        hist = batch["history"].float() / torch.tensor([10.0, 2.0, 0.5])
+        suffix = torch.cat([
+            self.command(batch["command"].long())[:, None, :],
+            self.ego(ego_scaled)[:, None, :],
+            self.history(hist) + self.history_index,
+            self.hint(batch["hints"].long()),
+            self.queries.expand(b, -1, -1),
+        ], dim=1)
+        return Embedded(prefix=prefix, suffix=suffix, n_queries=self.cfg.n_queries,
+                        base=constant_velocity_prior(ego))
+
+    def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
+            masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+        b = emb.prefix.shape[0]
+        prompts = [p.expand(b, -1, -1) if p.shape[0] == 1 else p for p in (prompts or [])]
+        x = torch.cat([emb.prefix, *prompts, emb.suffix], dim=1)
+        t = x.shape[1]
+        pos = torch.arange(t, dtype=torch.float32)
+        mask = torch.ones(t, t, dtype=torch.bool).tril()
+        start = emb.prefix.shape[1]
+        for i, p in enumerate(prompts):
+            if i in masked_prompts:
+                mask[:, start:start + p.shape[1]] = False
+                # each masked row still attends to itself, so no softmax row is empty
+                idx = torch.arange(start, start + p.shape[1])
+                mask[idx, idx] = True
+            start += p.shape[1]
+        layer = self.n_layers - 1 if layer is None else layer
+        if not 0 <= layer < self.n_layers:
+            raise ValueError(f"layer {layer} outside 0..{self.n_layers - 1}")
+        n_prefix, n_suffix = emb.prefix.shape[1], emb.suffix.shape[1]
+        readout = visual = None
+        for k, block in enumerate(self.blocks):
+            x = block(x, pos, mask)
+            if k == layer:
+                readout = x[:, t - n_suffix:].float().mean(dim=1)
+                visual = x[:, 1:n_prefix].float().mean(dim=1)
+        q = self.norm(x[:, t - emb.n_queries:])
+        # the head predicts a scaled residual over constant velocity
+        trajectory = self.head(q) * torch.tensor([4.0, 2.0, 0.3]) + emb.base
+        return BackboneOutput(trajectory=trajectory, readout=readout, visual=visual)
+
+    def forward(self, batch: dict[str, torch.Tensor], prompts: list[torch.Tensor] | None = None,
+                layer: int | None = None, masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+        return self.run(self.embed(batch), prompts, layer, masked_prompts)
+
+    def notice(self, batch: dict[str, torch.Tensor], words: list[str]) -> dict[str, torch.Tensor]:
+        ids = [SCENE_WORDS.index(w) for w in words][:N_HINTS]
+        hints = torch.zeros_like(batch["hints"])
+        hints[:, : len(ids)] = torch.tensor(ids)
+        return {**batch, "hints": hints}
+
+    def filler_rows(self, n: int, batch: int, generator: torch.Generator) -> torch.Tensor:
+        """(batch, n, d) embeddings of random filler tokens: text-like rows for the prompt slot."""
+        ids = torch.randint(0, self.cfg.filler_vocab, (batch, n), generator=generator)
+        return self.filler(ids)
+
+
+def constant_velocity_prior(ego: torch.Tensor) -> torch.Tensor:
+    """(B, 8, 3) straight-ahead trajectory at the current forward speed."""
+    steps = 0.5 * torch.arange(1, 9, dtype=torch.float32)
+    out = torch.zeros(ego.shape[0], 8, 3)
+    out[..., 0] = ego[:, :1].float().abs() * steps
+    return out
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
