@@ -95,3 +95,50 @@ datasets:
     kind: files
     description: Per-log staged Parquet shards of frames, samples, routes and quarantine, committed together by the ingest flow.
     producer: tasks.ingest.ingest_log
+
+  planners:
+    kind: table
+    description: Pretrained (then frozen) planners, one row per trained weights file.
+    producer: flows.planner.pretrain_flow / tasks.planner.pretrain
+    partition_by: []
+    columns:
+      - {name: backbone_hash, type: string, nullable: false, doc: "hash of the state dict"}
+      - {name: name, type: string, nullable: false, doc: "reference, finetuned, ..."}
+      - {name: config_json, type: string, nullable: false}
+      - {name: settings_json, type: string, nullable: false}
+      - {name: weights_path, type: string, nullable: false, doc: "safetensors file, relative to the catalog root"}
+      - {name: weights_sha256, type: string, nullable: false}
+      - {name: n_parameters, type: int64, nullable: false}
+      - {name: train_split, type: string, nullable: false}
+      - {name: train_losses, type: "list<float64>", nullable: false}
+      - {name: train_seconds, type: float64, nullable: false}
+
+  planner_weights:
+    kind: files
+    description: Planner weights as safetensors (config and hash in the planners table).
+    producer: tasks.planner.pretrain
+
+  predictions:
+    kind: table
+    description: Per-sample planner predictions with ADE@4s and FDE@4s against the human future.
+    producer: tasks.planner.predict
+    partition_by: [split]
+    columns:
+      - {name: token, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: true}
+      - {name: backbone_hash, type: string, nullable: false}
+      - {name: method, type: string, nullable: false, doc: "frozen, constant_velocity, ..."}
+      - {name: seed, type: int64, nullable: false}
+      - {name: trajectory, type: "list<list<float64>>", nullable: false, doc: "(8, 3) predicted x, y, heading"}
+      - {name: ade, type: float64, nullable: false}
+      - {name: fde, type: float64, nullable: false}
+
+  planner_reports:
+    kind: table
+    description: The frozen planner's report on the test frames of the scenario roadblocks.
+    producer: tasks.planner.report
+    partition_by: []
+    columns:
+      - {name: backbone_hash, type: string, nullable: false}
+      - {name: metrics_json, type: string, nullable: false, doc: "hard_ade, normal_ade, cv_normal_ade, probe_accuracy, finetune_hard_ade, ..."}

@@ -233,21 +233,131 @@ def navsim_sample(out_dir: Path = typer.Option(..., "--out", help="Folder to wri
     out.print(f"wrote {len(sample.log_names)} logs of split {sample.split} under {out_dir}; geofence {sample.geofence}")
 
 
+# --------------------------------------------------------------------- world
+world_app = typer.Typer(help="The synthetic NAVSIM-format world.", no_args_is_help=True)
+planner_app = typer.Typer(help="The frozen reference planner.", no_args_is_help=True)
+app.add_typer(world_app, name="world")
+app.add_typer(planner_app, name="planner")
+
+
+@world_app.command("generate")
+@cli_errors
+def world_generate(preset_name: str = typer.Option("demo", "--preset", help="tiny, demo or bench."),
+                   seed: int = typer.Option(0, "--seed"), out_dir: Path = typer.Option(..., "--out"),
+                   width: Optional[int] = typer.Option(None, "--width", help="Image width (default: the preset's)."),
+                   height: Optional[int] = typer.Option(None, "--height")) -> None:
+    """Write a world: navsim_logs/, sensor_blobs/, maps/roadblocks.geojson, oracle/labels.parquet."""
+    import time
+
+    from clap.sim.presets import preset
+    from clap.sim.world import generate_world
+
+    t0 = time.perf_counter()
+    summary = generate_world(preset(preset_name, width, height), seed, out_dir)
+    frames = ", ".join(f"{k} {v:,}" for k, v in summary.frames.items())
+    out.print(f"world {preset_name} seed {seed} in {time.perf_counter() - t0:.1f} s under {summary.root}: {frames} frames")
+    share = ", ".join(f"{k} {v:.1%}" for k, v in summary.challenging_share.items())
+    out.print(f"challenging frames in pretrain by scenario: {share}")
+
+
+def _world_files(world: Path) -> tuple[str, str]:
+    geofence, oracle = world / "maps" / "roadblocks.geojson", world / "oracle" / "labels.parquet"
+    for path in (geofence, oracle):
+        if not path.exists():
+            raise ClapError(f"{path} does not exist; --world must be a folder written by `clap world generate`")
+    return str(geofence), str(oracle)
+
+
+@planner_app.command("train")
+@cli_errors
+def planner_train(world: Path = typer.Option(..., "--world", help="World folder (for the map's scene words)."),
+                  catalog: str = CatalogOpt) -> None:
+    """Pretrain the reference planner on the ingested `pretrain` split, then freeze it."""
+    geofence, _ = _world_files(world)
+    _quiet_prefect()
+    from flows.planner import pretrain_flow
+
+    ref = pretrain_flow(catalog, geofence)
+    out.print(f"planner {ref.backbone_hash}: {ref.weights_path}")
+
+
+@planner_app.command("predict")
+@cli_errors
+def planner_predict(split: list[str] = typer.Option(["pretrain", "trainval", "test"], "--split"),
+                    planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest)."),
+                    catalog: str = CatalogOpt) -> None:
+    """Frozen-planner and constant-velocity predictions with ADE/FDE for every sample of the splits."""
+    from clap.planner.artifacts import latest_planner
+
+    ref = latest_planner(Catalog(catalog), planner)
+    _quiet_prefect()
+    from flows.planner import predict_flow
+
+    versions = predict_flow(catalog, ref, tuple(split))
+    out.print("predictions: " + ", ".join(f"{s} v{v}" for s, v in versions.items()))
+
+
+@planner_app.command("report")
+@cli_errors
+def planner_report_cmd(world: Path = typer.Option(..., "--world", help="World folder (its oracle labels)."),
+                       planner: Optional[str] = typer.Option(None, "--planner"), catalog: str = CatalogOpt,
+                       as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON.")) -> None:
+    """Frozen planner on the scenario roadblocks' test frames, with baselines, probe and upper bound."""
+    from clap.planner.artifacts import latest_planner
+
+    geofence, oracle = _world_files(world)
+    ref = latest_planner(Catalog(catalog), planner)
+    _quiet_prefect()
+    from flows.planner import report_flow
+
+    print_report(report_flow(catalog, ref, oracle, geofence), ref.backbone_hash, as_json)
+
+
+def print_report(metrics: dict, backbone: str, as_json: bool = False) -> None:
+    if as_json:
+        import json
+
+        print(json.dumps(metrics, sort_keys=True))
+        return
+    table = Table(title=f"frozen planner {backbone} on the test frames of the scenario roadblocks")
+    for col in ("measure", "value", "goal"):
+        table.add_column(col)
+    m = metrics
+    rows = [
+        ("challenging ADE@4s (m)", f"{m['hard_ade']:.3f} ({m['n_hard']} frames)", ""),
+        ("normal ADE@4s (m)", f"{m['normal_ade']:.3f} ({m['n_normal']} frames)", ""),
+        ("  before / after the event", f"{m['normal_before_ade']:.3f} / {m['normal_after_ade']:.3f}", ""),
+        ("challenging / normal", f"{m['hard_over_normal']:.2f}x", ">= 2x"),
+        ("constant velocity: challenging / normal", f"{m['cv_hard_ade']:.3f} / {m['cv_normal_ade']:.3f}",
+         "planner < CV on normal"),
+        ("roadblock probe on pooled visual rows", f"{m['probe_accuracy']:.1%}", ">= 90%"),
+        ("fine-tuned upper bound: challenging ADE", f"{m['finetune_hard_ade']:.3f} "
+         f"(-{m['finetune_hard_reduction']:.0%})", ">= 40% lower"),
+    ]
+    for r in rows:
+        table.add_row(*r)
+    out.print(table)
+
+
 # ---------------------------------------------------------------------- demo
 @app.command("demo")
 @cli_errors
-def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Where the sample and its catalog go."),
-         ) -> None:
-    """Run the main job on the embedded default: for now, ingest the NAVSIM sample and show the catalog."""
-    from clap.navsim.sample import write_sample
+def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writes DIR/world and DIR/catalog."),
+         seed: int = typer.Option(0, "--seed"),
+         preset_name: str = typer.Option("demo", "--preset", help="World preset (tiny is for quick checks).")) -> None:
+    """The whole pipeline as it exists: world, ingestion of every split, frozen planner, predictions, report."""
+    from clap.sim.presets import preset
 
-    workdir.mkdir(parents=True, exist_ok=True)
-    sample = write_sample(workdir / "navsim")
-    catalog = str(workdir / "catalog")
-    out.print(f"[bold]1/2[/bold] NAVSIM sample written to {sample.root}")
-    run_ingest(sample.root, sample.split, sample.geofence, catalog)
-    out.print("[bold]2/2[/bold] catalog summary")
-    catalog_list(catalog)
+    _quiet_prefect()
+    from flows.demo import demo_flow
+
+    run = demo_flow(str(workdir.resolve()), preset(preset_name), seed)
+    for split, ing in run.ingests.items():
+        c = ing.commit
+        out.print(f"ingested {split}: {c.n_frames:,} frames, {c.n_samples:,} samples, {c.n_routes:,} routes, "
+                  f"{c.n_quarantined:,} quarantined ({ing.cached} of {c.n_logs} logs cached)")
+    print_report(run.report, run.planner.backbone_hash)
+    out.print(f"world {run.world}; catalog {run.catalog}")
 
 
 def main() -> None:

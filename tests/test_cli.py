@@ -41,7 +41,8 @@ def test_every_command_has_help(path):
 
 def test_expected_commands_exist():
     names = {" ".join(p) for p in _all_command_paths()}
-    assert {"catalog list", "catalog show", "catalog history", "catalog export", "ingest", "demo"} <= names
+    assert {"catalog list", "catalog show", "catalog history", "catalog export", "ingest", "demo",
+            "world generate", "planner train", "planner predict", "planner report"} <= names
 
 
 def test_errors_are_one_line_with_a_non_zero_exit(tmp_path):
@@ -107,7 +108,16 @@ def test_ingest_exits_non_zero_only_when_nothing_could_be_ingested(sample, tmp_p
 
 @pytest.mark.usefixtures("prefect_harness")
 def test_demo_runs_the_main_job(tmp_path):
-    result = invoke("demo", "--workdir", tmp_path / "demo")
+    result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1)
     assert result.exit_code == 0, result.output
-    assert "47 samples" in result.output and "catalog summary" in result.output
-    assert (tmp_path / "demo" / "catalog" / "tables" / "frames").is_dir()
+    assert "ingested test" in result.output and "roadblock probe" in result.output
+    assert (tmp_path / "demo" / "catalog" / "tables" / "predictions").is_dir()
+    assert (tmp_path / "demo" / "world" / "oracle" / "labels.parquet").exists()
+
+
+def test_world_generate_writes_a_world(tmp_path):
+    result = invoke("world", "generate", "--preset", "tiny", "--seed", 2, "--out", tmp_path / "w")
+    assert result.exit_code == 0, result.output
+    assert "challenging frames in pretrain" in result.output
+    again = invoke("world", "generate", "--preset", "tiny", "--out", tmp_path / "w")
+    assert again.exit_code == 1 and "already holds a world" in again.output

@@ -141,21 +141,33 @@ class ReferencePlanner(nn.Module):
                         base=constant_velocity_prior(ego))
 
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
-            masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+            masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+        """See ``Backbone.run``. ``dropped_prompts`` leaves prompts out of the sequence but keeps
+        every other row's position id, which must equal masking them (tests/test_planner.py)."""
         b = emb.prefix.shape[0]
         prompts = [p.expand(b, -1, -1) if p.shape[0] == 1 else p for p in (prompts or [])]
-        x = torch.cat([emb.prefix, *prompts, emb.suffix], dim=1)
-        t = x.shape[1]
-        pos = torch.arange(t, dtype=torch.float32)
-        mask = torch.ones(t, t, dtype=torch.bool).tril()
+        parts, positions, masked_cols = [emb.prefix], [torch.arange(emb.prefix.shape[1])], []
         start = emb.prefix.shape[1]
+        kept = start
         for i, p in enumerate(prompts):
-            if i in masked_prompts:
-                mask[:, start:start + p.shape[1]] = False
-                # each masked row still attends to itself, so no softmax row is empty
-                idx = torch.arange(start, start + p.shape[1])
-                mask[idx, idx] = True
-            start += p.shape[1]
+            r = p.shape[1]
+            if i not in dropped_prompts:
+                parts.append(p)
+                positions.append(torch.arange(start, start + r))
+                if i in masked_prompts:
+                    masked_cols.append((kept, kept + r))
+                kept += r
+            start += r
+        parts.append(emb.suffix)
+        positions.append(torch.arange(start, start + emb.suffix.shape[1]))
+        x = torch.cat(parts, dim=1)
+        pos = torch.cat(positions).float()
+        t = x.shape[1]
+        mask = torch.ones(t, t, dtype=torch.bool).tril()
+        for c0, c1 in masked_cols:
+            mask[:, c0:c1] = False
+            idx = torch.arange(c0, c1)
+            mask[idx, idx] = True  # each masked row still sees itself, so no softmax row is empty
         layer = self.n_layers - 1 if layer is None else layer
         if not 0 <= layer < self.n_layers:
             raise ValueError(f"layer {layer} outside 0..{self.n_layers - 1}")

@@ -73,6 +73,7 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
     a = 0.0
     while s < s_end and t < 600:
         v_ref = dyn.cruise
+        stop_dist = np.inf  # distance to the nearest point the ego must stop at
         for i, b in enumerate(blocks):
             lay = b.layout
             for z0, z1, vmax in lay.speed_zones:
@@ -82,6 +83,7 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
             if lay.stop_at is not None and not stop_done.get(i, False):
                 stop_point = b.start + lay.stop_at - EGO_FRONT
                 v_ref = min(v_ref, np.sqrt(2 * COMFORT_BRAKE * max(0.0, stop_point - s)))
+                stop_dist = min(stop_dist, stop_point - s)
                 if stop_point - s < 0.6 and v < 0.3:
                     stop_wait[i] = stop_wait.get(i, 0.0) + DT
                     if stop_wait[i] >= dyn.stop_wait:
@@ -93,6 +95,7 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
                 if ped_walking[i] and ped_d[i] < LANE_WIDTH * 1.7 and s < crossing - EGO_FRONT - 0.5:
                     stop_point = crossing - EGO_FRONT - 1.5
                     v_ref = min(v_ref, np.sqrt(2 * YIELD_BRAKE * max(0.0, stop_point - s)))
+                    stop_dist = min(stop_dist, stop_point - s)
             if i in bus_s and bus_s[i] < b.end + 10:
                 gap = bus_s[i] - BUS_LENGTH / 2 - (s + EGO_FRONT)
                 if gap > -5:
@@ -111,6 +114,9 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
                     movers.append((st, LANE_WIDTH, Box(0, 0, 4.5, 1.9, 1.5, (150, 90, 40), "vehicle")))
             rec["t"].append(t), rec["s"].append(s), rec["v"].append(v), rec["a"].append(a), rec["movers"].append(movers)
         a = float(np.clip((v_ref - v) / 0.7, -5.0, 1.5))
+        if stop_dist < np.inf and v > 0:
+            # the speed-tracking lag would overshoot a stop line: brake at the rate that stops on it
+            a = min(a, -v * v / (2 * max(stop_dist, 0.05))) if stop_dist < v * v / (2 * COMFORT_BRAKE) + 1 else a
         v = max(0.0, v + a * DT)
         s += v * DT
         t += DT

@@ -1,0 +1,136 @@
+"""Planner stages over the catalog: pretrain and freeze, predict every sample, report.
+
+Each function takes references (catalog, planner ref, settings) and writes one
+catalog commit, so the Prefect tasks around them stay thin.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from clap.catalog import Catalog, Lineage
+from clap.errors import ClapError
+from clap.hashing import stable_hash
+from clap.metrics import ade, constant_velocity, fde
+from clap.navsim.ingest import nested_list_array
+from clap.planner.artifacts import PlannerRef, load_planner, save_planner
+from clap.planner.data import PlannerData, load_split, scene_words
+from clap.planner.probe import fit_probe, probe_predict
+from clap.planner.reference import PlannerConfig, ReferencePlanner
+from clap.planner.train import TrainSettings, predict, train
+
+
+@dataclass(frozen=True, slots=True)
+class PlannerSettings:
+    config: PlannerConfig = PlannerConfig()
+    pretrain: TrainSettings = TrainSettings()
+    finetune: TrainSettings = TrainSettings(epochs=30, lr=5e-4, hint_rate=0.0)
+
+
+def _lineage(producer: str, catalog: Catalog, code: str, config_hash: str, inputs: tuple[str, ...], **extra) -> Lineage:
+    return Lineage(producer=producer, code_version=code, config_hash=config_hash,
+                   inputs={name: catalog.version(name) for name in inputs}, extra=extra)
+
+
+def pretrain_planner(catalog: Catalog, geofence: str | Path, settings: PlannerSettings, code: str,
+                     show_progress: bool | None = None) -> PlannerRef:
+    import torch
+
+    data = load_split(catalog, "pretrain", settings.config, show_progress=show_progress)
+    torch.manual_seed(settings.pretrain.seed)
+    model = ReferencePlanner(settings.config)
+    t0 = time.perf_counter()
+    losses = train(model, data, settings.pretrain, scene_words(geofence), "pretrain planner", show_progress)
+    seconds = time.perf_counter() - t0
+    config_hash = stable_hash(dataclasses.asdict(settings))
+    lineage = _lineage("tasks.planner.pretrain", catalog, code, config_hash, ("samples", "frames"), n_samples=len(data))
+    return save_planner(catalog, model, "reference", dataclasses.asdict(settings.pretrain), "pretrain", losses,
+                        seconds, lineage)
+
+
+def _prediction_rows(data: PlannerData, traj: np.ndarray, split: str, backbone: str, method: str, seed: int) -> pa.Table:
+    gt = data.future.numpy()
+    return pa.table({
+        "token": data.tokens, "split": [split] * len(data), "roadblock_id": data.roadblock_ids,
+        "backbone_hash": [backbone] * len(data), "method": [method] * len(data), "seed": [seed] * len(data),
+        "trajectory": nested_list_array(traj.astype(np.float64)),
+        "ade": ade(traj, gt), "fde": fde(traj, gt),
+    })
+
+
+def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
+                  show_progress: bool | None = None) -> int:
+    """Frozen-planner and constant-velocity predictions for every sample of ``split``; returns the version."""
+    model = load_planner(catalog, ref)
+    before = model.weights_hash()
+    data = load_split(catalog, split, ref.config, show_progress=show_progress)
+    traj, _ = predict(model, data)
+    if model.weights_hash() != before:
+        raise RuntimeError("planner weights changed during inference")
+    cv = constant_velocity(data.ego[:, 0].numpy())
+    table = pa.concat_tables([_prediction_rows(data, traj, split, ref.backbone_hash, "frozen", 0),
+                              _prediction_rows(data, cv, split, ref.backbone_hash, "constant_velocity", 0)])
+    lineage = dataclasses.replace(
+        _lineage("tasks.planner.predict", catalog, code, ref.backbone_hash, ("samples", "frames", "planners")),
+        partition={"split": split})
+    return catalog.write_table("predictions", table, lineage, replace_where={"split": split})
+
+
+def _oracle(path: str | Path) -> pd.DataFrame:
+    oracle = pd.read_parquet(path)
+    return oracle.set_index("token")
+
+
+def planner_report(catalog: Catalog, ref: PlannerRef, oracle_path: str | Path, geofence: str | Path,
+                   settings: PlannerSettings, code: str, show_progress: bool | None = None) -> dict:
+    """The frozen planner on the test frames of the scenario roadblocks (the oracle is read here, for evaluation)."""
+    oracle = _oracle(oracle_path)
+    scenario_rbs = set(oracle.loc[oracle.scenario != "ordinary", "roadblock_id"])
+    preds = catalog.read_table("predictions").to_pandas()
+    preds = preds[(preds.split == "test") & (preds.backbone_hash == ref.backbone_hash)]
+    if preds.empty:
+        raise ClapError("no test predictions for this planner; run `clap planner predict --split test` first")
+    preds = preds[preds.roadblock_id.isin(scenario_rbs)].join(oracle[["is_challenging", "phase"]], on="token")
+    frozen, cv = preds[preds.method == "frozen"], preds[preds.method == "constant_velocity"]
+    hard, normal = frozen[frozen.is_challenging], frozen[~frozen.is_challenging]
+    metrics = {
+        "n_hard": int(len(hard)), "n_normal": int(len(normal)),
+        "hard_ade": float(hard.ade.mean()), "normal_ade": float(normal.ade.mean()),
+        "normal_before_ade": float(normal[normal.phase == "before"].ade.mean()),
+        "normal_after_ade": float(normal[normal.phase == "after"].ade.mean()),
+        "cv_hard_ade": float(cv[cv.is_challenging].ade.mean()), "cv_normal_ade": float(cv[~cv.is_challenging].ade.mean()),
+    }
+    model = load_planner(catalog, ref)
+    trainval = load_split(catalog, "trainval", ref.config, roadblocks=scenario_rbs, show_progress=show_progress)
+    test = load_split(catalog, "test", ref.config, roadblocks=scenario_rbs, show_progress=show_progress)
+    _, f_train = predict(model, trainval)
+    _, f_test = predict(model, test)
+    probe = fit_probe(f_train, trainval.roadblock_ids)
+    metrics["probe_accuracy"] = float(np.mean([a == b for a, b in zip(probe_predict(probe, f_test), test.roadblock_ids)]))
+    # upper bound: fine-tune every weight of a copy on trainval, evaluate on the same test frames
+    tuned = copy.deepcopy(model)
+    for p in tuned.parameters():
+        p.requires_grad_(True)
+    train(tuned, trainval, settings.finetune, scene_words(geofence), "fine-tune upper bound", show_progress)
+    traj, _ = predict(tuned, test)
+    a = ade(traj, test.future.numpy())
+    challenging = oracle.loc[test.tokens, "is_challenging"].to_numpy()
+    metrics["finetune_hard_ade"] = float(a[challenging].mean())
+    metrics["finetune_normal_ade"] = float(a[~challenging].mean())
+    metrics["hard_over_normal"] = metrics["hard_ade"] / metrics["normal_ade"]
+    metrics["finetune_hard_reduction"] = 1 - metrics["finetune_hard_ade"] / metrics["hard_ade"]
+    lineage = _lineage("tasks.planner.report", catalog, code, stable_hash(dataclasses.asdict(settings.finetune)),
+                       ("predictions", "planners"), oracle=str(oracle_path))
+    catalog.write_table("planner_reports", pa.table({"backbone_hash": [ref.backbone_hash],
+                                                     "metrics_json": [json.dumps(metrics, sort_keys=True)]}),
+                        lineage, mode="append")
+    return metrics
