@@ -170,8 +170,8 @@ def main() -> None:
     print(f"\n{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}; {best['raw']['frames']:,} frames in {size:.0f} MiB of pickles; "
           f"best of {args.repeat}")
-    print(f"| phase | seconds | frames/s | x raw unpickle | peak RSS MiB |")
-    print(f"|---|---|---|---|---|")
+    print("| phase | seconds | frames/s | x raw unpickle | peak RSS MiB |")
+    print("|---|---|---|---|---|")
     for name in phases:
         r = best[name]
         print(f"| {name} | {r['seconds']:.2f} | {r['frames'] / r['seconds']:,.0f} | {r['seconds'] / raw:.2f} | {r['peak_rss_mb']:.0f} |")

@@ -36,7 +36,7 @@ def predict_key(context, parameters) -> str:
 def report_key(context, parameters) -> str:
     cat = Catalog(parameters["catalog_root"])
     return "report-" + stable_hash(
-        parameters["planner"].backbone_hash, [partition_content(cat, "predictions", s) for s in ("test",)],
+        parameters["planner"].backbone_hash, partition_content(cat, "predictions", "test"),
         [partition_content(cat, "samples", s) for s in ("trainval", "test")], file_digest(parameters["oracle"]),
         dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
 

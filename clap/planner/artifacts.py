@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import pyarrow as pa
 from safetensors.torch import load as st_load
@@ -58,10 +58,6 @@ def load_planner(catalog: Catalog, ref: PlannerRef) -> ReferencePlanner:
     if model.weights_hash() != ref.backbone_hash:
         raise ClapError(f"planner {ref.weights_path} loads with hash {model.weights_hash()}, not {ref.backbone_hash}")
     return model
-
-
-def config_dict(cfg: PlannerConfig) -> dict:
-    return asdict(cfg)
 
 
 def latest_planner(catalog: Catalog, backbone_hash: str | None = None) -> PlannerRef:

@@ -73,13 +73,37 @@ class Block(nn.Module):
         self.proj = nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, cfg.mlp_ratio * d), nn.GELU(), nn.Linear(cfg.mlp_ratio * d, d))
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor,
+                past: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, tuple]:
+        """x: (B, T, d) rows at positions ``pos`` (T,); ``past``: cached (k, v) of earlier rows, each
+        (B or 1, H, P, hd); mask: (T, P + T) bool, True = may attend. Returns the rows and their (k, v)."""
         b, t, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(b, t, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
         q, k = _rotate(q, pos), _rotate(k, pos)
-        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # mask: (T, T) bool, True = may attend
+        keys, values = k, v
+        if past is not None:
+            keys = torch.cat([past[0].expand(b, -1, -1, -1), k], dim=2)
+            values = torch.cat([past[1].expand(b, -1, -1, -1), v], dim=2)
+        att = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
         x = x + self.proj(att.transpose(1, 2).reshape(b, t, d))
-        return x + self.mlp(self.ln2(x))
+        return x + self.mlp(self.ln2(x)), (k, v)
+
+
+@dataclass(frozen=True)
+class PrefixCache:
+    """Keys and values of the prefix rows at every block, and their pooled visual rows.
+
+    The prefix comes before every prompt, so under causal attention none of this
+    depends on the prompts: it is computed once per frame and reused by every
+    optimisation step and every prompt configuration.
+    """
+
+    kv: tuple[tuple[torch.Tensor, torch.Tensor], ...]  # per block: (B, H, P, hd) each
+    visual: tuple[torch.Tensor, ...]  # per block: (B, d) mean over the visual rows
+    length: int  # P
+
+    def select(self, idx: torch.Tensor) -> "PrefixCache":
+        return PrefixCache(tuple((k[idx], v[idx]) for k, v in self.kv), tuple(v[idx] for v in self.visual), self.length)
 
 
 class ReferencePlanner(nn.Module):
@@ -140,15 +164,30 @@ class ReferencePlanner(nn.Module):
         return Embedded(prefix=prefix, suffix=suffix, n_queries=self.cfg.n_queries,
                         base=constant_velocity_prior(ego))
 
+    def cache_prefix(self, emb: Embedded) -> PrefixCache:
+        x = emb.prefix
+        p = x.shape[1]
+        pos = torch.arange(p, dtype=torch.float32)
+        mask = torch.ones(p, p, dtype=torch.bool).tril()
+        kv, visual = [], []
+        for block in self.blocks:
+            x, cache = block(x, pos, mask)
+            kv.append(cache)
+            visual.append(x[:, 1:].float().mean(dim=1))
+        return PrefixCache(tuple(kv), tuple(visual), p)
+
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
-            masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+            masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
+            cache: PrefixCache | None = None) -> BackboneOutput:
         """See ``Backbone.run``. ``dropped_prompts`` leaves prompts out of the sequence but keeps
-        every other row's position id, which must equal masking them (tests/test_planner.py)."""
-        b = emb.prefix.shape[0]
+        every other row's position id, which must equal masking them (tests/test_planner.py).
+        With ``cache`` (from ``cache_prefix`` of the same frames) only the rows after the
+        prefix are computed; the result equals the full forward (tests/test_prefix_cache.py)."""
+        b = emb.suffix.shape[0]
+        n_prefix = emb.prefix.shape[1] if cache is None else cache.length
         prompts = [p.expand(b, -1, -1) if p.shape[0] == 1 else p for p in (prompts or [])]
-        parts, positions, masked_cols = [emb.prefix], [torch.arange(emb.prefix.shape[1])], []
-        start = emb.prefix.shape[1]
-        kept = start
+        parts, positions, masked_cols = [], [], []
+        start = kept = n_prefix
         for i, p in enumerate(prompts):
             r = p.shape[1]
             if i not in dropped_prompts:
@@ -160,25 +199,30 @@ class ReferencePlanner(nn.Module):
             start += r
         parts.append(emb.suffix)
         positions.append(torch.arange(start, start + emb.suffix.shape[1]))
-        x = torch.cat(parts, dim=1)
-        pos = torch.cat(positions).float()
-        t = x.shape[1]
-        mask = torch.ones(t, t, dtype=torch.bool).tril()
-        for c0, c1 in masked_cols:
-            mask[:, c0:c1] = False
-            idx = torch.arange(c0, c1)
-            mask[idx, idx] = True  # each masked row still sees itself, so no softmax row is empty
         layer = self.n_layers - 1 if layer is None else layer
         if not 0 <= layer < self.n_layers:
             raise ValueError(f"layer {layer} outside 0..{self.n_layers - 1}")
-        n_prefix, n_suffix = emb.prefix.shape[1], emb.suffix.shape[1]
+        if cache is None:  # the reference path: one pass over the whole sequence
+            parts.insert(0, emb.prefix)
+            positions.insert(0, torch.arange(n_prefix))
+        x = torch.cat(parts, dim=1)
+        pos = torch.cat(positions).float()
+        t_new = x.shape[1]
+        first = 0 if cache is None else n_prefix  # sequence index of x's first row
+        total = first + t_new
+        mask = torch.ones(total, total, dtype=torch.bool).tril()[first:]
+        for c0, c1 in masked_cols:
+            mask[:, c0:c1] = False
+            idx = torch.arange(c0, c1)
+            mask[idx - first, idx] = True  # each masked row still sees itself, so no softmax row is empty
+        n_suffix = emb.suffix.shape[1]
         readout = visual = None
         for k, block in enumerate(self.blocks):
-            x = block(x, pos, mask)
+            x, _ = block(x, pos, mask, None if cache is None else cache.kv[k])
             if k == layer:
-                readout = x[:, t - n_suffix:].float().mean(dim=1)
-                visual = x[:, 1:n_prefix].float().mean(dim=1)
-        q = self.norm(x[:, t - emb.n_queries:])
+                readout = x[:, t_new - n_suffix:].float().mean(dim=1)
+                visual = x[:, 1:n_prefix].float().mean(dim=1) if cache is None else cache.visual[k]
+        q = self.norm(x[:, t_new - emb.n_queries:])
         # the head predicts a scaled residual over constant velocity
         trajectory = self.head(q) * torch.tensor([4.0, 2.0, 0.3]) + emb.base
         return BackboneOutput(trajectory=trajectory, readout=readout, visual=visual)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from clap.sim.road import LANE_WIDTH, Road
-from clap.sim.scenarios import Box, Dynamics, Layout
+from clap.sim.scenarios import ROADBLOCK_LENGTH, Box, Dynamics, Layout
 
 DT = 0.1
 RECORD_EVERY = 5  # 0.5 s
@@ -32,8 +32,6 @@ class PlacedRoadblock:
 
     @property
     def end(self) -> float:
-        from clap.sim.scenarios import ROADBLOCK_LENGTH
-
         return self.start + ROADBLOCK_LENGTH
 
 

@@ -104,7 +104,6 @@ def _road_scene(name: str, road: Road, blocks: list[PlacedRoadblock]) -> RoadSce
 
 def build_world(preset: WorldPreset, seed: int) -> dict[str, RoadScene]:
     """The main road (scenario roadblocks, each between ordinary ones) and the suburb road."""
-    rng = np.random.default_rng([seed, 0])
     kinds = ["ordinary"]
     for _ in range(preset.scenario_roadblocks_per_type):
         for kind in SCENARIO_TYPES:
@@ -120,7 +119,6 @@ def build_world(preset: WorldPreset, seed: int) -> dict[str, RoadScene]:
                 curves.append((i * ROADBLOCK_LENGTH, layout.curve))
         road = Road.build(origin, len(road_kinds) * ROADBLOCK_LENGTH, curves)
         roads[name] = _road_scene(name, road, blocks)
-    del rng
     return roads
 
 
