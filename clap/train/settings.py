@@ -1,0 +1,37 @@
+"""Every knob of CLAP prompt training in one frozen record; the defaults are the paper's recipe."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True, slots=True)
+class ClapSettings:
+    m: int = 50  # rows of P_A
+    n: int = 50  # rows of P_B
+    init: Literal["normal", "token_norm"] = "normal"  # N(0, init_scale^2), or rows scaled to the suffix rows' norm
+    init_scale: float = 1.0
+    stage1_epochs: int = 50
+    stage2_epochs: int = 100
+    lr: float = 1e-3  # Adam, both stages
+    batch_size: int = 32
+    tau: float = 0.1  # SupCon temperature (not given in the paper; 0.07-0.1 in reference implementations)
+    supcon_lambda: float = 0.0  # weight of challenging positives with another fine label
+    k_dirs: int = 3  # d* = top-k right singular vectors
+    lambda_dir: float = 0.1
+    lambda_reg: float = 0.1
+    layer: int = 0  # readout: output of decoder block `layer` (hidden_states[layer + 1])
+    normalise_h: bool = False  # L2-normalise h inside L_dir and L_reg (SupCon always normalises)
+    extra_loss: Literal["none", "normal_consistency"] = "none"  # keep the frozen output on normal frames
+    extra_weight: float = 0.0
+    apply_rule: Literal["always"] = "always"  # which test frames of the roadblock get the prompts
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.m < 1 or self.n < 0 or self.k_dirs < 1:
+            raise ValueError("m >= 1, n >= 0 and k_dirs >= 1 are required")
+        if self.tau <= 0 or self.lr <= 0:
+            raise ValueError("tau and lr must be positive")
+        if self.extra_loss == "none" and self.extra_weight:
+            raise ValueError("extra_weight needs an extra_loss")
