@@ -142,3 +142,51 @@ datasets:
     columns:
       - {name: backbone_hash, type: string, nullable: false}
       - {name: metrics_json, type: string, nullable: false, doc: "hard_ade, normal_ade, cv_normal_ade, probe_accuracy, finetune_hard_ade, ..."}
+
+  partition:
+    kind: table
+    description: Challenging / normal frames per roadblock with fine labels; from the oracle or the labeling pipeline.
+    producer: tasks.clap.partition (source oracle) or the labeling flow
+    partition_by: [source]
+    columns:
+      - {name: token, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: is_challenging, type: bool, nullable: false}
+      - {name: fine_label, type: string, nullable: true, doc: "{long}__{lat}__{component}__{uncertainty}; null for normal frames"}
+      - {name: source, type: string, nullable: false, doc: "oracle, or the labeling run that produced it"}
+
+  validation_split:
+    kind: table
+    description: The trainval pool of each roadblock split once into train and validation (one traversal held out), for every method.
+    producer: tasks.clap.validation_split
+    partition_by: []
+    columns:
+      - {name: token, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: role, type: string, nullable: false, doc: "train or val"}
+
+  prompts:
+    kind: table
+    description: One trained prompt pair per roadblock, method and seed (the deployable artefact and its metadata).
+    producer: tasks.clap.train_prompts
+    partition_by: [method]
+    columns:
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: method, type: string, nullable: false}
+      - {name: seed, type: int64, nullable: false}
+      - {name: m, type: int64, nullable: false}
+      - {name: n, type: int64, nullable: false}
+      - {name: layer, type: int64, nullable: false}
+      - {name: readout, type: string, nullable: false, doc: "suffix: mean over the rows after P_B"}
+      - {name: backbone_hash, type: string, nullable: false}
+      - {name: partition_version, type: int64, nullable: false}
+      - {name: settings_hash, type: string, nullable: false}
+      - {name: train_losses_json, type: string, nullable: false}
+      - {name: train_seconds, type: float64, nullable: false}
+      - {name: path, type: string, nullable: false, doc: "safetensors (P_A, P_B, d_star), relative to the catalog root"}
+
+  prompt_weights:
+    kind: files
+    description: Prompt tensors per roadblock as safetensors (P_A, P_B and d* when present).
+    producer: tasks.clap.train_prompts
