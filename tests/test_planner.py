@@ -28,14 +28,20 @@ def fake_data(n: int = 24, seed: int = 0) -> PlannerData:
     )
 
 
+def random_planner(seed: int = 0, frozen: bool = False) -> ReferencePlanner:
+    """A tiny planner with every matrix random: the zero-initialised head would hide gradient paths."""
+    torch.manual_seed(seed)
+    m = ReferencePlanner(CFG)
+    for p in m.parameters():
+        if p.dim() > 1:
+            torch.nn.init.normal_(p, std=0.05)
+        p.requires_grad_(not frozen)
+    return m.eval()
+
+
 @pytest.fixture
 def model():
-    torch.manual_seed(0)
-    m = ReferencePlanner(CFG)
-    for p in m.parameters():  # make the head non-trivial: zero-init would hide gradient paths
-        torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
-    m.eval()
-    return m
+    return random_planner(0)
 
 
 def test_inference_leaves_the_weights_hash_unchanged(model):

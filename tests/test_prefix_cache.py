@@ -6,19 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from clap.planner.reference import ReferencePlanner
-from tests.test_planner import CFG, fake_data
+from tests.test_planner import CFG, fake_data, random_planner
 
 
 @pytest.fixture
 def model():
-    torch.manual_seed(1)
-    m = ReferencePlanner(CFG)
-    for p in m.parameters():
-        if p.dim() > 1:
-            torch.nn.init.normal_(p, std=0.05)
-    m.eval()
-    return m
+    return random_planner(1)
 
 
 @pytest.mark.parametrize("masked, dropped", [((), ()), ((1,), ()), ((), (1,)), ((0,), ())])

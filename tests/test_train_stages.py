@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from clap.planner.reference import ReferencePlanner
 from clap.train.methods import METHODS, apply_prompts, train_method
 from clap.train.settings import ClapSettings
 from clap.train.stages import directions, prepare, readout_without_b
-from tests.test_planner import CFG, fake_data
+from tests.test_planner import CFG, fake_data, random_planner
 
 # full batches: the epoch losses then measure the objective itself, not which frames shared a batch
 FAST = ClapSettings(m=4, n=4, stage1_epochs=8, stage2_epochs=12, batch_size=24, lr=1e-2, tau=0.5, init_scale=0.1)
@@ -18,13 +17,7 @@ FAST = ClapSettings(m=4, n=4, stage1_epochs=8, stage2_epochs=12, batch_size=24, 
 
 @pytest.fixture(scope="module")
 def setup():
-    torch.manual_seed(0)
-    model = ReferencePlanner(CFG)
-    for p in model.parameters():
-        if p.dim() > 1:
-            torch.nn.init.normal_(p, std=0.05)
-        p.requires_grad_(False)
-    model.eval()
+    model = random_planner(0, frozen=True)
     data = fake_data(24, seed=2)
     challenging = torch.zeros(24, dtype=torch.bool)
     challenging[::3] = True
