@@ -38,6 +38,8 @@ from clap.hashing import bytes_digest
 
 DEFAULT_ROOT = "./data"
 _LINEAGE_KEY = "clap_lineage"
+_COMMIT_KEY = "clap_commit_id"
+_MAINTENANCE = {"OPTIMIZE", "VACUUM START", "VACUUM END", "CREATE CHECKPOINT"}  # never change a table's rows
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +72,7 @@ class CommitRecord:
     predicate: str | None
     rows_added: int | None
     lineage: Lineage | None
+    commit_id: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,19 +175,24 @@ class Catalog:
             if unknown:
                 raise CatalogError(f"dataset {name!r}: replace_where names undeclared columns {sorted(unknown)}")
             predicate = " AND ".join(f"{k} = '{_sql_str(v)}'" for k, v in sorted(replace_where.items()))
+        commit_id = uuid.uuid4().hex
         try:
-            self._write_delta(name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage)
+            self._write_delta(name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage,
+                              commit_id)
         except Exception:
             # A refusal raised while streaming reaches us wrapped in a DeltaError;
             # the caller should see the refusal itself. Nothing was committed.
             if problems:
                 raise problems[0] from None
             raise
-        version = self.version(name)
-        assert version is not None
-        return version
+        # the version this commit got (another writer may have committed right after it)
+        for record in self.history(name):
+            if record.commit_id == commit_id:
+                return record.version
+        raise CatalogError(f"dataset {name!r}: the commit {commit_id} is not in the table's history")
 
-    def _write_delta(self, name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage) -> None:
+    def _write_delta(self, name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage,
+                     commit_id) -> None:
         write_deltalake(
             self.table_uri(name),
             reader,
@@ -194,7 +202,7 @@ class Catalog:
             target_file_size=target_file_size,
             writer_properties=WriterProperties(max_row_group_size=max_row_group_rows) if max_row_group_rows else None,
             storage_options=self.storage_options or None,
-            commit_properties=CommitProperties(custom_metadata={_LINEAGE_KEY: lineage.to_json()}),
+            commit_properties=CommitProperties(custom_metadata={_LINEAGE_KEY: lineage.to_json(), _COMMIT_KEY: commit_id}),
         )
 
     def _validated_reader(self, spec: DatasetSpec, data, problems: list[CatalogError]) -> pa.RecordBatchReader:
@@ -279,6 +287,7 @@ class Catalog:
                     predicate=params.get("predicate"),
                     rows_added=metrics.get("num_added_rows"),
                     lineage=Lineage.from_json(raw) if raw else None,
+                    commit_id=entry.get(_COMMIT_KEY),
                 )
             )
         return sorted(records, key=lambda r: r.version, reverse=True)
@@ -294,10 +303,24 @@ class Catalog:
         raise CatalogError(f"dataset {name!r} has no version {version} (latest is {history[0].version})")
 
     def latest_commit_for(self, name: str, partition: Mapping[str, str]) -> CommitRecord | None:
-        """The newest commit that replaced exactly ``partition`` (for idempotent reruns)."""
+        """The newest commit that replaced exactly ``partition``, if no later commit may have changed its rows.
+
+        Used for idempotent reruns: a later commit without lineage (written outside
+        clap), a whole-table write, or one over an overlapping partition ends the
+        search with None, so the caller writes again rather than trusting stale rows.
+        """
+        wanted = dict(partition)
         for record in self.history(name):
-            if record.lineage is not None and dict(record.lineage.partition) == dict(partition):
+            if record.lineage is None:
+                if record.operation in _MAINTENANCE:
+                    continue
+                return None
+            theirs = dict(record.lineage.partition)
+            if theirs == wanted:
                 return record
+            disjoint = any(k in theirs and theirs[k] != v for k, v in wanted.items())
+            if not theirs or not disjoint:
+                return None
         return None
 
     def export(self, name: str, out: str | os.PathLike, version: int | None = None) -> int:

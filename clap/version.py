@@ -21,13 +21,16 @@ def code_version(*modules: str) -> str:
     """``<package version>+<hash of the named modules' sources>``.
 
     ``modules`` are dotted names of packages or modules (``"clap.navsim"``);
-    a package contributes every ``.py`` file below it.
+    a package contributes every ``.py`` and ``.yaml`` file below it.
     """
     h = hashlib.blake2b(digest_size=8)
     for name in sorted(modules):
         module = importlib.import_module(name)
         origin = Path(module.__file__)
-        files = sorted(origin.parent.rglob("*.py")) if origin.name == "__init__.py" else [origin]
+        if origin.name == "__init__.py":  # a package: its code and its declarations (catalog.yaml)
+            files = sorted([*origin.parent.rglob("*.py"), *origin.parent.rglob("*.yaml")])
+        else:
+            files = [origin]
         for path in files:
             h.update(str(path.relative_to(origin.parent.parent)).encode())
             h.update(path.read_bytes())

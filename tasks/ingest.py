@@ -18,7 +18,7 @@ from tasks.policy import retry_on_io_error
 # No timeout_seconds here: these tasks run in worker threads doing blocking file
 # I/O, which a Prefect timeout cannot interrupt (it only warns on every run).
 # Tasks that call services get client-side timeouts instead.
-INGEST_CODE = ("clap.navsim", "clap.catalog", "clap.catalog_spec")
+INGEST_CODE = ("clap.navsim", "clap.catalog", "clap.catalog_spec", "clap.hashing", "clap.gcpause", "data_catalog")
 
 
 def _strategy(settings: IngestSettings):
@@ -31,7 +31,7 @@ def log_cache_key(context, parameters) -> str:
     log: LogRef = parameters["log"]
     catalog = Catalog(parameters["catalog_root"])
     return "ingest-log-" + stable_hash(
-        log.fingerprint, log.split, log.log_name, ingest_config_hash(settings, _strategy(settings)),
+        log.fingerprint, log.navsim_root, log.split, log.log_name, ingest_config_hash(settings, _strategy(settings)),
         code_version(*INGEST_CODE), catalog.instance_id(), length=32,
     )
 

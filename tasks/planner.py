@@ -13,7 +13,7 @@ from clap.planner.pipeline import PlannerSettings, planner_report, predict_split
 from clap.version import code_version
 from tasks.cache import partition_content
 
-PLANNER_CODE = ("clap.planner", "clap.metrics", "clap.catalog")
+PLANNER_CODE = ("clap.planner", "clap.metrics", "clap.catalog", "clap.navsim.ingest", "data_catalog")
 
 
 def _code() -> str:
@@ -38,6 +38,7 @@ def report_key(context, parameters) -> str:
     return "report-" + stable_hash(
         parameters["planner"].backbone_hash, partition_content(cat, "predictions", "test"),
         [partition_content(cat, "samples", s) for s in ("trainval", "test")], file_digest(parameters["oracle"]),
+        file_digest(parameters["geofence"]),
         dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
 
 

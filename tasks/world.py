@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from prefect import task
 
 from clap.hashing import stable_hash
-from clap.sim.ensure import ensure_world
+from clap.sim.ensure import MARKER, ensure_world, world_key
 from clap.sim.presets import WorldPreset
 from clap.version import code_version
 
@@ -13,10 +15,11 @@ WORLD_CODE = ("clap.sim", "clap.navsim.writer")
 
 
 def world_cache_key(context, parameters) -> str:
-    import dataclasses
-
-    return "world-" + stable_hash(dataclasses.asdict(parameters["preset"]), parameters["seed"], parameters["out"],
-                                  code_version(*WORLD_CODE), length=32)
+    """Generation key x the resolved folder x what its marker says now: a deleted or replaced world misses."""
+    out = Path(parameters["out"]).resolve()
+    marker = out / MARKER
+    return "world-" + stable_hash(world_key(parameters["preset"], parameters["seed"], code_version(*WORLD_CODE)),
+                                  str(out), marker.read_text() if marker.exists() else "missing", length=32)
 
 
 @task(cache_key_fn=world_cache_key, persist_result=True, retries=1, retry_delay_seconds=2)

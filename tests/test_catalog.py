@@ -230,3 +230,19 @@ def test_a_uri_root_goes_through_the_same_code_path(tmp_path, spec_path):
     assert (tmp_path / "uri-catalog" / ref.path).read_bytes() == b"payload"
     assert (tmp_path / "uri-catalog" / "tables" / "events" / "_delta_log").is_dir()
     assert Catalog(tmp_path / "uri-catalog", spec=cat.spec).read_table("events").num_rows == 4
+
+
+def test_latest_commit_for_stops_at_a_later_commit_that_may_have_changed_the_partition(cat):
+    cat.write_table("events", rows("a", [1]), lineage(partition={"split": "a"}, content_key="k1"),
+                    replace_where={"split": "a"})
+    cat.write_table("events", rows("b", [2]), lineage(partition={"split": "b"}, content_key="k2"),
+                    replace_where={"split": "b"})
+    assert cat.latest_commit_for("events", {"split": "a"}).lineage.content_key == "k1"  # b is disjoint
+    cat.write_table("events", rows("a", [3]), lineage(content_key="whole"))  # a whole-table overwrite
+    assert cat.latest_commit_for("events", {"split": "a"}) is None
+
+
+def test_write_returns_the_version_of_its_own_commit(cat):
+    versions = [cat.write_table("events", rows("a", [k]), lineage(), mode="append") for k in range(3)]
+    assert versions == [0, 1, 2]
+    assert [r.commit_id is not None for r in cat.history("events")] == [True] * 3

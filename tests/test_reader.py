@@ -176,3 +176,25 @@ def test_problems_in_several_frames_leave_the_others_intact(tmp_path):
     result = _read(tmp_path, write_fixture_log(tmp_path, frames))
     assert [q.frame_index for q in result.quarantine] == [1, 10]
     assert len(result.frames) == 18
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("ego2global_translation", ["a", "b", "c"], "non-numeric"),
+    ("ego_dynamic_state", [None, 1.0, 2.0, 3.0], "non-numeric"),
+    ("frame_idx", "7", "frame_idx '7' is not an integer"),
+])
+def test_non_numeric_fields_are_quarantined_not_fatal(tmp_path, key, value, needle):
+    frames = fixture_frames(n=14)
+    frames[4][key] = value
+    entry = _only_entry(_read(tmp_path, write_fixture_log(tmp_path, frames)))
+    assert entry.frame_index == 4 and needle in entry.reason
+
+
+def test_v1_0_frames_without_token_or_timestamp_are_quarantined_not_lost(tmp_path):
+    frames = fixture_frames(n=14)
+    write_fixture_log(tmp_path, frames)
+    broken = [dict(frames[0], token=None), dict(frames[1], timestamp="soon")]
+    v10 = {"scene-a": frames[2:], "scene-b": broken}
+    result = _read(tmp_path, write_raw(tmp_path, "log-a", pickled(v10)))
+    assert result.n_raw_frames == 14 and len(result.frames) == 12
+    assert len(result.quarantine) == 2

@@ -1,8 +1,12 @@
 """Find a split's log pickles and fingerprint them for cache keys.
 
-A log's fingerprint covers the pickle's bytes and the listing of its camera
-folders: downloading a missing image changes what ingestion produces (a frame
-leaves quarantine) without touching the pickle.
+A log's fingerprint covers the pickle's bytes and, per camera folder, its
+listing and modification time: downloading a missing image changes what
+ingestion produces (a frame leaves quarantine) without touching the pickle, and
+re-rendered or re-downloaded images (written by rename, as downloaders and the
+world writer do) change the folder's time. An image overwritten in place with
+the same name is not seen; content hashes of every image would cost more than
+the whole ingestion.
 """
 
 from __future__ import annotations
@@ -50,11 +54,12 @@ def fingerprint_log(navsim_root: Path, split: str, log_name: str) -> str:
     sensor_dir = navsim_root / "sensor_blobs" / split / log_name
     for cam in CAMERAS:
         try:
+            folder_time = os.stat(sensor_dir / cam).st_mtime_ns
             with os.scandir(sensor_dir / cam) as entries:
                 names = sorted(e.name for e in entries)
         except FileNotFoundError:
-            names = []
-        parts.append(f"{cam}:{len(names)}:" + combine(names))
+            folder_time, names = 0, []
+        parts.append(f"{cam}:{len(names)}:{folder_time}:" + combine(names))
     return combine(parts)
 
 

@@ -162,11 +162,13 @@ def _as_frame_list(raw: Any) -> tuple[list[Any], str]:
         frames, seen = [], set()
         for scene in raw.values():
             for frame in scene:
-                key = frame.get("token") if isinstance(frame, dict) else id(frame)
-                if key not in seen:
-                    seen.add(key)
-                    frames.append(frame)
-        frames.sort(key=lambda f: f.get("timestamp", 0) if isinstance(f, dict) else 0)
+                token = frame.get("token") if isinstance(frame, dict) else None
+                if isinstance(token, str):
+                    if token in seen:
+                        continue
+                    seen.add(token)
+                frames.append(frame)  # frames without a usable token go on, to be quarantined
+        frames.sort(key=_time_key)  # stable: frames without an integer timestamp keep their place at the end
         return frames, "v1.0"
     raise InputFormatError(
         f"top level is a {type(raw).__name__}; expected a list of frame dicts (NAVSIM v1.1) "
@@ -296,6 +298,13 @@ _SHAPES = (("ego2global_translation", (3,)), ("ego2global_rotation", (4,)),
            ("ego_dynamic_state", (4,)), ("driving_command", (4,)))
 
 
+def _time_key(frame: Any) -> tuple[int, int]:
+    ts = frame.get("timestamp") if isinstance(frame, dict) else None
+    if isinstance(ts, (int, np.integer)) and not isinstance(ts, bool):
+        return (0, int(ts))
+    return (1, 0)
+
+
 def _structure_problem(frame: Any) -> str | None:
     """Why a frame's structure is unusable, or None."""
     if not isinstance(frame, dict):
@@ -307,6 +316,8 @@ def _structure_problem(frame: Any) -> str | None:
         return f"token {frame['token']!r} is not a non-empty string"
     if not isinstance(frame["timestamp"], (int, np.integer)) or isinstance(frame["timestamp"], bool):
         return f"timestamp {frame['timestamp']!r} is not an integer; expected Unix time in microseconds"
+    if not isinstance(frame["frame_idx"], (int, np.integer)) or isinstance(frame["frame_idx"], bool):
+        return f"frame_idx {frame['frame_idx']!r} is not an integer; expected the index within the scene"
     for key, shape in _SHAPES:
         value = frame[key]
         if type(value) is np.ndarray:  # the common case, without np.shape's overhead
@@ -318,6 +329,9 @@ def _structure_problem(frame: Any) -> str | None:
                 got = None
         if got != shape:
             return f"{key} has shape {got}; expected {shape}"
+        kind = value.dtype.kind if type(value) is np.ndarray else np.asarray(value).dtype.kind
+        if kind not in "biuf":
+            return f"{key} holds non-numeric values {value!r}; expected numbers"
     roadblocks = frame["roadblock_ids"]
     if not isinstance(roadblocks, (list, tuple)):
         return f"roadblock_ids is a {type(roadblocks).__name__}; expected a list of strings"

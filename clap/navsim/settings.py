@@ -24,7 +24,8 @@ class IngestSettings:
             raise ClapError(f"unknown roadblock strategy {self.strategy!r}; expected 'geofence' or 'navsim-route'")
         if (self.strategy == "geofence") != (self.geofence is not None):
             raise ClapError("the geofence strategy needs a geofence file, and only it takes one")
-        if not 0.5 < self.max_gap_s < 2.0:
-            raise ClapError(f"max_gap_s {self.max_gap_s} must lie between the 0.5 s frame period and 2 s")
+        if not 0.5 < self.max_gap_s < 1.0:
+            # one skipped frame leaves a 1.0 s gap, which must always split a run
+            raise ClapError(f"max_gap_s {self.max_gap_s} must lie between the 0.5 s frame period and 1.0 s")
         if self.max_route_frames < 2:
             raise ClapError("max_route_frames must be at least 2")

@@ -74,11 +74,12 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
 
 def render(camera: Camera, ego_pose: np.ndarray, ground: tuple[np.ndarray, np.ndarray],
            solids: tuple[np.ndarray, np.ndarray], sky: tuple[int, int, int], grass: tuple[int, int, int],
-           brightness: float = 1.0) -> np.ndarray:
+           brightness: float = 1.0, paint: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Render one camera image (H, W, 3) uint8 BGR.
 
     ground: (G, 4, 3) flat quads on z = 0 and (G, 3) colours, drawn first, far to near;
-    solids: (S, 4, 3) box faces and (S, 3) colours, drawn after, far to near.
+    paint: lines and marks on the ground, drawn over it (as a layer, so depth ties never hide them);
+    solids: (S, 4, 3) box faces and (S, 3) colours, drawn last, far to near.
     """
     h, w = camera.height, camera.width
     img = np.empty((h, w, 3), dtype=np.uint8)
@@ -91,7 +92,11 @@ def render(camera: Camera, ego_pose: np.ndarray, ground: tuple[np.ndarray, np.nd
     to_cam = camera.R.T @ world_to_ego  # (3, 3)
     offset = camera.R.T @ (world_to_ego @ np.array([-x, -y, 0.0]) - camera.t)
     fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
-    for quads, colours, shaded in ((ground[0], ground[1], False), (solids[0], solids[1], True)):
+    layers = [(ground[0], ground[1], False)]
+    if paint is not None:
+        layers.append((paint[0], paint[1], False))
+    layers.append((solids[0], solids[1], True))
+    for quads, colours, shaded in layers:
         if len(quads) == 0:
             continue
         cam = quads @ to_cam.T + offset  # (P, 4, 3)
@@ -108,7 +113,7 @@ def render(camera: Camera, ego_pose: np.ndarray, ground: tuple[np.ndarray, np.nd
         if not draw.any():
             continue
         idx = np.flatnonzero(draw)
-        idx = idx[np.argsort(-z[idx].mean(axis=1))]  # painter's order: far to near
+        idx = idx[np.argsort(-z[idx].mean(axis=1), kind="stable")]  # painter's order: far to near
         cols = np.asarray(colours, dtype=np.float64)
         if shaded:
             cols = cols * _shade(quads)[:, None]

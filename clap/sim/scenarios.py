@@ -54,6 +54,7 @@ class Mark:
     d0: float
     d1: float
     colour: tuple[int, int, int]
+    paint: bool = True  # paint goes over the road surface; False: part of the surface (a crossing road)
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,7 +134,7 @@ def make_layout(kind: str, rng: np.random.Generator) -> Layout:
     if kind == "stop_sign":
         sign = (Box(s=e, d=-2.6, length=0.1, width=0.9, height=0.9, z=1.6, colour=RED, name="czone_sign"),
                 Box(s=e, d=-2.6, length=0.1, width=0.1, height=1.6, colour=GREY, name="generic_object"))
-        marks = (Mark(e, e + 0.6, -1.75, 1.75, WHITE), Mark(e + 1, e + 12, -12, 15, (70, 70, 70)))
+        marks = (Mark(e, e + 0.6, -1.75, 1.75, WHITE), Mark(e + 1, e + 12, -12, 15, (70, 70, 70), paint=False))
         return Layout(kind, boxes=sign, marks=marks, stop_at=e, event=(e - 30, e + 15), landmarks=landmarks)
     if kind == "blocked_lane":
         car = (Box(s=e, d=0.0, length=4.6, width=1.9, height=1.6, colour=tuple(int(c) for c in rng.integers(30, 220, 3)),

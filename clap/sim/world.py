@@ -43,9 +43,12 @@ class RoadScene:
     name: str
     road: Road
     blocks: list[PlacedRoadblock]
-    ground_s: np.ndarray  # (G,) arc length of each ground quad (for culling)
+    ground_s: np.ndarray  # (G,) arc length of each road-surface quad (for culling)
     ground: np.ndarray  # (G, 4, 3)
     ground_colour: np.ndarray  # (G, 3)
+    paint_s: np.ndarray  # lane lines and marks, drawn over the surface
+    paint: np.ndarray
+    paint_colour: np.ndarray
     solid_s: np.ndarray
     solid: np.ndarray
     solid_colour: np.ndarray
@@ -71,24 +74,28 @@ def _quad(road: Road, s0: float, s1: float, d0: float, d1: float) -> np.ndarray:
 
 
 def _road_scene(name: str, road: Road, blocks: list[PlacedRoadblock]) -> RoadScene:
-    g_s, g_q, g_c = [], [], []
+    g_s, g_q, g_c = [], [], []  # road surface
+    p_s, p_q, p_c = [], [], []  # paint
     for s0 in np.arange(0.0, road.length - 4.0, 4.0):
         s1 = s0 + 4.0
-        g_s += [s0] * 3
-        g_q += [_quad(road, s0, s1, RIGHT_EDGE - 0.6, LEFT_EDGE + 0.6),
-                _quad(road, s0, s1, RIGHT_EDGE - 0.08, RIGHT_EDGE + 0.08),
+        g_s.append(s0)
+        g_q.append(_quad(road, s0, s1, RIGHT_EDGE - 0.6, LEFT_EDGE + 0.6))
+        g_c.append(ASPHALT)
+        p_s += [s0] * 2
+        p_q += [_quad(road, s0, s1, RIGHT_EDGE - 0.08, RIGHT_EDGE + 0.08),
                 _quad(road, s0, s1, LEFT_EDGE - 0.08, LEFT_EDGE + 0.08)]
-        g_c += [ASPHALT, LINE, LINE]
+        p_c += [LINE, LINE]
         if int(s0 / 4.0) % 2 == 0:  # dashed line between the two lanes
-            g_s.append(s0)
-            g_q.append(_quad(road, s0, s1 - 1.0, 1.67, 1.83))
-            g_c.append(LINE)
+            p_s.append(s0)
+            p_q.append(_quad(road, s0, s1 - 1.0, 1.67, 1.83))
+            p_c.append(LINE)
     s_s, s_q, s_c, static = [], [], [], []
     for b in blocks:
         for m in b.layout.marks:
-            g_s.append(b.start + m.s0)
-            g_q.append(_quad(road, b.start + m.s0, b.start + m.s1, m.d0, m.d1))
-            g_c.append(m.colour)
+            target = (p_s, p_q, p_c) if m.paint else (g_s, g_q, g_c)
+            target[0].append(b.start + m.s0)
+            target[1].append(_quad(road, b.start + m.s0, b.start + m.s1, m.d0, m.d1))
+            target[2].append(m.colour)
         for box in b.layout.boxes + b.layout.landmarks:
             s = b.start + box.s
             x, y = road.point(s, box.d)
@@ -99,6 +106,7 @@ def _road_scene(name: str, road: Road, blocks: list[PlacedRoadblock]) -> RoadSce
             s_c += [box.colour] * len(quads)
             static.append((s, box.d, box))
     return RoadScene(name, road, blocks, np.array(g_s), np.array(g_q), np.array(g_c, dtype=np.float64),
+                     np.array(p_s), np.array(p_q), np.array(p_c, dtype=np.float64),
                      np.array(s_s), np.concatenate(s_q), np.array(s_c, dtype=np.float64), static)
 
 
@@ -239,10 +247,12 @@ def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> lis
     for i in range(n):
         s_ego = float(trace.s[i])
         sel_g = (scene.ground_s > s_ego - 24) & (scene.ground_s < s_ego + 100)
+        sel_p = (scene.paint_s > s_ego - 24) & (scene.paint_s < s_ego + 100)
         sel_s = (scene.solid_s > s_ego - 40) & (scene.solid_s < s_ego + 130)
         mq, mc = _movers_quads(scene, trace.movers[i])
         solids = (np.concatenate([scene.solid[sel_s], mq]), np.concatenate([scene.solid_colour[sel_s], mc]))
         ground = (scene.ground[sel_g], scene.ground_colour[sel_g])
+        paint = (scene.paint[sel_p], scene.paint_colour[sel_p])
         frame = make_frame(
             token=tokens[i], log_name=plan.log_name, scene_token=token_for(seed, plan.split, plan.index, "scene", i // 40),
             frame_idx=i % 40, timestamp_us=T0_US + plan.index * 10**9 + int(round(trace.t[i] * 1e6)),
@@ -256,7 +266,7 @@ def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> lis
         for cam in CAMERAS:
             target = base / frame["cams"][cam]["data_path"]
             if cam in RENDERED:
-                img = render(cams[cam], trace.pose[i], ground, solids, sky, GRASS, dyn.brightness)
+                img = render(cams[cam], trace.pose[i], ground, solids, sky, GRASS, dyn.brightness, paint)
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
                 data = buf.tobytes()
             else:

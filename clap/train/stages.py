@@ -90,8 +90,8 @@ def readout_without_b(model: ReferencePlanner, inputs: RoadblockInputs, p_a: tor
                       settings: ClapSettings) -> torch.Tensor:
     """(N, d) h(P_A) with P_B left out (positions kept); with no P_A, the frozen readout."""
     idx = torch.arange(len(inputs))
-    if p_a is None:
-        return _readout(model, inputs, idx, [torch.zeros(1, settings.n, model.d_model)], settings, dropped=(0,)).readout
+    if p_a is None:  # the frozen planner exactly as evaluated: no prompt rows at all
+        return _readout(model, inputs, idx, [], settings).readout
     return _readout(model, inputs, idx, [p_a, torch.zeros(1, settings.n, model.d_model)], settings,
                     dropped=(1,)).readout
 
@@ -139,8 +139,7 @@ def stage2(model: ReferencePlanner, inputs: RoadblockInputs, p_a: torch.Tensor |
     frozen_traj = None
     if settings.extra_loss == "normal_consistency":
         with torch.no_grad():
-            frozen_traj = _readout(model, inputs, torch.arange(len(inputs)),
-                                   [torch.zeros(1, settings.n, model.d_model)], settings, dropped=(0,)).trajectory
+            frozen_traj = _readout(model, inputs, torch.arange(len(inputs)), [], settings).trajectory
     opt = torch.optim.Adam([p_b], lr=settings.lr)
     log = Stage2Losses([], [], [], [])
     for _ in range(settings.stage2_epochs):
