@@ -20,7 +20,6 @@ from clap.planner.backbone import BackboneOutput, Embedded
 
 SCENE_WORDS = ("none", "clear", "construction", "stop_sign", "blocked_lane", "crosswalk", "sharp_curve", "slow_bus")
 N_HINTS = 2  # hint rows in the suffix; id 0 ("none") fills unused ones
-SUFFIX_FIXED = 1 + 1 + 4  # command, ego status, 4 history poses
 
 
 @dataclass(frozen=True, slots=True)

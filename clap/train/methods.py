@@ -3,6 +3,7 @@ unconstrained soft prompt, all on the same frames with the same budget."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -33,7 +34,7 @@ def train_method(model: ReferencePlanner, inputs: RoadblockInputs, settings: Cla
     losses: dict[str, list[float]] = {}
     if method == "soft_prompt":
         # one prompt of m + n rows on L_plan only, for the stage-2 budget plus stage 1's epochs
-        budget = ClapSettings(**{**_fields(settings), "stage2_epochs": settings.stage1_epochs + settings.stage2_epochs})
+        budget = dataclasses.replace(settings, stage2_epochs=settings.stage1_epochs + settings.stage2_epochs)
         p, log = stage2(model, inputs, None, None, budget, gen, 0.0, 0.0, rows=settings.m + settings.n)
         prompts, d_star, losses["plan"] = (p,), None, log.plan
     else:
@@ -54,12 +55,6 @@ def train_method(model: ReferencePlanner, inputs: RoadblockInputs, settings: Cla
     if model.weights_hash() != before:
         raise RuntimeError("the frozen planner's weights changed during prompt training")
     return PromptPair(method, prompts, d_star, losses, time.perf_counter() - t0)
-
-
-def _fields(settings: ClapSettings) -> dict:
-    from dataclasses import asdict
-
-    return asdict(settings)
 
 
 @torch.no_grad()
