@@ -216,9 +216,11 @@ def test_spec_parsing_rejects_bad_declarations(tmp_path):
 
 
 def test_the_shipped_catalog_declares_the_ingestion_tables():
-    spec = Catalog.__init__.__globals__["data_catalog"]
-    loaded = CatalogSpec.load(str(spec.spec_path()))
-    for name in ("frames", "samples", "routes", "quarantine", "ingest_shards"):
+    import data_catalog
+
+    loaded = CatalogSpec.load(str(data_catalog.spec_path()))
+    for name in ("frames", "samples", "routes", "quarantine", "ingest_shards", "planners", "predictions",
+                 "planner_reports", "partition", "prompts"):
         assert name in loaded.datasets
 
 

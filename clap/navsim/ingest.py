@@ -59,7 +59,7 @@ def ingest_log(path: Path, navsim_root: Path, settings: IngestSettings, strategy
     result = read_log(path, navsim_root, settings.split, trusted_pickle=settings.trusted_pickle)
     frames = result.frames
     if frames is None:
-        frames = _empty_frames(result, path, navsim_root, settings.split)
+        frames = _empty_frames(result, path, settings.split)
     return _tables(frames, result.quarantine, navsim_root, settings, strategy, result.n_raw_frames)
 
 
@@ -149,7 +149,7 @@ def _tables(f: LogFrames, quarantine: list[QuarantineEntry], navsim_root: Path,
     )
 
 
-def _empty_frames(result, path: Path, navsim_root: Path, split: str) -> LogFrames:
+def _empty_frames(result, path: Path, split: str) -> LogFrames:
     source = result.quarantine[0].source if result.quarantine else path.name
     z = lambda *shape: np.zeros(shape)  # noqa: E731
     return LogFrames(

@@ -14,7 +14,7 @@ the prompts) of the output of decoder block ``layer`` (Hugging Face
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 
@@ -47,13 +47,20 @@ class Backbone(Protocol):
     def embed(self, batch: dict[str, torch.Tensor]) -> Embedded:
         ...
 
+    def cache_prefix(self, emb: Embedded) -> Any:
+        """Per-layer keys/values of the prefix rows, computed once per frame (they never see a prompt)."""
+        ...
+
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
-            masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:
+            masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
+            cache: Any = None) -> BackboneOutput:
         """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix.
 
         ``masked_prompts`` names prompts (by index) whose attention columns are
         masked for every query while all position ids stay those of the full
-        sequence: the same as dropping them with unchanged positions.
+        sequence: the same as dropping them with unchanged positions
+        (``dropped_prompts``). With ``cache`` from ``cache_prefix`` only the rows
+        after the prefix are computed.
         """
         ...
 

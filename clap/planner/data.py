@@ -102,6 +102,6 @@ def scene_words(geofence: str | Path) -> dict[str, str]:
     for feature in doc["features"]:
         props = feature.get("properties") or {}
         kind = props.get("kind")
-        if kind is not None:
+        if kind is not None:  # ordinary roadblocks (and unknown kinds) read as "clear"
             out[str(props["roadblock_id"])] = kind if kind in SCENE_WORDS else "clear"
-    return {rb: ("clear" if w == "ordinary" else w) for rb, w in out.items()}
+    return out

@@ -85,15 +85,10 @@ def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
     return catalog.write_table("predictions", table, lineage, replace_where={"split": split})
 
 
-def _oracle(path: str | Path) -> pd.DataFrame:
-    oracle = pd.read_parquet(path)
-    return oracle.set_index("token")
-
-
 def planner_report(catalog: Catalog, ref: PlannerRef, oracle_path: str | Path, geofence: str | Path,
                    settings: PlannerSettings, code: str, show_progress: bool | None = None) -> dict:
     """The frozen planner on the test frames of the scenario roadblocks (the oracle is read here, for evaluation)."""
-    oracle = _oracle(oracle_path)
+    oracle = pd.read_parquet(oracle_path).set_index("token")
     scenario_rbs = set(oracle.loc[oracle.scenario != "ordinary", "roadblock_id"])
     preds = catalog.read_table("predictions").to_pandas()
     preds = preds[(preds.split == "test") & (preds.backbone_hash == ref.backbone_hash)]
