@@ -21,6 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+
 def main() -> None:
     from clap.train.jobs import EVAL_METHODS
 
@@ -66,9 +67,18 @@ def main() -> None:
         print(f"| {m} | {v['hard']:.3f}{spread('hard')} | {v['normal']:.3f}{spread('normal')} | {v['overall']:.3f} | "
               f"{relative(v['hard'], ref['hard']) if ref else '-'} | {relative(v['normal'], ref['normal']) if ref else '-'}"
               f" | {v['n_seeds']} | {secs} |")
+    from clap.evaluate.summary import gate_rates, read_evaluation
+
+    rates = gate_rates(read_evaluation(catalog, split, planner.backbone_hash))
+    if rates:
+        print(f"\nper-frame rule on the {split} labels (share of frames given the prompts, mean over seeds):")
+        print("| method | hard frames on | normal frames on | balanced accuracy |\n|---|---|---|---|")
+        for m, r in rates.items():
+            print(f"| {m} | {r['hard_on']:.1%} | {r['normal_on']:.1%} | {r['balanced_accuracy']:.3f} |")
     print(f"\nreport: {report.markdown}")
     print(json.dumps({"methods": {m: {k: round(v[k], 4) for k in ("hard", "normal", "overall")}
                                   for m, v in report.means.items()}}))
+
 
 if __name__ == "__main__":
     main()

@@ -24,8 +24,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from clap.train.presets import METHOD_SPECS  # noqa: E402  (after the path insert)
+
 LR = {"lr": 1e-2}
 VARIANTS: dict[str, tuple[str, dict]] = {
+    # the evaluated methods themselves (clap/train/presets.py), on the run's default budget
+    **{name: (spec.recipe, dict(spec.changes)) for name, spec in METHOD_SPECS.items()
+       if spec.recipe is not None and not spec.merged},
     "clap_paper": ("clap_paper", {}),
     "soft_prompt": ("soft_prompt", {}),
     "clap_lr1e-2": ("clap_paper", LR),
@@ -63,6 +68,23 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "soft_gate_rows_lr1e-2": ("soft_prompt", {**LR, "apply_rule": "gate", "stage1_readout": "prompt_rows"}),
     "clap_gate_visual_lr1e-2": ("clap_paper", {**LR, "apply_rule": "gate", "gate_feature": "visual"}),
     "soft_gate_visual_lr1e-2": ("soft_prompt", {**LR, "apply_rule": "gate", "gate_feature": "visual"}),
+    "soft_deep_gate_lr1e-2": ("soft_prompt", {**LR, "apply_rule": "gate", "deep_prompt": True}),
+    "clap_norm_deep_gate_lr1e-2": ("clap_paper", {**LR, "apply_rule": "gate", "normalise_h": True,
+                                                  "deep_prompt": True}),
+    "soft_deep_gate_lr1e-3": ("soft_prompt", {"apply_rule": "gate", "deep_prompt": True}),
+    "clap_norm_deep_gate_lr1e-3": ("clap_paper", {"apply_rule": "gate", "normalise_h": True, "deep_prompt": True}),
+    "soft_gate_b8_lr1e-2": ("soft_prompt", {**LR, "apply_rule": "gate", "batch_size": 8}),
+    "clap_norm_gate_b8_lr1e-2": ("clap_paper", {**LR, "apply_rule": "gate", "normalise_h": True, "batch_size": 8}),
+    "soft_gate_b8_lr3e-2": ("soft_prompt", {"lr": 3e-2, "apply_rule": "gate", "batch_size": 8}),
+    "clap_norm_gate_b8_lr3e-2": ("clap_paper", {"lr": 3e-2, "apply_rule": "gate", "normalise_h": True,
+                                                "batch_size": 8}),
+    "soft_gate_lr1e-2_e600": ("soft_prompt", {**LR, "apply_rule": "gate", "stage2_epochs": 600}),
+    "clap_norm_gate_lr1e-2_e600": ("clap_paper", {**LR, "apply_rule": "gate", "normalise_h": True,
+                                                  "stage2_epochs": 600}),
+    **{f"{name}_t{t}": (recipe, {**changes, "gate_threshold": t}) for t in (0.7, 0.9)
+       for name, (recipe, changes) in (("clap", ("clap_paper", dict(METHOD_SPECS["clap"].changes))),
+                                       ("soft_prompt_gated", ("soft_prompt",
+                                                              dict(METHOD_SPECS["soft_prompt_gated"].changes))))},
 }
 
 
@@ -83,39 +105,23 @@ def _run(args):
     return result, time.perf_counter() - t0
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--workdir", type=Path)
-    parser.add_argument("--variants", default="clap_paper,soft_prompt")
-    parser.add_argument("--seeds", default="0")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--list", action="store_true")
-    args = parser.parse_args()
-    if args.list:
-        for name, (recipe, overrides) in VARIANTS.items():
-            print(f"{name}: {recipe} {overrides}")
-        return
-
+def run_variants(workdir: Path, planner, names: list[str], seeds: list[int], workers: int = 2):
+    """Train every variant on the train role of every roadblock and score it on the validation traversal.
+    Returns (outputs keyed by (variant, roadblock, seed) -> (JobResult, seconds), roadblocks, wall seconds)."""
     import multiprocessing
 
-    import numpy as np
-
-    from clap.catalog import Catalog
-    from clap.planner.artifacts import latest_planner
     from clap.train.frames import read_partition, roadblocks_of
     from clap.train.partition import write_oracle_partition, write_validation_split
+    from clap.catalog import Catalog
 
-    catalog_root = str(args.workdir / "catalog")
+    catalog_root = str(workdir / "catalog")
     catalog = Catalog(catalog_root)
-    planner = latest_planner(catalog)
-    pv = write_oracle_partition(catalog, args.workdir / "world" / "oracle" / "labels.parquet", "research")
+    pv = write_oracle_partition(catalog, workdir / "world" / "oracle" / "labels.parquet", "research")
     vv = write_validation_split(catalog, pv, "research")
     roadblocks = roadblocks_of(read_partition(catalog, pv))
-    names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; --list shows them")
-    seeds = [int(s) for s in args.seeds.split(",")]
     work = [(catalog_root, planner, rb, "frozen", {}, 0, pv, vv, roadblocks) for rb in roadblocks]
     for name in names:
         recipe, overrides = VARIANTS[name]
@@ -123,29 +129,35 @@ def main() -> None:
                  for s in seeds]
     keys = [("frozen", rb, 0) for rb in roadblocks] + [(n, rb, s) for n in names for rb in roadblocks for s in seeds]
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         outputs = dict(zip(keys, pool.map(_run, work)))
-    wall = time.perf_counter() - t0
+    return outputs, roadblocks, time.perf_counter() - t0
 
-    def totals(name, seed, subset):
-        rows = [r for rb in roadblocks for r in outputs[(name, rb, seed)][0].rows if r.subset == subset]
-        n = sum(r.n_frames for r in rows)
-        return (sum(r.ade * r.n_frames for r in rows) / n if n else float("nan")), n
 
-    f_hard, n_hard = totals("frozen", 0, "hard")
-    f_norm, n_norm = totals("frozen", 0, "normal")
+def totals(outputs, roadblocks, name: str, seed: int, subset: str) -> tuple[float, int]:
+    """Frame-weighted ADE of one variant and seed over every roadblock's ``subset`` frames, and their count."""
+    rows = [r for rb in roadblocks for r in outputs[(name, rb, seed)][0].rows if r.subset == subset]
+    n = sum(r.n_frames for r in rows)
+    return (sum(r.ade * r.n_frames for r in rows) / n if n else float("nan")), n
+
+
+def print_table(outputs, roadblocks, names: list[str], seeds: list[int], planner, wall: float, workers: int) -> None:
+    import numpy as np
+
+    f_hard, n_hard = totals(outputs, roadblocks, "frozen", 0, "hard")
+    f_norm, n_norm = totals(outputs, roadblocks, "frozen", 0, "normal")
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
           f"{planner.backbone_hash}; validation split: {n_hard} hard + {n_norm} normal frames of {len(roadblocks)} "
-          f"roadblocks; seeds {seeds}; {len(work)} jobs in {wall:.0f} s ({args.workers} workers)")
+          f"roadblocks; seeds {seeds}; {len(outputs)} jobs in {wall:.0f} s ({workers} workers)")
     print(f"frozen: hard {f_hard:.3f}, normal {f_norm:.3f}\n")
     print("| variant | hard ADE | normal ADE | hard vs frozen | normal vs frozen | gate: hard on / normal on "
           "| s per job |")
     print("|---|---|---|---|---|---|---|")
     for name in names:
-        hard = [totals(name, s, "hard")[0] for s in seeds]
-        norm = [totals(name, s, "normal")[0] for s in seeds]
-        on_h = [totals(name, s, "hard_gated_on")[1] for s in seeds]
-        on_n = [totals(name, s, "normal_gated_on")[1] for s in seeds]
+        hard = [totals(outputs, roadblocks, name, s, "hard")[0] for s in seeds]
+        norm = [totals(outputs, roadblocks, name, s, "normal")[0] for s in seeds]
+        on_h = [totals(outputs, roadblocks, name, s, "hard_gated_on")[1] for s in seeds]
+        on_n = [totals(outputs, roadblocks, name, s, "normal_gated_on")[1] for s in seeds]
         gate = "-"
         if VARIANTS[name][1].get("apply_rule") == "gate":
             gate = f"{np.mean(on_h) / n_hard:.0%} / {np.mean(on_n) / n_norm:.0%}"
@@ -164,6 +176,30 @@ def main() -> None:
                          for s in seeds])
             cells.append(f"{name} {h / fh:.2f}/{n / fn:.2f}")
         print(f"  {rb} (frozen {fh:.2f}/{fn:.2f}): " + ", ".join(cells))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--workdir", type=Path)
+    parser.add_argument("--variants", default="clap_paper,soft_prompt")
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--planner", default=None, help="backbone hash (prefix); the newest planner without it")
+    parser.add_argument("--list", action="store_true")
+    args = parser.parse_args()
+    if args.list:
+        for name, (recipe, overrides) in VARIANTS.items():
+            print(f"{name}: {recipe} {overrides}")
+        return
+
+    from clap.catalog import Catalog
+    from clap.planner.artifacts import latest_planner
+
+    planner = latest_planner(Catalog(str(args.workdir / "catalog")), args.planner)
+    names = [v for v in args.variants.split(",") if v]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    outputs, roadblocks, wall = run_variants(args.workdir, planner, names, seeds, args.workers)
+    print_table(outputs, roadblocks, names, seeds, planner, wall, args.workers)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from rich.table import Table
 
 from clap.catalog import DEFAULT_ROOT, Catalog
 from clap.errors import ClapError
+from clap.train.presets import DEFAULT_METHODS
 
 app = typer.Typer(help="CLAP pipeline: NAVSIM ingestion, labeling, prompt training and evaluation.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
@@ -342,8 +343,8 @@ def print_report(metrics: dict, backbone: str, as_json: bool = False) -> None:
 prompts_app = typer.Typer(help="Train per-roadblock prompts (CLAP and its baselines) and evaluate them.",
                           no_args_is_help=True)
 app.add_typer(prompts_app, name="prompts")
-MethodsOpt = typer.Option(",".join(("frozen", "notice", "soft_prompt", "merged", "clap_paper", "clap_paper_no_stage1",
-                                    "clap_paper_random_dir")), "--methods", help="Comma-separated methods.")
+MethodsOpt = typer.Option(",".join(DEFAULT_METHODS), "--methods",
+                          help="Comma-separated methods (clap/train/presets.py lists them all).")
 
 
 def _methods(text: str) -> tuple[str, ...]:
@@ -399,17 +400,19 @@ def evaluate(catalog: str = CatalogOpt,
              out_dir: Optional[Path] = typer.Option(None, "--out", help="Report folder (default: CATALOG/../report)."),
              split: str = typer.Option("test", "--split", help="test, or val for the validation split."),
              planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest rows)."),
-             figure_method: str = typer.Option("clap_paper", "--figure-method", help="Method drawn in blue."),
+             figure_method: str = typer.Option("clap", "--figure-method", help="Method drawn in blue."),
              as_json: bool = typer.Option(False, "--json", help="Print the mean over seeds per method as JSON.")) -> None:
     """The evaluation report (Markdown + PNG): Table 1, the ablation, merged vs per-roadblock, figures."""
-    from clap.evaluate.summary import method_means, read_evaluation
+    from clap.evaluate.summary import gate_rates, method_means, read_evaluation
 
     cat = Catalog(catalog)
     if as_json:
         import json
 
-        means = method_means(read_evaluation(cat, split, planner))
-        print(json.dumps({"methods": {m: {k: v[k] for k in ("hard", "normal", "overall")} for m, v in means.items()}}))
+        df = read_evaluation(cat, split, planner)
+        means = method_means(df)
+        print(json.dumps({"methods": {m: {k: v[k] for k in ("hard", "normal", "overall")} for m, v in means.items()},
+                          "gates": gate_rates(df)}))
         return
     from clap.evaluate.report import write_report
 

@@ -13,7 +13,7 @@ from clap.planner.artifacts import PlannerRef
 from clap.planner.pipeline import PlannerSettings
 from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS
-from clap.train.jobs import EVAL_METHODS
+from clap.train.presets import DEFAULT_METHODS
 from clap.train.settings import ClapSettings
 from flows.clap import ClapRun, clap_flow
 from flows.ingest import IngestRun, ingest_flow
@@ -36,7 +36,7 @@ class DemoRun:
 
 @flow(name="demo", validate_parameters=False)
 def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: PlannerSettings = PlannerSettings(),
-              show_progress: bool | None = None, methods: tuple[str, ...] = EVAL_METHODS,
+              show_progress: bool | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
               seeds: tuple[int, ...] = (0,), clap_settings: ClapSettings = ClapSettings()) -> DemoRun:
     world = world_flow(preset, seed, str(Path(workdir) / "world"))
     catalog = str(Path(workdir) / "catalog")
@@ -51,6 +51,6 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     oracle = str(Path(world) / "oracle" / "labels.parquet")
     report = report_flow(catalog, planner, oracle, geofence, settings)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress)
-    figure_method = "clap_paper" if "clap_paper" in methods else methods[-1]
+    figure_method = "clap" if "clap" in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method)
     return DemoRun(world, catalog, ingests, planner, report, clap, str(evaluation.markdown), evaluation.means)

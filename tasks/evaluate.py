@@ -11,5 +11,5 @@ from tasks.policy import retry_on_io_error
 
 # Not cached: it only reads the catalog, takes seconds, and its files live outside the catalog.
 @task(retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
-def report(catalog_root: str, out: str, split: str = "test", figure_method: str = "clap_paper") -> Report:
+def report(catalog_root: str, out: str, split: str = "test", figure_method: str = "clap") -> Report:
     return write_report(Catalog(catalog_root), out, split, figure_method=figure_method)

@@ -111,7 +111,7 @@ def test_demo_runs_the_main_job(tmp_path):
     result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick")
     assert result.exit_code == 0, result.output
     assert "ingested test" in result.output and "roadblock probe" in result.output
-    assert "clap_paper_random_dir" in result.output and "report: " in result.output
+    assert "clap_random_dir" in result.output and "report: " in result.output
     assert (tmp_path / "demo" / "report" / "report.md").exists()
     assert (tmp_path / "demo" / "catalog" / "tables" / "predictions").is_dir()
     assert (tmp_path / "demo" / "world" / "oracle" / "labels.parquet").exists()

@@ -52,9 +52,10 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
     jobs = plan_jobs(["r1", "r2"], list(EVAL_METHODS), [0, 1, 2], "trainval")
     by = pd.DataFrame([{"method": j.method, "scope": j.scope, "seed": j.seed} for j in jobs])
     counts = by.groupby("method").size().to_dict()
-    assert counts == {"frozen": 2, "notice": 2, "merged": 3, "soft_prompt": 6, "clap_paper": 6,
-                      "clap_paper_no_stage1": 6, "clap_paper_random_dir": 6}
-    assert set(by[by.method == "merged"].scope) == {MERGED}
+    per_roadblock = ("soft_prompt", "soft_prompt_gated", "clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir",
+                     "clap", "clap_no_stage1", "clap_random_dir")
+    assert counts == {"frozen": 2, "notice": 2, "merged": 3, "clap_merged": 3, **{m: 6 for m in per_roadblock}}
+    assert set(by[by.method.isin(["merged", "clap_merged"])].scope) == {MERGED}
     assert len(set(jobs)) == len(jobs)
     with pytest.raises(ValueError, match="unknown methods"):
         plan_jobs(["r1"], ["clap_magic"], [0], "trainval")
@@ -100,7 +101,32 @@ def test_roadblocks_of_the_train_pool_need_both_classes_in_train_and_a_held_out_
     assert roadblocks_of(part, roles) == []
 
 
-def test_the_cli_default_methods_are_every_evaluated_method():
-    from flows.cli import MethodsOpt
+def test_the_cli_and_the_demo_default_to_clap_with_its_ablations_and_the_gated_soft_prompt():
+    import inspect
 
-    assert tuple(MethodsOpt.default.split(",")) == EVAL_METHODS
+    from clap.train.presets import DEFAULT_METHODS
+    from flows.cli import MethodsOpt
+    from flows.demo import demo_flow
+
+    assert tuple(MethodsOpt.default.split(",")) == DEFAULT_METHODS
+    assert inspect.signature(demo_flow.fn).parameters["methods"].default == DEFAULT_METHODS
+    assert {"clap", "clap_no_stage1", "clap_random_dir", "soft_prompt", "soft_prompt_gated", "frozen"} <= set(
+        DEFAULT_METHODS) and set(DEFAULT_METHODS) <= set(EVAL_METHODS)
+
+
+def test_a_method_changes_how_it_trains_but_never_the_shared_budget():
+    from clap.train.jobs import PromptJob
+    from clap.train.presets import METHOD_SPECS, MethodSpec
+    from clap.train.settings import ClapSettings
+
+    base = ClapSettings(m=4, n=6, stage1_epochs=3, stage2_epochs=5)
+    for method in EVAL_METHODS:
+        s = PromptJob("r1", method, 2, "trainval").settings(base)
+        assert (s.m, s.n, s.stage1_epochs, s.stage2_epochs, s.seed) == (4, 6, 3, 5, 2), method
+    clap, soft = (PromptJob("r1", m, 0, "trainval").settings(base) for m in ("clap", "soft_prompt_gated"))
+    # the gated soft prompt gets clap's rule and optimiser
+    assert soft.apply_rule == clap.apply_rule == "gate" and (soft.lr, soft.batch_size) == (clap.lr, clap.batch_size)
+    assert PromptJob("r1", "clap_paper", 0, "trainval").settings(base) == base
+    assert METHOD_SPECS["clap_merged"].merged and METHOD_SPECS["clap_merged"].changes == METHOD_SPECS["clap"].changes
+    with pytest.raises(ValueError, match="budget"):
+        MethodSpec("soft_prompt", (("stage2_epochs", 500),))

@@ -24,7 +24,8 @@ SEEDS = (0, 1)
 def _demo(workdir):
     from flows.demo import demo_flow
 
-    return demo_flow(str(workdir), preset("tiny"), 0, FAST, show_progress=False, seeds=SEEDS, clap_settings=FAST_CLAP)
+    return demo_flow(str(workdir), preset("tiny"), 0, FAST, show_progress=False, methods=EVAL_METHODS, seeds=SEEDS,
+                     clap_settings=FAST_CLAP)
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +74,12 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
     assert set(prompts.method) == set(EVAL_METHODS) - {"frozen", "notice"}
     assert len(prompts[prompts.method == "clap_paper"]) == len(roadblocks) * len(SEEDS)
     assert set(prompts[prompts.method == "merged"].roadblock_id) == {"__merged__"}
+    assert set(prompts[prompts.method == "clap_merged"].roadblock_id) == {"__merged__"}
+    # each method trained with its own changes on top of the run's shared budget
+    clap_settings = json.loads(prompts[prompts.method == "clap"].settings_json.iloc[0])
+    paper_settings = json.loads(prompts[prompts.method == "clap_paper"].settings_json.iloc[0])
+    assert clap_settings["apply_rule"] == "gate" and paper_settings["apply_rule"] == "always"
+    assert (clap_settings["m"], clap_settings["stage2_epochs"]) == (paper_settings["m"], paper_settings["stage2_epochs"])
     assert (prompts.backbone_hash == run.planner.backbone_hash).all()
     assert run.clap.trained == len(run.clap.job_states)
     assert set(run.means) == set(EVAL_METHODS)
@@ -80,7 +87,8 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
     for name in ("report.md", "methods.png", "roadblocks.png", "trajectories.png", "embedding_roadblocks.png",
                  "embedding_challenging.png"):
         assert (report / name).stat().st_size > 0, name
-    assert "Table 2" in (report / "report.md").read_text()
+    text = (report / "report.md").read_text()
+    assert "Table 2: ablation of the two stages of `clap`" in text and "per-frame rule on the evaluation labels" in text
 
 
 def test_a_rerun_with_nothing_changed_trains_and_commits_nothing(demo_dir):
@@ -115,7 +123,11 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
     result = CliRunner().invoke(app, ["evaluate", "--catalog", str(workdir / "catalog"), "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.output.strip().splitlines()[-1])
-    assert set(doc) == {"methods"} and set(doc["methods"]) == set(EVAL_METHODS)
+    assert set(doc) == {"methods", "gates"} and set(doc["methods"]) == set(EVAL_METHODS)
+    # the gated methods, and only those, report the rule's hit rates on the test labels
+    assert set(doc["gates"]) == {"soft_prompt_gated", "clap_merged", "clap", "clap_no_stage1", "clap_random_dir"}
+    for rates in doc["gates"].values():
+        assert 0 <= rates["hard_on"] <= 1 and 0 <= rates["normal_on"] <= 1
     for name, entry in doc["methods"].items():
         assert set(entry) == {"hard", "normal", "overall"}
         assert entry["hard"] == pytest.approx(first.means[name]["hard"])

@@ -64,3 +64,14 @@ def test_the_soft_prompt_can_be_given_the_same_rule():
         assert len(pair.prompts) == 1 and pair.gate is not None
         assert (pair.gate.prompt is None) == (feature == "visual")
         assert pair.gate.weight.shape == (CFG.d_model,)
+
+
+def test_a_stricter_threshold_accepts_a_subset_and_is_stored_with_the_gate(tmp_path):
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(120, 6, generator=gen)
+    y = x[:, 0] + 0.3 * torch.randn(120, generator=gen) > 0.4
+    loose, strict = fit_gate(x, y, "visual"), fit_gate(x, y, "visual", threshold=0.9)
+    a, b = loose.accept(x), strict.accept(x)
+    assert bool((b <= a).all()) and b.sum() < a.sum()
+    back = type(strict).from_tensors("visual", strict.tensors())
+    assert back.threshold == 0.9 and torch.equal(back.accept(x), b)

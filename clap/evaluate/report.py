@@ -16,13 +16,15 @@ import torch
 from clap.catalog import Catalog, FileRef
 from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
-from clap.evaluate.summary import method_means, method_order, per_roadblock, read_evaluation, relative
+from clap.evaluate.summary import gate_rates, method_means, method_order, per_roadblock, read_evaluation, relative
 from clap.planner.artifacts import latest_planner, load_planner
 from clap.train.artifacts import load_prompts
 from clap.train.frames import MERGED, load_frames
 from clap.train.stages import stage1_view
 
-ABLATIONS = ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir")
+ABLATIONS = {"clap": ("clap", "clap_no_stage1", "clap_random_dir"),
+             "clap_paper": ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir")}
+SCOPES = (("merged", "clap_paper"), ("clap_merged", "clap"))  # (one prompt set for all, per roadblock)
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,7 +147,7 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
 
 
 def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
-                 figure_method: str = "clap_paper") -> Report:
+                 figure_method: str = "clap") -> Report:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     df = read_evaluation(catalog, split, backbone_hash)
@@ -162,16 +164,27 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
           f"{df.roadblock_id.nunique()} roadblocks; written {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "
           "ADE@4s in metres, frame-weighted over roadblocks, mean over seeds (± the standard deviation over seeds).", "",
           "## Table 1: every method", "", *_table1(means), "", "![methods](methods.png)", ""]
-    ablation = {m: means[m] for m in ABLATIONS if m in means}
-    if ablation:
-        md += ["## Table 2: ablation of the two stages", "",
-               "`clap_paper_no_stage1`: P_A random and frozen, stage 2 on L_plan + λ2 L_reg; "
-               "`clap_paper_random_dir`: d* replaced by random orthonormal directions.", "",
-               *_table1({**({"frozen": means["frozen"]} if "frozen" in means else {}), **ablation}), ""]
-    if "merged" in means and "clap_paper" in means:
-        md += ["## Merged scope vs per-roadblock prompts", "",
-               "`merged`: the clap_paper recipe trained once on every roadblock's frames and applied everywhere.", "",
-               *_table1({k: means[k] for k in ("frozen", "merged", "clap_paper") if k in means}), ""]
+    frozen = {"frozen": means["frozen"]} if "frozen" in means else {}
+    for base, names in ABLATIONS.items():
+        ablation = {m: means[m] for m in names if m in means}
+        if len(ablation) > 1:
+            md += [f"## Table 2: ablation of the two stages of `{base}`", "",
+                   f"`{names[1]}`: P_A random and frozen, stage 2 on L_plan + λ2 L_reg; "
+                   f"`{names[2]}`: d* replaced by random orthonormal directions.", "",
+                   *_table1({**frozen, **ablation}), ""]
+    for merged, per_rb in SCOPES:
+        if merged in means and per_rb in means:
+            md += [f"## Merged scope vs per-roadblock prompts (`{per_rb}`)", "",
+                   f"`{merged}`: the {per_rb} recipe trained once on every roadblock's frames and applied everywhere.",
+                   "", *_table1({**frozen, merged: means[merged], per_rb: means[per_rb]}), ""]
+    rates = gate_rates(df)
+    if rates:
+        md += ["## The per-frame rule on the evaluation labels", "",
+               "Share of the split's hard and normal frames the rule gave the prompts (mean over seeds); the rule "
+               "reads only the frame's inputs and the roadblock's stored P_A, never a label.", "",
+               "| method | hard frames on | normal frames on | balanced accuracy |", "|---|---|---|---|",
+               *[f"| {m} | {r['hard_on']:.1%} | {r['normal_on']:.1%} | {r['balanced_accuracy']:.3f} |"
+                 for m, r in rates.items()], ""]
     md += ["## Normal frames before and after the event", "", *_phase_table(df, methods), "",
            "## Per roadblock", "", "![per roadblock](roadblocks.png)", "", *_roadblock_table(table), ""]
     names = {p.name for p in figs}
@@ -184,5 +197,5 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
                "![challenging vs normal](embedding_challenging.png)", ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
-    (out / "summary.json").write_text(json.dumps({"methods": means}, indent=2, sort_keys=True))
+    (out / "summary.json").write_text(json.dumps({"methods": means, "gates": rates}, indent=2, sort_keys=True))
     return Report(path, tuple(figs), means)

@@ -70,6 +70,27 @@ def per_roadblock(df: pd.DataFrame, subsets=("hard", "normal", "normal_before", 
     return g.reindex(columns=[s for s in subsets if s in g.columns])
 
 
+def gate_rates(df: pd.DataFrame) -> dict[str, dict[str, float]]:
+    """{method: {hard_on, normal_on, balanced_accuracy}} for every method whose prompts a per-frame rule applied:
+    the share of the split's hard and normal frames the rule gave the prompts (mean over seeds), scored against
+    the evaluation labels."""
+    out = {}
+    for method in method_order(df.method.unique()):
+        g = df[df.method == method]
+        if not g.subset.isin(["hard_gated_on", "normal_gated_on"]).any():  # no rule: every frame got the prompts
+            continue
+        rates = []
+        for _, s in g.groupby("seed"):
+            n = {k: int(s[s.subset == k].n_frames.sum()) for k in ("hard", "normal", "hard_gated_on", "normal_gated_on")}
+            hard_on = n["hard_gated_on"] / n["hard"] if n["hard"] else float("nan")
+            normal_on = n["normal_gated_on"] / n["normal"] if n["normal"] else float("nan")
+            rates.append((hard_on, normal_on))
+        hard_on, normal_on = (float(np.mean(v)) for v in zip(*rates))
+        out[method] = {"hard_on": hard_on, "normal_on": normal_on,
+                       "balanced_accuracy": (hard_on + 1 - normal_on) / 2}
+    return out
+
+
 def relative(value: float, reference: float) -> str:
     if not np.isfinite(value) or not np.isfinite(reference) or reference == 0:
         return "-"

@@ -189,15 +189,21 @@ class ReferencePlanner(nn.Module):
         prefix are computed; the result equals the full forward (tests/test_prefix_cache.py)."""
         b = emb.suffix.shape[0]
         n_prefix = emb.prefix.shape[1] if cache is None else cache.length
-        prompts = [p.expand(b, -1, -1) if p.shape[0] == 1 else p for p in (prompts or [])]
+        prompts = [p.expand(b, *p.shape[1:]) if p.shape[0] == 1 else p for p in (prompts or [])]
         parts, positions, masked_cols = [], [], []
+        deep = []  # (first column, last column + 1, (B, n_layers, r, d)) of every kept deep prompt
         start = kept = n_prefix
         first_prompt = None  # sequence columns of the first prompt kept in the sequence
         for i, p in enumerate(prompts):
-            r = p.shape[1]
+            if p.dim() == 4 and p.shape[1] != self.n_layers:
+                raise ValueError(f"a deep prompt needs one set of rows per block ({self.n_layers}), got {p.shape[1]}")
+            r = p.shape[-2]
             if i not in dropped_prompts:
                 if first_prompt is None:
                     first_prompt = (kept, kept + r)
+                if p.dim() == 4:  # deep prompt: its own rows at the input of every block (prefix tuning)
+                    deep.append((kept, kept + r, p))
+                    p = p[:, 0]
                 parts.append(p)
                 positions.append(torch.arange(start, start + r))
                 if i in masked_prompts:
@@ -225,6 +231,8 @@ class ReferencePlanner(nn.Module):
         n_suffix = emb.suffix.shape[1]
         readout = visual = prompt_readout = None
         for k, block in enumerate(self.blocks):
+            for c0, c1, p in deep if k else ():  # the rows block k - 1 wrote there are replaced by the prompt's own
+                x = torch.cat([x[:, :c0 - first], p[:, k], x[:, c1 - first:]], dim=1)
             x, _ = block(x, rope, mask, None if cache is None else cache.kv[k])
             if k == layer:
                 readout = x[:, t_new - n_suffix:].float().mean(dim=1)

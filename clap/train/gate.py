@@ -4,7 +4,8 @@ At deployment a vehicle has no labels, so the rule reads only the frame's own
 inputs through the frozen planner (and, for the ``stage1`` feature, the
 roadblock's P_A), and its parameters are stored with the prompt pair. It is a
 logistic regression on standardised features, fitted on the roadblock's
-training frames with an L2 penalty; a frame is accepted when p(challenging) > 0.5.
+training frames with an L2 penalty; a frame is accepted when p(challenging) > the gate's threshold (0.5 unless
+the settings ask for a stricter rule, which gives fewer normal frames the prompts at the cost of some hard ones).
 """
 
 from __future__ import annotations
@@ -27,18 +28,19 @@ class Gate:
     layer: int = 0
     prompt: torch.Tensor | None = None  # the P_A a stage-1 feature is read with (1, m, d)
     n_reserved: int = 0  # rows of P_B reserved (left out, positions kept) behind P_A when reading
+    threshold: float = 0.5  # accept a frame when p(challenging) exceeds it
 
     def probability(self, features: torch.Tensor) -> torch.Tensor:
         z = (features.float() - self.mean) / self.std
         return torch.sigmoid(z @ self.weight + self.bias)
 
     def accept(self, features: torch.Tensor) -> torch.Tensor:
-        return self.probability(features) > 0.5
+        return self.probability(features) > self.threshold
 
     def tensors(self) -> dict[str, torch.Tensor]:
         out = {"gate_weight": self.weight, "gate_bias": self.bias.reshape(1), "gate_mean": self.mean,
                "gate_std": self.std, "gate_layer": torch.tensor([self.layer]),
-               "gate_reserved": torch.tensor([self.n_reserved])}
+               "gate_reserved": torch.tensor([self.n_reserved]), "gate_threshold": torch.tensor([self.threshold], dtype=torch.float64)}
         if self.prompt is not None:
             out["gate_prompt"] = self.prompt.clone()  # may be P_A itself; safetensors refuses shared storage
         return out
@@ -46,7 +48,8 @@ class Gate:
     @classmethod
     def from_tensors(cls, feature: str, t: dict[str, torch.Tensor]) -> "Gate":
         return cls(feature, t["gate_weight"], t["gate_bias"].reshape(()), t["gate_mean"], t["gate_std"],
-                   int(t["gate_layer"][0]), t.get("gate_prompt"), int(t["gate_reserved"][0]))
+                   int(t["gate_layer"][0]), t.get("gate_prompt"), int(t["gate_reserved"][0]),
+                   float(t["gate_threshold"][0]))
 
     @torch.no_grad()
     def features(self, model, emb, cache=None) -> torch.Tensor:
@@ -58,7 +61,8 @@ class Gate:
 
 
 def fit_gate(features: torch.Tensor, challenging: torch.Tensor, feature: str, l2: float = 1e-2,
-             steps: int = 200, layer: int = 0, prompt: torch.Tensor | None = None, n_reserved: int = 0) -> Gate:
+             steps: int = 200, layer: int = 0, prompt: torch.Tensor | None = None, n_reserved: int = 0,
+             threshold: float = 0.5) -> Gate:
     """Class-balanced logistic regression by L-BFGS (small: d weights, a few hundred frames)."""
     x = features.detach().float()
     y = challenging.float()
@@ -81,4 +85,4 @@ def fit_gate(features: torch.Tensor, challenging: torch.Tensor, feature: str, l2
         return loss
 
     opt.step(closure)
-    return Gate(feature, weight.detach(), bias.detach(), mean, std, layer, prompt, n_reserved)
+    return Gate(feature, weight.detach(), bias.detach(), mean, std, layer, prompt, n_reserved, threshold)

@@ -24,13 +24,13 @@ from clap.planner.artifacts import PlannerRef, load_planner
 from clap.train.artifacts import store_prompts
 from clap.train.frames import MERGED, Pool, load_frames
 from clap.train.methods import METHODS, train_method
+from clap.train.presets import METHOD_SPECS
 from clap.train.settings import ClapSettings
 from clap.train.stages import prepare
 
-UNTRAINED = ("frozen", "notice")
-# every method the evaluation compares, in the report's order; "merged" is clap_paper with one scope for all
-EVAL_METHODS = ("frozen", "notice", "soft_prompt", "merged", "clap_paper", "clap_paper_no_stage1",
-                "clap_paper_random_dir")
+# every method the evaluation compares, in the report's order (clap/train/presets.py)
+EVAL_METHODS = tuple(METHOD_SPECS)
+UNTRAINED = tuple(m for m, spec in METHOD_SPECS.items() if spec.recipe is None)
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,9 +45,13 @@ class PromptJob:
         return "test" if self.pool == "trainval" else "val"
 
     @property
-    def recipe(self) -> str:
-        """The training method behind the job's name."""
-        return "clap_paper" if self.method == "merged" else self.method
+    def recipe(self) -> str | None:
+        """The training method behind the job's name (None for an untrained method)."""
+        return METHOD_SPECS[self.method].recipe
+
+    def settings(self, base: ClapSettings) -> ClapSettings:
+        """The run's settings with this method's changes and this job's seed."""
+        return dataclasses.replace(METHOD_SPECS[self.method].settings(base), seed=self.seed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,7 +73,7 @@ def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], pool:
     for method in methods:
         if method in UNTRAINED:  # deterministic: one seed says it all
             jobs += [PromptJob(rb, method, 0, pool) for rb in roadblocks]
-        elif method == "merged":
+        elif METHOD_SPECS[method].merged:
             jobs += [PromptJob(MERGED, method, s, pool) for s in seeds]
         else:
             jobs += [PromptJob(rb, method, s, pool) for rb in roadblocks for s in seeds]
@@ -82,7 +86,7 @@ def run_job(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: Cla
     model = load_planner(catalog, planner)
     before = model.weights_hash()
     scope = roadblocks if job.scope == MERGED else [job.scope]
-    settings = dataclasses.replace(settings, seed=job.seed)
+    settings = job.settings(settings)
     pair, n_train, losses, seconds = None, 0, {}, 0.0
     if job.method not in UNTRAINED:
         if job.recipe not in METHODS:

@@ -97,7 +97,9 @@ def train_gate(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapS
     """The roadblock's per-frame rule from its training frames. A stage-1 feature reads h(P_A): CLAP's own P_A,
     or for a method without one (the soft prompt given the same rule) a P_A trained by stage 1 for the gate only."""
     if settings.gate_feature == "visual":
-        return fit_gate(inputs.cache.visual[settings.layer], inputs.challenging, "visual", layer=settings.layer)
+        return fit_gate(inputs.cache.visual[settings.layer], inputs.challenging, "visual", layer=settings.layer,
+                        threshold=settings.gate_threshold)
     p_a = pair.prompts[0] if len(pair.prompts) == 2 else stage1_batched(model, inputs, [settings], [gen])[0][0]
     return fit_gate(stage1_features(model, inputs, p_a, settings), inputs.challenging,
-                    f"stage1_{settings.stage1_readout}", layer=settings.layer, prompt=p_a, n_reserved=settings.n)
+                    f"stage1_{settings.stage1_readout}", layer=settings.layer, prompt=p_a, n_reserved=settings.n,
+                    threshold=settings.gate_threshold)

@@ -31,6 +31,10 @@ class ClapSettings:
     # which frames of the roadblock get the prompts: all, or those its gate accepts (clap/train/gate.py)
     apply_rule: Literal["always", "gate"] = "always"
     gate_feature: Literal["stage1", "visual"] = "stage1"  # h(P_A) as stage 1 reads it, or the frozen visual rows
+    gate_threshold: float = 0.5  # the gate accepts a frame when p(challenging) exceeds this
+    # P_B (the soft prompt's rows when it stands alone) as rows of its own at the input of every block instead of
+    # the input rows only (prefix tuning); P_A stays an input prompt, since stage 1 reads block `layer`
+    deep_prompt: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -38,5 +42,7 @@ class ClapSettings:
             raise ValueError("m >= 1, n >= 0 and k_dirs >= 1 are required")
         if self.tau <= 0 or self.lr <= 0:
             raise ValueError("tau and lr must be positive")
+        if not 0 < self.gate_threshold < 1:
+            raise ValueError("gate_threshold must lie in (0, 1)")
         if self.extra_loss == "none" and self.extra_weight:
             raise ValueError("extra_weight needs an extra_loss")

@@ -35,7 +35,7 @@ from clap.train.supcon import supcon_loss
 
 # What every configuration of one batched run must agree on: the prompt shapes and positions, the readout, and the
 # number and size of steps (anything else is applied per configuration to its own slice of the batch)
-SHARED_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size", "layer", "stage1_readout")
+SHARED_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size", "layer", "stage1_readout", "deep_prompt")
 
 
 @dataclass(frozen=True)
@@ -76,8 +76,10 @@ def check_batchable(settings_list: list[ClapSettings]) -> None:
 
 
 def init_prompt(rows: int, model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings,
-                gen: torch.Generator) -> torch.nn.Parameter:
-    x = torch.randn(1, rows, model.d_model, generator=gen)
+                gen: torch.Generator, deep: bool = False) -> torch.nn.Parameter:
+    """(1, rows, d), or with ``deep`` (1, n_layers, rows, d): rows of its own at the input of every block."""
+    shape = (1, model.n_layers, rows, model.d_model) if deep else (1, rows, model.d_model)
+    x = torch.randn(*shape, generator=gen)
     if settings.init == "token_norm":  # rows as long as the planner's own input rows
         x = x / x.norm(dim=-1, keepdim=True) * inputs.emb.suffix.norm(dim=-1).mean()
     return torch.nn.Parameter(x * settings.init_scale)
@@ -105,7 +107,7 @@ def _per_row(prompts: list[torch.Tensor], rows_per_config: int) -> torch.Tensor:
     broadcast by the planner, exactly the single-configuration graph."""
     if len(prompts) == 1:
         return prompts[0]
-    return torch.cat([p.expand(rows_per_config, -1, -1) for p in prompts])
+    return torch.cat([p.expand(rows_per_config, *p.shape[1:]) for p in prompts])
 
 
 def _sum(losses: list[torch.Tensor]) -> torch.Tensor:
@@ -336,7 +338,7 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
     h(P_A) without P_B if already computed (for the directions), so it is not computed twice."""
     check_batchable(settings_list)
     shared = settings_list[0]
-    p_bs = [init_prompt(rows or shared.n, model, inputs, s, g) for s, g in zip(settings_list, gens)]
+    p_bs = [init_prompt(rows or shared.n, model, inputs, s, g, deep=s.deep_prompt) for s, g in zip(settings_list, gens)]
     fixed = stage2_fixed(model, inputs, p_as, d_stars, settings_list, lambda_dirs, lambda_regs, h_refs)
     opt = _adam(p_bs, settings_list)
     logs = [Stage2Losses([], [], [], []) for _ in settings_list]

@@ -1,0 +1,67 @@
+"""The methods the evaluation compares: each a training recipe, the settings it changes, and its scope.
+
+A run's ClapSettings carry the budget (prompt rows, epochs) that every method shares; a method changes only how it
+trains and applies its prompts (learning rate, batch size, per-frame rule, ...), never the budget, so that methods
+compared in one run had the same rows and epochs. `clap` is the project's method (docs/method.md says what it
+changes from the paper and the validation evidence for each change); `clap_paper` is the paper's recipe read
+literally. Every rule or loss `clap` adds is offered to the soft prompt too (`soft_prompt_gated`), so that a win is
+attributed to what earned it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from clap.train.settings import ClapSettings
+
+BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
+
+# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-7 on the validation split)
+CLAP_CHANGES = MappingProxyType({
+    "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
+    "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
+    "normalise_h": True,  # L_dir and L_reg on the unit sphere, as SupCon reads h; raw h lets -L_dir grow unbounded
+    "apply_rule": "gate",  # P_B only where stage 1's view of the frame says "challenging" (clap/train/gate.py)
+    "gate_threshold": 0.9,  # and only where it is sure: the frames near an event's edge are the ones P_B hurts
+})
+# The same rule and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg differ
+SOFT_GATED_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in ("lr", "batch_size", "apply_rule", "gate_threshold")})
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    recipe: str | None  # the training method (clap.train.methods.METHODS); None: nothing is trained
+    changes: tuple[tuple[str, object], ...] = ()  # (ClapSettings field, value) pairs
+    merged: bool = False  # one prompt set trained on every roadblock at once and applied everywhere
+
+    def __post_init__(self) -> None:
+        budget = sorted({name for name, _ in self.changes} & set(BUDGET_FIELDS))
+        if budget:
+            raise ValueError(f"a method may not change the run's budget {budget}")
+
+    def settings(self, base: ClapSettings) -> ClapSettings:
+        return dataclasses.replace(base, **dict(self.changes))
+
+
+METHOD_SPECS: MappingProxyType[str, MethodSpec] = MappingProxyType({
+    "frozen": MethodSpec(None),
+    "notice": MethodSpec(None),
+    "soft_prompt": MethodSpec("soft_prompt"),
+    "soft_prompt_gated": MethodSpec("soft_prompt", tuple(SOFT_GATED_CHANGES.items())),
+    "merged": MethodSpec("clap_paper", merged=True),
+    "clap_paper": MethodSpec("clap_paper"),
+    "clap_paper_no_stage1": MethodSpec("clap_paper_no_stage1"),
+    "clap_paper_random_dir": MethodSpec("clap_paper_random_dir"),
+    "clap_merged": MethodSpec("clap_paper", tuple(CLAP_CHANGES.items()), merged=True),
+    "clap": MethodSpec("clap_paper", tuple(CLAP_CHANGES.items())),
+    "clap_no_stage1": MethodSpec("clap_paper_no_stage1", tuple(CLAP_CHANGES.items())),
+    "clap_random_dir": MethodSpec("clap_paper_random_dir", tuple(CLAP_CHANGES.items())),
+})
+
+# What `clap demo` and `clap prompts train` run unless told otherwise: the project's method, its ablations, the
+# soft prompt with and without the same rule, the merged scope and the paper's recipe for reference.
+# benchmarks/clap_table.py runs every method, the paper's ablations included.
+DEFAULT_METHODS = ("frozen", "notice", "soft_prompt", "soft_prompt_gated", "clap_paper", "clap_merged", "clap",
+                   "clap_no_stage1", "clap_random_dir")
