@@ -246,6 +246,8 @@ def test_prompts_broadcast_and_the_embedding_keeps_its_layout(model):
     shared = torch.randn(1, 3, D)
     torch.testing.assert_close(model.run(emb, [shared]).trajectory,
                                model.run(emb, [shared.expand(3, -1, -1)]).trajectory)
+    with pytest.raises(ValueError, match="deep prompts"):
+        model.run(emb, [torch.randn(1, model.n_layers, 3, D)])
 
 
 def test_bad_templates_are_refused_with_a_reason(model):
