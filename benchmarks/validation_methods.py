@@ -85,6 +85,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        for name, (recipe, changes) in (("clap", ("clap_paper", dict(METHOD_SPECS["clap"].changes))),
                                        ("soft_prompt_gated", ("soft_prompt",
                                                               dict(METHOD_SPECS["soft_prompt_gated"].changes))))},
+    **{f"{name}_scale{x}": (recipe, {**changes, "init_scale": x}) for x in (0.1, 0.3)
+       for name, (recipe, changes) in (("clap", ("clap_paper", dict(METHOD_SPECS["clap"].changes))),
+                                       ("soft_prompt_gated", ("soft_prompt",
+                                                              dict(METHOD_SPECS["soft_prompt_gated"].changes))))},
 }
 
 

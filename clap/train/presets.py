@@ -23,11 +23,15 @@ CLAP_CHANGES = MappingProxyType({
     "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
     "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
     "normalise_h": True,  # L_dir and L_reg on the unit sphere, as SupCon reads h; raw h lets -L_dir grow unbounded
+    # rows drawn from N(0, 0.1^2): the blocks layer-normalise them, so the same Adam step turns a short row ten
+    # times further than a N(0, 1) row
+    "init_scale": 0.1,
     "apply_rule": "gate",  # P_B only where stage 1's view of the frame says "challenging" (clap/train/gate.py)
     "gate_threshold": 0.9,  # and only where it is sure: the frames near an event's edge are the ones P_B hurts
 })
 # The same rule and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg differ
-SOFT_GATED_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in ("lr", "batch_size", "apply_rule", "gate_threshold")})
+SOFT_GATED_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in ("lr", "batch_size", "init_scale", "apply_rule",
+                                                                     "gate_threshold")})
 
 
 @dataclass(frozen=True)
