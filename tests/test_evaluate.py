@@ -10,7 +10,7 @@ import torch
 from clap.errors import ClapError
 from clap.evaluate.notice import hint_words, notice_hints, words_for_roadblocks
 from clap.evaluate.subsets import subset_rows
-from clap.evaluate.summary import method_means
+from clap.evaluate.summary import gate_rates, method_means
 from clap.planner.reference import SCENE_WORDS
 from clap.train.frames import MERGED, _phases, roadblocks_of
 from clap.train.jobs import EVAL_METHODS, plan_jobs
@@ -46,6 +46,24 @@ def test_method_means_weight_frames_within_a_seed_then_average_seeds():
     assert means["normal"] == pytest.approx(1.0)
     assert means["overall"] == pytest.approx(((13 + 4) / 8 + (15 + 4) / 8) / 2)
     assert means["n_seeds"] == 2 and means["hard_std"] == pytest.approx(np.std([3.25, 3.75], ddof=1))
+
+
+def test_gate_rates_count_the_frames_the_rule_gave_the_prompts_against_the_labels():
+    def row(method, seed, rb, subset, n):
+        return {"method": method, "seed": seed, "roadblock_id": rb, "subset": subset, "ade": 1.0, "n_frames": n}
+
+    rows = [row("soft_prompt", 0, "r1", "hard", 10), row("soft_prompt", 0, "r1", "normal", 5)]
+    for seed, (hard_on, normal_on) in enumerate([(8, 1), (6, 0)]):
+        rows += [row("clap", seed, "r1", "hard", 6), row("clap", seed, "r2", "hard", 4),
+                 row("clap", seed, "r1", "normal", 5), row("clap", seed, "r1", "hard_gated_on", hard_on - 2),
+                 row("clap", seed, "r2", "hard_gated_on", 2)]
+        if normal_on:
+            rows.append(row("clap", seed, "r1", "normal_gated_on", normal_on))
+    rates = gate_rates(pd.DataFrame(rows))
+    assert set(rates) == {"clap"}  # no rule, no rates
+    assert rates["clap"]["hard_on"] == pytest.approx((0.8 + 0.6) / 2)
+    assert rates["clap"]["normal_on"] == pytest.approx((0.2 + 0.0) / 2)
+    assert rates["clap"]["balanced_accuracy"] == pytest.approx((0.7 + 0.9) / 2)
 
 
 def test_plan_jobs_one_per_roadblock_method_and_seed():
