@@ -67,9 +67,12 @@ def main() -> None:
         print(f"| {m} | {v['hard']:.3f}{spread('hard')} | {v['normal']:.3f}{spread('normal')} | {v['overall']:.3f} | "
               f"{relative(v['hard'], ref['hard']) if ref else '-'} | {relative(v['normal'], ref['normal']) if ref else '-'}"
               f" | {v['n_seeds']} | {secs} |")
-    from clap.evaluate.summary import gate_rates, read_evaluation
+    from clap.evaluate.summary import coverage_warnings, gate_rates, read_evaluation
 
-    rates = gate_rates(read_evaluation(catalog, split, planner.backbone_hash))
+    evaluation = read_evaluation(catalog, split, planner.backbone_hash)
+    for line in coverage_warnings(evaluation):
+        print(f"not comparable: {line}")
+    rates = gate_rates(evaluation)
     if rates:
         print(f"\nper-frame rule on the {split} labels (share of frames given the prompts, mean over seeds):")
         print("| method | hard frames on | normal frames on | balanced accuracy |\n|---|---|---|---|")

@@ -10,7 +10,7 @@ import torch
 from clap.errors import ClapError
 from clap.evaluate.notice import hint_words, notice_hints, words_for_roadblocks
 from clap.evaluate.subsets import subset_rows
-from clap.evaluate.summary import gate_rates, method_means
+from clap.evaluate.summary import coverage_warnings, gate_rates, method_means
 from clap.planner.reference import SCENE_WORDS
 from clap.train.frames import MERGED, _phases, roadblocks_of
 from clap.train.jobs import EVAL_METHODS, plan_jobs
@@ -148,3 +148,12 @@ def test_a_method_changes_how_it_trains_but_never_the_shared_budget():
     assert METHOD_SPECS["clap_merged"].merged and METHOD_SPECS["clap_merged"].changes == METHOD_SPECS["clap"].changes
     with pytest.raises(ValueError, match="budget"):
         MethodSpec("soft_prompt", (("stage2_epochs", 500),))
+
+
+def test_a_method_left_from_a_run_over_other_roadblocks_is_flagged_as_not_comparable():
+    rows = [{"method": m, "seed": 0, "roadblock_id": rb, "subset": "hard", "ade": 1.0, "n_frames": 1}
+            for m, rbs in (("frozen", "abc"), ("clap", "abc"), ("notice", "ab")) for rb in rbs]
+    df = pd.DataFrame(rows)
+    assert method_means(df)["notice"]["n_roadblocks"] == 2
+    (line,) = coverage_warnings(df)
+    assert line.startswith("`notice` was evaluated on 2 roadblocks, frozen on 3")

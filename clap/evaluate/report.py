@@ -16,7 +16,7 @@ import torch
 from clap.catalog import Catalog, FileRef
 from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
-from clap.evaluate.summary import gate_rates, method_means, method_order, per_roadblock, read_evaluation, relative
+from clap.evaluate.summary import coverage_warnings, gate_rates, method_means, method_order, per_roadblock, read_evaluation, relative
 from clap.planner.artifacts import latest_planner, load_planner
 from clap.train.artifacts import load_prompts
 from clap.train.frames import MERGED, load_frames
@@ -163,7 +163,8 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
           f"Catalog `{catalog.root}`, planner `{df.backbone_hash.iloc[0]}`, partition v{int(df.partition_version.iloc[0])}, "
           f"{df.roadblock_id.nunique()} roadblocks; written {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "
           "ADE@4s in metres, frame-weighted over roadblocks, mean over seeds (± the standard deviation over seeds).", "",
-          "## Table 1: every method", "", *_table1(means), "", "![methods](methods.png)", ""]
+          "## Table 1: every method", "", *_table1(means), "",
+          *[f"- **Not comparable:** {line}." for line in coverage_warnings(df)], "", "![methods](methods.png)", ""]
     frozen = {"frozen": means["frozen"]} if "frozen" in means else {}
     for base, names in ABLATIONS.items():
         ablation = {m: means[m] for m in names if m in means}

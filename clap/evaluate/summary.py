@@ -52,7 +52,7 @@ def per_seed(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def method_means(df: pd.DataFrame) -> dict[str, dict[str, float]]:
-    """{method: {hard, normal, overall, *_std over seeds, n_seeds}} in the report's order."""
+    """{method: {hard, normal, overall, *_std over seeds, n_seeds, n_roadblocks}} in the report's order."""
     seeds = per_seed(df)
     out = {}
     for method in method_order(seeds.method.unique()):
@@ -60,6 +60,7 @@ def method_means(df: pd.DataFrame) -> dict[str, dict[str, float]]:
         entry = {k: float(g[k].mean()) for k in ("hard", "normal", "overall")}
         entry.update({f"{k}_std": float(g[k].std(ddof=1)) if len(g) > 1 else 0.0 for k in ("hard", "normal", "overall")})
         entry["n_seeds"] = int(len(g))
+        entry["n_roadblocks"] = int(df[df.method == method].roadblock_id.nunique())
         out[method] = entry
     return out
 
@@ -68,6 +69,21 @@ def per_roadblock(df: pd.DataFrame, subsets=("hard", "normal", "normal_before", 
     """Mean over seeds of each roadblock's subset ADE: index (roadblock, method), one column per subset."""
     g = df[df.subset.isin(subsets)].groupby(["roadblock_id", "method", "subset"]).ade.mean().unstack("subset")
     return g.reindex(columns=[s for s in subsets if s in g.columns])
+
+
+def coverage_warnings(df: pd.DataFrame) -> list[str]:
+    """One line per method evaluated on other roadblocks than the frozen planner (rows left by an earlier or partial
+    run): its means are not comparable with the others'."""
+    frozen = set(df[df.method == "frozen"].roadblock_id)
+    if not frozen:
+        return []
+    lines = []
+    for method in method_order(df.method.unique()):
+        rbs = set(df[df.method == method].roadblock_id)
+        if rbs != frozen:
+            lines.append(f"`{method}` was evaluated on {len(rbs)} roadblocks, frozen on {len(frozen)}: its rows come "
+                         "from another run; rerun it to compare")
+    return lines
 
 
 def gate_rates(df: pd.DataFrame) -> dict[str, dict[str, float]]:
