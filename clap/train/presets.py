@@ -18,7 +18,7 @@ from clap.train.settings import ClapSettings
 
 BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
 
-# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-7 on the validation split)
+# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-10 on the validation split)
 CLAP_CHANGES = MappingProxyType({
     "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
     "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
