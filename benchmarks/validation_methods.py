@@ -27,6 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from clap.train.presets import METHOD_SPECS  # noqa: E402  (after the path insert)
 
 LR = {"lr": 1e-2}
+ROUND9 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "apply_rule": "gate"}),
+          "soft_prompt_gated": ("soft_prompt", {**LR, "batch_size": 8, "apply_rule": "gate"})}
 VARIANTS: dict[str, tuple[str, dict]] = {
     # the evaluated methods themselves (clap/train/presets.py), on the run's default budget
     **{name: (spec.recipe, dict(spec.changes)) for name, spec in METHOD_SPECS.items()
@@ -81,14 +83,12 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "soft_gate_lr1e-2_e600": ("soft_prompt", {**LR, "apply_rule": "gate", "stage2_epochs": 600}),
     "clap_norm_gate_lr1e-2_e600": ("clap_paper", {**LR, "apply_rule": "gate", "normalise_h": True,
                                                   "stage2_epochs": 600}),
+    # rounds 9 and 10 varied the presets as they stood then (lr 1e-2, batch 8, normalised h for CLAP, gate), spelled
+    # out here so that the commands in docs/method.md keep meaning what they ran as the presets move on
     **{f"{name}_t{t}": (recipe, {**changes, "gate_threshold": t}) for t in (0.7, 0.9)
-       for name, (recipe, changes) in (("clap", ("clap_paper", dict(METHOD_SPECS["clap"].changes))),
-                                       ("soft_prompt_gated", ("soft_prompt",
-                                                              dict(METHOD_SPECS["soft_prompt_gated"].changes))))},
-    **{f"{name}_scale{x}": (recipe, {**changes, "init_scale": x}) for x in (0.1, 0.3)
-       for name, (recipe, changes) in (("clap", ("clap_paper", dict(METHOD_SPECS["clap"].changes))),
-                                       ("soft_prompt_gated", ("soft_prompt",
-                                                              dict(METHOD_SPECS["soft_prompt_gated"].changes))))},
+       for name, (recipe, changes) in ROUND9.items()},
+    **{f"{name}_scale{x}": (recipe, {**changes, "gate_threshold": 0.9, "init_scale": x}) for x in (0.1, 0.3)
+       for name, (recipe, changes) in ROUND9.items()},
 }
 
 

@@ -16,7 +16,8 @@ import torch
 from clap.catalog import Catalog, FileRef
 from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
-from clap.evaluate.summary import coverage_warnings, gate_rates, method_means, method_order, per_roadblock, read_evaluation, relative
+from clap.evaluate.summary import (coverage_warnings, gate_rates, method_means, method_order, per_roadblock,
+                                  read_evaluation, relative)
 from clap.planner.artifacts import latest_planner, load_planner
 from clap.train.artifacts import load_prompts
 from clap.train.frames import MERGED, load_frames

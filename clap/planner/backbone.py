@@ -57,7 +57,9 @@ class Backbone(Protocol):
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
             cache: Any = None, readout_only: bool = False) -> BackboneOutput:
-        """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix.
+        """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix. A backbone may
+        also take deep prompts, (B or 1, n_layers, r, d): rows of their own at the input of every block (the
+        reference planner does; one that does not refuses them with a ValueError).
 
         ``readout_only`` lets a backbone stop after block ``layer`` (no trajectory): stage 1 needs nothing more.
 

@@ -3,6 +3,9 @@ written by the run's commit, clap.evaluate.commit)."""
 
 from __future__ import annotations
 
+import json
+import struct
+
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
@@ -40,8 +43,5 @@ def load_prompts(catalog: Catalog, ref: FileRef, method: str) -> PromptPair:
 
 def _metadata(data: bytes) -> dict[str, str]:
     # safetensors' header: 8 little-endian bytes of length, then JSON with "__metadata__"
-    import json
-    import struct
-
     (n,) = struct.unpack("<Q", data[:8])
     return json.loads(data[8:8 + n]).get("__metadata__", {})
