@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import uuid
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
@@ -40,6 +41,8 @@ DEFAULT_ROOT = "./data"
 _LINEAGE_KEY = "clap_lineage"
 _COMMIT_KEY = "clap_commit_id"
 _MAINTENANCE = {"OPTIMIZE", "VACUUM START", "VACUUM END", "CREATE CHECKPOINT"}  # never change a table's rows
+# One process-wide lock: instance ids are created rarely and the critical section is tiny.
+_INSTANCE_ID_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True, slots=True)
@@ -360,23 +363,50 @@ class Catalog:
 
         Cache keys include it, so a cached task never hands out references to
         files of a catalog that was deleted and created again at the same URI.
+        The first use is often concurrent (ingestion computes cache keys in
+        worker threads), so exactly one writer's id may win and every caller
+        must read that one back.
         """
         path = f"{self._fs_root}/_clap_catalog_id"
+        existing = self._read_instance_id(path)
+        if existing is not None:
+            return existing
+        with _INSTANCE_ID_LOCK:
+            existing = self._read_instance_id(path)
+            if existing is not None:
+                return existing
+            self._fs.create_dir(self._fs_root, recursive=True)
+            tmp = f"{path}.{uuid.uuid4().hex}.tmp"
+            with self._fs.open_output_stream(tmp) as stream:
+                stream.write(uuid.uuid4().hex.encode())
+            if isinstance(self._fs, pafs.LocalFileSystem):
+                # A hard link never replaces an existing name, so of two
+                # processes racing here the first one's id stands.
+                try:
+                    os.link(tmp, path)
+                except FileExistsError:
+                    pass
+                finally:
+                    os.unlink(tmp)
+            else:
+                # Object stores have no create-if-absent here: the lock covers
+                # threads of this process; processes racing on a brand-new
+                # remote catalog can still disagree once.
+                if self._fs.get_file_info(path).type == pafs.FileType.NotFound:
+                    self._fs.move(tmp, path)
+                else:
+                    self._fs.delete_file(tmp)
+        result = self._read_instance_id(path)
+        if result is None:
+            raise CatalogError(f"{path} vanished right after it was created")
+        return result
+
+    def _read_instance_id(self, path: str) -> str | None:
         try:
             with self._fs.open_input_stream(path) as stream:
                 return stream.read().decode().strip()
         except FileNotFoundError:
-            pass
-        self._fs.create_dir(self._fs_root, recursive=True)
-        tmp = f"{path}.{uuid.uuid4().hex}.tmp"
-        with self._fs.open_output_stream(tmp) as stream:
-            stream.write(uuid.uuid4().hex.encode())
-        if self._fs.get_file_info(path).type == pafs.FileType.NotFound:
-            self._fs.move(tmp, path)
-        else:  # another process created it first; theirs stands
-            self._fs.delete_file(tmp)
-        with self._fs.open_input_stream(path) as stream:
-            return stream.read().decode().strip()
+            return None
 
     # ------------------------------------------------------------------- files
     def _files_spec(self, dataset: str) -> DatasetSpec:

@@ -162,6 +162,40 @@ def test_instance_id_is_stable_and_new_after_the_catalog_is_deleted(cat):
     assert Catalog(cat.root, spec=cat.spec).instance_id() != first
 
 
+@pytest.mark.parametrize("lock", ["process lock", "no lock (as between processes)"])
+def test_concurrent_first_uses_of_a_catalog_agree_on_its_instance_id(tmp_path, spec_path, monkeypatch, lock):
+    # Ingestion computes cache keys in worker threads, so the first use of a new
+    # catalog is concurrent; an id that one thread overwrote would make that
+    # thread's cached results unreachable on the next run. Without the lock the
+    # threads race on the file system as separate processes would.
+    import contextlib
+    import threading
+
+    import clap.catalog as catalog_module
+
+    if lock.startswith("no lock"):
+        monkeypatch.setattr(catalog_module, "_INSTANCE_ID_LOCK", contextlib.nullcontext())
+
+    for attempt in range(30):
+        root = tmp_path / f"cat{attempt}"
+        barrier = threading.Barrier(8)
+        seen: list[str] = []
+
+        def first_use():
+            catalog = Catalog(root, spec=CatalogSpec.load(spec_path))
+            barrier.wait()
+            seen.append(catalog.instance_id())
+
+        threads = [threading.Thread(target=first_use) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert len(set(seen)) == 1, f"attempt {attempt}: {len(set(seen))} ids for one catalog"
+        assert Catalog(root, spec=CatalogSpec.load(spec_path)).instance_id() == seen[0]
+        assert not [p.name for p in root.iterdir() if p.name.endswith(".tmp")]
+
+
 def test_a_writer_killed_mid_write_leaves_the_previous_version_intact(cat, spec_path):
     cat.write_table("events", rows("a", range(3)), lineage(config_hash="before"))
     data_dir = Path(cat.root) / "tables" / "events"
