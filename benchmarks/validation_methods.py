@@ -89,6 +89,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        for name, (recipe, changes) in ROUND9.items()},
     **{f"{name}_scale{x}": (recipe, {**changes, "gate_threshold": 0.9, "init_scale": x}) for x in (0.1, 0.3)
        for name, (recipe, changes) in ROUND9.items()},
+    # round 12: which of stage 2's feature terms holds P_B back (the shipped `clap` with one term switched off)
+    **{f"clap_{tag}": ("clap_paper", {**dict(METHOD_SPECS["clap"].changes), **terms})
+       for tag, terms in {"lreg0": {"lambda_reg": 0.0}, "ldir0": {"lambda_dir": 0.0},
+                          "l0": {"lambda_reg": 0.0, "lambda_dir": 0.0}}.items()},
 }
 
 

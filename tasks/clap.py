@@ -14,8 +14,8 @@ from clap.evaluate.notice import NOTICE_FILE, notice_hints, words_for_roadblocks
 from clap.hashing import file_digest, stable_hash
 from clap.planner.artifacts import PlannerRef
 from clap.planner.data import scene_words
-from clap.train.frames import MERGED, Pool, read_partition, roadblocks_of
-from clap.train.jobs import JobResult, PromptJob, plan_jobs, run_job_at
+from clap.train.frames import MERGED, Pool, read_partition, roadblocks_of, training_frame_counts
+from clap.train.jobs import JobResult, PromptJob, longest_first, plan_jobs, run_job_at
 from clap.train.partition import write_oracle_partition, write_validation_split
 from clap.train.settings import ClapSettings
 from clap.version import code_version
@@ -58,10 +58,13 @@ def plan_run(catalog_root: str, partition_version: int, geofence: str, methods: 
              seeds: tuple[int, ...], pool: Pool) -> RunPlan:
     cat = Catalog(catalog_root)
     roles = cat.read_table("validation_split").to_pandas() if pool == "train" else None
-    roadblocks = roadblocks_of(read_partition(cat, partition_version), roles)
+    partition = read_partition(cat, partition_version)
+    roadblocks = roadblocks_of(partition, roles)
     notice = words_for_roadblocks({rb: k for rb, k in scene_words(geofence).items() if rb in roadblocks},
                                   notice_hints())
-    return RunPlan(tuple(roadblocks), notice, tuple(plan_jobs(roadblocks, list(methods), list(seeds), pool)))
+    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), pool),
+                         training_frame_counts(partition, roles))
+    return RunPlan(tuple(roadblocks), notice, tuple(jobs))
 
 
 def job_key(context, parameters) -> str:

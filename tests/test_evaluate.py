@@ -12,8 +12,8 @@ from clap.evaluate.notice import hint_words, notice_hints, words_for_roadblocks
 from clap.evaluate.subsets import subset_rows
 from clap.evaluate.summary import coverage_warnings, gate_rates, method_means
 from clap.planner.reference import SCENE_WORDS
-from clap.train.frames import MERGED, _phases, roadblocks_of
-from clap.train.jobs import EVAL_METHODS, plan_jobs
+from clap.train.frames import MERGED, _phases, roadblocks_of, training_frame_counts
+from clap.train.jobs import EVAL_METHODS, longest_first, plan_jobs
 from tests.test_planner import fake_data, random_planner
 
 
@@ -77,6 +77,27 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
     assert len(set(jobs)) == len(jobs)
     with pytest.raises(ValueError, match="unknown methods"):
         plan_jobs(["r1"], ["clap_magic"], [0], "trainval")
+
+
+def test_longest_jobs_are_submitted_first_and_nothing_is_lost():
+    jobs = plan_jobs(["small", "big"], ["frozen", "clap", "soft_prompt", "clap_merged"], [0, 1], "trainval")
+    ordered = longest_first(jobs, {"small": 40, "big": 90})
+    assert sorted(ordered, key=jobs.index) == jobs  # a reordering, nothing added or dropped
+    kinds = [(j.method, j.scope) for j in ordered]
+    # soft prompt 2 x 90 frames, merged 130 (every roadblock's frames), clap 90, soft prompt 2 x 40, clap 40
+    assert kinds[:10] == [(m, s) for m, s in [("soft_prompt", "big"), ("clap_merged", MERGED), ("clap", "big"),
+                                              ("soft_prompt", "small"), ("clap", "small")] for _ in range(2)]
+    assert set(kinds[10:]) == {("frozen", "small"), ("frozen", "big")}
+    assert [j.seed for j in ordered[:2]] == [0, 1]  # ties keep their order
+
+
+def test_training_frame_counts_follow_the_pool():
+    part = pd.DataFrame({"token": list("abcdef"), "split": ["trainval"] * 5 + ["test"],
+                         "roadblock_id": ["r1", "r1", "r1", "r2", "r2", "r1"],
+                         "is_challenging": [True, False, False, True, False, True]})
+    assert training_frame_counts(part) == {"r1": 3, "r2": 2}
+    roles = pd.DataFrame({"token": list("abcde"), "role": ["train", "train", "val", "train", "train"]})
+    assert training_frame_counts(part, roles) == {"r1": 2, "r2": 2}
 
 
 def test_roadblocks_need_both_challenging_and_normal_trainval_frames():

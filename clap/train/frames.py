@@ -55,22 +55,33 @@ def read_partition(catalog: Catalog, version: int | None = None, source: str = "
     return part
 
 
+def _training_rows(partition: pd.DataFrame, roles: pd.DataFrame | None) -> pd.DataFrame:
+    """The partition's training frames: all of trainval, or (with the validation split's roles) its train role."""
+    tv = partition[partition.split == "trainval"]
+    if roles is None:
+        return tv
+    role = tv.token.map(roles.set_index("token").role)
+    return tv[role == "train"]
+
+
 def roadblocks_of(partition: pd.DataFrame, roles: pd.DataFrame | None = None) -> list[str]:
     """Roadblocks whose training frames hold both challenging and normal frames (SupCon and d* need both).
 
     With the validation split's ``roles`` (pool ``train``), the training frames are the train role, and a
     roadblock also needs a held-out traversal (a non-empty val role).
     """
-    tv = partition[partition.split == "trainval"]
     held = set()
     if roles is not None:
-        by_token = roles.set_index("token").role
-        role = tv.token.map(by_token)
-        held = set(tv.roadblock_id[role == "val"])
-        tv = tv[role == "train"]
-    both = tv.groupby("roadblock_id").is_challenging.agg(["any", "all"])
+        tv = partition[partition.split == "trainval"]
+        held = set(tv.roadblock_id[tv.token.map(roles.set_index("token").role) == "val"])
+    both = _training_rows(partition, roles).groupby("roadblock_id").is_challenging.agg(["any", "all"])
     eligible = sorted(both.index[both["any"] & ~both["all"]])
     return eligible if roles is None else [rb for rb in eligible if rb in held]
+
+
+def training_frame_counts(partition: pd.DataFrame, roles: pd.DataFrame | None = None) -> dict[str, int]:
+    """Training frames per roadblock, as ``roadblocks_of`` counts them."""
+    return {str(k): int(v) for k, v in _training_rows(partition, roles).roadblock_id.value_counts().items()}
 
 
 def _phases(frames: pd.DataFrame) -> np.ndarray:

@@ -80,6 +80,30 @@ def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], pool:
     return jobs
 
 
+# Relative training cost per frame and epoch budget: the soft prompt recomputes all m + n of its rows every step,
+# CLAP caches its frozen P_A with the prefix and recomputes n (demo, seed 0: 42 s vs 23 s per roadblock job).
+_COST_PER_FRAME = {"soft_prompt": 2.0}
+
+
+def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[PromptJob]:
+    """The jobs by expected training time, longest first (ties keep their order).
+
+    Two workers take jobs in submission order; a long job taken last (the merged
+    scope trains on every roadblock's frames) leaves one worker idle while it runs.
+    Longest first bounds that idle tail by the shortest jobs instead.
+    ``train_frames``: training frames per roadblock.
+    """
+    total = sum(train_frames.values())
+
+    def cost(job: PromptJob) -> float:
+        if job.recipe is None:
+            return 0.0
+        frames = total if job.scope == MERGED else train_frames.get(job.scope, 0)
+        return frames * _COST_PER_FRAME.get(job.recipe, 1.0)
+
+    return sorted(jobs, key=cost, reverse=True)
+
+
 def run_job(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: ClapSettings, partition_version: int,
             validation_version: int | None, roadblocks: list[str], notice: dict[str, list[str]]) -> JobResult:
     """Train (unless the method needs no training) and evaluate one job; the planner is asserted frozen."""
