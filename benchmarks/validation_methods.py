@@ -27,6 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from clap.train.presets import METHOD_SPECS  # noqa: E402  (after the path insert)
 
 LR = {"lr": 1e-2}
+# the presets as rounds 11-13 varied them (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h for CLAP)
+ROUND10 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "init_scale": 0.1, "apply_rule": "gate",
+                                   "gate_threshold": 0.9}),
+           "soft_prompt_gated": ("soft_prompt", {**LR, "batch_size": 8, "init_scale": 0.1, "apply_rule": "gate",
+                                                 "gate_threshold": 0.9})}
 ROUND9 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "apply_rule": "gate"}),
           "soft_prompt_gated": ("soft_prompt", {**LR, "batch_size": 8, "apply_rule": "gate"})}
 VARIANTS: dict[str, tuple[str, dict]] = {
@@ -89,10 +94,19 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        for name, (recipe, changes) in ROUND9.items()},
     **{f"{name}_scale{x}": (recipe, {**changes, "gate_threshold": 0.9, "init_scale": x}) for x in (0.1, 0.3)
        for name, (recipe, changes) in ROUND9.items()},
-    # round 12: which of stage 2's feature terms holds P_B back (the shipped `clap` with one term switched off)
-    **{f"clap_{tag}": ("clap_paper", {**dict(METHOD_SPECS["clap"].changes), **terms})
+    # round 12: which of stage 2's feature terms holds P_B back (round 10's `clap` with one term switched off)
+    **{f"clap_{tag}": ("clap_paper", {**ROUND10["clap"][1], **terms})
        for tag, terms in {"lreg0": {"lambda_reg": 0.0}, "ldir0": {"lambda_dir": 0.0},
                           "l0": {"lambda_reg": 0.0, "lambda_dir": 0.0}}.items()},
+    # round 13: stage 2 on the frames the gate accepts, and a hinged L_dir (round 10's presets plus one change)
+    "clap_r10": ROUND10["clap"],
+    "soft_prompt_gated_r10": ROUND10["soft_prompt_gated"],
+    **{f"{name}_{tag}": (ROUND10[name][0], {**ROUND10[name][1], **change})
+       for name in ("clap", "soft_prompt_gated")
+       for tag, change in {"gatefit": {"stage2_frames": "gate_accepted"}, "margin0.1": {"dir_margin": 0.1},
+                           "margin0.3": {"dir_margin": 0.3},
+                           "gatefit_margin0.1": {"stage2_frames": "gate_accepted", "dir_margin": 0.1}}.items()
+       if name == "clap" or "margin" not in tag},
 }
 
 

@@ -24,6 +24,9 @@ MIXED = [
     dataclasses.replace(BASE, seed=3, lr=3e-3, lambda_dir=0.3, lambda_reg=0.02, init_scale=0.5, supcon_lambda=0.4),
     dataclasses.replace(BASE, seed=3, tau=0.2, k_dirs=2, normalise_h=True, init="token_norm"),
     dataclasses.replace(BASE, seed=8, extra_loss="normal_consistency", extra_weight=0.5),
+    # a gate fitted before stage 2 picks that configuration's stage-2 frames; hinged L_dir
+    dataclasses.replace(BASE, seed=4, apply_rule="gate", stage2_frames="gate_accepted", dir_margin=0.05,
+                        normalise_h=True),
 ]
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ import torch
 from clap.evaluate.predict import predict_frames
 from clap.train.methods import METHODS, train_method
 from clap.train.settings import ClapSettings
-from clap.train.stages import directions, prepare, readout_without_b
+from clap.train.stages import _stage2_loss, directions, init_prompt, prepare, readout_without_b, stage2_batched
 from tests.test_planner import CFG, fake_data, random_planner
 
 # full batches: the epoch losses then measure the objective itself, not which frames shared a batch
@@ -79,3 +81,82 @@ def test_settings_are_checked():
         ClapSettings(m=0)
     with pytest.raises(ValueError):
         ClapSettings(extra_weight=1.0)
+    with pytest.raises(ValueError, match="needs apply_rule='gate'"):
+        ClapSettings(stage2_frames="gate_accepted")
+    with pytest.raises(ValueError, match="dir_margin"):
+        ClapSettings(dir_margin=0.0)
+
+
+def _loss_terms(setup, settings, mask=None, seed=0):
+    model, _, inputs = setup
+    gen = torch.Generator().manual_seed(seed)
+    h = torch.randn(len(inputs), CFG.d_model, generator=gen, requires_grad=True)
+    h0 = torch.randn(len(inputs), CFG.d_model, generator=gen)
+    traj = torch.randn(len(inputs), 8, 3, generator=gen)
+    d_star = directions(h0, inputs.challenging, 2)
+    idx = torch.arange(len(inputs))
+    return h, _stage2_loss(traj, h, h0, idx, inputs, d_star, settings, 0.1, 0.1, None, mask)
+
+
+def test_a_train_mask_restricts_every_stage2_term_to_the_frames_it_marks(setup):
+    _, _, inputs = setup
+    ch = inputs.challenging
+    everything = _loss_terms(setup, FAST, torch.ones(len(inputs), dtype=torch.bool))[1]
+    unmasked = _loss_terms(setup, FAST)[1]
+    for a, b in zip(everything, unmasked):
+        torch.testing.assert_close(a, b)
+    # drop half the challenging and half the normal frames: each term is its mean over the frames left
+    mask = torch.ones(len(inputs), dtype=torch.bool)
+    mask[torch.nonzero(ch)[::2, 0]] = False
+    mask[torch.nonzero(~ch)[::2, 0]] = False
+    h, (total, plan, direction, reg) = _loss_terms(setup, FAST, mask)
+    _, _, inputs = setup
+    gen = torch.Generator().manual_seed(0)
+    torch.randn(len(inputs), CFG.d_model, generator=gen)
+    h0 = torch.randn(len(inputs), CFG.d_model, generator=gen)
+    traj = torch.randn(len(inputs), 8, 3, generator=gen)
+    d_star = directions(h0, ch, 2)
+    hard, normal = ch & mask, ~ch & mask
+    ade = torch.linalg.norm(traj[..., :2] - inputs.future[..., :2], dim=-1).mean(-1)
+    torch.testing.assert_close(plan, ade[hard].mean())
+    dh = h - h0
+    torch.testing.assert_close(direction, -(dh[hard] @ d_star.T).sum(1).mean())
+    torch.testing.assert_close(reg, dh[normal].square().sum(1).mean())
+    total.backward()
+    assert h.grad[~mask].abs().max() == 0 and h.grad[mask].abs().max() > 0
+
+
+def test_the_hinged_direction_term_stops_pushing_past_its_margin(setup):
+    _, _, inputs = setup
+    h, (_, _, paper_dir, _) = _loss_terms(setup, FAST)
+    h_hinge, (_, _, hinge, _) = _loss_terms(setup, dataclasses.replace(FAST, dir_margin=1e-3))
+    h_far, (_, _, far, _) = _loss_terms(setup, dataclasses.replace(FAST, dir_margin=1e3))
+    projection = -paper_dir  # the mean projection of the challenging frames' dh on d*
+    torch.testing.assert_close(far, 1e3 - projection)  # far below the margin: the paper's term plus a constant
+    far.backward()
+    paper_dir.backward()
+    torch.testing.assert_close(h_far.grad, h.grad)
+    # per frame, a projection past the margin contributes neither loss nor gradient
+    hinge.backward()
+    gen = torch.Generator().manual_seed(0)
+    torch.randn(len(inputs), CFG.d_model, generator=gen)
+    h0 = torch.randn(len(inputs), CFG.d_model, generator=gen)
+    per_frame = ((h_hinge - h0).detach() @ directions(h0, inputs.challenging, 2).T).sum(1)
+    past, short = inputs.challenging & (per_frame > 1e-3), inputs.challenging & (per_frame < 1e-3)
+    assert past.any() and short.any()
+    assert h_hinge.grad[past].abs().max() == 0 and (h_hinge.grad[short].abs().sum(1) > 0).all()
+    torch.testing.assert_close(hinge, (1e-3 - per_frame[inputs.challenging]).clamp_min(0).mean())
+
+
+def test_stage2_on_no_frames_leaves_p_b_at_its_init_and_gated_frames_are_recorded(setup):
+    model, _, inputs = setup
+    none = [torch.zeros(len(inputs), dtype=torch.bool)]
+    (p_b,), _ = stage2_batched(model, inputs, None, [None], [FAST], [torch.Generator().manual_seed(3)], [0.0], [0.0],
+                               rows=4, train_masks=none)
+    init = init_prompt(4, model, inputs, FAST, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(p_b, init.detach())
+    gated = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted")
+    for method in ("clap_paper", "soft_prompt"):
+        pair = train_method(model, inputs, gated, method)
+        accepted = pair.gate.accept(pair.gate.features(model, inputs.emb, inputs.cache))
+        assert pair.losses["stage2_frames"] == [float(accepted.sum())] and 0 < accepted.sum() < len(inputs)

@@ -48,12 +48,19 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     t0 = time.perf_counter()
     n_configs = len(settings_list)
     losses: list[dict[str, list[float]]] = [{} for _ in settings_list]
+    # A gate that also picks stage 2's frames is fitted before stage 2 (it needs only P_A); otherwise after.
+    early = [s.apply_rule == "gate" and s.stage2_frames == "gate_accepted" for s in settings_list]
+    gates: list[Gate | None] = [None] * n_configs
+    masks: list[torch.Tensor | None] = [None] * n_configs
     if method == "soft_prompt":
+        for c, s in enumerate(settings_list):
+            if early[c]:
+                gates[c], masks[c] = _gate_and_mask(model, inputs, s, None, gens[c])
         # one prompt of m + n rows on L_plan only, for the stage-2 budget plus stage 1's epochs
         budgets = [dataclasses.replace(s, stage2_epochs=s.stage1_epochs + s.stage2_epochs) for s in settings_list]
         rows = settings_list[0].m + settings_list[0].n
         ps, logs = stage2_batched(model, inputs, None, [None] * n_configs, budgets, gens, [0.0] * n_configs,
-                                  [0.0] * n_configs, rows=rows)
+                                  [0.0] * n_configs, rows=rows, train_masks=masks)
         prompts, d_stars = [(p,) for p in ps], [None] * n_configs
         for config_losses, log in zip(losses, logs):
             config_losses["plan"] = log.plan
@@ -65,6 +72,9 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             p_as, supcon = stage1_batched(model, inputs, settings_list, gens)
             for config_losses, log in zip(losses, supcon):
                 config_losses["supcon"] = log
+        for c, s in enumerate(settings_list):
+            if early[c]:
+                gates[c], masks[c] = _gate_and_mask(model, inputs, s, p_as[c], gens[c])
         if method == "clap_paper_no_stage1":
             d_stars, lambda_dirs = [None] * n_configs, [0.0] * n_configs
         elif method == "clap_paper_random_dir":
@@ -76,30 +86,47 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             d_stars = [directions(h, inputs.challenging, s.k_dirs) for h, s in zip(h_refs, settings_list)]
             lambda_dirs = [s.lambda_dir for s in settings_list]
         p_bs, logs = stage2_batched(model, inputs, p_as, d_stars, settings_list, gens, lambda_dirs,
-                                    [s.lambda_reg for s in settings_list], h_refs=h_refs)
+                                    [s.lambda_reg for s in settings_list], h_refs=h_refs, train_masks=masks)
         prompts = list(zip(p_as, p_bs))
         for config_losses, log in zip(losses, logs):
             config_losses.update(plan=log.plan, direction=log.direction, reg=log.reg, total=log.total)
+    for config_losses, mask in zip(losses, masks):
+        if mask is not None:
+            config_losses["stage2_frames"] = [float(mask.sum())]
     if model.weights_hash() != before:
         raise RuntimeError("the frozen planner's weights changed during prompt training")
     share = (time.perf_counter() - t0) / n_configs
-    pairs = [PromptPair(method, p, d, config_losses, share) for p, d, config_losses in zip(prompts, d_stars, losses)]
-    if any(s.apply_rule == "gate" for s in settings_list):
-        pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, pair, g)) if s.apply_rule == "gate"
-                 else pair for pair, s, g in zip(pairs, settings_list, gens)]
+    pairs = [PromptPair(method, p, d, config_losses, share, gate)
+             for p, d, config_losses, gate in zip(prompts, d_stars, losses, gates)]
+    if any(s.apply_rule == "gate" and not e for s, e in zip(settings_list, early)):
+        pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, pair.prompts[0] if len(pair.prompts) == 2
+                                                            else None, g))
+                 if s.apply_rule == "gate" and not e else pair
+                 for pair, s, g, e in zip(pairs, settings_list, gens, early)]
         share = (time.perf_counter() - t0) / n_configs
         pairs = [dataclasses.replace(pair, seconds=share) for pair in pairs]
     return pairs
 
 
-def train_gate(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings, pair: PromptPair,
+def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings,
+                   p_a: torch.Tensor | None, gen: torch.Generator) -> tuple[Gate, torch.Tensor]:
+    """The roadblock's gate, fitted before stage 2, and the training frames it accepts (stage 2's frames)."""
+    gate = train_gate(model, inputs, settings, p_a, gen)
+    with torch.no_grad():
+        mask = gate.accept(gate.features(model, inputs.emb, inputs.cache))
+    return gate, mask
+
+
+def train_gate(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings, p_a: torch.Tensor | None,
                gen: torch.Generator) -> Gate:
     """The roadblock's per-frame rule from its training frames. A stage-1 feature reads h(P_A): CLAP's own P_A,
-    or for a method without one (the soft prompt given the same rule) a P_A trained by stage 1 for the gate only."""
+    or for a method without one (``p_a=None``: the soft prompt given the same rule) a P_A trained by stage 1 for
+    the gate only."""
     if settings.gate_feature == "visual":
         return fit_gate(inputs.cache.visual[settings.layer], inputs.challenging, "visual", layer=settings.layer,
                         threshold=settings.gate_threshold)
-    p_a = pair.prompts[0] if len(pair.prompts) == 2 else stage1_batched(model, inputs, [settings], [gen])[0][0]
+    if p_a is None:
+        p_a = stage1_batched(model, inputs, [settings], [gen])[0][0]
     return fit_gate(stage1_features(model, inputs, p_a, settings), inputs.challenging,
                     f"stage1_{settings.stage1_readout}", layer=settings.layer, prompt=p_a, n_reserved=settings.n,
                     threshold=settings.gate_threshold)

@@ -18,7 +18,7 @@ from clap.train.settings import ClapSettings
 
 BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
 
-# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-10 on the validation split)
+# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-14 on the validation split)
 CLAP_CHANGES = MappingProxyType({
     "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
     "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
@@ -28,10 +28,14 @@ CLAP_CHANGES = MappingProxyType({
     "init_scale": 0.1,
     "apply_rule": "gate",  # P_B only where stage 1's view of the frame says "challenging" (clap/train/gate.py)
     "gate_threshold": 0.9,  # and only where it is sure: the frames near an event's edge are the ones P_B hurts
+    # stage 2 on the frames that will get P_B: L_reg guards the normal frames the gate lets through, L_plan and
+    # L_dir the hard frames it accepts
+    "stage2_frames": "gate_accepted",
+    "dir_margin": 0.1,  # L_dir stops pulling h along d* once it has moved 0.1 there, leaving P_B to L_plan
 })
-# The same rule and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg differ
+# The same rule, frames and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg differ
 SOFT_GATED_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in ("lr", "batch_size", "init_scale", "apply_rule",
-                                                                     "gate_threshold")})
+                                                                     "gate_threshold", "stage2_frames")})
 
 
 @dataclass(frozen=True)

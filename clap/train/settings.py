@@ -32,6 +32,12 @@ class ClapSettings:
     apply_rule: Literal["always", "gate"] = "always"
     gate_feature: Literal["stage1", "visual"] = "stage1"  # h(P_A) as stage 1 reads it, or the frozen visual rows
     gate_threshold: float = 0.5  # the gate accepts a frame when p(challenging) exceeds this
+    # which training frames stage 2's losses average over: all, or those the gate accepts (the frames that will get
+    # P_B: L_reg then guards the normal frames the gate lets through, not the ones it keeps frozen); needs the gate
+    stage2_frames: Literal["all", "gate_accepted"] = "all"
+    # L_dir as the paper has it (-projection, unbounded), or a hinge that stops pushing h along d* once the
+    # projection reaches this margin (on L2-normalised h, where projections lie in [-2 k, 2 k])
+    dir_margin: float | None = None
     # P_B (the soft prompt's rows when it stands alone) as rows of its own at the input of every block instead of
     # the input rows only (prefix tuning); P_A stays an input prompt, since stage 1 reads block `layer`
     deep_prompt: bool = False
@@ -44,5 +50,9 @@ class ClapSettings:
             raise ValueError("tau and lr must be positive")
         if not 0 < self.gate_threshold < 1:
             raise ValueError("gate_threshold must lie in (0, 1)")
+        if self.stage2_frames == "gate_accepted" and self.apply_rule != "gate":
+            raise ValueError("stage2_frames='gate_accepted' needs apply_rule='gate'")
+        if self.dir_margin is not None and self.dir_margin <= 0:
+            raise ValueError("dir_margin must be positive")
         if self.extra_loss == "none" and self.extra_weight:
             raise ValueError("extra_weight needs an extra_loss")

@@ -240,20 +240,27 @@ class Stage2Losses:
 
 def _stage2_loss(trajectory: torch.Tensor, h: torch.Tensor, h0: torch.Tensor, idx: torch.Tensor,
                  inputs: RoadblockInputs, d_star: torch.Tensor | None, settings: ClapSettings, lambda_dir: float,
-                 lambda_reg: float, frozen_traj: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+                 lambda_reg: float, frozen_traj: torch.Tensor | None,
+                 train_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
     """One configuration's (total, L_plan, L_dir, L_reg) on its own mini-batch ``idx``: every mean runs over that
-    configuration's frames only."""
+    configuration's frames only, and with a ``train_mask`` (N,) over the frames it marks."""
     ch = inputs.challenging[idx]
+    keep = torch.ones_like(ch) if train_mask is None else train_mask[idx]
+    hard, normal = ch & keep, ~ch & keep
     ade = _ade(trajectory, inputs.future[idx])
-    l_plan = ade[ch].mean() if ch.any() else ade.sum() * 0
+    l_plan = ade[hard].mean() if hard.any() else ade.sum() * 0
     if settings.normalise_h:
         h, h0 = F.normalize(h, dim=-1), F.normalize(h0, dim=-1)
     dh = h - h0
-    l_dir = -(dh[ch] @ d_star.T).sum(dim=1).mean() if (d_star is not None and ch.any()) else dh.sum() * 0
-    l_reg = dh[~ch].square().sum(dim=1).mean() if (~ch).any() else dh.sum() * 0
+    if d_star is not None and hard.any():
+        projection = (dh[hard] @ d_star.T).sum(dim=1)
+        l_dir = (-projection if settings.dir_margin is None else F.relu(settings.dir_margin - projection)).mean()
+    else:
+        l_dir = dh.sum() * 0
+    l_reg = dh[normal].square().sum(dim=1).mean() if normal.any() else dh.sum() * 0
     loss = l_plan + lambda_dir * l_dir + lambda_reg * l_reg
-    if frozen_traj is not None and settings.extra_loss == "normal_consistency" and (~ch).any():
-        loss = loss + settings.extra_weight * _ade(trajectory[~ch], frozen_traj[idx][~ch]).mean()
+    if frozen_traj is not None and settings.extra_loss == "normal_consistency" and normal.any():
+        loss = loss + settings.extra_weight * _ade(trajectory[normal], frozen_traj[idx][normal]).mean()
     return loss, l_plan, l_dir, l_reg
 
 
@@ -270,6 +277,8 @@ class Stage2Fixed:
     # change either: cached with the prefix, a step computes only P_B and the suffix. Row c * N + i holds
     # configuration c's frame i. None: only the visual prefix is cached (P_A's rows recomputed every step).
     through_p_a: PrefixCache | None = None
+    # per configuration, the (N,) frames its losses average over (None: all), e.g. those its gate accepts
+    train_masks: list[torch.Tensor | None] | None = None
 
 
 def _cache_through_p_a(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[torch.Tensor]) -> PrefixCache:
@@ -300,11 +309,12 @@ def stage2_step_losses(model: ReferencePlanner, inputs: RoadblockInputs, p_as: l
     else:
         prompts = [_per_row(p_bs, b)] if p_as is None else [_per_row(p_as, b), _per_row(p_bs, b)]
         out = _readout(model, inputs, idx, prompts, settings_list[0], use_cache=use_cache)
+    masks = fixed.train_masks or [None] * len(settings_list)
     return [
-        _stage2_loss(traj, h, h_ref[i], i, inputs, d_star, s, lam_dir, lam_reg, fixed.frozen_traj)
-        for traj, h, h_ref, i, d_star, s, lam_dir, lam_reg in zip(
+        _stage2_loss(traj, h, h_ref[i], i, inputs, d_star, s, lam_dir, lam_reg, fixed.frozen_traj, mask)
+        for traj, h, h_ref, i, d_star, s, lam_dir, lam_reg, mask in zip(
             out.trajectory.split(b), out.readout.split(b), fixed.h_refs, idx_per_config, fixed.d_stars,
-            settings_list, fixed.lambda_dirs, fixed.lambda_regs)
+            settings_list, fixed.lambda_dirs, fixed.lambda_regs, masks)
     ]
 
 
@@ -316,8 +326,9 @@ def _frozen_outputs(model: ReferencePlanner, inputs: RoadblockInputs, settings: 
 def stage2_fixed(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[torch.Tensor] | None,
                  d_stars: list[torch.Tensor | None], settings_list: list[ClapSettings], lambda_dirs: list[float],
                  lambda_regs: list[float], h_refs: list[torch.Tensor] | None = None,
-                 cache_p_a: bool = True) -> Stage2Fixed:
-    """Each configuration's stage-2 references; ``h_refs`` when the caller has h(P_A) already."""
+                 cache_p_a: bool = True, train_masks: list[torch.Tensor | None] | None = None) -> Stage2Fixed:
+    """Each configuration's stage-2 references; ``h_refs`` when the caller has h(P_A) already; ``train_masks``:
+    each configuration's frames its losses average over (None: all)."""
     frozen = None  # the planner with no prompts, shared by every configuration
     if p_as is None or any(s.extra_loss == "normal_consistency" for s in settings_list):
         frozen = _frozen_outputs(model, inputs, settings_list[0])
@@ -327,19 +338,23 @@ def stage2_fixed(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[to
     cacheable = cache_p_a and p_as is not None and isinstance(model, ReferencePlanner)
     through_p_a = _cache_through_p_a(model, inputs, p_as) if cacheable else None
     return Stage2Fixed(h_refs, d_stars, lambda_dirs, lambda_regs, None if frozen is None else frozen.trajectory,
-                       through_p_a)
+                       through_p_a, train_masks)
 
 
 def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[torch.Tensor] | None,
                    d_stars: list[torch.Tensor | None], settings_list: list[ClapSettings], gens: list[torch.Generator],
                    lambda_dirs: list[float], lambda_regs: list[float], rows: int | None = None,
-                   h_refs: list[torch.Tensor] | None = None) -> tuple[list[torch.Tensor], list[Stage2Losses]]:
+                   h_refs: list[torch.Tensor] | None = None, train_masks: list[torch.Tensor | None] | None = None,
+                   ) -> tuple[list[torch.Tensor], list[Stage2Losses]]:
     """``stage2`` for several configurations in one batched forward per step. ``h_refs``: each configuration's
-    h(P_A) without P_B if already computed (for the directions), so it is not computed twice."""
+    h(P_A) without P_B if already computed (for the directions), so it is not computed twice; ``train_masks``:
+    each configuration's (N,) frames its losses average over (None: all). Every configuration takes the same
+    steps over the same epochs either way."""
     check_batchable(settings_list)
     shared = settings_list[0]
     p_bs = [init_prompt(rows or shared.n, model, inputs, s, g, deep=s.deep_prompt) for s, g in zip(settings_list, gens)]
-    fixed = stage2_fixed(model, inputs, p_as, d_stars, settings_list, lambda_dirs, lambda_regs, h_refs)
+    fixed = stage2_fixed(model, inputs, p_as, d_stars, settings_list, lambda_dirs, lambda_regs, h_refs,
+                         train_masks=train_masks)
     opt = _adam(p_bs, settings_list)
     logs = [Stage2Losses([], [], [], []) for _ in settings_list]
     for _ in range(shared.stage2_epochs):
