@@ -23,6 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
+    # as the CLI does: no telemetry heartbeat from the temporary server (it fails on a busy sqlite file)
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
     from clap.train.jobs import EVAL_METHODS
 
     parser = argparse.ArgumentParser()
