@@ -5,8 +5,8 @@ For every roadblock, on its held-out validation traversal:
 - ``oracle gate``: the same prompts on exactly the hard frames (the label decides; a bound on what a better gate buys);
 - ``fit on val``: a soft prompt trained on the validation frames themselves (L_plan on their hard frames, the
   soft-prompt settings of `soft_prompt_gated` without the gate, ``--fit-epochs`` epochs) and scored on the same
-  frames. That is no method, since it trains on what it scores; it bounds what any constant prompt of this size can do
-  for these frames on this frozen planner, however it is found.
+  frames. That is no method, since it trains on what it scores; it shows how far this optimiser gets a constant
+  prompt of this size on these frames when generalisation is not asked of it (an empirical ceiling, not a proof).
 
 Usage: python benchmarks/validation_bounds.py --workdir demo_data [--methods clap,soft_prompt_gated] [--fit-epochs 300]
 """
@@ -67,7 +67,7 @@ def _one_roadblock(args):
         out[f"{method} gated"] = (gated[hard].mean(), gated[normal].mean() if normal.any() else np.nan)
         out[f"{method} oracle gate"] = (oracle[hard].mean(), oracle[normal].mean() if normal.any() else np.nan)
     fit_settings = dataclasses.replace(METHOD_SPECS["soft_prompt_gated"].settings(base), apply_rule="always",
-                                       stage1_epochs=0, stage2_epochs=fit_epochs)
+                                       stage2_frames="all", stage1_epochs=0, stage2_epochs=fit_epochs)
     fit = train_method(model, inputs_of(val), fit_settings, "soft_prompt")
     fitted = predict_frames(model, val.data, fit, base.layer).ade
     out["fit on val (always on)"] = (fitted[hard].mean(), fitted[normal].mean() if normal.any() else np.nan)

@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from clap.train.presets import METHOD_SPECS  # noqa: E402  (after the path insert)
 
 LR = {"lr": 1e-2}
-# the presets as rounds 11-13 varied them (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h for CLAP)
+# the presets round 10 fixed, the baseline rounds 11-14 vary (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h
+# for CLAP)
 ROUND10 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "init_scale": 0.1, "apply_rule": "gate",
                                    "gate_threshold": 0.9}),
            "soft_prompt_gated": ("soft_prompt", {**LR, "batch_size": 8, "init_scale": 0.1, "apply_rule": "gate",

@@ -379,19 +379,23 @@ class Catalog:
             tmp = f"{path}.{uuid.uuid4().hex}.tmp"
             with self._fs.open_output_stream(tmp) as stream:
                 stream.write(uuid.uuid4().hex.encode())
+            linked = False
             if isinstance(self._fs, pafs.LocalFileSystem):
                 # A hard link never replaces an existing name, so of two
                 # processes racing here the first one's id stands.
                 try:
                     os.link(tmp, path)
+                    linked = True
                 except FileExistsError:
+                    linked = True
+                except OSError:  # a file system without hard links: as below
                     pass
-                finally:
+                if linked:
                     os.unlink(tmp)
-            else:
-                # Object stores have no create-if-absent here: the lock covers
-                # threads of this process; processes racing on a brand-new
-                # remote catalog can still disagree once.
+            if not linked:
+                # No create-if-absent here (object stores, some network mounts):
+                # the lock covers threads of this process; processes racing on a
+                # brand-new catalog can still disagree once.
                 if self._fs.get_file_info(path).type == pafs.FileType.NotFound:
                     self._fs.move(tmp, path)
                 else:

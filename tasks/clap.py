@@ -63,7 +63,7 @@ def plan_run(catalog_root: str, partition_version: int, geofence: str, methods: 
     notice = words_for_roadblocks({rb: k for rb, k in scene_words(geofence).items() if rb in roadblocks},
                                   notice_hints())
     jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), pool),
-                         training_frame_counts(partition, roles))
+                         {rb: n for rb, n in training_frame_counts(partition, roles).items() if rb in roadblocks})
     return RunPlan(tuple(roadblocks), notice, tuple(jobs))
 
 

@@ -50,6 +50,10 @@ def _assert_same_pair(batched, alone):
         assert batched.d_star is None
     else:
         torch.testing.assert_close(batched.d_star, alone.d_star, rtol=0, atol=1e-5)
+    assert (batched.gate is None) == (alone.gate is None)
+    if alone.gate is not None:
+        torch.testing.assert_close(batched.gate.weight, alone.gate.weight, rtol=0, atol=1e-4)
+        torch.testing.assert_close(batched.gate.prompt, alone.gate.prompt, rtol=0, atol=1e-5)
     assert batched.losses.keys() == alone.losses.keys()
     for name, per_epoch in alone.losses.items():
         np.testing.assert_allclose(batched.losses[name], per_epoch, rtol=0, atol=1e-5, err_msg=name)

@@ -178,22 +178,40 @@ def test_concurrent_first_uses_of_a_catalog_agree_on_its_instance_id(tmp_path, s
 
     for attempt in range(30):
         root = tmp_path / f"cat{attempt}"
-        barrier = threading.Barrier(8)
+        barrier = threading.Barrier(8, timeout=30)
         seen: list[str] = []
+        errors: list[BaseException] = []
 
         def first_use():
-            catalog = Catalog(root, spec=CatalogSpec.load(spec_path))
-            barrier.wait()
-            seen.append(catalog.instance_id())
+            try:
+                catalog = Catalog(root, spec=CatalogSpec.load(spec_path))
+                barrier.wait()
+                seen.append(catalog.instance_id())
+            except BaseException as exc:  # a thread's exception would otherwise vanish
+                errors.append(exc)
+                barrier.abort()
 
         threads = [threading.Thread(target=first_use) for _ in range(8)]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
-        assert len(set(seen)) == 1, f"attempt {attempt}: {len(set(seen))} ids for one catalog"
+        assert not errors, errors[0]
+        assert len(seen) == 8 and len(set(seen)) == 1, f"attempt {attempt}: {len(set(seen))} ids for one catalog"
         assert Catalog(root, spec=CatalogSpec.load(spec_path)).instance_id() == seen[0]
         assert not [p.name for p in root.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_the_instance_id_works_where_the_file_system_has_no_hard_links(tmp_path, spec_path, monkeypatch):
+    import clap.catalog as catalog_module
+
+    def no_links(src, dst):
+        raise PermissionError(1, "Operation not permitted", dst)
+
+    monkeypatch.setattr(catalog_module.os, "link", no_links)
+    first = Catalog(tmp_path / "c", spec=CatalogSpec.load(spec_path)).instance_id()
+    assert Catalog(tmp_path / "c", spec=CatalogSpec.load(spec_path)).instance_id() == first
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["_clap_catalog_id"]
 
 
 def test_a_writer_killed_mid_write_leaves_the_previous_version_intact(cat, spec_path):

@@ -160,3 +160,14 @@ def test_stage2_on_no_frames_leaves_p_b_at_its_init_and_gated_frames_are_recorde
         pair = train_method(model, inputs, gated, method)
         accepted = pair.gate.accept(pair.gate.features(model, inputs.emb, inputs.cache))
         assert pair.losses["stage2_frames"] == [float(accepted.sum())] and 0 < accepted.sum() < len(inputs)
+
+
+def test_a_gate_that_accepts_no_hard_training_frame_leaves_stage2_all_frames(setup, monkeypatch):
+    from clap.train.gate import Gate
+
+    model, _, inputs = setup
+    monkeypatch.setattr(Gate, "accept", lambda self, features: torch.zeros(len(features), dtype=torch.bool))
+    gated = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted")
+    pair = train_method(model, inputs, gated, "soft_prompt")
+    assert pair.losses["stage2_frames"] == [float(len(inputs))]
+    assert pair.losses["plan"][-1] < pair.losses["plan"][0]  # P_B was trained, not left at its init

@@ -48,7 +48,8 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     t0 = time.perf_counter()
     n_configs = len(settings_list)
     losses: list[dict[str, list[float]]] = [{} for _ in settings_list]
-    # A gate that also picks stage 2's frames is fitted before stage 2 (it needs only P_A); otherwise after.
+    # A gate that also picks stage 2's frames is fitted before stage 2 (it needs only P_A). Otherwise it is fitted
+    # after stage 2 as before, so configurations that do not ask for it keep their generator order and results.
     early = [s.apply_rule == "gate" and s.stage2_frames == "gate_accepted" for s in settings_list]
     gates: list[Gate | None] = [None] * n_configs
     masks: list[torch.Tensor | None] = [None] * n_configs
@@ -110,10 +111,15 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
 
 def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings,
                    p_a: torch.Tensor | None, gen: torch.Generator) -> tuple[Gate, torch.Tensor]:
-    """The roadblock's gate, fitted before stage 2, and the training frames it accepts (stage 2's frames)."""
+    """The roadblock's gate, fitted before stage 2, and the training frames it accepts (stage 2's frames).
+
+    A gate that accepts no challenging training frame would leave L_plan and L_dir nothing to train P_B on, and P_B
+    would reach deployment untrained; stage 2 then falls back to every frame (the count in the losses says so)."""
     gate = train_gate(model, inputs, settings, p_a, gen)
     with torch.no_grad():
         mask = gate.accept(gate.features(model, inputs.emb, inputs.cache))
+    if not (mask & inputs.challenging).any():
+        mask = torch.ones_like(mask)
     return gate, mask
 
 

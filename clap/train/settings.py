@@ -36,7 +36,7 @@ class ClapSettings:
     # P_B: L_reg then guards the normal frames the gate lets through, not the ones it keeps frozen); needs the gate
     stage2_frames: Literal["all", "gate_accepted"] = "all"
     # L_dir as the paper has it (-projection, unbounded), or a hinge that stops pushing h along d* once the
-    # projection reaches this margin (on L2-normalised h, where projections lie in [-2 k, 2 k])
+    # projection (summed over the k directions) reaches this margin; on L2-normalised h it lies within +-2 sqrt(k)
     dir_margin: float | None = None
     # P_B (the soft prompt's rows when it stands alone) as rows of its own at the input of every block instead of
     # the input rows only (prefix tuning); P_A stays an input prompt, since stage 1 reads block `layer`
