@@ -40,7 +40,8 @@ class Gate:
     def tensors(self) -> dict[str, torch.Tensor]:
         out = {"gate_weight": self.weight, "gate_bias": self.bias.reshape(1), "gate_mean": self.mean,
                "gate_std": self.std, "gate_layer": torch.tensor([self.layer]),
-               "gate_reserved": torch.tensor([self.n_reserved]), "gate_threshold": torch.tensor([self.threshold], dtype=torch.float64)}
+               "gate_reserved": torch.tensor([self.n_reserved]),
+               "gate_threshold": torch.tensor([self.threshold], dtype=torch.float64)}
         if self.prompt is not None:
             out["gate_prompt"] = self.prompt.clone()  # may be P_A itself; safetensors refuses shared storage
         return out

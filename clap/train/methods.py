@@ -99,11 +99,11 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     share = (time.perf_counter() - t0) / n_configs
     pairs = [PromptPair(method, p, d, config_losses, share, gate)
              for p, d, config_losses, gate in zip(prompts, d_stars, losses, gates)]
-    if any(s.apply_rule == "gate" and not e for s, e in zip(settings_list, early)):
+    late = [s.apply_rule == "gate" and not e for s, e in zip(settings_list, early)]
+    if any(late):
         pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, pair.prompts[0] if len(pair.prompts) == 2
-                                                            else None, g))
-                 if s.apply_rule == "gate" and not e else pair
-                 for pair, s, g, e in zip(pairs, settings_list, gens, early)]
+                                                            else None, g)) if fit else pair
+                 for pair, s, g, fit in zip(pairs, settings_list, gens, late)]
         share = (time.perf_counter() - t0) / n_configs
         pairs = [dataclasses.replace(pair, seconds=share) for pair in pairs]
     return pairs
@@ -115,9 +115,8 @@ def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: C
 
     A gate that accepts no challenging training frame would leave L_plan and L_dir nothing to train P_B on, and P_B
     would reach deployment untrained; stage 2 then falls back to every frame (the count in the losses says so)."""
-    gate = train_gate(model, inputs, settings, p_a, gen)
-    with torch.no_grad():
-        mask = gate.accept(gate.features(model, inputs.emb, inputs.cache))
+    features, gate = _fit_gate(model, inputs, settings, p_a, gen)
+    mask = gate.accept(features)
     if not (mask & inputs.challenging).any():
         mask = torch.ones_like(mask)
     return gate, mask
@@ -128,11 +127,18 @@ def train_gate(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapS
     """The roadblock's per-frame rule from its training frames. A stage-1 feature reads h(P_A): CLAP's own P_A,
     or for a method without one (``p_a=None``: the soft prompt given the same rule) a P_A trained by stage 1 for
     the gate only."""
+    return _fit_gate(model, inputs, settings, p_a, gen)[1]
+
+
+def _fit_gate(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings, p_a: torch.Tensor | None,
+              gen: torch.Generator) -> tuple[torch.Tensor, Gate]:
+    """``train_gate`` and the (N, d) training-frame features it was fitted on."""
     if settings.gate_feature == "visual":
-        return fit_gate(inputs.cache.visual[settings.layer], inputs.challenging, "visual", layer=settings.layer,
-                        threshold=settings.gate_threshold)
+        features = inputs.cache.visual[settings.layer]
+        return features, fit_gate(features, inputs.challenging, "visual", layer=settings.layer,
+                                  threshold=settings.gate_threshold)
     if p_a is None:
         p_a = stage1_batched(model, inputs, [settings], [gen])[0][0]
-    return fit_gate(stage1_features(model, inputs, p_a, settings), inputs.challenging,
-                    f"stage1_{settings.stage1_readout}", layer=settings.layer, prompt=p_a, n_reserved=settings.n,
-                    threshold=settings.gate_threshold)
+    features = stage1_features(model, inputs, p_a, settings)
+    return features, fit_gate(features, inputs.challenging, f"stage1_{settings.stage1_readout}", layer=settings.layer,
+                              prompt=p_a, n_reserved=settings.n, threshold=settings.gate_threshold)
