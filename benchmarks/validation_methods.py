@@ -35,6 +35,10 @@ ROUND10 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "
                                                  "gate_threshold": 0.9})}
 ROUND9 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "apply_rule": "gate"}),
           "soft_prompt_gated": ("soft_prompt", {**LR, "batch_size": 8, "apply_rule": "gate"})}
+# the presets round 14 fixed (round 10's plus stage 2 on the gate's frames, and the hinge for CLAP), which round 15
+# varies
+ROUND14 = {"clap": ("clap_paper", {**ROUND10["clap"][1], "stage2_frames": "gate_accepted", "dir_margin": 0.1}),
+           "soft_prompt_gated": ("soft_prompt", {**ROUND10["soft_prompt_gated"][1], "stage2_frames": "gate_accepted"})}
 VARIANTS: dict[str, tuple[str, dict]] = {
     # the evaluated methods themselves (clap/train/presets.py), on the run's default budget
     **{name: (spec.recipe, dict(spec.changes)) for name, spec in METHOD_SPECS.items()
@@ -108,6 +112,11 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                            "margin0.3": {"dir_margin": 0.3},
                            "gatefit_margin0.1": {"stage2_frames": "gate_accepted", "dir_margin": 0.1}}.items()
        if name == "clap" or "margin" not in tag},
+    # round 15: a lower bar for stage 2's frames than for deployment (round 14's presets plus stage2_threshold)
+    "clap_r14": ROUND14["clap"],
+    "soft_prompt_gated_r14": ROUND14["soft_prompt_gated"],
+    **{f"{name}_s2t{t}": (recipe, {**changes, "stage2_threshold": t}) for t in (0.3, 0.5, 0.7)
+       for name, (recipe, changes) in ROUND14.items()},
 }
 
 

@@ -53,6 +53,14 @@ def test_gated_prompts_reach_only_accepted_frames_and_round_trip(tmp_path):
     assert on is not None and on.dtype == bool and on.any() and (~on).any()
     np.testing.assert_allclose(gated.trajectory[on], always.trajectory[on], atol=1e-6)
     np.testing.assert_allclose(gated.trajectory[~on], frozen.trajectory[~on], atol=1e-6)
+    # predict_frames reuses one prefix pass for all three forwards: the same as full forwards without a cache
+    with torch.no_grad():
+        emb = model.embed(data.batch(np.arange(len(data))))
+        full = model.run(emb, list(back.prompts), layer=settings.layer).trajectory.numpy()
+        bare = model.run(emb, [], layer=settings.layer).trajectory.numpy()
+    np.testing.assert_allclose(always.trajectory, full, atol=1e-5)
+    np.testing.assert_allclose(frozen.trajectory, bare, atol=1e-5)
+    assert np.array_equal(on, back.gate.accept(back.gate.features(model, emb)).numpy())
 
 
 def test_the_soft_prompt_can_be_given_the_same_rule():

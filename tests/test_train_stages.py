@@ -85,6 +85,10 @@ def test_settings_are_checked():
         ClapSettings(stage2_frames="gate_accepted")
     with pytest.raises(ValueError, match="dir_margin"):
         ClapSettings(dir_margin=0.0)
+    with pytest.raises(ValueError, match="needs stage2_frames"):
+        ClapSettings(apply_rule="gate", stage2_threshold=0.5)
+    with pytest.raises(ValueError, match=r"stage2_threshold must lie in \(0, 1\)"):
+        ClapSettings(apply_rule="gate", stage2_frames="gate_accepted", stage2_threshold=1.0)
 
 
 def _loss_terms(setup, settings, mask=None, seed=0):
@@ -162,12 +166,48 @@ def test_stage2_on_no_frames_leaves_p_b_at_its_init_and_gated_frames_are_recorde
         assert pair.losses["stage2_frames"] == [float(accepted.sum())] and 0 < accepted.sum() < len(inputs)
 
 
+def test_stage2_threshold_picks_stage2_frames_but_not_the_deployed_gate(setup):
+    model, _, inputs = setup
+    strict = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted", gate_threshold=0.9)
+    wide = dataclasses.replace(strict, stage2_threshold=0.2)
+    for method in ("clap_paper", "soft_prompt"):
+        a, b = train_method(model, inputs, strict, method), train_method(model, inputs, wide, method)
+        p = b.gate.probability(b.gate.features(model, inputs.emb, inputs.cache))
+        # the same gate (same seed, fitted before stage 2), deployed at 0.9, while stage 2 trained on p > 0.2
+        torch.testing.assert_close(a.gate.weight, b.gate.weight)
+        assert b.gate.threshold == 0.9
+        assert a.losses["stage2_frames"] == [float((p > 0.9).sum())]
+        assert b.losses["stage2_frames"] == [float((p > 0.2).sum())]
+        assert (p > 0.2).sum() > (p > 0.9).sum()
+        assert not torch.equal(a.prompts[-1], b.prompts[-1])
+
+
 def test_a_gate_that_accepts_no_hard_training_frame_leaves_stage2_all_frames(setup, monkeypatch):
     from clap.train.gate import Gate
 
     model, _, inputs = setup
-    monkeypatch.setattr(Gate, "accept", lambda self, features: torch.zeros(len(features), dtype=torch.bool))
+    monkeypatch.setattr(Gate, "probability", lambda self, features: torch.zeros(len(features)))
     gated = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted")
     pair = train_method(model, inputs, gated, "soft_prompt")
     assert pair.losses["stage2_frames"] == [float(len(inputs))]
     assert pair.losses["plan"][-1] < pair.losses["plan"][0]  # P_B was trained, not left at its init
+
+
+def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
+    """With small batches many hold no hard (or no accepted) frame; the epoch's L_plan is still the mean over the
+    accepted hard frames, not diluted by the batches without one. lr ~ 0 keeps the prompt at its init, so the
+    epoch's log can be checked against one forward."""
+    model, _, inputs = setup
+    still = dataclasses.replace(FAST, batch_size=3, stage2_epochs=1, lr=1e-12)
+    mask = torch.zeros(len(inputs), dtype=torch.bool)
+    mask[:7] = True  # three hard frames (0, 3, 6) and four normal ones
+    (p,), (log,) = stage2_batched(model, inputs, None, [None], [still], [torch.Generator().manual_seed(5)], [0.0],
+                                  [0.0], rows=4, train_masks=[mask])
+    with torch.no_grad():
+        out = model.run(inputs.emb, [p], layer=still.layer)
+        frozen = model.run(inputs.emb, [], layer=still.layer)
+    ade = torch.linalg.norm(out.trajectory[..., :2] - inputs.future[..., :2], dim=-1).mean(dim=-1)
+    hard, normal = inputs.challenging & mask, ~inputs.challenging & mask
+    assert log.plan[0] == pytest.approx(ade[hard].mean().item(), rel=1e-4)
+    reg = (out.readout - frozen.readout)[normal].square().sum(dim=1).mean().item()
+    assert log.reg[0] == pytest.approx(reg, rel=1e-3)

@@ -38,11 +38,15 @@ def predict_frames(model: ReferencePlanner, data: PlannerData, pair: PromptPair 
             batch = {**batch, "hints": torch.stack([hint_rows[data.roadblock_ids[i]] for i in idx])}
         prompts = list(pair.prompts) if pair is not None else []
         emb = model.embed(batch)
-        out = model.run(emb, prompts, layer=layer)
+        # the visual rows never depend on the prompts: one prefix pass serves the prompted forward, the gate's
+        # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py)
+        cache = model.cache_prefix(emb)
+        out = model.run(emb, prompts, layer=layer, cache=cache)
         traj = out.trajectory
         if pair is not None and pair.gate is not None:  # frames the rule rejects keep the frozen output
-            accept = pair.gate.accept(pair.gate.features(model, emb))
-            traj = torch.where(accept[:, None, None], traj, model.run(emb, [], layer=layer).trajectory)
+            accept = pair.gate.accept(pair.gate.features(model, emb, cache))
+            if not accept.all():
+                traj = torch.where(accept[:, None, None], traj, model.run(emb, [], layer=layer, cache=cache).trajectory)
             applied.append(accept.numpy())
         trajs.append(traj.numpy())
         reads.append(out.readout.numpy())

@@ -116,7 +116,8 @@ def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: C
     A gate that accepts no challenging training frame would leave L_plan and L_dir nothing to train P_B on, and P_B
     would reach deployment untrained; stage 2 then falls back to every frame (the count in the losses says so)."""
     features, gate = _fit_gate(model, inputs, settings, p_a, gen)
-    mask = gate.accept(features)
+    bar = gate.threshold if settings.stage2_threshold is None else settings.stage2_threshold
+    mask = gate.probability(features) > bar
     if not (mask & inputs.challenging).any():
         mask = torch.ones_like(mask)
     return gate, mask

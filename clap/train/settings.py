@@ -35,6 +35,10 @@ class ClapSettings:
     # which training frames stage 2's losses average over: all, or those the gate accepts (the frames that will get
     # P_B: L_reg then guards the normal frames the gate lets through, not the ones it keeps frozen); needs the gate
     stage2_frames: Literal["all", "gate_accepted"] = "all"
+    # with "gate_accepted": the p(challenging) a training frame needs to enter stage 2 (None: the gate's own
+    # threshold). The gate is fitted on these very frames, so in-sample it is surer than on a new traversal; a
+    # lower bar lets P_B train on the event-edge normal frames that a new traversal's gate will let through
+    stage2_threshold: float | None = None
     # L_dir as the paper has it (-projection, unbounded), or a hinge that stops pushing h along d* once the
     # projection (summed over the k directions) reaches this margin; on L2-normalised h it lies within +-2 sqrt(k)
     dir_margin: float | None = None
@@ -52,6 +56,11 @@ class ClapSettings:
             raise ValueError("gate_threshold must lie in (0, 1)")
         if self.stage2_frames == "gate_accepted" and self.apply_rule != "gate":
             raise ValueError("stage2_frames='gate_accepted' needs apply_rule='gate'")
+        if self.stage2_threshold is not None:
+            if self.stage2_frames != "gate_accepted":
+                raise ValueError("stage2_threshold needs stage2_frames='gate_accepted'")
+            if not 0 < self.stage2_threshold < 1:
+                raise ValueError("stage2_threshold must lie in (0, 1)")
         if self.dir_margin is not None and self.dir_margin <= 0:
             raise ValueError("dir_margin must be positive")
         if self.extra_loss == "none" and self.extra_weight:

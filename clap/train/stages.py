@@ -357,22 +357,29 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
                          train_masks=train_masks)
     opt = _adam(p_bs, settings_list)
     logs = [Stage2Losses([], [], [], []) for _ in settings_list]
+    masks = train_masks or [None] * len(settings_list)
     for _ in range(shared.stage2_epochs):
-        sums = [[0.0, 0.0, 0.0, 0.0] for _ in settings_list]
-        count = 0
+        # per configuration: weighted sums of (total, L_plan, L_dir, L_reg) and of their weights
+        sums = [[0.0] * 4 for _ in settings_list]
+        weights = [[0] * 4 for _ in settings_list]
         for idx_per_config in _joint_batches(len(inputs), shared.batch_size, gens):
-            b = len(idx_per_config[0])
             per_config = stage2_step_losses(model, inputs, p_as, p_bs, settings_list, idx_per_config, fixed)
             opt.zero_grad(set_to_none=True)
             _sum([terms[0] for terms in per_config]).backward()
             opt.step()
-            for config_sums, terms in zip(sums, per_config):
-                for j, v in enumerate(terms):
-                    config_sums[j] += v.item() * b
-            count += b
-        for log, config_sums in zip(logs, sums):
-            for lst, v in zip((log.total, log.plan, log.direction, log.reg), config_sums):
-                lst.append(v / count)
+            for config_sums, config_weights, terms, idx, mask in zip(sums, weights, per_config, idx_per_config,
+                                                                      masks):
+                # each term is a mean over its own frames of the batch (hard or normal, within the train mask), so
+                # the epoch's log weights it by their count: a batch with none of them does not dilute the curve
+                ch = inputs.challenging[idx]
+                keep = torch.ones_like(ch) if mask is None else mask[idx]
+                n_hard, n_normal = int((ch & keep).sum()), int((~ch & keep).sum())
+                for j, (v, w) in enumerate(zip(terms, (len(idx), n_hard, n_hard, n_normal))):
+                    config_sums[j] += v.item() * w
+                    config_weights[j] += w
+        for log, config_sums, config_weights in zip(logs, sums, weights):
+            for lst, v, w in zip((log.total, log.plan, log.direction, log.reg), config_sums, config_weights):
+                lst.append(v / w if w else 0.0)
     return [p.detach() for p in p_bs], logs
 
 
