@@ -117,6 +117,16 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "soft_prompt_gated_r14": ROUND14["soft_prompt_gated"],
     **{f"{name}_s2t{t}": (recipe, {**changes, "stage2_threshold": t}) for t in (0.3, 0.5, 0.7)
        for name, (recipe, changes) in ROUND14.items()},
+    # round 16: L_plan over every frame stage 2 trains on (the normal frames the gate accepts too), alone and with
+    # a lower bar for those frames
+    **{f"{name}_planall{tag}": (recipe, {**changes, "plan_frames": "all", **extra})
+       for tag, extra in {"": {}, "_s2t0.5": {"stage2_threshold": 0.5}, "_s2t0.3": {"stage2_threshold": 0.3}}.items()
+       for name, (recipe, changes) in ROUND14.items()},
+    # and with no gate at all: the prompts on every frame of the roadblock, trained on every frame's trajectory
+    **{f"{name.removesuffix('_prompt_gated')}_ungated_planall": (recipe, {**{k: v for k, v in changes.items()
+                                               if k not in ("apply_rule", "gate_threshold", "stage2_frames")},
+                                            "plan_frames": "all"})
+       for name, (recipe, changes) in ROUND14.items()},
 }
 
 

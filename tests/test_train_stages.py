@@ -128,6 +128,10 @@ def test_a_train_mask_restricts_every_stage2_term_to_the_frames_it_marks(setup):
     torch.testing.assert_close(reg, dh[normal].square().sum(1).mean())
     total.backward()
     assert h.grad[~mask].abs().max() == 0 and h.grad[mask].abs().max() > 0
+    # L_plan over every frame the mask keeps, normal ones too; the feature terms are unchanged
+    _, (_, plan_all, direction_all, reg_all) = _loss_terms(setup, dataclasses.replace(FAST, plan_frames="all"), mask)
+    torch.testing.assert_close(plan_all, ade[mask].mean())
+    torch.testing.assert_close((direction_all, reg_all), (direction, reg))
 
 
 def test_the_hinged_direction_term_stops_pushing_past_its_margin(setup):
@@ -211,3 +215,6 @@ def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
     assert log.plan[0] == pytest.approx(ade[hard].mean().item(), rel=1e-4)
     reg = (out.readout - frozen.readout)[normal].square().sum(dim=1).mean().item()
     assert log.reg[0] == pytest.approx(reg, rel=1e-3)
+    (p,), (log,) = stage2_batched(model, inputs, None, [None], [dataclasses.replace(still, plan_frames="all")],
+                                  [torch.Generator().manual_seed(5)], [0.0], [0.0], rows=4, train_masks=[mask])
+    assert log.plan[0] == pytest.approx(ade[mask].mean().item(), rel=1e-4)

@@ -39,6 +39,9 @@ class ClapSettings:
     # threshold). The gate is fitted on these very frames, so in-sample it is surer than on a new traversal; a
     # lower bar lets P_B train on the event-edge normal frames that a new traversal's gate will let through
     stage2_threshold: float | None = None
+    # which of stage 2's frames L_plan averages over: the challenging ones (the paper), or all of them, so that P_B
+    # also learns the trajectories of the normal frames it will be applied to (with a gate: those it accepts)
+    plan_frames: Literal["challenging", "all"] = "challenging"
     # L_dir as the paper has it (-projection, unbounded), or a hinge that stops pushing h along d* once the
     # projection (summed over the k directions) reaches this margin; on L2-normalised h it lies within +-2 sqrt(k)
     dir_margin: float | None = None

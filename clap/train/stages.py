@@ -248,7 +248,8 @@ def _stage2_loss(trajectory: torch.Tensor, h: torch.Tensor, h0: torch.Tensor, id
     keep = torch.ones_like(ch) if train_mask is None else train_mask[idx]
     hard, normal = ch & keep, ~ch & keep
     ade = _ade(trajectory, inputs.future[idx])
-    l_plan = ade[hard].mean() if hard.any() else ade.sum() * 0
+    planned = keep if settings.plan_frames == "all" else hard
+    l_plan = ade[planned].mean() if planned.any() else ade.sum() * 0
     if settings.normalise_h:
         h, h0 = F.normalize(h, dim=-1), F.normalize(h0, dim=-1)
     dh = h - h0
@@ -367,14 +368,15 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
             opt.zero_grad(set_to_none=True)
             _sum([terms[0] for terms in per_config]).backward()
             opt.step()
-            for config_sums, config_weights, terms, idx, mask in zip(sums, weights, per_config, idx_per_config,
-                                                                      masks):
+            for config_sums, config_weights, terms, idx, mask, s in zip(sums, weights, per_config, idx_per_config,
+                                                                         masks, settings_list):
                 # each term is a mean over its own frames of the batch (hard or normal, within the train mask), so
                 # the epoch's log weights it by their count: a batch with none of them does not dilute the curve
                 ch = inputs.challenging[idx]
                 keep = torch.ones_like(ch) if mask is None else mask[idx]
                 n_hard, n_normal = int((ch & keep).sum()), int((~ch & keep).sum())
-                for j, (v, w) in enumerate(zip(terms, (len(idx), n_hard, n_hard, n_normal))):
+                n_plan = n_hard + n_normal if s.plan_frames == "all" else n_hard
+                for j, (v, w) in enumerate(zip(terms, (len(idx), n_plan, n_hard, n_normal))):
                     config_sums[j] += v.item() * w
                     config_weights[j] += w
         for log, config_sums, config_weights in zip(logs, sums, weights):
