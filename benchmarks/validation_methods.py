@@ -127,6 +127,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                                                if k not in ("apply_rule", "gate_threshold", "stage2_frames")},
                                             "plan_frames": "all"})
        for name, (recipe, changes) in ROUND14.items()},
+    # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
+    **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
+       for name, (recipe, changes) in ROUND14.items()},
 }
 
 

@@ -83,3 +83,14 @@ def test_a_stricter_threshold_accepts_a_subset_and_is_stored_with_the_gate(tmp_p
     assert bool((b <= a).all()) and b.sum() < a.sum()
     back = type(strict).from_tensors("visual", strict.tensors())
     assert back.threshold == 0.9 and torch.equal(back.accept(x), b)
+
+
+def test_the_gate_penalty_comes_from_the_settings():
+    model = random_planner(1)
+    _, inputs = _inputs(model)
+    base = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1, apply_rule="gate", gate_feature="visual")
+    weak = train_method(model, inputs, base, "soft_prompt").gate
+    strong = train_method(model, inputs, dataclasses.replace(base, gate_l2=10.0), "soft_prompt").gate
+    assert strong.weight.norm() < 0.5 * weak.weight.norm()
+    with_default = fit_gate(inputs.cache.visual[base.layer], inputs.challenging, "visual")
+    torch.testing.assert_close(weak.weight, with_default.weight)

@@ -136,10 +136,11 @@ def _fit_gate(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSe
     """``train_gate`` and the (N, d) training-frame features it was fitted on."""
     if settings.gate_feature == "visual":
         features = inputs.cache.visual[settings.layer]
-        return features, fit_gate(features, inputs.challenging, "visual", layer=settings.layer,
+        return features, fit_gate(features, inputs.challenging, "visual", l2=settings.gate_l2, layer=settings.layer,
                                   threshold=settings.gate_threshold)
     if p_a is None:
         p_a = stage1_batched(model, inputs, [settings], [gen])[0][0]
     features = stage1_features(model, inputs, p_a, settings)
-    return features, fit_gate(features, inputs.challenging, f"stage1_{settings.stage1_readout}", layer=settings.layer,
-                              prompt=p_a, n_reserved=settings.n, threshold=settings.gate_threshold)
+    return features, fit_gate(features, inputs.challenging, f"stage1_{settings.stage1_readout}", l2=settings.gate_l2,
+                              layer=settings.layer, prompt=p_a, n_reserved=settings.n,
+                              threshold=settings.gate_threshold)

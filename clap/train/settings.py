@@ -32,6 +32,9 @@ class ClapSettings:
     apply_rule: Literal["always", "gate"] = "always"
     gate_feature: Literal["stage1", "visual"] = "stage1"  # h(P_A) as stage 1 reads it, or the frozen visual rows
     gate_threshold: float = 0.5  # the gate accepts a frame when p(challenging) exceeds this
+    # the gate's L2 penalty on its standardised weights: a roadblock has 40-180 training frames for 64 features, so
+    # a weak penalty nearly separates them and the gate is surer of its training frames than of a new traversal's
+    gate_l2: float = 1e-2
     # which training frames stage 2's losses average over: all, or those the gate accepts (the frames that will get
     # P_B: L_reg then guards the normal frames the gate lets through, not the ones it keeps frozen); needs the gate
     stage2_frames: Literal["all", "gate_accepted"] = "all"
@@ -59,6 +62,8 @@ class ClapSettings:
             raise ValueError("gate_threshold must lie in (0, 1)")
         if self.stage2_frames == "gate_accepted" and self.apply_rule != "gate":
             raise ValueError("stage2_frames='gate_accepted' needs apply_rule='gate'")
+        if self.gate_l2 < 0:
+            raise ValueError("gate_l2 must be >= 0")
         if self.stage2_threshold is not None:
             if self.stage2_frames != "gate_accepted":
                 raise ValueError("stage2_threshold needs stage2_frames='gate_accepted'")
