@@ -127,6 +127,11 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                                                if k not in ("apply_rule", "gate_threshold", "stage2_frames")},
                                             "plan_frames": "all"})
        for name, (recipe, changes) in ROUND14.items()},
+    # round 17: stage 2 on the hard frames the gate accepts and on every normal frame (in-sample the gate accepts
+    # almost no normal frame), with L_plan on the challenging frames (the paper) or on all of stage 2's frames
+    **{f"{name}_s2hard{tag}": (recipe, {**changes, "stage2_frames": "gate_accepted_hard", **extra})
+       for tag, extra in {"": {}, "_planall": {"plan_frames": "all"}}.items()
+       for name, (recipe, changes) in ROUND14.items()},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},

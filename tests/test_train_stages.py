@@ -85,7 +85,7 @@ def test_settings_are_checked():
         ClapSettings(stage2_frames="gate_accepted")
     with pytest.raises(ValueError, match="dir_margin"):
         ClapSettings(dir_margin=0.0)
-    with pytest.raises(ValueError, match="needs stage2_frames"):
+    with pytest.raises(ValueError, match="needs a gate's stage2_frames"):
         ClapSettings(apply_rule="gate", stage2_threshold=0.5)
     with pytest.raises(ValueError, match=r"stage2_threshold must lie in \(0, 1\)"):
         ClapSettings(apply_rule="gate", stage2_frames="gate_accepted", stage2_threshold=1.0)
@@ -184,6 +184,18 @@ def test_stage2_threshold_picks_stage2_frames_but_not_the_deployed_gate(setup):
         assert b.losses["stage2_frames"] == [float((p > 0.2).sum())]
         assert (p > 0.2).sum() > (p > 0.9).sum()
         assert not torch.equal(a.prompts[-1], b.prompts[-1])
+
+
+def test_stage2_on_the_accepted_hard_frames_keeps_every_normal_frame(setup):
+    model, _, inputs = setup
+    accepted = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted", gate_threshold=0.9)
+    hard_only = dataclasses.replace(accepted, stage2_frames="gate_accepted_hard")
+    for method in ("clap_paper", "soft_prompt"):
+        a, b = train_method(model, inputs, accepted, method), train_method(model, inputs, hard_only, method)
+        on = b.gate.accept(b.gate.features(model, inputs.emb, inputs.cache))
+        assert a.losses["stage2_frames"] == [float(on.sum())]
+        assert b.losses["stage2_frames"] == [float((on & inputs.challenging).sum() + (~inputs.challenging).sum())]
+        assert b.losses["stage2_frames"] != a.losses["stage2_frames"]
 
 
 def test_a_gate_that_accepts_no_hard_training_frame_leaves_stage2_all_frames(setup, monkeypatch):

@@ -50,7 +50,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     losses: list[dict[str, list[float]]] = [{} for _ in settings_list]
     # A gate that also picks stage 2's frames is fitted before stage 2 (it needs only P_A). Otherwise it is fitted
     # after stage 2 as before, so configurations that do not ask for it keep their generator order and results.
-    early = [s.apply_rule == "gate" and s.stage2_frames == "gate_accepted" for s in settings_list]
+    early = [s.apply_rule == "gate" and s.stage2_frames != "all" for s in settings_list]
     gates: list[Gate | None] = [None] * n_configs
     masks: list[torch.Tensor | None] = [None] * n_configs
     if method == "soft_prompt":
@@ -118,6 +118,8 @@ def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: C
     features, gate = _fit_gate(model, inputs, settings, p_a, gen)
     bar = gate.threshold if settings.stage2_threshold is None else settings.stage2_threshold
     mask = gate.probability(features) > bar
+    if settings.stage2_frames == "gate_accepted_hard":
+        mask = mask | ~inputs.challenging
     if not (mask & inputs.challenging).any():
         mask = torch.ones_like(mask)
     return gate, mask

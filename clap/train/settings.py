@@ -35,12 +35,13 @@ class ClapSettings:
     # the gate's L2 penalty on its standardised weights: a roadblock has 40-180 training frames for 64 features, so
     # a weak penalty nearly separates them and the gate is surer of its training frames than of a new traversal's
     gate_l2: float = 1e-2
-    # which training frames stage 2's losses average over: all, or those the gate accepts (the frames that will get
-    # P_B: L_reg then guards the normal frames the gate lets through, not the ones it keeps frozen); needs the gate
-    stage2_frames: Literal["all", "gate_accepted"] = "all"
-    # with "gate_accepted": the p(challenging) a training frame needs to enter stage 2 (None: the gate's own
-    # threshold). The gate is fitted on these very frames, so in-sample it is surer than on a new traversal; a
-    # lower bar lets P_B train on the event-edge normal frames that a new traversal's gate will let through
+    # which training frames stage 2's losses average over: all; those the gate accepts (the frames that will get
+    # P_B); or the challenging frames the gate accepts and every normal frame. The gate is fitted on these very
+    # frames and in-sample accepts almost no normal one (docs/method.md, round 16), while on a new traversal it lets
+    # the event-edge normal frames through, so the third keeps stage 2's normal-frame terms at work. Needs the gate
+    stage2_frames: Literal["all", "gate_accepted", "gate_accepted_hard"] = "all"
+    # with a gate's stage-2 frames: the p(challenging) a training frame needs to enter stage 2 (None: the gate's
+    # own threshold), a lower bar than deployment's for the frames near the gate's edge
     stage2_threshold: float | None = None
     # which of stage 2's frames L_plan averages over: the challenging ones (the paper), or all of them, so that P_B
     # also learns the trajectories of the normal frames it will be applied to (with a gate: those it accepts)
@@ -60,13 +61,13 @@ class ClapSettings:
             raise ValueError("tau and lr must be positive")
         if not 0 < self.gate_threshold < 1:
             raise ValueError("gate_threshold must lie in (0, 1)")
-        if self.stage2_frames == "gate_accepted" and self.apply_rule != "gate":
-            raise ValueError("stage2_frames='gate_accepted' needs apply_rule='gate'")
+        if self.stage2_frames != "all" and self.apply_rule != "gate":
+            raise ValueError(f"stage2_frames={self.stage2_frames!r} needs apply_rule='gate'")
         if self.gate_l2 < 0:
             raise ValueError("gate_l2 must be >= 0")
         if self.stage2_threshold is not None:
-            if self.stage2_frames != "gate_accepted":
-                raise ValueError("stage2_threshold needs stage2_frames='gate_accepted'")
+            if self.stage2_frames == "all":
+                raise ValueError("stage2_threshold needs a gate's stage2_frames")
             if not 0 < self.stage2_threshold < 1:
                 raise ValueError("stage2_threshold must lie in (0, 1)")
         if self.dir_margin is not None and self.dir_margin <= 0:
