@@ -132,6 +132,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     **{f"{name}_s2hard{tag}": (recipe, {**changes, "stage2_frames": "gate_accepted_hard", **extra})
        for tag, extra in {"": {}, "_planall": {"plan_frames": "all"}}.items()
        for name, (recipe, changes) in ROUND14.items()},
+    # and on every training frame (the gate decides at deployment only), L_plan on all of them
+    **{f"{name}_s2all_planall": (recipe, {**changes, "stage2_frames": "all", "plan_frames": "all"})
+       for name, (recipe, changes) in ROUND14.items()},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},

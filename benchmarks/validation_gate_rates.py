@@ -1,0 +1,98 @@
+"""Research on the validation split: how often `clap`'s gate accepts training frames against held-out ones.
+
+For every scenario roadblock, runs `clap`'s stage 1 on the validation split's
+train role, fits its gate on those frames for several L2 penalties, and prints
+the share of hard and normal frames it accepts on the frames it was fitted on
+and on the held-out traversal (val role). Stage 2 trains on the frames the gate
+accepts in-sample, deployment sees the held-out rates. Test frames are never read.
+
+Usage: python benchmarks/validation_gate_rates.py --workdir demo_data [--seed 0] [--l2 0.01,0.1,1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--workdir", type=Path, required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--l2", default="0.01,0.1,1")
+    parser.add_argument("--thresholds", default="0.5,0.9")
+    args = parser.parse_args()
+
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from clap.catalog import Catalog
+    from clap.planner.artifacts import latest_planner, load_planner
+    from clap.train.frames import load_frames, read_partition, roadblocks_of
+    from clap.train.gate import fit_gate
+    from clap.train.partition import write_oracle_partition, write_validation_split
+    from clap.train.presets import METHOD_SPECS
+    from clap.train.settings import ClapSettings
+    from clap.train.stages import prepare, stage1_batched, stage1_features
+
+    catalog = Catalog(args.workdir / "catalog")
+    planner = latest_planner(catalog)
+    model = load_planner(catalog, planner)
+    pv = write_oracle_partition(catalog, args.workdir / "world" / "oracle" / "labels.parquet", "research")
+    vv = write_validation_split(catalog, pv, "research")
+    roadblocks = roadblocks_of(read_partition(catalog, pv))
+    settings = dataclasses.replace(METHOD_SPECS["clap"].settings(ClapSettings()), seed=args.seed)
+    penalties = [float(x) for x in args.l2.split(",")]
+    thresholds = [float(x) for x in args.thresholds.split(",")]
+    print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
+          f"{planner.backbone_hash}; clap's stage 1, seed {args.seed}; share of frames the gate accepts, "
+          "on its training frames (train role) and on the held-out traversal (val role)")
+
+    def inputs_of(frames):
+        idx = np.arange(len(frames))
+        challenging, labels = frames.torch_labels(idx)
+        return prepare(model, frames.data.batch(idx), frames.data.future, challenging, labels)
+
+    def share(p, which, t):
+        return f"{(p[which] > t).float().mean().item():.0%}" if which.any() else "-"
+
+    header = " | ".join(f"{kind} p>{t}" for t in thresholds for kind in ("hard", "normal"))
+    print(f"\n| roadblock | frames train (hard) / val (hard) | gate L2 | train: {header} | val: {header} |")
+    print("|" + "---|" * (3 + 4 * len(thresholds)))
+    totals: dict[tuple, list[float]] = {}
+    for rb in roadblocks:
+        train = inputs_of(load_frames(catalog, planner.config, pv, [rb], "train", "train", vv))
+        held = inputs_of(load_frames(catalog, planner.config, pv, [rb], "eval", "train", vv))
+        p_a = stage1_batched(model, train, [settings], [torch.Generator().manual_seed(settings.seed)])[0][0]
+        f_train, f_held = stage1_features(model, train, p_a, settings), stage1_features(model, held, p_a, settings)
+        for l2 in penalties:
+            gate = fit_gate(f_train, train.challenging, "stage1_suffix", l2=l2)
+            p_train, p_held = gate.probability(f_train), gate.probability(f_held)
+            cells = []
+            for p, x in ((p_train, train), (p_held, held)):
+                cells.append(" | ".join(f"{share(p, which, t)}" for t in thresholds
+                                        for which in (x.challenging, ~x.challenging)))
+                for t in thresholds:
+                    for kind, which in (("hard", x.challenging), ("normal", ~x.challenging)):
+                        key = ("train" if x is train else "val", l2, t, kind)
+                        totals.setdefault(key, [0, 0])
+                        totals[key][0] += int((p[which] > t).sum())
+                        totals[key][1] += int(which.sum())
+            print(f"| {rb} | {len(train)} ({int(train.challenging.sum())}) / {len(held)} "
+                  f"({int(held.challenging.sum())}) | {l2:g} | {cells[0]} | {cells[1]} |", flush=True)
+    for l2 in penalties:
+        cells = [" | ".join(f"{totals[(role, l2, t, kind)][0] / max(totals[(role, l2, t, kind)][1], 1):.0%}"
+                            for t in thresholds for kind in ("hard", "normal")) for role in ("train", "val")]
+        print(f"| all (frame-weighted) | | {l2:g} | {cells[0]} | {cells[1]} |")
+
+
+if __name__ == "__main__":
+    main()
