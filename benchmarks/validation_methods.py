@@ -132,9 +132,13 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     **{f"{name}_s2hard{tag}": (recipe, {**changes, "stage2_frames": "gate_accepted_hard", **extra})
        for tag, extra in {"": {}, "_planall": {"plan_frames": "all"}}.items()
        for name, (recipe, changes) in ROUND14.items()},
+    "clap_s2hard_planall_lreg0": ("clap_paper", {**ROUND14["clap"][1], "stage2_frames": "gate_accepted_hard",
+                                                 "plan_frames": "all", "lambda_reg": 0.0}),
     # and on every training frame (the gate decides at deployment only), L_plan on all of them
     **{f"{name}_s2all_planall": (recipe, {**changes, "stage2_frames": "all", "plan_frames": "all"})
        for name, (recipe, changes) in ROUND14.items()},
+    # round 19: stage 1 also keeps the trajectories with P_A alone close to the frozen planner's
+    **{f"clap_keep{w}": ("clap_paper", {**ROUND14["clap"][1], "stage1_keep": w}) for w in (0.3, 1.0, 3.0)},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},

@@ -11,7 +11,8 @@ import torch
 from clap.evaluate.predict import predict_frames
 from clap.train.methods import METHODS, train_method
 from clap.train.settings import ClapSettings
-from clap.train.stages import _stage2_loss, directions, init_prompt, prepare, readout_without_b, stage2_batched
+from clap.train.stages import (_stage2_loss, directions, init_prompt, prepare, readout_without_b, stage1_batched,
+                               stage2_batched)
 from tests.test_planner import CFG, fake_data, random_planner
 
 # full batches: the epoch losses then measure the objective itself, not which frames shared a batch
@@ -230,3 +231,21 @@ def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
     (p,), (log,) = stage2_batched(model, inputs, None, [None], [dataclasses.replace(still, plan_frames="all")],
                                   [torch.Generator().manual_seed(5)], [0.0], [0.0], rows=4, train_masks=[mask])
     assert log.plan[0] == pytest.approx(ade[mask].mean().item(), rel=1e-4)
+
+
+def test_stage1_keep_holds_the_trajectories_with_p_a_alone_near_the_frozen_planners(setup):
+    model, _, inputs = setup
+    plain = dataclasses.replace(FAST, stage1_epochs=20, lr=3e-2, init_scale=1.0)
+    kept = dataclasses.replace(plain, stage1_keep=3.0)
+
+    def drift(settings):
+        (p_a,), _ = stage1_batched(model, inputs, [settings], [torch.Generator().manual_seed(1)])
+        with torch.no_grad():
+            alone = model.run(inputs.emb, [p_a, torch.zeros(1, settings.n, CFG.d_model)], layer=settings.layer,
+                              dropped_prompts=(1,)).trajectory
+            frozen = model.run(inputs.emb, [], layer=settings.layer).trajectory
+        return torch.linalg.norm(alone[..., :2] - frozen[..., :2], dim=-1).mean().item()
+
+    assert drift(kept) < 0.5 * drift(plain)
+    with pytest.raises(ValueError, match="stage1_keep"):
+        ClapSettings(stage1_keep=-1.0)

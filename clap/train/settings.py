@@ -18,6 +18,10 @@ class ClapSettings:
     batch_size: int = 32
     tau: float = 0.1  # SupCon temperature (not given in the paper; 0.07-0.1 in reference implementations)
     supcon_lambda: float = 0.0  # weight of challenging positives with another fine label
+    # stage 1 adds this weight times the ADE between the planner's trajectory with P_A alone and the frozen
+    # planner's, on every training frame: P_A stays in the deployed splice, and 50 rows trained for SupCon alone
+    # move the trajectories far (docs/method.md, round 18), which P_B must then undo
+    stage1_keep: float = 0.0
     k_dirs: int = 3  # d* = top-k right singular vectors
     lambda_dir: float = 0.1
     lambda_reg: float = 0.1
@@ -63,6 +67,8 @@ class ClapSettings:
             raise ValueError("gate_threshold must lie in (0, 1)")
         if self.stage2_frames != "all" and self.apply_rule != "gate":
             raise ValueError(f"stage2_frames={self.stage2_frames!r} needs apply_rule='gate'")
+        if self.stage1_keep < 0:
+            raise ValueError("stage1_keep must be >= 0")
         if self.gate_l2 < 0:
             raise ValueError("gate_l2 must be >= 0")
         if self.stage2_threshold is not None:

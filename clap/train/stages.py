@@ -126,18 +126,26 @@ def _readout(model, inputs, idx, prompts, settings, dropped=(), use_cache=True, 
 
 def stage1_step_losses(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[torch.Tensor],
                        settings_list: list[ClapSettings], idx_per_config: list[torch.Tensor],
-                       use_cache: bool = True) -> list[torch.Tensor]:
+                       use_cache: bool = True, frozen_traj: torch.Tensor | None = None) -> list[torch.Tensor]:
     """Each configuration's SupCon loss on its own mini-batch, from one forward over all of them (P_B's rows
-    reserved but left out). ``use_cache=False`` runs the full sequence (tests compare the two)."""
+    reserved but left out), plus ``stage1_keep`` times the ADE between the trajectory with P_A alone and the
+    frozen planner's ``frozen_traj`` (N, 8, 3). ``use_cache=False`` runs the full sequence (tests compare the two)."""
     shared = settings_list[0]
     rows = len(idx_per_config[0])
     slot_b = torch.zeros(1, shared.n, model.d_model)
+    keep = any(s.stage1_keep > 0 for s in settings_list)
+    if keep and frozen_traj is None:
+        raise ValueError("stage1_keep needs the frozen planner's trajectories")
     out = _readout(model, inputs, _stacked(idx_per_config), [_per_row(p_as, rows), slot_b], shared, dropped=(1,),
-                   use_cache=use_cache, readout_only=True)
+                   use_cache=use_cache, readout_only=not keep)
     h = out.prompt_readout if shared.stage1_readout == "prompt_rows" else out.readout
     # SupCon contrasts frames within one configuration's batch only, never across configurations
-    return [supcon_loss(h_c, inputs.challenging[idx], inputs.labels[idx], s.tau, s.supcon_lambda)
-            for h_c, idx, s in zip(h.split(rows), idx_per_config, settings_list)]
+    losses = [supcon_loss(h_c, inputs.challenging[idx], inputs.labels[idx], s.tau, s.supcon_lambda)
+              for h_c, idx, s in zip(h.split(rows), idx_per_config, settings_list)]
+    if keep:
+        losses = [loss + s.stage1_keep * _ade(traj, frozen_traj[idx]).mean() if s.stage1_keep > 0 else loss
+                  for loss, traj, idx, s in zip(losses, out.trajectory.split(rows), idx_per_config, settings_list)]
+    return losses
 
 
 def stage1_batched(model: ReferencePlanner, inputs: RoadblockInputs, settings_list: list[ClapSettings],
@@ -146,13 +154,17 @@ def stage1_batched(model: ReferencePlanner, inputs: RoadblockInputs, settings_li
     check_batchable(settings_list)
     shared = settings_list[0]
     p_as = [init_prompt(shared.m, model, inputs, s, g) for s, g in zip(settings_list, gens)]
+    frozen_traj = None
+    if any(s.stage1_keep > 0 for s in settings_list):
+        frozen_traj = _frozen_outputs(model, inputs, shared).trajectory
     opt = _adam(p_as, settings_list)
     losses: list[list[float]] = [[] for _ in settings_list]
     for _ in range(shared.stage1_epochs):
         totals, count = [0.0] * len(settings_list), 0
         for idx_per_config in _joint_batches(len(inputs), shared.batch_size, gens):
             rows = len(idx_per_config[0])
-            per_config = stage1_step_losses(model, inputs, p_as, settings_list, idx_per_config)
+            per_config = stage1_step_losses(model, inputs, p_as, settings_list, idx_per_config,
+                                            frozen_traj=frozen_traj)
             opt.zero_grad(set_to_none=True)
             _sum(per_config).backward()
             opt.step()
