@@ -139,6 +139,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        for name, (recipe, changes) in ROUND14.items()},
     # round 19: stage 1 also keeps the trajectories with P_A alone close to the frozen planner's
     **{f"clap_keep{w}": ("clap_paper", {**ROUND14["clap"][1], "stage1_keep": w}) for w in (0.3, 1.0, 3.0)},
+    # round 20: P_A trained on in stage 2 with P_B, as one prompt of m + n rows that starts as [P_A, fresh P_B]
+    "clap_trainA": ("clap_paper", {**ROUND14["clap"][1], "stage2_p_a": "trained"}),
+    "clap_no_stage1_trainA": ("clap_paper_no_stage1", {**ROUND14["clap"][1], "stage2_p_a": "trained"}),
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},

@@ -249,3 +249,22 @@ def test_stage1_keep_holds_the_trajectories_with_p_a_alone_near_the_frozen_plann
     assert drift(kept) < 0.5 * drift(plain)
     with pytest.raises(ValueError, match="stage1_keep"):
         ClapSettings(stage1_keep=-1.0)
+
+
+def test_stage2_may_train_p_a_on_as_the_lead_rows_of_one_prompt(setup):
+    model, _, inputs = setup
+    trained = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted", stage2_p_a="trained")
+    pair = train_method(model, inputs, trained, "clap_paper")
+    (prompt,) = pair.prompts
+    assert prompt.shape == (1, FAST.m + FAST.n, CFG.d_model)
+    assert pair.d_star is not None and pair.gate.prompt.shape == (1, FAST.m, CFG.d_model)
+    assert pair.losses["total"][-1] < pair.losses["total"][0]
+    # it starts as [P_A, fresh rows]: with a vanishing step the lead rows are stage 1's P_A, which the gate keeps
+    still = dataclasses.replace(trained, stage2_epochs=1, lr=1e-12)
+    pair = train_method(model, inputs, still, "clap_paper")
+    torch.testing.assert_close(pair.prompts[0][:, :FAST.m], pair.gate.prompt)
+    with pytest.raises(ValueError, match="stage2_p_a"):
+        from clap.train.methods import train_method_batched
+        train_method_batched(model, inputs, [trained, dataclasses.replace(trained, stage2_p_a="frozen")], "clap_paper")
+    with pytest.raises(ValueError, match="no P_A"):
+        train_method(model, inputs, trained, "soft_prompt")

@@ -43,6 +43,8 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     check_batchable(settings_list)
+    if method == "soft_prompt" and any(s.stage2_p_a != "frozen" for s in settings_list):
+        raise ValueError("stage2_p_a applies to CLAP's recipes; the soft prompt has no P_A")
     before = model.weights_hash()
     gens = [torch.Generator().manual_seed(s.seed) for s in settings_list]
     t0 = time.perf_counter()
@@ -53,6 +55,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     early = [s.apply_rule == "gate" and s.stage2_frames != "all" for s in settings_list]
     gates: list[Gate | None] = [None] * n_configs
     masks: list[torch.Tensor | None] = [None] * n_configs
+    stage1_p_as: list[torch.Tensor | None] = [None] * n_configs  # the P_A a stage-1 gate reads (None: its own)
     if method == "soft_prompt":
         for c, s in enumerate(settings_list):
             if early[c]:
@@ -73,6 +76,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             p_as, supcon = stage1_batched(model, inputs, settings_list, gens)
             for config_losses, log in zip(losses, supcon):
                 config_losses["supcon"] = log
+        stage1_p_as = list(p_as)
         for c, s in enumerate(settings_list):
             if early[c]:
                 gates[c], masks[c] = _gate_and_mask(model, inputs, s, p_as[c], gens[c])
@@ -86,9 +90,21 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
             d_stars = [directions(h, inputs.challenging, s.k_dirs) for h, s in zip(h_refs, settings_list)]
             lambda_dirs = [s.lambda_dir for s in settings_list]
-        p_bs, logs = stage2_batched(model, inputs, p_as, d_stars, settings_list, gens, lambda_dirs,
-                                    [s.lambda_reg for s in settings_list], h_refs=h_refs, train_masks=masks)
-        prompts = list(zip(p_as, p_bs))
+        trained_a = {s.stage2_p_a for s in settings_list}
+        if len(trained_a) > 1:
+            raise ValueError("configurations trained in one batch must share stage2_p_a")
+        if trained_a == {"trained"}:
+            if h_refs is None:  # the ablations: h(P_A) for L_reg all the same
+                h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
+            # one prompt of m + n rows that starts as [P_A, fresh P_B]; stage 1's P_A stays with the gate
+            ps, logs = stage2_batched(model, inputs, None, d_stars, settings_list, gens, lambda_dirs,
+                                      [s.lambda_reg for s in settings_list], h_refs=h_refs, train_masks=masks,
+                                      leads=p_as)
+            prompts = [(p,) for p in ps]
+        else:
+            p_bs, logs = stage2_batched(model, inputs, p_as, d_stars, settings_list, gens, lambda_dirs,
+                                        [s.lambda_reg for s in settings_list], h_refs=h_refs, train_masks=masks)
+            prompts = list(zip(p_as, p_bs))
         for config_losses, log in zip(losses, logs):
             config_losses.update(plan=log.plan, direction=log.direction, reg=log.reg, total=log.total)
     for config_losses, mask in zip(losses, masks):
@@ -101,9 +117,8 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
              for p, d, config_losses, gate in zip(prompts, d_stars, losses, gates)]
     late = [s.apply_rule == "gate" and not e for s, e in zip(settings_list, early)]
     if any(late):
-        pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, pair.prompts[0] if len(pair.prompts) == 2
-                                                            else None, g)) if fit else pair
-                 for pair, s, g, fit in zip(pairs, settings_list, gens, late)]
+        pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, p_a, g)) if fit else pair
+                 for pair, s, g, fit, p_a in zip(pairs, settings_list, gens, late, stage1_p_as)]
         share = (time.perf_counter() - t0) / n_configs
         pairs = [dataclasses.replace(pair, seconds=share) for pair in pairs]
     return pairs

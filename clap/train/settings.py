@@ -50,6 +50,9 @@ class ClapSettings:
     # which of stage 2's frames L_plan averages over: the challenging ones (the paper), or all of them, so that P_B
     # also learns the trajectories of the normal frames it will be applied to (with a gate: those it accepts)
     plan_frames: Literal["challenging", "all"] = "challenging"
+    # P_A in stage 2: frozen (the paper), or trained on with P_B as one prompt of m + n rows that starts as
+    # [P_A, fresh P_B rows]; d*, h(P_A) and the gate still come from stage 1's P_A
+    stage2_p_a: Literal["frozen", "trained"] = "frozen"
     # L_dir as the paper has it (-projection, unbounded), or a hinge that stops pushing h along d* once the
     # projection (summed over the k directions) reaches this margin; on L2-normalised h it lies within +-2 sqrt(k)
     dir_margin: float | None = None

@@ -358,14 +358,19 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
                    d_stars: list[torch.Tensor | None], settings_list: list[ClapSettings], gens: list[torch.Generator],
                    lambda_dirs: list[float], lambda_regs: list[float], rows: int | None = None,
                    h_refs: list[torch.Tensor] | None = None, train_masks: list[torch.Tensor | None] | None = None,
-                   ) -> tuple[list[torch.Tensor], list[Stage2Losses]]:
+                   leads: list[torch.Tensor] | None = None) -> tuple[list[torch.Tensor], list[Stage2Losses]]:
     """``stage2`` for several configurations in one batched forward per step. ``h_refs``: each configuration's
     h(P_A) without P_B if already computed (for the directions), so it is not computed twice; ``train_masks``:
     each configuration's (N,) frames its losses average over (None: all). Every configuration takes the same
-    steps over the same epochs either way."""
+    steps over the same epochs either way. ``leads`` (with ``p_as=None``): each configuration's (1, r, d) rows placed
+    before its fresh ``rows`` and trained with them as one prompt (CLAP with P_A trained on in stage 2)."""
     check_batchable(settings_list)
     shared = settings_list[0]
     p_bs = [init_prompt(rows or shared.n, model, inputs, s, g, deep=s.deep_prompt) for s, g in zip(settings_list, gens)]
+    if leads is not None:
+        if p_as is not None or shared.deep_prompt:
+            raise ValueError("leads need p_as=None and input prompts")
+        p_bs = [torch.nn.Parameter(torch.cat([lead.detach(), p.detach()], dim=1)) for lead, p in zip(leads, p_bs)]
     fixed = stage2_fixed(model, inputs, p_as, d_stars, settings_list, lambda_dirs, lambda_regs, h_refs,
                          train_masks=train_masks)
     opt = _adam(p_bs, settings_list)
