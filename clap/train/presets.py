@@ -18,7 +18,7 @@ from clap.train.settings import ClapSettings
 
 BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
 
-# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-14 on the validation split)
+# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-20 on the validation split)
 CLAP_CHANGES = MappingProxyType({
     "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
     "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
@@ -32,6 +32,9 @@ CLAP_CHANGES = MappingProxyType({
     # L_dir the hard frames it accepts
     "stage2_frames": "gate_accepted",
     "dir_margin": 0.1,  # L_dir stops pulling h along d* once it has moved 0.1 there, leaving P_B to L_plan
+    # stage 2 trains P_A on with P_B (one prompt that starts as [P_A, fresh P_B]): frozen, P_A's 50 rows trained for
+    # SupCon push the planner off course and P_B must undo that with half the rows (rounds 18-20)
+    "stage2_p_a": "trained",
 })
 # The same rule, frames and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg differ
 SOFT_GATED_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in ("lr", "batch_size", "init_scale", "apply_rule",
