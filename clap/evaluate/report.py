@@ -125,8 +125,15 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
         sub = held.data.subset(idx)
         with torch.no_grad():
             emb = model.embed(sub.batch(np.arange(len(sub))))
-            if len(pair.prompts) == 2:  # stage 1's view: P_A with P_B left out, positions kept
-                h_a = stage1_view(model, emb, pair.prompts[0], pair.prompts[1].shape[1], layer).numpy()
+            # stage 1's view: P_A with P_B left out, positions kept; when stage 2 trained P_A on, stage 1's own
+            # P_A is the one its gate stores
+            stage1_p_a = None
+            if len(pair.prompts) == 2:
+                stage1_p_a, reserved = pair.prompts[0], pair.prompts[1].shape[1]
+            elif pair.d_star is not None and pair.gate is not None and pair.gate.prompt is not None:
+                stage1_p_a, reserved = pair.gate.prompt, pair.gate.n_reserved
+            if stage1_p_a is not None:
+                h_a = stage1_view(model, emb, stage1_p_a, reserved, layer).numpy()
                 views[f"h(P_A) of {method}"].append((rb, h_a, hard))
         if hard.any():
             with_prompts = predict_frames(model, sub, pair, layer)
