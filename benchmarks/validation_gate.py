@@ -20,6 +20,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def balanced_accuracy(pred, truth) -> float:
@@ -40,33 +41,20 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from clap.catalog import Catalog
-    from clap.planner.artifacts import latest_planner, load_planner
-    from clap.train.frames import load_frames, read_partition, roadblocks_of
     from clap.train.gate import fit_gate
-    from clap.train.partition import write_oracle_partition, write_validation_split
     from clap.train.settings import ClapSettings
-    from clap.train.stages import init_prompt, prepare, stage1, stage1_features
+    from clap.train.stages import init_prompt, stage1, stage1_features
+    from validation_frames import validation_setup
 
-    catalog = Catalog(args.workdir / "catalog")
-    planner = latest_planner(catalog)
-    model = load_planner(catalog, planner)
-    pv = write_oracle_partition(catalog, args.workdir / "world" / "oracle" / "labels.parquet", "research")
-    vv = write_validation_split(catalog, pv, "research")
-    roadblocks = roadblocks_of(read_partition(catalog, pv))
+    setup = validation_setup(args.workdir)
+    model, planner, roadblocks = setup.model, setup.planner, setup.roadblocks
     base = ClapSettings(stage1_epochs=args.stage1_epochs, seed=args.seed, lr=args.lr)
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
           f"{planner.backbone_hash}; stage 1 {args.stage1_epochs} epochs, lr {args.lr}, seed {args.seed}; "
           "gate fitted on train role, balanced accuracy on the held-out traversal (val role)")
     scores: dict[str, list[float]] = {}
     for rb in roadblocks:
-        sets = {}
-        for which in ("train", "eval"):
-            f = load_frames(catalog, planner.config, pv, [rb], which, "train", vv)
-            idx = np.arange(len(f))
-            ch, codes = f.torch_labels(idx)
-            sets[which] = prepare(model, f.data.batch(idx), f.data.future, ch, codes)
-        train, val = sets["train"], sets["eval"]
+        train, val = setup.inputs(rb)
         if val.challenging.all() or not val.challenging.any():
             print(f"{rb}: validation traversal has one class only; skipped")
             continue

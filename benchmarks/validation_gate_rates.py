@@ -12,13 +12,11 @@ Usage: python benchmarks/validation_gate_rates.py --workdir demo_data [--seed 0]
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> None:
@@ -29,37 +27,19 @@ def main() -> None:
     parser.add_argument("--thresholds", default="0.5,0.9")
     args = parser.parse_args()
 
-    import dataclasses
-
-    import numpy as np
     import torch
 
-    from clap.catalog import Catalog
-    from clap.planner.artifacts import latest_planner, load_planner
-    from clap.train.frames import load_frames, read_partition, roadblocks_of
     from clap.train.gate import fit_gate
-    from clap.train.partition import write_oracle_partition, write_validation_split
-    from clap.train.presets import METHOD_SPECS
-    from clap.train.settings import ClapSettings
-    from clap.train.stages import prepare, stage1_batched, stage1_features
+    from clap.train.stages import stage1_batched, stage1_features
+    from validation_frames import clap_settings, validation_setup
 
-    catalog = Catalog(args.workdir / "catalog")
-    planner = latest_planner(catalog)
-    model = load_planner(catalog, planner)
-    pv = write_oracle_partition(catalog, args.workdir / "world" / "oracle" / "labels.parquet", "research")
-    vv = write_validation_split(catalog, pv, "research")
-    roadblocks = roadblocks_of(read_partition(catalog, pv))
-    settings = dataclasses.replace(METHOD_SPECS["clap"].settings(ClapSettings()), seed=args.seed)
+    setup = validation_setup(args.workdir)
+    model = setup.model
+    settings = clap_settings(args.seed)
     penalties = [float(x) for x in args.l2.split(",")]
     thresholds = [float(x) for x in args.thresholds.split(",")]
-    print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
-          f"{planner.backbone_hash}; clap's stage 1, seed {args.seed}; share of frames the gate accepts, "
-          "on its training frames (train role) and on the held-out traversal (val role)")
-
-    def inputs_of(frames):
-        idx = np.arange(len(frames))
-        challenging, labels = frames.torch_labels(idx)
-        return prepare(model, frames.data.batch(idx), frames.data.future, challenging, labels)
+    print(setup.header(f"clap's stage 1, seed {args.seed}; share of frames the gate accepts, on its training "
+                       "frames (train role) and on the held-out traversal (val role)"))
 
     def share(p, which, t):
         return f"{(p[which] > t).float().mean().item():.0%}" if which.any() else "-"
@@ -68,9 +48,8 @@ def main() -> None:
     print(f"\n| roadblock | frames train (hard) / val (hard) | gate L2 | train: {header} | val: {header} |")
     print("|" + "---|" * (3 + 4 * len(thresholds)))
     totals: dict[tuple, list[float]] = {}
-    for rb in roadblocks:
-        train = inputs_of(load_frames(catalog, planner.config, pv, [rb], "train", "train", vv))
-        held = inputs_of(load_frames(catalog, planner.config, pv, [rb], "eval", "train", vv))
+    for rb in setup.roadblocks:
+        train, held = setup.inputs(rb)
         p_a = stage1_batched(model, train, [settings], [torch.Generator().manual_seed(settings.seed)])[0][0]
         f_train, f_held = stage1_features(model, train, p_a, settings), stage1_features(model, held, p_a, settings)
         for l2 in penalties:

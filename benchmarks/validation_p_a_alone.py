@@ -13,13 +13,11 @@ Usage: python benchmarks/validation_p_a_alone.py --workdir demo_data [--seed 0] 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> None:
@@ -31,33 +29,17 @@ def main() -> None:
 
     import dataclasses
 
-    import numpy as np
     import torch
 
-    from clap.catalog import Catalog
-    from clap.planner.artifacts import latest_planner, load_planner
-    from clap.train.frames import load_frames, read_partition, roadblocks_of
-    from clap.train.partition import write_oracle_partition, write_validation_split
-    from clap.train.presets import METHOD_SPECS
-    from clap.train.settings import ClapSettings
-    from clap.train.stages import init_prompt, prepare, stage1_batched
+    from clap.train.stages import init_prompt, stage1_batched
+    from validation_frames import clap_settings, validation_setup
 
-    catalog = Catalog(args.workdir / "catalog")
-    planner = latest_planner(catalog)
-    model = load_planner(catalog, planner)
-    pv = write_oracle_partition(catalog, args.workdir / "world" / "oracle" / "labels.parquet", "research")
-    vv = write_validation_split(catalog, pv, "research")
-    roadblocks = roadblocks_of(read_partition(catalog, pv))
-    base = dataclasses.replace(METHOD_SPECS["clap"].settings(ClapSettings()), seed=args.seed)
+    setup = validation_setup(args.workdir)
+    model = setup.model
+    base = clap_settings(args.seed)
     keeps = [float(x) for x in args.stage1_keep.split(",")]
-    print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
-          f"{planner.backbone_hash}; clap's stage 1, seed {args.seed}; held-out traversal ADE (hard / normal) "
-          "with P_A alone against frozen")
-
-    def inputs_of(frames):
-        idx = np.arange(len(frames))
-        challenging, labels = frames.torch_labels(idx)
-        return prepare(model, frames.data.batch(idx), frames.data.future, challenging, labels)
+    print(setup.header(f"clap's stage 1, seed {args.seed}; held-out traversal ADE (hard / normal) with P_A alone "
+                       "against frozen"))
 
     def ade(traj, future):
         return torch.linalg.norm(traj[..., :2] - future[..., :2], dim=-1).mean(dim=-1)
@@ -66,9 +48,8 @@ def main() -> None:
     sums = {(arm, kind): [0.0, 0] for arm in arms for kind in ("hard", "normal")}
     print("\n| roadblock | " + " | ".join(arms) + " |")
     print("|" + "---|" * (len(arms) + 1))
-    for rb in roadblocks:
-        train = inputs_of(load_frames(catalog, planner.config, pv, [rb], "train", "train", vv))
-        held = inputs_of(load_frames(catalog, planner.config, pv, [rb], "eval", "train", vv))
+    for rb in setup.roadblocks:
+        train, held = setup.inputs(rb)
         slot_b = torch.zeros(1, base.n, model.d_model)
         prompts = {"P_A untrained": init_prompt(base.m, model, train, base,
                                                 torch.Generator().manual_seed(base.seed)).detach()}
