@@ -29,6 +29,18 @@ MIXED = [
                         normalise_h=True),
 ]
 
+# the stage-1 trajectory term, L_plan on every stage-2 frame, and stage 2's frames picked by a gate at a bar of their
+# own (accepted hard frames plus every normal frame), each per configuration
+FRAMES = [
+    dataclasses.replace(BASE, seed=2, stage1_keep=0.5, apply_rule="gate", gate_threshold=0.7, gate_l2=0.1,
+                        stage2_frames="gate_accepted_hard", stage2_threshold=0.4, plan_frames="all"),
+    dataclasses.replace(BASE, seed=6, apply_rule="gate", stage2_frames="gate_accepted", plan_frames="all"),
+    dataclasses.replace(BASE, seed=6, stage1_keep=2.0),
+]
+# CLAP with P_A trained on in stage 2 (shared by a batch): seeds, one of them gated
+TRAINED_A = [dataclasses.replace(BASE, seed=s, stage2_p_a="trained") for s in (0, 1)] + [
+    dataclasses.replace(BASE, seed=7, stage2_p_a="trained", apply_rule="gate", stage2_frames="gate_accepted")]
+
 
 @pytest.fixture(scope="module")
 def setup():
@@ -60,9 +72,11 @@ def _assert_same_pair(batched, alone):
 
 
 @pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("configs", [SEEDS, MIXED], ids=["seeds", "mixed"])
+@pytest.mark.parametrize("configs", [SEEDS, MIXED, FRAMES, TRAINED_A], ids=["seeds", "mixed", "frames", "trained_a"])
 def test_batched_configurations_equal_their_own_runs(setup, method, configs):
     model, inputs = setup
+    if method == "soft_prompt" and configs is TRAINED_A:
+        pytest.skip("the soft prompt has no P_A")
     batched = train_method_batched(model, inputs, configs, method)
     assert len(batched) == len(configs)
     for pair, settings in zip(batched, configs):
@@ -75,6 +89,8 @@ def test_configurations_must_share_shapes_and_steps(setup):
         train_method_batched(model, inputs, [BASE, dataclasses.replace(BASE, m=5)], "clap_paper")
     with pytest.raises(ValueError, match="share"):
         train_method_batched(model, inputs, [BASE, dataclasses.replace(BASE, stage2_epochs=2)], "soft_prompt")
+    with pytest.raises(ValueError, match="share"):
+        train_method_batched(model, inputs, [BASE, dataclasses.replace(BASE, stage2_p_a="trained")], "clap_paper")
 
 
 def _grads(losses, params):

@@ -80,14 +80,17 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
 
 
 def test_longest_jobs_are_submitted_first_and_nothing_is_lost():
-    jobs = plan_jobs(["small", "big"], ["frozen", "clap", "soft_prompt", "clap_merged"], [0, 1], "trainval")
+    jobs = plan_jobs(["small", "big"], ["frozen", "clap", "soft_prompt", "clap_merged", "clap_paper"], [0, 1],
+                     "trainval")
     ordered = longest_first(jobs, {"small": 40, "big": 90})
     assert sorted(ordered, key=jobs.index) == jobs  # a reordering, nothing added or dropped
     kinds = [(j.method, j.scope) for j in ordered]
-    # soft prompt 2 x 90 frames, merged 130 (every roadblock's frames), clap 90, soft prompt 2 x 40, clap 40
-    assert kinds[:10] == [(m, s) for m, s in [("soft_prompt", "big"), ("clap_merged", MERGED), ("clap", "big"),
-                                              ("soft_prompt", "small"), ("clap", "small")] for _ in range(2)]
-    assert set(kinds[10:]) == {("frozen", "small"), ("frozen", "big")}
+    # clap trains P_A on in stage 2 (1.5 per frame): merged 1.5 x 130 (every roadblock's frames), soft prompt
+    # 2 x 90, clap 1.5 x 90, clap_paper 90, soft prompt 2 x 40, clap 1.5 x 40, clap_paper 40
+    order = [("clap_merged", MERGED), ("soft_prompt", "big"), ("clap", "big"), ("clap_paper", "big"),
+             ("soft_prompt", "small"), ("clap", "small"), ("clap_paper", "small")]
+    assert kinds[:14] == [kind for kind in order for _ in range(2)]
+    assert set(kinds[14:]) == {("frozen", "small"), ("frozen", "big")}
     assert [j.seed for j in ordered[:2]] == [0, 1]  # ties keep their order
 
 

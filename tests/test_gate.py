@@ -94,3 +94,9 @@ def test_the_gate_penalty_comes_from_the_settings():
     assert strong.weight.norm() < 0.5 * weak.weight.norm()
     with_default = fit_gate(inputs.cache.visual[base.layer], inputs.challenging, "visual")
     torch.testing.assert_close(weak.weight, with_default.weight)
+    # the stage-1 feature, on both the early and the late path
+    for frames in ("all", "gate_accepted"):
+        s = dataclasses.replace(base, gate_feature="stage1", stage2_frames=frames)
+        weak = train_method(model, inputs, s, "clap_paper").gate
+        strong = train_method(model, inputs, dataclasses.replace(s, gate_l2=10.0), "clap_paper").gate
+        assert strong.weight.norm() < 0.5 * weak.weight.norm()

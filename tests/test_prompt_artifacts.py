@@ -18,3 +18,19 @@ def test_prompt_pairs_round_trip_through_the_catalog(tmp_path):
     soft = PromptPair("soft_prompt", (torch.randn(1, 5, 8),), None)
     back = load_prompts(cat, store_prompts(cat, soft), "soft_prompt")
     assert len(back.prompts) == 1 and back.d_star is None
+
+
+def test_a_one_prompt_clap_pair_keeps_its_d_star_and_its_gates_stage1_p_a(tmp_path):
+    from clap.train.gate import fit_gate
+
+    cat = Catalog(tmp_path / "cat")
+    x, p_a = torch.randn(30, 8), torch.randn(1, 3, 8)
+    gate = fit_gate(x, x[:, 0] > 0, "stage1_suffix", prompt=p_a, n_reserved=2, threshold=0.9)
+    pair = PromptPair("clap_paper", (torch.randn(1, 5, 8),), torch.randn(3, 8), gate=gate)
+    back = load_prompts(cat, store_prompts(cat, pair), "clap_paper")
+    assert len(back.prompts) == 1
+    torch.testing.assert_close(back.prompts[0], pair.prompts[0])
+    torch.testing.assert_close(back.d_star, pair.d_star)
+    torch.testing.assert_close(back.gate.prompt, p_a)
+    assert back.gate.n_reserved == 2 and back.gate.threshold == 0.9
+    torch.testing.assert_close(back.gate.probability(x), gate.probability(x))

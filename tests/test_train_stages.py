@@ -197,6 +197,8 @@ def test_stage2_on_the_accepted_hard_frames_keeps_every_normal_frame(setup):
         assert a.losses["stage2_frames"] == [float(on.sum())]
         assert b.losses["stage2_frames"] == [float((on & inputs.challenging).sum() + (~inputs.challenging).sum())]
         assert b.losses["stage2_frames"] != a.losses["stage2_frames"]
+        if method == "clap_paper":  # L_reg acts on b's normal frames; a's gate accepts hardly any of them
+            assert min(b.losses["reg"]) > 0
 
 
 def test_a_gate_that_accepts_no_hard_training_frame_leaves_stage2_all_frames(setup, monkeypatch):
@@ -263,8 +265,16 @@ def test_stage2_may_train_p_a_on_as_the_lead_rows_of_one_prompt(setup):
     still = dataclasses.replace(trained, stage2_epochs=1, lr=1e-12)
     pair = train_method(model, inputs, still, "clap_paper")
     torch.testing.assert_close(pair.prompts[0][:, :FAST.m], pair.gate.prompt)
-    with pytest.raises(ValueError, match="stage2_p_a"):
-        from clap.train.methods import train_method_batched
-        train_method_batched(model, inputs, [trained, dataclasses.replace(trained, stage2_p_a="frozen")], "clap_paper")
     with pytest.raises(ValueError, match="no P_A"):
         train_method(model, inputs, trained, "soft_prompt")
+    with pytest.raises(ValueError, match="input prompts"):
+        dataclasses.replace(trained, deep_prompt=True)
+
+
+def test_a_late_gate_reads_stage1s_p_a_when_stage2_trains_it_on(setup):
+    model, _, inputs = setup
+    late = dataclasses.replace(FAST, apply_rule="gate", stage2_p_a="trained")  # stage2_frames "all": gate after
+    pair = train_method(model, inputs, late, "clap_paper")
+    (p_a,), _ = stage1_batched(model, inputs, [late], [torch.Generator().manual_seed(late.seed)])
+    torch.testing.assert_close(pair.gate.prompt, p_a)
+    assert not torch.allclose(pair.prompts[0][:, :FAST.m], p_a)  # the lead rows moved on in stage 2

@@ -178,7 +178,8 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
         ablation = {m: means[m] for m in names if m in means}
         if len(ablation) > 1:
             md += [f"## Table 2: ablation of the two stages of `{base}`", "",
-                   f"`{names[1]}`: P_A random and frozen, stage 2 on L_plan + λ2 L_reg; "
+                   f"`{names[1]}`: no stage 1 (P_A random; frozen in stage 2 unless the method trains it on), "
+                   "stage 2 on L_plan + λ2 L_reg; "
                    f"`{names[2]}`: d* replaced by random orthonormal directions.", "",
                    *_table1({**frozen, **ablation}), ""]
     for merged, per_rb in SCOPES:

@@ -80,9 +80,17 @@ def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], pool:
     return jobs
 
 
-# Relative training cost per frame and epoch budget: the soft prompt recomputes all m + n of its rows every step,
-# CLAP caches its frozen P_A with the prefix and recomputes n (demo, seed 0: 42 s vs 23 s per roadblock job).
+# Relative training cost per frame and epoch budget: the soft prompt recomputes all m + n of its rows every step
+# (and runs a stage 1 for its gate), CLAP with a frozen P_A caches it with the prefix and recomputes n, CLAP that
+# trains P_A on in stage 2 recomputes all m + n (validation, 3 seeds: 33 s, 16 s and 23 s per roadblock job)
 _COST_PER_FRAME = {"soft_prompt": 2.0}
+_COST_TRAINED_P_A = 1.5
+
+
+def _cost_per_frame(job: PromptJob) -> float:
+    if dict(METHOD_SPECS[job.method].changes).get("stage2_p_a") == "trained":
+        return _COST_TRAINED_P_A
+    return _COST_PER_FRAME.get(job.recipe, 1.0)
 
 
 def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[PromptJob]:
@@ -99,7 +107,7 @@ def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[P
         if job.recipe is None:
             return 0.0
         frames = total if job.scope == MERGED else train_frames.get(job.scope, 0)
-        return frames * _COST_PER_FRAME.get(job.recipe, 1.0)
+        return frames * _cost_per_frame(job)
 
     return sorted(jobs, key=cost, reverse=True)
 

@@ -21,7 +21,9 @@ METHODS = ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_
 @dataclass(frozen=True)
 class PromptPair:
     method: str
-    prompts: tuple[torch.Tensor, ...]  # spliced in order: (P_A, P_B) or (P,) for the soft prompt
+    # spliced in order: (P_A, P_B), or (P,) for the soft prompt and for CLAP with P_A trained on in stage 2 (its
+    # first m rows began as stage 1's P_A, which the gate keeps)
+    prompts: tuple[torch.Tensor, ...]
     d_star: torch.Tensor | None  # (k, d)
     losses: dict[str, list[float]] = field(default_factory=dict)
     seconds: float = 0.0
@@ -75,7 +77,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
         else:
             p_as, supcon = stage1_batched(model, inputs, settings_list, gens)
             for config_losses, log in zip(losses, supcon):
-                config_losses["supcon"] = log
+                config_losses["supcon"] = log  # stage 1's loss: SupCon, plus the stage1_keep term when set
         stage1_p_as = list(p_as)
         for c, s in enumerate(settings_list):
             if early[c]:
@@ -90,10 +92,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
             d_stars = [directions(h, inputs.challenging, s.k_dirs) for h, s in zip(h_refs, settings_list)]
             lambda_dirs = [s.lambda_dir for s in settings_list]
-        trained_a = {s.stage2_p_a for s in settings_list}
-        if len(trained_a) > 1:
-            raise ValueError("configurations trained in one batch must share stage2_p_a")
-        if trained_a == {"trained"}:
+        if settings_list[0].stage2_p_a == "trained":  # shared by the batch (stages.SHARED_FIELDS)
             if h_refs is None:  # the ablations: h(P_A) for L_reg all the same
                 h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
             # one prompt of m + n rows that starts as [P_A, fresh P_B]; stage 1's P_A stays with the gate

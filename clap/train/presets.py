@@ -28,12 +28,12 @@ CLAP_CHANGES = MappingProxyType({
     "init_scale": 0.1,
     "apply_rule": "gate",  # P_B only where stage 1's view of the frame says "challenging" (clap/train/gate.py)
     "gate_threshold": 0.9,  # and only where it is sure: the frames near an event's edge are the ones P_B hurts
-    # stage 2 on the frames that will get P_B: L_reg guards the normal frames the gate lets through, L_plan and
-    # L_dir the hard frames it accepts
+    # stage 2 on the frames that will get P_B; in-sample the gate accepts almost no normal frame, so in practice
+    # these are the hard frames it accepts and L_reg has little to act on (round 16)
     "stage2_frames": "gate_accepted",
     "dir_margin": 0.1,  # L_dir stops pulling h along d* once it has moved 0.1 there, leaving P_B to L_plan
-    # stage 2 trains P_A on with P_B (one prompt that starts as [P_A, fresh P_B]): frozen, P_A's 50 rows trained for
-    # SupCon push the planner off course and P_B must undo that with half the rows (rounds 18-20)
+    # stage 2 trains P_A on with P_B (one prompt that starts as [P_A, fresh P_B]): with P_A frozen, stage 2 moves half
+    # the rows the soft prompt moves, and prompts on this planner are limited by reach (rounds 11, 12, 20)
     "stage2_p_a": "trained",
 })
 # The same rule, frames and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg differ

@@ -20,7 +20,7 @@ class ClapSettings:
     supcon_lambda: float = 0.0  # weight of challenging positives with another fine label
     # stage 1 adds this weight times the ADE between the planner's trajectory with P_A alone and the frozen
     # planner's, on every training frame: P_A stays in the deployed splice, and 50 rows trained for SupCon alone
-    # move the trajectories far (docs/method.md, round 18), which P_B must then undo
+    # move the trajectories far (docs/method.md, round 18). Only where a stage 1 runs (not clap_paper_no_stage1)
     stage1_keep: float = 0.0
     k_dirs: int = 3  # d* = top-k right singular vectors
     lambda_dir: float = 0.1
@@ -45,7 +45,7 @@ class ClapSettings:
     # the event-edge normal frames through, so the third keeps stage 2's normal-frame terms at work. Needs the gate
     stage2_frames: Literal["all", "gate_accepted", "gate_accepted_hard"] = "all"
     # with a gate's stage-2 frames: the p(challenging) a training frame needs to enter stage 2 (None: the gate's
-    # own threshold), a lower bar than deployment's for the frames near the gate's edge
+    # own threshold); a bar of its own, e.g. lower than deployment's for the frames near the gate's edge
     stage2_threshold: float | None = None
     # which of stage 2's frames L_plan averages over: the challenging ones (the paper), or all of them, so that P_B
     # also learns the trajectories of the normal frames it will be applied to (with a gate: those it accepts)
@@ -70,6 +70,8 @@ class ClapSettings:
             raise ValueError("gate_threshold must lie in (0, 1)")
         if self.stage2_frames != "all" and self.apply_rule != "gate":
             raise ValueError(f"stage2_frames={self.stage2_frames!r} needs apply_rule='gate'")
+        if self.stage2_p_a == "trained" and self.deep_prompt:
+            raise ValueError("stage2_p_a='trained' needs input prompts (deep_prompt=False)")
         if self.stage1_keep < 0:
             raise ValueError("stage1_keep must be >= 0")
         if self.gate_l2 < 0:

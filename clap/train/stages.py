@@ -35,7 +35,8 @@ from clap.train.supcon import supcon_loss
 
 # What every configuration of one batched run must agree on: the prompt shapes and positions, the readout, and the
 # number and size of steps (anything else is applied per configuration to its own slice of the batch)
-SHARED_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size", "layer", "stage1_readout", "deep_prompt")
+SHARED_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size", "layer", "stage1_readout", "deep_prompt",
+                 "stage2_p_a")
 
 
 @dataclass(frozen=True)
@@ -388,7 +389,8 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
             for config_sums, config_weights, terms, idx, mask, s in zip(sums, weights, per_config, idx_per_config,
                                                                          masks, settings_list):
                 # each term is a mean over its own frames of the batch (hard or normal, within the train mask), so
-                # the epoch's log weights it by their count: a batch with none of them does not dilute the curve
+                # the epoch's log weights it by their count: a batch with none of them does not dilute the curve.
+                # The total stays the per-step objective, weighted by batch size
                 ch = inputs.challenging[idx]
                 keep = torch.ones_like(ch) if mask is None else mask[idx]
                 n_hard, n_normal = int((ch & keep).sum()), int((~ch & keep).sum())
