@@ -251,17 +251,24 @@ class Stage2Losses:
     reg: list[float]
 
 
+def _term_frames(inputs: RoadblockInputs, idx: torch.Tensor, train_mask: torch.Tensor | None,
+                 settings: ClapSettings) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The frames of mini-batch ``idx`` each stage-2 term averages over: L_plan's, the hard ones (L_dir) and the
+    normal ones (L_reg), all within ``train_mask`` (None: every frame)."""
+    ch = inputs.challenging[idx]
+    keep = torch.ones_like(ch) if train_mask is None else train_mask[idx]
+    hard, normal = ch & keep, ~ch & keep
+    return (keep if settings.plan_frames == "all" else hard), hard, normal
+
+
 def _stage2_loss(trajectory: torch.Tensor, h: torch.Tensor, h0: torch.Tensor, idx: torch.Tensor,
                  inputs: RoadblockInputs, d_star: torch.Tensor | None, settings: ClapSettings, lambda_dir: float,
                  lambda_reg: float, frozen_traj: torch.Tensor | None,
                  train_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
     """One configuration's (total, L_plan, L_dir, L_reg) on its own mini-batch ``idx``: every mean runs over that
     configuration's frames only, and with a ``train_mask`` (N,) over the frames it marks."""
-    ch = inputs.challenging[idx]
-    keep = torch.ones_like(ch) if train_mask is None else train_mask[idx]
-    hard, normal = ch & keep, ~ch & keep
+    planned, hard, normal = _term_frames(inputs, idx, train_mask, settings)
     ade = _ade(trajectory, inputs.future[idx])
-    planned = keep if settings.plan_frames == "all" else hard
     l_plan = ade[planned].mean() if planned.any() else ade.sum() * 0
     if settings.normalise_h:
         h, h0 = F.normalize(h, dim=-1), F.normalize(h0, dim=-1)
@@ -344,7 +351,7 @@ def stage2_fixed(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[to
     """Each configuration's stage-2 references; ``h_refs`` when the caller has h(P_A) already; ``train_masks``:
     each configuration's frames its losses average over (None: all)."""
     frozen = None  # the planner with no prompts, shared by every configuration
-    if p_as is None or any(s.extra_loss == "normal_consistency" for s in settings_list):
+    if (p_as is None and h_refs is None) or any(s.extra_loss == "normal_consistency" for s in settings_list):
         frozen = _frozen_outputs(model, inputs, settings_list[0])
     if h_refs is None:
         h_refs = ([frozen.readout] * len(settings_list) if p_as is None
@@ -391,11 +398,8 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
                 # each term is a mean over its own frames of the batch (hard or normal, within the train mask), so
                 # the epoch's log weights it by their count: a batch with none of them does not dilute the curve.
                 # The total stays the per-step objective, weighted by batch size
-                ch = inputs.challenging[idx]
-                keep = torch.ones_like(ch) if mask is None else mask[idx]
-                n_hard, n_normal = int((ch & keep).sum()), int((~ch & keep).sum())
-                n_plan = n_hard + n_normal if s.plan_frames == "all" else n_hard
-                for j, (v, w) in enumerate(zip(terms, (len(idx), n_plan, n_hard, n_normal))):
+                counts = [len(idx), *(int(frames.sum()) for frames in _term_frames(inputs, idx, mask, s))]
+                for j, (v, w) in enumerate(zip(terms, counts)):
                     config_sums[j] += v.item() * w
                     config_weights[j] += w
         for log, config_sums, config_weights in zip(logs, sums, weights):
