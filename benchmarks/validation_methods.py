@@ -142,6 +142,20 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     # round 20: P_A trained on in stage 2 with P_B, as one prompt of m + n rows that starts as [P_A, fresh P_B]
     "clap_trainA": ("clap_paper", {**ROUND14["clap"][1], "stage2_p_a": "trained"}),
     "clap_no_stage1_trainA": ("clap_paper_no_stage1", {**ROUND14["clap"][1], "stage2_p_a": "trained"}),
+    # round 21: the trained prompt conditioned on the frame, plus a per-frame mixture of K basis prompts weighted by
+    # the frame's visual-row mean, or (s1) by h(P_A) as stage 1 reads it
+    **{f"{name}_mix{k}{tag}": (METHOD_SPECS[name].recipe, {**dict(METHOD_SPECS[name].changes), "prompt_mixture": k,
+                                                          "mixture_feature": feature})
+       for k in (2, 4, 8) for tag, feature in (("", "visual"), ("s1", "stage1"))
+       for name in ("clap", "soft_prompt_gated", "clap_no_stage1", "clap_random_dir")},
+    # ... and without the gate: the prompts on every frame, L_plan on every training frame (hard and normal), so the
+    # mixture itself has to learn to leave normal frames alone
+    **{f"{name.removesuffix('_gated')}_open{suffix}": (METHOD_SPECS[name].recipe, {
+        **{k: v for k, v in METHOD_SPECS[name].changes if k not in ("apply_rule", "gate_threshold", "stage2_frames")},
+        "plan_frames": "all", **mix})
+       for suffix, mix in (("", {}), ("_mix4", {"prompt_mixture": 4}), ("_mix8", {"prompt_mixture": 8}),
+                           ("_mix4s1", {"prompt_mixture": 4, "mixture_feature": "stage1"}))
+       for name in ("clap", "soft_prompt_gated", "clap_no_stage1", "clap_random_dir")},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},

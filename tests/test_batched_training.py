@@ -41,6 +41,15 @@ FRAMES = [
 TRAINED_A = [dataclasses.replace(BASE, seed=s, stage2_p_a="trained") for s in (0, 1)] + [
     dataclasses.replace(BASE, seed=7, stage2_p_a="trained", apply_rule="gate", stage2_frames="gate_accepted")]
 
+# the trained prompt conditioned on the frame (a mixture of basis prompts) reading the visual rows or h(P_A): alone,
+# gated, and with P_A trained on
+MIXTURE = [dataclasses.replace(BASE, seed=1, prompt_mixture=2),
+           dataclasses.replace(BASE, seed=9, prompt_mixture=2, lr=3e-3, apply_rule="gate",
+                               stage2_frames="gate_accepted"),
+           dataclasses.replace(BASE, seed=4, prompt_mixture=2, mixture_feature="stage1", apply_rule="gate",
+                               stage2_frames="gate_accepted")]
+MIXTURE_TRAINED_A = [dataclasses.replace(s, stage2_p_a="trained") for s in MIXTURE]
+
 
 @pytest.fixture(scope="module")
 def setup():
@@ -66,16 +75,22 @@ def _assert_same_pair(batched, alone):
     if alone.gate is not None:
         torch.testing.assert_close(batched.gate.weight, alone.gate.weight, rtol=0, atol=1e-4)
         torch.testing.assert_close(batched.gate.prompt, alone.gate.prompt, rtol=0, atol=1e-5)
+    assert (batched.mixture is None) == (alone.mixture is None)
+    if alone.mixture is not None:
+        torch.testing.assert_close(batched.mixture.weight, alone.mixture.weight, rtol=0, atol=1e-5)
+        torch.testing.assert_close(batched.mixture.basis, alone.mixture.basis, rtol=0, atol=1e-5)
+        assert batched.mixture.feature == alone.mixture.feature
     assert batched.losses.keys() == alone.losses.keys()
     for name, per_epoch in alone.losses.items():
         np.testing.assert_allclose(batched.losses[name], per_epoch, rtol=0, atol=1e-5, err_msg=name)
 
 
 @pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("configs", [SEEDS, MIXED, FRAMES, TRAINED_A], ids=["seeds", "mixed", "frames", "trained_a"])
+@pytest.mark.parametrize("configs", [SEEDS, MIXED, FRAMES, TRAINED_A, MIXTURE, MIXTURE_TRAINED_A],
+                         ids=["seeds", "mixed", "frames", "trained_a", "mixture", "mixture_trained_a"])
 def test_batched_configurations_equal_their_own_runs(setup, method, configs):
     model, inputs = setup
-    if method == "soft_prompt" and configs is TRAINED_A:
+    if method == "soft_prompt" and configs in (TRAINED_A, MIXTURE_TRAINED_A):
         pytest.skip("the soft prompt has no P_A")
     batched = train_method_batched(model, inputs, configs, method)
     assert len(batched) == len(configs)
@@ -91,6 +106,8 @@ def test_configurations_must_share_shapes_and_steps(setup):
         train_method_batched(model, inputs, [BASE, dataclasses.replace(BASE, stage2_epochs=2)], "soft_prompt")
     with pytest.raises(ValueError, match="share"):
         train_method_batched(model, inputs, [BASE, dataclasses.replace(BASE, stage2_p_a="trained")], "clap_paper")
+    with pytest.raises(ValueError, match="share"):
+        train_method_batched(model, inputs, [BASE, dataclasses.replace(BASE, prompt_mixture=2)], "soft_prompt")
 
 
 def _grads(losses, params):
@@ -131,3 +148,33 @@ def test_one_cached_batched_step_equals_the_plain_full_forward(setup, cache_p_a)
         assert grad_alone.abs().max() > 0
         torch.testing.assert_close(grads2_batched[c], grad_alone, rtol=0, atol=1e-5)
 
+
+
+@pytest.mark.parametrize("cache_p_a", [True, False], ids=["prefix_and_p_a_cached", "prefix_cached"])
+def test_a_cached_batched_step_with_prompt_mixtures_equals_the_plain_full_forward(setup, cache_p_a):
+    model, inputs = setup
+    gens = [torch.Generator().manual_seed(s.seed) for s in MIXED]
+    p_as = [init_prompt(BASE.m, model, inputs, s, g).detach() for s, g in zip(MIXED, gens)]
+    p_bs = [init_prompt(BASE.n, model, inputs, s, g) for s, g in zip(MIXED, gens)]
+    mixtures = [(torch.nn.Parameter(torch.randn(CFG.d_model, 2, generator=g)),
+                 torch.nn.Parameter(0.1 * torch.randn(2, BASE.n, CFG.d_model, generator=g))) for g in gens]
+    idx_per_config = [torch.randperm(N_FRAMES, generator=g)[:BASE.batch_size] for g in gens]
+    d_stars = [torch.linalg.qr(torch.randn(CFG.d_model, s.k_dirs, generator=g))[0].T for s, g in zip(MIXED, gens)]
+    fixed = stage2_fixed(model, inputs, p_as, d_stars, MIXED, [s.lambda_dir for s in MIXED],
+                         [s.lambda_reg for s in MIXED], cache_p_a=cache_p_a)
+    fixed = dataclasses.replace(fixed, mixture_z=[torch.randn(N_FRAMES, CFG.d_model, generator=g) for g in gens])
+    batched = stage2_step_losses(model, inputs, p_as, p_bs, MIXED, idx_per_config, fixed, mixtures=mixtures)
+    params = [q for p, mix in zip(p_bs, mixtures) for q in (p, *mix)]
+    grads = _grads([terms[0] for terms in batched], params)
+    for c, (settings, idx) in enumerate(zip(MIXED, idx_per_config)):
+        alone = dataclasses.replace(fixed, h_refs=[fixed.h_refs[c]], d_stars=[d_stars[c]],
+                                    lambda_dirs=[settings.lambda_dir], lambda_regs=[settings.lambda_reg],
+                                    through_p_a=None, mixture_z=[fixed.mixture_z[c]])
+        (terms,) = stage2_step_losses(model, inputs, [p_as[c]], [p_bs[c]], [settings], [idx], alone,
+                                      use_cache=False, mixtures=[mixtures[c]])
+        for got, want in zip(batched[c], terms):
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+        want_grads = _grads([terms[0]], [p_bs[c], *mixtures[c]])
+        assert want_grads[2].abs().max() > 0  # the basis prompts are trained too
+        for got, want in zip(grads[3 * c:3 * c + 3], want_grads):
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5)

@@ -160,7 +160,7 @@ def test_the_hinged_direction_term_stops_pushing_past_its_margin(setup):
 def test_stage2_on_no_frames_leaves_p_b_at_its_init_and_gated_frames_are_recorded(setup):
     model, _, inputs = setup
     none = [torch.zeros(len(inputs), dtype=torch.bool)]
-    (p_b,), _ = stage2_batched(model, inputs, None, [None], [FAST], [torch.Generator().manual_seed(3)], [0.0], [0.0],
+    (p_b,), _, _ = stage2_batched(model, inputs, None, [None], [FAST], [torch.Generator().manual_seed(3)], [0.0], [0.0],
                                rows=4, train_masks=none)
     init = init_prompt(4, model, inputs, FAST, torch.Generator().manual_seed(3))
     torch.testing.assert_close(p_b, init.detach())
@@ -220,7 +220,7 @@ def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
     still = dataclasses.replace(FAST, batch_size=3, stage2_epochs=1, lr=1e-12)
     mask = torch.zeros(len(inputs), dtype=torch.bool)
     mask[:7] = True  # three hard frames (0, 3, 6) and four normal ones
-    (p,), (log,) = stage2_batched(model, inputs, None, [None], [still], [torch.Generator().manual_seed(5)], [0.0],
+    (p,), (log,), _ = stage2_batched(model, inputs, None, [None], [still], [torch.Generator().manual_seed(5)], [0.0],
                                   [0.0], rows=4, train_masks=[mask])
     with torch.no_grad():
         out = model.run(inputs.emb, [p], layer=still.layer)
@@ -230,7 +230,7 @@ def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
     assert log.plan[0] == pytest.approx(ade[hard].mean().item(), rel=1e-4)
     reg = (out.readout - frozen.readout)[normal].square().sum(dim=1).mean().item()
     assert log.reg[0] == pytest.approx(reg, rel=1e-3)
-    (p,), (log,) = stage2_batched(model, inputs, None, [None], [dataclasses.replace(still, plan_frames="all")],
+    (p,), (log,), _ = stage2_batched(model, inputs, None, [None], [dataclasses.replace(still, plan_frames="all")],
                                   [torch.Generator().manual_seed(5)], [0.0], [0.0], rows=4, train_masks=[mask])
     assert log.plan[0] == pytest.approx(ade[mask].mean().item(), rel=1e-4)
 

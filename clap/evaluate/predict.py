@@ -41,6 +41,8 @@ def predict_frames(model: ReferencePlanner, data: PlannerData, pair: PromptPair 
         # the visual rows never depend on the prompts: one prefix pass serves the prompted forward, the gate's
         # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py)
         cache = model.cache_prefix(emb)
+        if pair is not None and pair.mixture is not None:  # the last prompt, conditioned on each frame
+            prompts[-1] = pair.mixture.prompt_rows(prompts[-1], pair.mixture.features(model, emb, cache))
         out = model.run(emb, prompts, layer=layer, cache=cache)
         traj = out.trajectory
         if pair is not None and pair.gate is not None:  # frames the rule rejects keep the frozen output

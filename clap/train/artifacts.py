@@ -12,6 +12,7 @@ from safetensors.torch import save as st_save
 from clap.catalog import Catalog, FileRef
 from clap.train.gate import Gate
 from clap.train.methods import PromptPair
+from clap.train.mixture import PromptMixture
 
 _NAMES = ("P_A", "P_B")
 
@@ -24,6 +25,9 @@ def prompt_bytes(pair: PromptPair) -> bytes:
     if pair.gate is not None:
         tensors.update({k: v.contiguous() for k, v in pair.gate.tensors().items()})
         metadata["gate_feature"] = pair.gate.feature
+    if pair.mixture is not None:
+        tensors.update({k: v.contiguous() for k, v in pair.mixture.tensors().items()})
+        metadata["mixture_feature"] = pair.mixture.feature
     return st_save(tensors, metadata=metadata)
 
 
@@ -38,7 +42,10 @@ def load_prompts(catalog: Catalog, ref: FileRef, method: str) -> PromptPair:
     gate = None
     if "gate_weight" in tensors:
         gate = Gate.from_tensors(_metadata(data)["gate_feature"], tensors)
-    return PromptPair(method, prompts, tensors.get("d_star"), gate=gate)
+    mixture = None
+    if "mixture_weight" in tensors:
+        mixture = PromptMixture.from_tensors(_metadata(data)["mixture_feature"], tensors)
+    return PromptPair(method, prompts, tensors.get("d_star"), gate=gate, mixture=mixture)
 
 
 def _metadata(data: bytes) -> dict[str, str]:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from clap.train.stages import stage1_view
+from clap.train.stages import frame_feature
 
 
 @dataclass(frozen=True)
@@ -55,10 +55,7 @@ class Gate:
     @torch.no_grad()
     def features(self, model, emb, cache=None) -> torch.Tensor:
         """(B, d) the gate's input for frames embedded as ``emb``: only the frame's inputs and the stored P_A."""
-        if self.feature == "visual":
-            return (cache if cache is not None else model.cache_prefix(emb)).visual[self.layer]
-        return stage1_view(model, emb, self.prompt, self.n_reserved, self.layer,
-                           self.feature.removeprefix("stage1_"), cache)
+        return frame_feature(model, emb, cache, self.feature, self.layer, self.prompt, self.n_reserved)
 
 
 def fit_gate(features: torch.Tensor, challenging: torch.Tensor, feature: str, l2: float = 1e-2,

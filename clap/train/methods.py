@@ -11,6 +11,7 @@ import torch
 
 from clap.planner.reference import ReferencePlanner
 from clap.train.gate import Gate, fit_gate
+from clap.train.mixture import PromptMixture
 from clap.train.settings import ClapSettings
 from clap.train.stages import (RoadblockInputs, check_batchable, directions, init_prompt, random_directions,
                                readouts_without_b, stage1_batched, stage1_features, stage2_batched)
@@ -28,6 +29,7 @@ class PromptPair:
     losses: dict[str, list[float]] = field(default_factory=dict)
     seconds: float = 0.0
     gate: Gate | None = None  # the per-frame application rule, when the settings ask for one
+    mixture: PromptMixture | None = None  # conditions the last prompt on the frame, when the settings ask for one
 
 
 def train_method(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings, method: str) -> PromptPair:
@@ -65,8 +67,11 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
         # one prompt of m + n rows on L_plan only, for the stage-2 budget plus stage 1's epochs
         budgets = [dataclasses.replace(s, stage2_epochs=s.stage1_epochs + s.stage2_epochs) for s in settings_list]
         rows = settings_list[0].m + settings_list[0].n
-        ps, logs = stage2_batched(model, inputs, None, [None] * n_configs, budgets, gens, [0.0] * n_configs,
-                                  [0.0] * n_configs, rows=rows, train_masks=masks)
+        # a stage-1 mixture feature reads the P_A of the gate fitted before stage 2 (the soft prompt has none else)
+        reads = _mixture_reads(model, inputs, settings_list, [g.prompt if g is not None else None for g in gates])
+        ps, logs, trained = stage2_batched(model, inputs, None, [None] * n_configs, budgets, gens, [0.0] * n_configs,
+                                           [0.0] * n_configs, rows=rows, train_masks=masks,
+                                           mixture_features=reads.features)
         prompts, d_stars = [(p,) for p in ps], [None] * n_configs
         for config_losses, log in zip(losses, logs):
             config_losses["plan"] = log.plan
@@ -92,17 +97,19 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
             d_stars = [directions(h, inputs.challenging, s.k_dirs) for h, s in zip(h_refs, settings_list)]
             lambda_dirs = [s.lambda_dir for s in settings_list]
+        reads = _mixture_reads(model, inputs, settings_list, p_as)
         if settings_list[0].stage2_p_a == "trained":  # shared by the batch (stages.SHARED_FIELDS)
             if h_refs is None:  # the ablations: h(P_A) for L_reg all the same
                 h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
             # one prompt of m + n rows that starts as [P_A, fresh P_B]; stage 1's P_A stays with the gate
-            ps, logs = stage2_batched(model, inputs, None, d_stars, settings_list, gens, lambda_dirs,
-                                      [s.lambda_reg for s in settings_list], h_refs=h_refs, train_masks=masks,
-                                      leads=p_as)
+            ps, logs, trained = stage2_batched(model, inputs, None, d_stars, settings_list, gens, lambda_dirs,
+                                               [s.lambda_reg for s in settings_list], h_refs=h_refs,
+                                               train_masks=masks, leads=p_as, mixture_features=reads.features)
             prompts = [(p,) for p in ps]
         else:
-            p_bs, logs = stage2_batched(model, inputs, p_as, d_stars, settings_list, gens, lambda_dirs,
-                                        [s.lambda_reg for s in settings_list], h_refs=h_refs, train_masks=masks)
+            p_bs, logs, trained = stage2_batched(model, inputs, p_as, d_stars, settings_list, gens, lambda_dirs,
+                                                 [s.lambda_reg for s in settings_list], h_refs=h_refs,
+                                                 train_masks=masks, mixture_features=reads.features)
             prompts = list(zip(p_as, p_bs))
         for config_losses, log in zip(losses, logs):
             config_losses.update(plan=log.plan, direction=log.direction, reg=log.reg, total=log.total)
@@ -111,9 +118,10 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             config_losses["stage2_frames"] = [float(mask.sum())]
     if model.weights_hash() != before:
         raise RuntimeError("the frozen planner's weights changed during prompt training")
+    mixtures = reads.mixtures(trained, settings_list)
     share = (time.perf_counter() - t0) / n_configs
-    pairs = [PromptPair(method, p, d, config_losses, share, gate)
-             for p, d, config_losses, gate in zip(prompts, d_stars, losses, gates)]
+    pairs = [PromptPair(method, p, d, config_losses, share, gate, mixture)
+             for p, d, config_losses, gate, mixture in zip(prompts, d_stars, losses, gates, mixtures)]
     late = [s.apply_rule == "gate" and not e for s, e in zip(settings_list, early)]
     if any(late):
         pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, p_a, g)) if fit else pair
@@ -121,6 +129,42 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
         share = (time.perf_counter() - t0) / n_configs
         pairs = [dataclasses.replace(pair, seconds=share) for pair in pairs]
     return pairs
+
+
+@dataclass(frozen=True)
+class _MixtureReads:
+    """What each configuration's prompt mixture reads: its (N, d_f) training-frame features (None for the whole
+    batch: constant prompts, or the visual rows, which stage 2 reads itself), and the P_A a stage-1 feature is read
+    with at deployment."""
+
+    features: list[torch.Tensor] | None
+    prompts: list[torch.Tensor | None]
+
+    def mixtures(self, trained: list, settings_list: list[ClapSettings]) -> list[PromptMixture | None]:
+        return [None if t is None else PromptMixture(
+            t.weight, t.basis, t.mean, t.std, s.layer,
+            "visual" if s.mixture_feature == "visual" else f"stage1_{s.stage1_readout}", p,
+            0 if s.mixture_feature == "visual" else s.n)
+            for t, s, p in zip(trained, settings_list, self.prompts)]
+
+
+def _mixture_reads(model: ReferencePlanner, inputs: RoadblockInputs, settings_list: list[ClapSettings],
+                   p_as: list[torch.Tensor | None]) -> _MixtureReads:
+    """Each configuration's mixture features: the visual rows' mean, or h(P_A) as stage 1 reads it with ``p_as``."""
+    if not settings_list[0].prompt_mixture or all(s.mixture_feature == "visual" for s in settings_list):
+        return _MixtureReads(None, [None] * len(settings_list))
+    features, prompts = [], []
+    for s, p_a in zip(settings_list, p_as):
+        if s.mixture_feature == "visual":
+            features.append(inputs.cache.visual[s.layer])
+            prompts.append(None)
+            continue
+        if p_a is None:
+            raise ValueError("mixture_feature='stage1' for the soft prompt reads the P_A of its gate: it needs "
+                             "apply_rule='gate' with gate_feature='stage1' and a gate's stage2_frames")
+        features.append(stage1_features(model, inputs, p_a, s))
+        prompts.append(p_a)
+    return _MixtureReads(features, prompts)
 
 
 def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings,

@@ -59,6 +59,13 @@ class ClapSettings:
     # P_B (the soft prompt's rows when it stands alone) as rows of its own at the input of every block instead of
     # the input rows only (prefix tuning); P_A stays an input prompt, since stage 1 reads block `layer`
     deep_prompt: bool = False
+    # stage 2's prompt (P_B, or the one trained prompt) conditioned on the frame: its rows plus a per-frame mixture
+    # of this many basis prompts, weighted linearly by the frame's standardised visual features (clap/train/mixture.py);
+    # 0 keeps the prompt constant, as the paper has it
+    prompt_mixture: int = 0
+    # what the mixture's weights read: the frame's visual-row mean at the readout block, or h(P_A) as stage 1 reads it
+    # (with stage 1's P_A; for the soft prompt, the P_A its early gate reads)
+    mixture_feature: Literal["visual", "stage1"] = "visual"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -72,6 +79,12 @@ class ClapSettings:
             raise ValueError(f"stage2_frames={self.stage2_frames!r} needs apply_rule='gate'")
         if self.stage2_p_a == "trained" and self.deep_prompt:
             raise ValueError("stage2_p_a='trained' needs input prompts (deep_prompt=False)")
+        if self.prompt_mixture < 0:
+            raise ValueError("prompt_mixture must be >= 0")
+        if self.mixture_feature != "visual" and not self.prompt_mixture:
+            raise ValueError("mixture_feature needs prompt_mixture > 0")
+        if self.prompt_mixture and self.deep_prompt:
+            raise ValueError("prompt_mixture needs input prompts (deep_prompt=False)")
         if self.stage1_keep < 0:
             raise ValueError("stage1_keep must be >= 0")
         if self.gate_l2 < 0:

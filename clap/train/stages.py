@@ -23,6 +23,7 @@ are the one-configuration case of the batched code and take exactly its steps.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -36,7 +37,7 @@ from clap.train.supcon import supcon_loss
 # What every configuration of one batched run must agree on: the prompt shapes and positions, the readout, and the
 # number and size of steps (anything else is applied per configuration to its own slice of the batch)
 SHARED_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size", "layer", "stage1_readout", "deep_prompt",
-                 "stage2_p_a")
+                 "stage2_p_a", "prompt_mixture")
 
 
 @dataclass(frozen=True)
@@ -86,9 +87,12 @@ def init_prompt(rows: int, model: ReferencePlanner, inputs: RoadblockInputs, set
     return torch.nn.Parameter(x * settings.init_scale)
 
 
-def _adam(params: list[torch.nn.Parameter], settings_list: list[ClapSettings]) -> torch.optim.Adam:
-    # one group per configuration, so each keeps its own lr; Adam's update is elementwise, so grouping changes nothing
-    return torch.optim.Adam([{"params": [p], "lr": s.lr} for p, s in zip(params, settings_list)])
+def _adam(params: list[torch.nn.Parameter | list[torch.nn.Parameter]],
+          settings_list: list[ClapSettings]) -> torch.optim.Adam:
+    # one group per configuration (its prompt, or its prompt and mixture), so each keeps its own lr; Adam's update is
+    # elementwise, so grouping changes nothing
+    return torch.optim.Adam([{"params": p if isinstance(p, list) else [p], "lr": s.lr}
+                             for p, s in zip(params, settings_list)])
 
 
 def _joint_batches(n: int, size: int, gens: list[torch.Generator]):
@@ -206,6 +210,17 @@ def stage1_view(model: ReferencePlanner, emb: Embedded, p_a: torch.Tensor, n_res
 
 
 @torch.no_grad()
+def frame_feature(model: ReferencePlanner, emb: Embedded, cache: PrefixCache | None, feature: str, layer: int,
+                  prompt: torch.Tensor | None = None, n_reserved: int = 0) -> torch.Tensor:
+    """(B, d) a per-frame rule's input from the frame's own inputs: the mean of its visual rows at block ``layer``
+    (``feature="visual"``), or h(P_A) as stage 1 reads it with the stored ``prompt`` (``"stage1_suffix"`` or
+    ``"stage1_prompt_rows"``). The gate and the prompt mixture share it."""
+    if feature == "visual":
+        return (cache if cache is not None else model.cache_prefix(emb)).visual[layer]
+    return stage1_view(model, emb, prompt, n_reserved, layer, feature.removeprefix("stage1_"), cache)
+
+
+@torch.no_grad()
 def stage1_features(model: ReferencePlanner, inputs: RoadblockInputs, p_a: torch.Tensor,
                     settings: ClapSettings) -> torch.Tensor:
     """(N, d) what stage 1 read for every training frame."""
@@ -300,6 +315,8 @@ class Stage2Fixed:
     through_p_a: PrefixCache | None = None
     # per configuration, the (N,) frames its losses average over (None: all), e.g. those its gate accepts
     train_masks: list[torch.Tensor | None] | None = None
+    # per configuration, (N, d_f) the frames' standardised features its prompt mixture reads (None: constant prompts)
+    mixture_z: list[torch.Tensor] | None = None
 
 
 def _cache_through_p_a(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[torch.Tensor]) -> PrefixCache:
@@ -314,21 +331,58 @@ def _cache_through_p_a(model: ReferencePlanner, inputs: RoadblockInputs, p_as: l
                                            e.base.repeat(n_configs, 1, 1)))
 
 
+def mixed_prompt(base: torch.Tensor, weight: torch.Tensor, basis: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """(B, r, d) ``base`` (1, r, d) plus, per frame of the standardised features ``z`` (B, d_f), the basis prompts
+    (K, r, d) weighted by ``z @ weight`` (B, K): a frame-conditioned prompt (clap/train/mixture.py). Training and
+    prediction share it."""
+    return base + torch.einsum("bk,krd->brd", z @ weight, basis)
+
+
+def feature_stats(features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std (floored) of the training frames' features, the standardisation a mixture keeps."""
+    x = features.detach().float()
+    return x.mean(dim=0), x.std(dim=0).clamp_min(1e-6)
+
+
+@dataclass(frozen=True)
+class TrainedMixture:
+    """One configuration's trained mixture weights and basis prompts, and the standardisation of what they read."""
+
+    weight: torch.Tensor  # (d_f, K)
+    basis: torch.Tensor  # (K, r, d)
+    mean: torch.Tensor  # (d_f,)
+    std: torch.Tensor  # (d_f,)
+
+
+def _trained_rows(p_bs: list[torch.Tensor], mixtures: list[tuple[torch.Tensor, torch.Tensor]] | None,
+                  z: list[torch.Tensor] | None, idx_per_config: list[torch.Tensor]) -> torch.Tensor:
+    """The trained prompt's rows over the stacked batch: each configuration's constant prompt, or with
+    ``mixtures`` ((weight, basis) per configuration) its prompt plus each frame's mixture of its basis prompts."""
+    if mixtures is None:
+        return _per_row(p_bs, len(idx_per_config[0]))
+    return torch.cat([mixed_prompt(p, w, basis, z_c[i])
+                      for p, (w, basis), z_c, i in zip(p_bs, mixtures, z, idx_per_config)])
+
+
 def stage2_step_losses(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[torch.Tensor] | None,
                        p_bs: list[torch.Tensor], settings_list: list[ClapSettings], idx_per_config: list[torch.Tensor],
-                       fixed: Stage2Fixed, use_cache: bool = True) -> list[tuple[torch.Tensor, ...]]:
+                       fixed: Stage2Fixed, use_cache: bool = True,
+                       mixtures: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+                       ) -> list[tuple[torch.Tensor, ...]]:
     """Each configuration's (total, L_plan, L_dir, L_reg) on its own mini-batch, from one forward over all of
-    them. ``use_cache=False`` runs the full sequence (tests compare the two)."""
+    them; with ``mixtures`` (per configuration its mixture weight and basis prompts, reading ``fixed.mixture_z``)
+    the trained prompt is conditioned on each frame. ``use_cache=False`` runs the full sequence (tests compare the
+    two)."""
     b = len(idx_per_config[0])
     idx = _stacked(idx_per_config)
+    trained = _trained_rows(p_bs, mixtures, fixed.mixture_z, idx_per_config)
     if use_cache and p_as is not None and fixed.through_p_a is not None:
         n = len(inputs)
         cached_rows = _stacked([c * n + i for c, i in enumerate(idx_per_config)])
         emb, _ = inputs.take(idx)
-        out = model.run(emb, [_per_row(p_bs, b)], layer=settings_list[0].layer,
-                        cache=fixed.through_p_a.select(cached_rows))
+        out = model.run(emb, [trained], layer=settings_list[0].layer, cache=fixed.through_p_a.select(cached_rows))
     else:
-        prompts = [_per_row(p_bs, b)] if p_as is None else [_per_row(p_as, b), _per_row(p_bs, b)]
+        prompts = [trained] if p_as is None else [_per_row(p_as, b), trained]
         out = _readout(model, inputs, idx, prompts, settings_list[0], use_cache=use_cache)
     masks = fixed.train_masks or [None] * len(settings_list)
     return [
@@ -366,12 +420,16 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
                    d_stars: list[torch.Tensor | None], settings_list: list[ClapSettings], gens: list[torch.Generator],
                    lambda_dirs: list[float], lambda_regs: list[float], rows: int | None = None,
                    h_refs: list[torch.Tensor] | None = None, train_masks: list[torch.Tensor | None] | None = None,
-                   leads: list[torch.Tensor] | None = None) -> tuple[list[torch.Tensor], list[Stage2Losses]]:
+                   leads: list[torch.Tensor] | None = None, mixture_features: list[torch.Tensor] | None = None
+                   ) -> tuple[list[torch.Tensor], list[Stage2Losses], list[TrainedMixture | None]]:
     """``stage2`` for several configurations in one batched forward per step. ``h_refs``: each configuration's
     h(P_A) without P_B if already computed (for the directions), so it is not computed twice; ``train_masks``:
     each configuration's (N,) frames its losses average over (None: all). Every configuration takes the same
     steps over the same epochs either way. ``leads`` (with ``p_as=None``): each configuration's (1, r, d) rows placed
-    before its fresh ``rows`` and trained with them as one prompt (CLAP with P_A trained on in stage 2)."""
+    before its fresh ``rows`` and trained with them as one prompt (CLAP with P_A trained on in stage 2). With
+    ``prompt_mixture`` K > 0 each configuration also trains K basis prompts and their per-frame weights, which
+    read ``mixture_features`` (per configuration (N, d_f); None: the visual rows' mean at the readout block),
+    returned as its ``TrainedMixture`` (otherwise None)."""
     check_batchable(settings_list)
     shared = settings_list[0]
     p_bs = [init_prompt(rows or shared.n, model, inputs, s, g, deep=s.deep_prompt) for s, g in zip(settings_list, gens)]
@@ -381,7 +439,19 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
         p_bs = [torch.nn.Parameter(torch.cat([lead.detach(), p.detach()], dim=1)) for lead, p in zip(leads, p_bs)]
     fixed = stage2_fixed(model, inputs, p_as, d_stars, settings_list, lambda_dirs, lambda_regs, h_refs,
                          train_masks=train_masks)
-    opt = _adam(p_bs, settings_list)
+    mixtures, stats = None, []
+    if shared.prompt_mixture:
+        # features no prompt being trained can change, standardised on the training frames; the weights start at
+        # zero, so each frame starts with the constant prompt
+        if mixture_features is None:
+            mixture_features = [inputs.cache.visual[shared.layer]] * len(settings_list)
+        stats = [feature_stats(f) for f in mixture_features]
+        fixed = dataclasses.replace(fixed, mixture_z=[(f.float() - mean) / std
+                                                      for f, (mean, std) in zip(mixture_features, stats)])
+        mixtures = [(torch.nn.Parameter(torch.zeros(f.shape[1], shared.prompt_mixture)),
+                     torch.nn.Parameter(torch.randn(shared.prompt_mixture, *p.shape[1:], generator=g) * s.init_scale))
+                    for f, p, s, g in zip(mixture_features, p_bs, settings_list, gens)]
+    opt = _adam(p_bs if mixtures is None else [[p, *mix] for p, mix in zip(p_bs, mixtures)], settings_list)
     logs = [Stage2Losses([], [], [], []) for _ in settings_list]
     masks = train_masks or [None] * len(settings_list)
     for _ in range(shared.stage2_epochs):
@@ -389,7 +459,8 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
         sums = [[0.0] * 4 for _ in settings_list]
         weights = [[0] * 4 for _ in settings_list]
         for idx_per_config in _joint_batches(len(inputs), shared.batch_size, gens):
-            per_config = stage2_step_losses(model, inputs, p_as, p_bs, settings_list, idx_per_config, fixed)
+            per_config = stage2_step_losses(model, inputs, p_as, p_bs, settings_list, idx_per_config, fixed,
+                                            mixtures=mixtures)
             opt.zero_grad(set_to_none=True)
             _sum([terms[0] for terms in per_config]).backward()
             opt.step()
@@ -405,7 +476,11 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
         for log, config_sums, config_weights in zip(logs, sums, weights):
             for lst, v, w in zip((log.total, log.plan, log.direction, log.reg), config_sums, config_weights):
                 lst.append(v / w if w else 0.0)
-    return [p.detach() for p in p_bs], logs
+    records: list[TrainedMixture | None] = [None] * len(settings_list)
+    if mixtures is not None:
+        records = [TrainedMixture(w.detach(), basis.detach(), mean, std)
+                   for (w, basis), (mean, std) in zip(mixtures, stats)]
+    return [p.detach() for p in p_bs], logs, records
 
 
 def stage2(model: ReferencePlanner, inputs: RoadblockInputs, p_a: torch.Tensor | None, d_star: torch.Tensor | None,
@@ -417,6 +492,8 @@ def stage2(model: ReferencePlanner, inputs: RoadblockInputs, p_a: torch.Tensor |
     baseline, ``rows`` rows); the regulariser then compares against the frozen planner.
     ``h_ref``: h(P_A) without P_B if the caller has it already.
     """
-    (p_b,), (log,) = stage2_batched(model, inputs, None if p_a is None else [p_a], [d_star], [settings], [gen],
-                                    [lambda_dir], [lambda_reg], rows, None if h_ref is None else [h_ref])
+    if settings.prompt_mixture:
+        raise ValueError("stage2 returns a constant prompt; a prompt mixture needs stage2_batched")
+    (p_b,), (log,), _ = stage2_batched(model, inputs, None if p_a is None else [p_a], [d_star], [settings], [gen],
+                                       [lambda_dir], [lambda_reg], rows, None if h_ref is None else [h_ref])
     return p_b, log

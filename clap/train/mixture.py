@@ -1,0 +1,59 @@
+"""A frame-conditioned prompt: the trained prompt plus a per-frame mixture of K basis prompts.
+
+A constant prompt gives every frame the same rows at the prompt slot's input, so at block 0 the suffix reads the
+same keys and values from it whatever the scene; on this planner that caps what a prompt can do even when it is
+fitted to the very frames it is scored on (docs/method.md, round 11). Here the rows become
+
+    P(frame) = P + sum_k a_k(frame) B_k,   a(frame) = W z(frame),
+
+with z the frame's standardised feature: the mean of its visual rows at the readout block (which no prompt can
+change), or h(P_A) as stage 1 reads it. Either is computed once per frame from the frame's own inputs and the
+stored P_A, so it runs at deployment without labels. W starts at zero, so training starts from the constant prompt
+(clap.train.stages.stage2_batched trains W and the B_k). The mixture's tensors are stored with the prompt pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from clap.train.stages import frame_feature, mixed_prompt
+
+
+@dataclass(frozen=True)
+class PromptMixture:
+    weight: torch.Tensor  # (d_f, K): standardised feature -> mixture coefficients
+    basis: torch.Tensor  # (K, r, d): the basis prompts, r = rows of the prompt they shift
+    mean: torch.Tensor  # (d_f,) feature standardisation, from the training frames
+    std: torch.Tensor  # (d_f,)
+    layer: int = 0  # the block the feature is read at
+    feature: str = "visual"  # "visual", "stage1_suffix" or "stage1_prompt_rows" (h(P_A) as stage 1 reads it)
+    prompt: torch.Tensor | None = None  # the P_A a stage-1 feature is read with (1, m, d)
+    n_reserved: int = 0  # rows of P_B reserved (left out, positions kept) behind P_A when reading
+
+    @property
+    def k(self) -> int:
+        return self.basis.shape[0]
+
+    @torch.no_grad()
+    def features(self, model, emb, cache) -> torch.Tensor:
+        """(B, d_f) the frames' feature: only the frames' own inputs and the stored P_A."""
+        return frame_feature(model, emb, cache, self.feature, self.layer, self.prompt, self.n_reserved)
+
+    def prompt_rows(self, base: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """(B, r, d) the rows each frame gets: ``base`` (1, r, d) plus its mixture of the basis prompts."""
+        return mixed_prompt(base, self.weight, self.basis, (features.float() - self.mean) / self.std)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        out = {"mixture_weight": self.weight, "mixture_basis": self.basis, "mixture_mean": self.mean,
+               "mixture_std": self.std, "mixture_layer": torch.tensor([self.layer]),
+               "mixture_reserved": torch.tensor([self.n_reserved])}
+        if self.prompt is not None:
+            out["mixture_prompt"] = self.prompt.clone()  # may be P_A itself; safetensors refuses shared storage
+        return out
+
+    @classmethod
+    def from_tensors(cls, feature: str, t: dict[str, torch.Tensor]) -> "PromptMixture":
+        return cls(t["mixture_weight"], t["mixture_basis"], t["mixture_mean"], t["mixture_std"],
+                   int(t["mixture_layer"][0]), feature, t.get("mixture_prompt"), int(t["mixture_reserved"][0]))
