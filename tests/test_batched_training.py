@@ -75,6 +75,9 @@ def _assert_same_pair(batched, alone):
     if alone.gate is not None:
         torch.testing.assert_close(batched.gate.weight, alone.gate.weight, rtol=0, atol=1e-4)
         torch.testing.assert_close(batched.gate.prompt, alone.gate.prompt, rtol=0, atol=1e-5)
+    assert (batched.stage1_p_a is None) == (alone.stage1_p_a is None)
+    if alone.stage1_p_a is not None:
+        torch.testing.assert_close(batched.stage1_p_a, alone.stage1_p_a, rtol=0, atol=1e-5)
     assert (batched.mixture is None) == (alone.mixture is None)
     if alone.mixture is not None:
         torch.testing.assert_close(batched.mixture.weight, alone.mixture.weight, rtol=0, atol=1e-5)

@@ -34,3 +34,28 @@ def test_a_one_prompt_clap_pair_keeps_its_d_star_and_its_gates_stage1_p_a(tmp_pa
     torch.testing.assert_close(back.gate.prompt, p_a)
     assert back.gate.n_reserved == 2 and back.gate.threshold == 0.9
     torch.testing.assert_close(back.gate.probability(x), gate.probability(x))
+
+
+def test_a_pair_whose_stage2_trained_p_a_on_keeps_stage1s_p_a_without_a_gate(tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from clap.train.methods import train_method
+    from clap.train.settings import ClapSettings
+    from clap.train.stages import prepare
+    from tests.test_planner import fake_data, random_planner
+
+    model, data = random_planner(0, frozen=True), fake_data(12, seed=1)
+    challenging = torch.arange(12) % 3 == 0
+    inputs = prepare(model, data.batch(np.arange(12)), data.future, challenging, challenging.long())
+    base = ClapSettings(m=3, n=2, stage1_epochs=2, stage2_epochs=2, batch_size=6, lr=1e-2, init_scale=0.1)
+    trained = train_method(model, inputs, dataclasses.replace(base, stage2_p_a="trained"), "clap_paper")
+    frozen = train_method(model, inputs, base, "clap_paper")
+    assert frozen.stage1_p_a is None and trained.gate is None
+    torch.testing.assert_close(trained.stage1_p_a, frozen.prompts[0])  # the same stage 1 (same seed)
+    assert not torch.equal(trained.prompts[0][:, :3], trained.stage1_p_a)  # stage 2 moved the prompt's copy
+    cat = Catalog(tmp_path / "cat")
+    back = load_prompts(cat, store_prompts(cat, trained), "clap_paper")
+    torch.testing.assert_close(back.stage1_p_a, trained.stage1_p_a)
+    assert load_prompts(cat, store_prompts(cat, frozen), "clap_paper").stage1_p_a is None

@@ -125,11 +125,14 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
         sub = held.data.subset(idx)
         with torch.no_grad():
             emb = model.embed(sub.batch(np.arange(len(sub))))
-            # stage 1's view: P_A with P_B left out, positions kept; when stage 2 trained P_A on, stage 1's own
-            # P_A is the one its gate stores
+            # stage 1's view: P_A with P_B left out, positions kept; when stage 2 trained P_A on, the pair keeps
+            # stage 1's own P_A beside its prompt (or, in files written before it did, its gate holds it)
             stage1_p_a = None
             if len(pair.prompts) == 2:
                 stage1_p_a, reserved = pair.prompts[0], pair.prompts[1].shape[1]
+            elif pair.stage1_p_a is not None:
+                stage1_p_a = pair.stage1_p_a
+                reserved = pair.prompts[0].shape[1] - stage1_p_a.shape[1]
             elif pair.d_star is not None and pair.gate is not None and pair.gate.prompt is not None:
                 stage1_p_a, reserved = pair.gate.prompt, pair.gate.n_reserved
             if stage1_p_a is not None:

@@ -21,6 +21,8 @@ def prompt_bytes(pair: PromptPair) -> bytes:
     tensors = {(_NAMES[i] if len(pair.prompts) == 2 else "P"): p.contiguous() for i, p in enumerate(pair.prompts)}
     if pair.d_star is not None:
         tensors["d_star"] = pair.d_star.contiguous()
+    if pair.stage1_p_a is not None:
+        tensors["stage1_P_A"] = pair.stage1_p_a.clone().contiguous()  # a gate may hold the same tensor
     metadata = {"method": pair.method}
     if pair.gate is not None:
         tensors.update({k: v.contiguous() for k, v in pair.gate.tensors().items()})
@@ -45,7 +47,8 @@ def load_prompts(catalog: Catalog, ref: FileRef, method: str) -> PromptPair:
     mixture = None
     if "mixture_weight" in tensors:
         mixture = PromptMixture.from_tensors(_metadata(data)["mixture_feature"], tensors)
-    return PromptPair(method, prompts, tensors.get("d_star"), gate=gate, mixture=mixture)
+    return PromptPair(method, prompts, tensors.get("d_star"), gate=gate, mixture=mixture,
+                      stage1_p_a=tensors.get("stage1_P_A"))
 
 
 def _metadata(data: bytes) -> dict[str, str]:

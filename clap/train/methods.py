@@ -30,6 +30,9 @@ class PromptPair:
     seconds: float = 0.0
     gate: Gate | None = None  # the per-frame application rule, when the settings ask for one
     mixture: PromptMixture | None = None  # conditions the last prompt on the frame, when the settings ask for one
+    # stage 1's P_A (1, m, d) when stage 2 trained P_A on, so the prompts no longer hold it: h(P_A) as stage 1 saw it
+    # stays inspectable (the report's embedding figure) whether or not a gate or mixture also keeps a copy
+    stage1_p_a: torch.Tensor | None = None
 
 
 def train_method(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings, method: str) -> PromptPair:
@@ -120,8 +123,9 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
         raise RuntimeError("the frozen planner's weights changed during prompt training")
     mixtures = reads.mixtures(trained, settings_list)
     share = (time.perf_counter() - t0) / n_configs
-    pairs = [PromptPair(method, p, d, config_losses, share, gate, mixture)
-             for p, d, config_losses, gate, mixture in zip(prompts, d_stars, losses, gates, mixtures)]
+    kept_p_as = stage1_p_as if settings_list[0].stage2_p_a == "trained" else [None] * n_configs
+    pairs = [PromptPair(method, p, d, config_losses, share, gate, mixture, p_a)
+             for p, d, config_losses, gate, mixture, p_a in zip(prompts, d_stars, losses, gates, mixtures, kept_p_as)]
     late = [s.apply_rule == "gate" and not e for s, e in zip(settings_list, early)]
     if any(late):
         pairs = [dataclasses.replace(pair, gate=train_gate(model, inputs, s, p_a, g)) if fit else pair
