@@ -39,6 +39,10 @@ ROUND9 = {"clap": ("clap_paper", {**LR, "batch_size": 8, "normalise_h": True, "a
 # varies
 ROUND14 = {"clap": ("clap_paper", {**ROUND10["clap"][1], "stage2_frames": "gate_accepted", "dir_margin": 0.1}),
            "soft_prompt_gated": ("soft_prompt", {**ROUND10["soft_prompt_gated"][1], "stage2_frames": "gate_accepted"})}
+# the presets round 20 fixed (round 14's plus P_A trained on in stage 2 for CLAP), which round 21 varies
+_R20_CLAP = {**ROUND14["clap"][1], "stage2_p_a": "trained"}
+ROUND20 = {"clap": ("clap_paper", _R20_CLAP), "soft_prompt_gated": ROUND14["soft_prompt_gated"],
+           "clap_no_stage1": ("clap_paper_no_stage1", _R20_CLAP), "clap_random_dir": ("clap_paper_random_dir", _R20_CLAP)}
 VARIANTS: dict[str, tuple[str, dict]] = {
     # the evaluated methods themselves (clap/train/presets.py), on the run's default budget
     **{name: (spec.recipe, dict(spec.changes)) for name, spec in METHOD_SPECS.items()
@@ -114,6 +118,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        if name == "clap" or "margin" not in tag},
     # round 15: a lower bar for stage 2's frames than for deployment (round 14's presets plus stage2_threshold)
     "clap_r14": ROUND14["clap"],
+    **{f"{name}_r20": spec for name, spec in ROUND20.items()},
     "soft_prompt_gated_r14": ROUND14["soft_prompt_gated"],
     **{f"{name}_s2t{t}": (recipe, {**changes, "stage2_threshold": t}) for t in (0.3, 0.5, 0.7)
        for name, (recipe, changes) in ROUND14.items()},
@@ -144,14 +149,14 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "clap_no_stage1_trainA": ("clap_paper_no_stage1", {**ROUND14["clap"][1], "stage2_p_a": "trained"}),
     # round 21: the trained prompt conditioned on the frame, plus a per-frame mixture of K basis prompts weighted by
     # the frame's visual-row mean, or (s1) by h(P_A) as stage 1 reads it
-    **{f"{name}_mix{k}{tag}": (METHOD_SPECS[name].recipe, {**dict(METHOD_SPECS[name].changes), "prompt_mixture": k,
-                                                          "mixture_feature": feature})
+    **{f"{name}_mix{k}{tag}": (ROUND20[name][0], {**ROUND20[name][1], "prompt_mixture": k,
+                                                 "mixture_feature": feature})
        for k in (2, 4, 8) for tag, feature in (("", "visual"), ("s1", "stage1"))
        for name in ("clap", "soft_prompt_gated", "clap_no_stage1", "clap_random_dir")},
     # ... and without the gate: the prompts on every frame, L_plan on every training frame (hard and normal), so the
     # mixture itself has to learn to leave normal frames alone
-    **{f"{name.removesuffix('_gated')}_open{suffix}": (METHOD_SPECS[name].recipe, {
-        **{k: v for k, v in METHOD_SPECS[name].changes if k not in ("apply_rule", "gate_threshold", "stage2_frames")},
+    **{f"{name.removesuffix('_gated')}_open{suffix}": (ROUND20[name][0], {
+        **{k: v for k, v in ROUND20[name][1].items() if k not in ("apply_rule", "gate_threshold", "stage2_frames")},
         "plan_frames": "all", **mix})
        for suffix, mix in (("", {}), ("_mix4", {"prompt_mixture": 4}), ("_mix8", {"prompt_mixture": 8}),
                            ("_mix4s1", {"prompt_mixture": 4, "mixture_feature": "stage1"}))

@@ -70,8 +70,8 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
     jobs = plan_jobs(["r1", "r2"], list(EVAL_METHODS), [0, 1, 2], "trainval")
     by = pd.DataFrame([{"method": j.method, "scope": j.scope, "seed": j.seed} for j in jobs])
     counts = by.groupby("method").size().to_dict()
-    per_roadblock = ("soft_prompt", "soft_prompt_gated", "clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir",
-                     "clap", "clap_no_stage1", "clap_random_dir")
+    per_roadblock = ("soft_prompt", "soft_prompt_gated", "soft_prompt_mixture", "clap_paper", "clap_paper_no_stage1",
+                     "clap_paper_random_dir", "clap", "clap_no_stage1", "clap_random_dir", "clap_gated")
     assert counts == {"frozen": 2, "notice": 2, "merged": 3, "clap_merged": 3, **{m: 6 for m in per_roadblock}}
     assert set(by[by.method.isin(["merged", "clap_merged"])].scope) == {MERGED}
     assert len(set(jobs)) == len(jobs)
@@ -143,7 +143,7 @@ def test_roadblocks_of_the_train_pool_need_both_classes_in_train_and_a_held_out_
     assert roadblocks_of(part, roles) == []
 
 
-def test_the_cli_and_the_demo_default_to_clap_with_its_ablations_and_the_gated_soft_prompt():
+def test_the_cli_and_the_demo_default_to_clap_with_its_ablations_and_the_soft_prompt_given_its_rule():
     import inspect
 
     from clap.train.presets import DEFAULT_METHODS
@@ -152,7 +152,7 @@ def test_the_cli_and_the_demo_default_to_clap_with_its_ablations_and_the_gated_s
 
     assert tuple(MethodsOpt.default.split(",")) == DEFAULT_METHODS
     assert inspect.signature(demo_flow.fn).parameters["methods"].default == DEFAULT_METHODS
-    assert {"clap", "clap_no_stage1", "clap_random_dir", "soft_prompt", "soft_prompt_gated", "frozen"} <= set(
+    assert {"clap", "clap_no_stage1", "clap_random_dir", "soft_prompt", "soft_prompt_mixture", "frozen"} <= set(
         DEFAULT_METHODS) and set(DEFAULT_METHODS) <= set(EVAL_METHODS)
 
 
@@ -165,9 +165,14 @@ def test_a_method_changes_how_it_trains_but_never_the_shared_budget():
     for method in EVAL_METHODS:
         s = PromptJob("r1", method, 2, "trainval").settings(base)
         assert (s.m, s.n, s.stage1_epochs, s.stage2_epochs, s.seed) == (4, 6, 3, 5, 2), method
-    clap, soft = (PromptJob("r1", m, 0, "trainval").settings(base) for m in ("clap", "soft_prompt_gated"))
-    # the gated soft prompt gets clap's rule and optimiser
-    assert soft.apply_rule == clap.apply_rule == "gate" and (soft.lr, soft.batch_size) == (clap.lr, clap.batch_size)
+    clap, soft, clap_gated, soft_gated = (PromptJob("r1", m, 0, "trainval").settings(base) for m in (
+        "clap", "soft_prompt_mixture", "clap_gated", "soft_prompt_gated"))
+    # the soft prompt gets clap's frame-conditioned prompt, frames and optimiser; the gated pair shares the gate
+    assert soft.prompt_mixture == clap.prompt_mixture > 0 and soft.plan_frames == clap.plan_frames == "all"
+    assert (soft.lr, soft.batch_size, soft.init_scale) == (clap.lr, clap.batch_size, clap.init_scale)
+    assert soft.apply_rule == clap.apply_rule == "always"
+    assert soft_gated.apply_rule == clap_gated.apply_rule == "gate"
+    assert (soft_gated.gate_threshold, soft_gated.stage2_frames) == (clap_gated.gate_threshold, clap_gated.stage2_frames)
     assert PromptJob("r1", "clap_paper", 0, "trainval").settings(base) == base
     assert METHOD_SPECS["clap_merged"].merged and METHOD_SPECS["clap_merged"].changes == METHOD_SPECS["clap"].changes
     with pytest.raises(ValueError, match="budget"):

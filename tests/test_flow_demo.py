@@ -78,7 +78,9 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
     # each method trained with its own changes on top of the run's shared budget
     clap_settings = json.loads(prompts[prompts.method == "clap"].settings_json.iloc[0])
     paper_settings = json.loads(prompts[prompts.method == "clap_paper"].settings_json.iloc[0])
-    assert clap_settings["apply_rule"] == "gate" and paper_settings["apply_rule"] == "always"
+    assert clap_settings["prompt_mixture"] > 0 and paper_settings["prompt_mixture"] == 0
+    gated_settings = json.loads(prompts[prompts.method == "clap_gated"].settings_json.iloc[0])
+    assert gated_settings["apply_rule"] == "gate" and paper_settings["apply_rule"] == "always"
     assert (clap_settings["m"], clap_settings["stage2_epochs"]) == (paper_settings["m"], paper_settings["stage2_epochs"])
     assert (prompts.backbone_hash == run.planner.backbone_hash).all()
     assert run.clap.trained == len(run.clap.job_states)
@@ -125,7 +127,7 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
     doc = json.loads(result.output.strip().splitlines()[-1])
     assert set(doc) == {"methods", "gates"} and set(doc["methods"]) == set(EVAL_METHODS)
     # the gated methods, and only those, report the rule's hit rates on the test labels
-    assert set(doc["gates"]) == {"soft_prompt_gated", "clap_merged", "clap", "clap_no_stage1", "clap_random_dir"}
+    assert set(doc["gates"]) == {"soft_prompt_gated", "clap_gated"}
     for rates in doc["gates"].values():
         assert 0 <= rates["hard_on"] <= 1 and 0 <= rates["normal_on"] <= 1
     for name, entry in doc["methods"].items():
