@@ -113,7 +113,7 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
     frozen = predict_frames(model, held.data, None, layer)
     paths = [figures.embedding_by_roadblock(frozen.readout, held.data.roadblock_ids, out / "embedding_roadblocks.png",
                                             f"frozen planner: readout h at layer {layer} of {split} frames, PCA")]
-    panels, views = [], {"frozen h": [], f"h(P_A) of {method}": []}
+    panels, views = [], {"frozen h": [], f"h(P_A) of {method}": [], f"prompt mixture of {method}": []}
     for rb in roadblocks:
         idx = held.where(rb)
         pair_ref = refs.get(rb, refs.get(MERGED))
@@ -138,6 +138,9 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
             if stage1_p_a is not None:
                 h_a = stage1_view(model, emb, stage1_p_a, reserved, layer).numpy()
                 views[f"h(P_A) of {method}"].append((rb, h_a, hard))
+            if pair.mixture is not None:  # each frame's weights on the basis prompts: the prompt it was given
+                coeff = pair.mixture.coefficients(pair.mixture.features(model, emb, None)).numpy()
+                views[f"prompt mixture of {method}"].append((rb, coeff, hard))
         if hard.any():
             with_prompts = predict_frames(model, sub, pair, layer)
             hard_idx = np.flatnonzero(hard)
@@ -207,6 +210,9 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
                f"frozen red, {figure_method} blue.", "", "![trajectories](trajectories.png)", ""]
     if "embedding_roadblocks.png" in names:
         md += ["## Hidden states", "", "![by roadblock](embedding_roadblocks.png)", "",
+               f"Per roadblock, challenging vs normal {split} frames by PCA: the frozen readout, and where "
+               f"`{figure_method}` has them, h(P_A) as its stage 1 reads it and each frame's weights on the basis "
+               "prompts of its frame-conditioned prompt.", "",
                "![challenging vs normal](embedding_challenging.png)", ""]
     path = out / "report.md"
     path.write_text("\n".join(md))

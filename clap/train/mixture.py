@@ -43,7 +43,14 @@ class PromptMixture:
 
     def prompt_rows(self, base: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """(B, r, d) the rows each frame gets: ``base`` (1, r, d) plus its mixture of the basis prompts."""
-        return mixed_prompt(base, self.weight, self.basis, (features.float() - self.mean) / self.std)
+        return mixed_prompt(base, self.weight, self.basis, self._standardised(features))
+
+    def coefficients(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, K) how much of each basis prompt each frame gets (the report draws them)."""
+        return self._standardised(features) @ self.weight
+
+    def _standardised(self, features: torch.Tensor) -> torch.Tensor:
+        return (features.float() - self.mean) / self.std
 
     def tensors(self) -> dict[str, torch.Tensor]:
         out = {"mixture_weight": self.weight, "mixture_basis": self.basis, "mixture_mean": self.mean,
