@@ -104,7 +104,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
         if settings_list[0].stage2_p_a == "trained":  # shared by the batch (stages.SHARED_FIELDS)
             if h_refs is None:  # the ablations: h(P_A) for L_reg all the same
                 h_refs = readouts_without_b(model, inputs, p_as, settings_list[0])
-            # one prompt of m + n rows that starts as [P_A, fresh P_B]; stage 1's P_A stays with the gate
+            # one prompt of m + n rows that starts as [P_A, fresh P_B]; the pair keeps stage 1's P_A beside it
             ps, logs, trained = stage2_batched(model, inputs, None, d_stars, settings_list, gens, lambda_dirs,
                                                [s.lambda_reg for s in settings_list], h_refs=h_refs,
                                                train_masks=masks, leads=p_as, mixture_features=reads.features)
