@@ -125,6 +125,7 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
         sub = held.data.subset(idx)
         with torch.no_grad():
             emb = model.embed(sub.batch(np.arange(len(sub))))
+            cache = model.cache_prefix(emb)  # one prefix pass for both views below
             # stage 1's view: P_A with P_B left out, positions kept; when stage 2 trained P_A on, the pair keeps
             # stage 1's own P_A beside its prompt (or, in files written before it did, its gate holds it)
             stage1_p_a = None
@@ -136,10 +137,10 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
             elif pair.d_star is not None and pair.gate is not None and pair.gate.prompt is not None:
                 stage1_p_a, reserved = pair.gate.prompt, pair.gate.n_reserved
             if stage1_p_a is not None:
-                h_a = stage1_view(model, emb, stage1_p_a, reserved, layer).numpy()
+                h_a = stage1_view(model, emb, stage1_p_a, reserved, layer, cache=cache).numpy()
                 views[f"h(P_A) of {method}"].append((rb, h_a, hard))
             if pair.mixture is not None:  # each frame's weights on the basis prompts: the prompt it was given
-                coeff = pair.mixture.coefficients(pair.mixture.features(model, emb, None)).numpy()
+                coeff = pair.mixture.coefficients(pair.mixture.features(model, emb, cache)).numpy()
                 views[f"prompt mixture of {method}"].append((rb, coeff, hard))
         if hard.any():
             with_prompts = predict_frames(model, sub, pair, layer)

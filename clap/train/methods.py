@@ -13,8 +13,8 @@ from clap.planner.reference import ReferencePlanner
 from clap.train.gate import Gate, fit_gate
 from clap.train.mixture import PromptMixture
 from clap.train.settings import ClapSettings
-from clap.train.stages import (RoadblockInputs, check_batchable, directions, init_prompt, random_directions,
-                               readouts_without_b, stage1_batched, stage1_features, stage2_batched)
+from clap.train.stages import (RoadblockInputs, check_batchable, directions, frame_feature, init_prompt,
+                               random_directions, readouts_without_b, stage1_batched, stage1_features, stage2_batched)
 
 METHODS = ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt")
 
@@ -121,7 +121,7 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
             config_losses["stage2_frames"] = [float(mask.sum())]
     if model.weights_hash() != before:
         raise RuntimeError("the frozen planner's weights changed during prompt training")
-    mixtures = reads.mixtures(trained, settings_list)
+    mixtures = reads.mixtures(trained)
     share = (time.perf_counter() - t0) / n_configs
     kept_p_as = stage1_p_as if settings_list[0].stage2_p_a == "trained" else [None] * n_configs
     pairs = [PromptPair(method, p, d, config_losses, share, gate, mixture, p_a)
@@ -137,38 +137,37 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
 
 @dataclass(frozen=True)
 class _MixtureReads:
-    """What each configuration's prompt mixture reads: its (N, d_f) training-frame features (None for the whole
-    batch: constant prompts, or the visual rows, which stage 2 reads itself), and the P_A a stage-1 feature is read
-    with at deployment."""
+    """What each configuration's prompt mixture reads, once for training and as stored for deployment: per
+    configuration (feature, the P_A a stage-1 feature is read with, P_B rows reserved behind it), and the (N, d_f)
+    training-frame features read that way (None: constant prompts)."""
 
+    reads: list[tuple[str, torch.Tensor | None, int]]
     features: list[torch.Tensor] | None
-    prompts: list[torch.Tensor | None]
+    layer: int
 
-    def mixtures(self, trained: list, settings_list: list[ClapSettings]) -> list[PromptMixture | None]:
-        return [None if t is None else PromptMixture(
-            t.weight, t.basis, t.mean, t.std, s.layer,
-            "visual" if s.mixture_feature == "visual" else f"stage1_{s.stage1_readout}", p,
-            0 if s.mixture_feature == "visual" else s.n)
-            for t, s, p in zip(trained, settings_list, self.prompts)]
+    def mixtures(self, trained: list) -> list[PromptMixture | None]:
+        return [None if t is None else PromptMixture(t.weight, t.basis, t.mean, t.std, self.layer, feature, p_a, n)
+                for t, (feature, p_a, n) in zip(trained, self.reads)]
 
 
 def _mixture_reads(model: ReferencePlanner, inputs: RoadblockInputs, settings_list: list[ClapSettings],
                    p_as: list[torch.Tensor | None]) -> _MixtureReads:
-    """Each configuration's mixture features: the visual rows' mean, or h(P_A) as stage 1 reads it with ``p_as``."""
-    if not settings_list[0].prompt_mixture or all(s.mixture_feature == "visual" for s in settings_list):
-        return _MixtureReads(None, [None] * len(settings_list))
-    features, prompts = [], []
+    """Each configuration's mixture feature: the visual rows' mean, or h(P_A) as stage 1 reads it with ``p_as``."""
+    layer = settings_list[0].layer  # shared by the batch (stages.SHARED_FIELDS)
+    reads: list[tuple[str, torch.Tensor | None, int]] = []
     for s, p_a in zip(settings_list, p_as):
         if s.mixture_feature == "visual":
-            features.append(inputs.cache.visual[s.layer])
-            prompts.append(None)
-            continue
-        if p_a is None:
+            reads.append(("visual", None, 0))
+        elif p_a is None:
             raise ValueError("mixture_feature='stage1' for the soft prompt reads the P_A of its gate: it needs "
                              "apply_rule='gate' with gate_feature='stage1' and a gate's stage2_frames")
-        features.append(stage1_features(model, inputs, p_a, s))
-        prompts.append(p_a)
-    return _MixtureReads(features, prompts)
+        else:
+            reads.append((f"stage1_{s.stage1_readout}", p_a, s.n))
+    if not settings_list[0].prompt_mixture:
+        return _MixtureReads(reads, None, layer)
+    # the very reader the stored mixture uses at deployment (the gate's too), on the cached training frames
+    features = [frame_feature(model, inputs.emb, inputs.cache, feature, layer, p_a, n) for feature, p_a, n in reads]
+    return _MixtureReads(reads, features, layer)
 
 
 def _gate_and_mask(model: ReferencePlanner, inputs: RoadblockInputs, settings: ClapSettings,
