@@ -161,6 +161,14 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        for suffix, mix in (("", {}), ("_mix4", {"prompt_mixture": 4}), ("_mix8", {"prompt_mixture": 8}),
                            ("_mix4s1", {"prompt_mixture": 4, "mixture_feature": "stage1"}))
        for name in ("clap", "soft_prompt_gated", "clap_no_stage1", "clap_random_dir")},
+    # round 22: what the mixture reads (the frozen planner's readout, which has also read the ego status and history;
+    # both; the visual rows at the last block), and an L2 penalty on its weights, for the current presets
+    **{f"{name}_{tag}": (METHOD_SPECS[name].recipe, {**dict(METHOD_SPECS[name].changes), **extra})
+       for tag, extra in {"readout": {"mixture_feature": "readout"},
+                          "vreadout": {"mixture_feature": "visual_readout"},
+                          "mixblock2": {"mixture_layer": 2}, "readout2": {"mixture_feature": "readout", "mixture_layer": 2},
+                          **{f"mixl2{x}": {"mixture_l2": x} for x in (1e-3, 1e-2, 1e-1)}}.items()
+       for name in ("clap", "soft_prompt_mixture", "clap_no_stage1", "clap_random_dir")},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},
@@ -228,10 +236,16 @@ def print_table(outputs, roadblocks, names: list[str], seeds: list[int], planner
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
           f"{planner.backbone_hash}; validation split: {n_hard} hard + {n_norm} normal frames of {len(roadblocks)} "
           f"roadblocks; seeds {seeds}; {len(outputs)} jobs in {wall:.0f} s ({workers} workers)")
-    print(f"frozen: hard {f_hard:.3f}, normal {f_norm:.3f}\n")
-    print("| variant | hard ADE | normal ADE | hard vs frozen | normal vs frozen | gate: hard on / normal on "
-          "| s per job |")
-    print("|---|---|---|---|---|---|---|")
+    # the roadblock holding the largest share of the frozen planner's normal-frame error can carry the normal column
+    # alone (docs/method.md, round 21), so the table also gives the normal frames of every other roadblock
+    heavy = max(roadblocks, key=lambda rb: sum(r.ade * r.n_frames for r in outputs[("frozen", rb, 0)][0].rows
+                                               if r.subset == "normal"))
+    rest = [rb for rb in roadblocks if rb != heavy]
+    f_rest, _ = totals(outputs, rest, "frozen", 0, "normal")
+    print(f"frozen: hard {f_hard:.3f}, normal {f_norm:.3f}, normal without {heavy} {f_rest:.3f}\n")
+    print(f"| variant | hard ADE | normal ADE | hard vs frozen | normal vs frozen | normal without {heavy} vs frozen "
+          "| gate: hard on / normal on | s per job |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in names:
         hard = [totals(outputs, roadblocks, name, s, "hard")[0] for s in seeds]
         norm = [totals(outputs, roadblocks, name, s, "normal")[0] for s in seeds]
@@ -241,8 +255,9 @@ def print_table(outputs, roadblocks, names: list[str], seeds: list[int], planner
         if VARIANTS[name][1].get("apply_rule") == "gate":
             gate = f"{np.mean(on_h) / n_hard:.0%} / {np.mean(on_n) / n_norm:.0%}"
         secs = np.mean([outputs[(name, rb, s)][1] for rb in roadblocks for s in seeds])
+        norm_rest = np.mean([totals(outputs, rest, name, s, "normal")[0] for s in seeds])
         print(f"| {name} | {np.mean(hard):.3f} | {np.mean(norm):.3f} | {np.mean(hard) / f_hard:.2f}x | "
-              f"{np.mean(norm) / f_norm:.2f}x | {gate} | {secs:.0f} |", flush=True)
+              f"{np.mean(norm) / f_norm:.2f}x | {norm_rest / f_rest:.2f}x | {gate} | {secs:.0f} |", flush=True)
     print("\nper roadblock (hard / normal vs frozen, seed mean):")
     for rb in roadblocks:
         fh = next((r.ade for r in outputs[("frozen", rb, 0)][0].rows if r.subset == "hard"), float("nan"))

@@ -47,7 +47,8 @@ MIXTURE = [dataclasses.replace(BASE, seed=1, prompt_mixture=2),
            dataclasses.replace(BASE, seed=9, prompt_mixture=2, lr=3e-3, apply_rule="gate",
                                stage2_frames="gate_accepted"),
            dataclasses.replace(BASE, seed=4, prompt_mixture=2, mixture_feature="stage1", apply_rule="gate",
-                               stage2_frames="gate_accepted")]
+                               stage2_frames="gate_accepted"),
+           dataclasses.replace(BASE, seed=5, prompt_mixture=2, mixture_feature="visual_readout", mixture_l2=0.1)]
 MIXTURE_TRAINED_A = [dataclasses.replace(s, stage2_p_a="trained") for s in MIXTURE]
 
 

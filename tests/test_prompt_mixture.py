@@ -61,30 +61,36 @@ def test_a_mixture_fits_frames_a_constant_prompt_cannot(setup, method):
     assert mixed.losses["plan"][-1] < 0.95 * constant.losses["plan"][-1]
 
 
-@pytest.mark.parametrize("method,feature", [("clap_paper", "visual"), ("clap_paper", "stage1"),
-                                            ("soft_prompt", "stage1")])
-def test_prediction_gives_each_frame_its_own_rows_and_survives_the_catalog(setup, tmp_path, method, feature):
+@pytest.mark.parametrize("method,feature,block", [("clap_paper", "visual", None), ("clap_paper", "stage1", None),
+                                                  ("soft_prompt", "stage1", None), ("clap_paper", "readout", None),
+                                                  ("soft_prompt", "visual_readout", 1), ("clap_paper", "readout", 1)])
+def test_prediction_gives_each_frame_its_own_rows_and_survives_the_catalog(setup, tmp_path, method, feature, block):
     model, data, inputs, future = setup
-    settings = dataclasses.replace(FAST, prompt_mixture=2, mixture_feature=feature)
+    settings = dataclasses.replace(FAST, prompt_mixture=2, mixture_feature=feature, mixture_layer=block)
     if method == "clap_paper":
         settings = dataclasses.replace(settings, stage2_p_a="trained")
-    else:  # the soft prompt's stage-1 feature reads the P_A of its early gate
+    elif feature == "stage1":  # the soft prompt's stage-1 feature reads the P_A of its early gate
         settings = dataclasses.replace(settings, apply_rule="gate", stage2_frames="gate_accepted")
     pair = train_method(model, inputs, settings, method)
     data = dataclasses.replace(data, future=future)
     got = predict_frames(model, data, dataclasses.replace(pair, gate=None), settings.layer)
+    layer = settings.layer if block is None else block
+    assert pair.mixture.layer == layer
     with torch.no_grad():  # by hand: each frame's rows from its own inputs, one frame at a time
         emb = model.embed(data.batch(np.arange(N)))
-        if feature == "visual":
-            assert pair.mixture.feature == "visual" and pair.mixture.prompt is None
-            feats = model.cache_prefix(emb).visual[settings.layer]
+        if feature != "stage1":  # the frame's own rows, with no prompt; the readout from the full forward
+            assert pair.mixture.feature == feature and pair.mixture.prompt is None
+            parts = {"visual": model.cache_prefix(emb).visual[layer],
+                     "readout": model.run(emb, [], layer=layer).readout}
+            feats = torch.cat([parts[f] for f in feature.split("_")], dim=1)
+            assert pair.mixture.weight.shape[0] == feats.shape[1]
         else:  # h(P_A) with stage 1's P_A: the gate's, which CLAP's trained-on prompt no longer equals
             assert pair.mixture.feature == "stage1_suffix"
             p_a = pair.gate.prompt if pair.gate is not None else None
             if p_a is not None:
                 torch.testing.assert_close(pair.mixture.prompt, p_a)
             assert not torch.equal(pair.mixture.prompt, pair.prompts[0][:, :settings.m])
-            feats = stage1_view(model, emb, pair.mixture.prompt, settings.n, settings.layer)
+            feats = stage1_view(model, emb, pair.mixture.prompt, settings.n, layer)
         rows = pair.mixture.prompt_rows(pair.prompts[0], feats)
         assert not torch.allclose(rows[0], rows[1])
         want = torch.stack([model.run(model.embed(data.batch([i])), [rows[i:i + 1]]).trajectory[0] for i in range(N)])
@@ -106,9 +112,22 @@ def test_mixture_settings_are_checked(setup):
         ClapSettings(prompt_mixture=2, deep_prompt=True)
     with pytest.raises(ValueError, match="mixture_feature needs"):
         ClapSettings(mixture_feature="stage1")
+    for bad in ({"mixture_layer": 1}, {"mixture_l2": 0.1}):
+        with pytest.raises(ValueError, match="need prompt_mixture"):
+            ClapSettings(**bad)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        ClapSettings(prompt_mixture=2, mixture_l2=-1.0)
     with pytest.raises(ValueError, match="P_A of its gate"):  # the soft prompt alone has no P_A to read with
         train_method(model, inputs, dataclasses.replace(FAST, prompt_mixture=2, mixture_feature="stage1"),
                      "soft_prompt")
     with pytest.raises(ValueError, match="stage2_batched"):
         stage2(model, inputs, None, None, dataclasses.replace(FAST, prompt_mixture=2), torch.Generator(), 0.0, 0.0,
                rows=4)
+
+
+def test_the_l2_penalty_holds_the_mixture_weights_back(setup):
+    model, _, inputs, _ = setup
+    settings = dataclasses.replace(FAST, stage2_epochs=20, lr=1e-1, prompt_mixture=4)
+    free = train_method(model, inputs, settings, "soft_prompt").mixture.weight.norm()
+    held = train_method(model, inputs, dataclasses.replace(settings, mixture_l2=10.0), "soft_prompt").mixture.weight
+    assert held.norm() < 0.5 * free

@@ -152,12 +152,13 @@ class _MixtureReads:
 
 def _mixture_reads(model: ReferencePlanner, inputs: RoadblockInputs, settings_list: list[ClapSettings],
                    p_as: list[torch.Tensor | None]) -> _MixtureReads:
-    """Each configuration's mixture feature: the visual rows' mean, or h(P_A) as stage 1 reads it with ``p_as``."""
-    layer = settings_list[0].layer  # shared by the batch (stages.SHARED_FIELDS)
+    """Each configuration's mixture feature: read from the frame's rows alone (the visual rows' mean, the frozen
+    readout, or both), or h(P_A) as stage 1 reads it with ``p_as``."""
+    layer = settings_list[0].mixture_block  # shared by the batch (stages.SHARED_FIELDS)
     reads: list[tuple[str, torch.Tensor | None, int]] = []
     for s, p_a in zip(settings_list, p_as):
-        if s.mixture_feature == "visual":
-            reads.append(("visual", None, 0))
+        if s.mixture_feature != "stage1":  # the frame's own rows, with no prompt
+            reads.append((s.mixture_feature, None, 0))
         elif p_a is None:
             raise ValueError("mixture_feature='stage1' for the soft prompt reads the P_A of its gate: it needs "
                              "apply_rule='gate' with gate_feature='stage1' and a gate's stage2_frames")

@@ -65,8 +65,20 @@ class ClapSettings:
     prompt_mixture: int = 0
     # what the mixture's weights read: the frame's visual-row mean at the readout block, or h(P_A) as stage 1 reads it
     # (with stage 1's P_A; for the soft prompt, the P_A its early gate reads)
-    mixture_feature: Literal["visual", "stage1"] = "visual"
+    # "readout" is the frozen planner's own h at that block (no prompt): unlike the visual rows it has also read the
+    # suffix (command, ego status, history), so it knows the speed a timing roadblock turns on; unlike h(P_A) nothing
+    # was trained to separate the training frames with it. "visual_readout" concatenates the two
+    mixture_feature: Literal["visual", "stage1", "readout", "visual_readout"] = "visual"
+    # the block the mixture's feature is read at (None: the readout block `layer`)
+    mixture_layer: int | None = None
+    # L2 penalty on the mixture's (standardised) weights, added to stage 2's objective at every step
+    mixture_l2: float = 0.0
     seed: int = 0
+
+    @property
+    def mixture_block(self) -> int:
+        """The block the prompt mixture's feature is read at."""
+        return self.layer if self.mixture_layer is None else self.mixture_layer
 
     def __post_init__(self) -> None:
         if self.m < 1 or self.n < 0 or self.k_dirs < 1:
@@ -83,6 +95,10 @@ class ClapSettings:
             raise ValueError("prompt_mixture must be >= 0")
         if self.mixture_feature != "visual" and not self.prompt_mixture:
             raise ValueError("mixture_feature needs prompt_mixture > 0")
+        if (self.mixture_layer is not None or self.mixture_l2) and not self.prompt_mixture:
+            raise ValueError("mixture_layer and mixture_l2 need prompt_mixture > 0")
+        if self.mixture_l2 < 0 or (self.mixture_layer is not None and self.mixture_layer < 0):
+            raise ValueError("mixture_l2 and mixture_layer must be >= 0")
         if self.prompt_mixture and self.deep_prompt:
             raise ValueError("prompt_mixture needs input prompts (deep_prompt=False)")
         if self.stage1_keep < 0:

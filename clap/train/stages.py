@@ -37,7 +37,7 @@ from clap.train.supcon import supcon_loss
 # What every configuration of one batched run must agree on: the prompt shapes and positions, the readout, and the
 # number and size of steps (anything else is applied per configuration to its own slice of the batch)
 SHARED_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size", "layer", "stage1_readout", "deep_prompt",
-                 "stage2_p_a", "prompt_mixture")
+                 "stage2_p_a", "prompt_mixture", "mixture_layer")
 
 
 @dataclass(frozen=True)
@@ -212,11 +212,20 @@ def stage1_view(model: ReferencePlanner, emb: Embedded, p_a: torch.Tensor, n_res
 @torch.no_grad()
 def frame_feature(model: ReferencePlanner, emb: Embedded, cache: PrefixCache | None, feature: str, layer: int,
                   prompt: torch.Tensor | None = None, n_reserved: int = 0) -> torch.Tensor:
-    """(B, d) a per-frame rule's input from the frame's own inputs: the mean of its visual rows at block ``layer``
-    (``feature="visual"``), or h(P_A) as stage 1 reads it with the stored ``prompt`` (``"stage1_suffix"`` or
+    """(B, d_f) a per-frame rule's input from the frame's own inputs: the mean of its visual rows at block ``layer``
+    (``feature="visual"``), the frozen planner's readout there with no prompt (``"readout"``), both concatenated
+    (``"visual_readout"``), or h(P_A) as stage 1 reads it with the stored ``prompt`` (``"stage1_suffix"`` or
     ``"stage1_prompt_rows"``). The gate and the prompt mixture share it."""
-    if feature == "visual":
-        return (cache if cache is not None else model.cache_prefix(emb)).visual[layer]
+    if feature in ("visual", "readout", "visual_readout"):
+        cache = cache if cache is not None else model.cache_prefix(emb)
+        parts = []
+        if feature != "readout":
+            parts.append(cache.visual[layer])
+        if feature != "visual":
+            parts.append(model.run(emb, [], layer=layer, cache=cache, readout_only=True).readout)
+        return torch.cat(parts, dim=1)
+    if not feature.startswith("stage1_"):
+        raise ValueError(f"unknown frame feature {feature!r}")
     return stage1_view(model, emb, prompt, n_reserved, layer, feature.removeprefix("stage1_"), cache)
 
 
@@ -444,7 +453,7 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
         # features no prompt being trained can change, standardised on the training frames; the weights start at
         # zero, so each frame starts with the constant prompt
         if mixture_features is None:
-            mixture_features = [inputs.cache.visual[shared.layer]] * len(settings_list)
+            mixture_features = [inputs.cache.visual[shared.mixture_block]] * len(settings_list)
         stats = [feature_stats(f) for f in mixture_features]
         fixed = dataclasses.replace(fixed, mixture_z=[(f.float() - mean) / std
                                                       for f, (mean, std) in zip(mixture_features, stats)])
@@ -462,7 +471,11 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
             per_config = stage2_step_losses(model, inputs, p_as, p_bs, settings_list, idx_per_config, fixed,
                                             mixtures=mixtures)
             opt.zero_grad(set_to_none=True)
-            _sum([terms[0] for terms in per_config]).backward()
+            objective = [terms[0] for terms in per_config]
+            if mixtures is not None:
+                objective = [t + s.mixture_l2 * w.pow(2).sum() if s.mixture_l2 else t
+                             for t, (w, _), s in zip(objective, mixtures, settings_list)]
+            _sum(objective).backward()
             opt.step()
             for config_sums, config_weights, terms, idx, mask, s in zip(sums, weights, per_config, idx_per_config,
                                                                          masks, settings_list):
