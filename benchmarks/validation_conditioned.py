@@ -8,7 +8,12 @@ Variants, all starting from the constant prompt:
 - ``shared``: plus one offset for all rows, an MLP (d -> 32 -> d, output layer at zero) of the frame's
   standardised visual-row mean at block 0;
 - ``rows``/``rows8``: plus an offset per row from an MLP (d -> 32 or 8 -> rows * d);
-- ``basisK``: plus a mixture of K basis prompts weighted linearly by that feature (what ``prompt_mixture`` trains).
+- ``basisK``: plus a mixture of K basis prompts weighted linearly by that feature (what ``prompt_mixture`` trains);
+- a ``deep`` prefix (``deepconst``, ``deepbasisK``): the prompt, and the basis prompts, have rows of their own at the
+  input of every block (prefix tuning), not only at block 0's;
+- a ``cams`` suffix: the feature also holds each camera's mean patch embedding at the input, so the weights can see
+  which camera (and so which side) a change comes from; ``cols``: that, plus the front camera's patches pooled in
+  four groups of columns (left to right).
 
 Usage: python benchmarks/validation_conditioned.py --workdir demo_data --variants const,basis4,rows --seeds 0 --epochs 150
 """
@@ -35,33 +40,58 @@ def _one(args):
     from clap.train.stages import _ade
 
     workdir, rb, variant, seed, epochs = args
+    label = variant
     train_all = variant.endswith("_all")
     variant = variant.removesuffix("_all")
+    cols = variant.endswith("cols")  # cams, with the front camera's patches also pooled in four column groups
+    variant = variant.removesuffix("cols") + ("cams" if cols else "")
+    cams = variant.endswith("cams")
+    variant = variant.removesuffix("cams")
+    deep = variant.startswith("deep")
+    variant = variant.removeprefix("deep")
     setup = validation_setup(Path(workdir))
     model = setup.model
     tr, va = setup.inputs(rb)
     g = torch.Generator().manual_seed(seed)
     d, rows = model.d_model, 100
-    prompt = torch.nn.Parameter(torch.randn(1, rows, d, generator=g) * 0.1)
+    shape = (model.n_layers, rows, d) if deep else (rows, d)
+    size = int(torch.tensor(shape).prod())
+    prompt = torch.nn.Parameter(torch.randn(1, *shape, generator=g) * 0.1)
     params = [prompt]
+    n_cams = 4  # CAM_F0 and the three side cameras, in the order the prefix holds their patches
+    d_f = d * (1 + n_cams + (4 if cols else 0)) if cams else d
     if variant.startswith("basis"):
         k = int(variant[5:])
-        w_a = torch.nn.Parameter(torch.zeros(d, k))
-        basis = torch.nn.Parameter(torch.randn(k, rows * d, generator=g) * 0.1)
+        w_a = torch.nn.Parameter(torch.zeros(d_f, k))
+        basis = torch.nn.Parameter(torch.randn(k, size, generator=g) * 0.1)
         params += [w_a, basis]
     elif variant != "const":
         hidden = 8 if variant == "rows8" else 32
-        w1 = torch.nn.Parameter(torch.randn(d, hidden, generator=g) / d ** 0.5)
-        w2 = torch.nn.Parameter(torch.zeros(hidden, d if variant == "shared" else rows * d))
+        w1 = torch.nn.Parameter(torch.randn(d_f, hidden, generator=g) / d_f ** 0.5)
+        w2 = torch.nn.Parameter(torch.zeros(hidden, d if variant == "shared" else size))
         params += [w1, w2]
-    mu, sd = tr.cache.visual[0].mean(0), tr.cache.visual[0].std(0).clamp_min(1e-6)
 
-    def rows_for(cache, b):
+    def feature(emb, cache):
+        if not cams:
+            return cache.visual[0]
+        cfg = model.cfg
+        n_front = (cfg.front_hw[0] // cfg.patch) * (cfg.front_hw[1] // cfg.patch)
+        side = emb.prefix[:, 1 + n_front:].view(len(emb.prefix), 3, -1, d).mean(dim=2)
+        parts = [cache.visual[0], emb.prefix[:, 1:1 + n_front].mean(dim=1), side.flatten(1)]
+        if cols:  # the front patches are row-major, (H / patch) x (W / patch)
+            grid = emb.prefix[:, 1:1 + n_front].view(len(emb.prefix), cfg.front_hw[0] // cfg.patch, 4, -1, d)
+            parts.append(grid.mean(dim=(1, 3)).flatten(1))
+        return torch.cat(parts, dim=1)
+
+    f_tr = feature(tr.emb, tr.cache)
+    mu, sd = f_tr.mean(0), f_tr.std(0).clamp_min(1e-6)
+
+    def rows_for(emb, cache, b):
         if variant == "const":
             return prompt
-        z = (cache.visual[0] - mu) / sd
+        z = (feature(emb, cache) - mu) / sd
         offset = (z @ w_a) @ basis if variant.startswith("basis") else torch.relu(z @ w1) @ w2
-        return prompt + offset.view(b, -1, d)
+        return prompt + offset.view(b, *shape) if variant != "shared" else prompt + offset.view(b, 1, d)
 
     opt = torch.optim.Adam(params, lr=1e-2)
     frames = torch.arange(len(tr)) if train_all else torch.nonzero(tr.challenging).flatten()
@@ -70,7 +100,7 @@ def _one(args):
         for i in range(0, len(order), 8):
             idx = order[i:i + 8]
             emb, cache = tr.take(idx)
-            loss = _ade(model.run(emb, [rows_for(cache, len(idx))], cache=cache).trajectory, tr.future[idx]).mean()
+            loss = _ade(model.run(emb, [rows_for(emb, cache, len(idx))], cache=cache).trajectory, tr.future[idx]).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -83,10 +113,10 @@ def _one(args):
                     out[(name, kind)] = (0.0, 0.0)
                     continue
                 emb, cache = inputs.take(idx)
-                a = _ade(model.run(emb, [rows_for(cache, len(idx))], cache=cache).trajectory, inputs.future[idx])
+                a = _ade(model.run(emb, [rows_for(emb, cache, len(idx))], cache=cache).trajectory, inputs.future[idx])
                 f = _ade(model.run(emb, [], cache=cache).trajectory, inputs.future[idx])
                 out[(name, kind)] = (a.sum().item(), f.sum().item())
-    return rb, variant + ("_all" if train_all else ""), seed, out
+    return rb, label, seed, out
 
 
 def main() -> None:

@@ -124,15 +124,19 @@ def main() -> None:
         return sum(v * c for v, c in pairs) / sum(c for _, c in pairs)
 
     f_h, f_n = pooled("frozen", 0, n_h), pooled("frozen", 1, n_n)
+    # the roadblock with the largest share of the frozen planner's normal-frame error can carry the normal column
+    heavy = max(roadblocks, key=lambda rb: results[rb]["frozen"][1] * n_n[rb] if n_n[rb] else 0.0)
+    n_rest = {rb: (0 if rb == heavy else c) for rb, c in n_n.items()}
+    f_rest = pooled("frozen", 1, n_rest)
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
           f"{planner.backbone_hash}; validation split, {sum(n_h.values())} hard + {sum(n_n.values())} normal frames of "
           f"{len(roadblocks)} roadblocks; {args.epochs} epochs on train, {args.fit_epochs} on val; seed {args.seed}; "
           f"{wall:.0f} s\n")
-    print("| arm | hard ADE | normal ADE | hard vs frozen | normal vs frozen |")
-    print("|---|---|---|---|---|")
+    print(f"| arm | hard ADE | normal ADE | hard vs frozen | normal vs frozen | normal without {heavy} vs frozen |")
+    print("|---|---|---|---|---|---|")
     for key in arms:
-        h, n = pooled(key, 0, n_h), pooled(key, 1, n_n)
-        print(f"| {key} | {h:.3f} | {n:.3f} | {h / f_h:.2f}x | {n / f_n:.2f}x |")
+        h, n, rest = pooled(key, 0, n_h), pooled(key, 1, n_n), pooled(key, 1, n_rest)
+        print(f"| {key} | {h:.3f} | {n:.3f} | {h / f_h:.2f}x | {n / f_n:.2f}x | {rest / f_rest:.2f}x |")
     print("\nper roadblock, hard / normal vs frozen:")
     for rb in roadblocks:
         r, (fh, fn) = results[rb], results[rb]["frozen"]

@@ -166,8 +166,14 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     **{f"{name}_{tag}": (METHOD_SPECS[name].recipe, {**dict(METHOD_SPECS[name].changes), **extra})
        for tag, extra in {"readout": {"mixture_feature": "readout"},
                           "vreadout": {"mixture_feature": "visual_readout"},
+                          "cams": {"mixture_feature": "cameras"}, "cols": {"mixture_feature": "camera_columns"},
                           "mixblock2": {"mixture_layer": 2}, "readout2": {"mixture_feature": "readout", "mixture_layer": 2},
-                          **{f"mixl2{x}": {"mixture_l2": x} for x in (1e-3, 1e-2, 1e-1)}}.items()
+                          **{f"mixl2{x}": {"mixture_l2": x} for x in (1e-3, 1e-2, 1e-1)},
+                          # the frozen planner's trajectory kept on the normal frames, beside L_plan on them
+                          **{f"keepn{x}": {"extra_loss": "normal_consistency", "extra_weight": x} for x in (0.3, 1.0)},
+                          "cols_keepn1.0": {"mixture_feature": "camera_columns", "extra_loss": "normal_consistency",
+                                            "extra_weight": 1.0},
+                          "cols_mixl20.01": {"mixture_feature": "camera_columns", "mixture_l2": 1e-2}}.items()
        for name in ("clap", "soft_prompt_mixture", "clap_no_stage1", "clap_random_dir")},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)

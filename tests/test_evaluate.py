@@ -169,6 +169,7 @@ def test_a_method_changes_how_it_trains_but_never_the_shared_budget():
         "clap", "soft_prompt_mixture", "clap_gated", "soft_prompt_gated"))
     # the soft prompt gets clap's frame-conditioned prompt, frames and optimiser; the gated pair shares the gate
     assert soft.prompt_mixture == clap.prompt_mixture > 0 and soft.plan_frames == clap.plan_frames == "all"
+    assert soft.mixture_feature == clap.mixture_feature == clap_gated.mixture_feature == "camera_columns"
     assert (soft.lr, soft.batch_size, soft.init_scale) == (clap.lr, clap.batch_size, clap.init_scale)
     assert soft.apply_rule == clap.apply_rule == "always"
     assert soft_gated.apply_rule == clap_gated.apply_rule == "gate"

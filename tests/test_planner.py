@@ -66,6 +66,27 @@ def test_visual_rows_do_not_depend_on_the_prompts(model):
     torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
 
 
+def test_camera_means_pool_each_cameras_patches_and_the_front_columns(model):
+    data = fake_data(n=3)
+    emb = model.embed(data.batch(np.arange(3)))
+    got = model.camera_means(emb, front_columns=4)
+    rows, cols = CFG.front_hw[0] // CFG.patch, CFG.front_hw[1] // CFG.patch  # 2 x 4 patches
+    n_side = (CFG.side_hw[0] // CFG.patch) * (CFG.side_hw[1] // CFG.patch)
+    front = emb.prefix[:, 1:1 + rows * cols]
+    want = [front.mean(dim=1)]
+    want += [emb.prefix[:, 1 + rows * cols + c * n_side:1 + rows * cols + (c + 1) * n_side].mean(dim=1)
+             for c in range(3)]
+    want += [front[:, [r * cols + c for r in range(rows)]].mean(dim=1) for c in range(cols)]  # one column each
+    assert got.shape == (3, 8, CFG.d_model)
+    torch.testing.assert_close(got, torch.stack(want, dim=1))
+    torch.testing.assert_close(model.camera_means(emb), got[:, :4])
+    # a change in one side camera's image moves that camera's mean only
+    data.side[0, 1] = 255 - data.side[0, 1]
+    moved = model.camera_means(model.embed(data.batch(np.arange(3))), front_columns=4)
+    changed = (moved[0] - got[0]).abs().amax(dim=1) > 1e-6
+    assert changed.tolist() == [False, False, True, False, False, False, False, False]
+
+
 def test_masking_a_prompt_equals_dropping_it_with_the_same_positions(model):
     batch = fake_data().batch(np.arange(4))
     emb = model.embed(batch)

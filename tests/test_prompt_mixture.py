@@ -63,7 +63,9 @@ def test_a_mixture_fits_frames_a_constant_prompt_cannot(setup, method):
 
 @pytest.mark.parametrize("method,feature,block", [("clap_paper", "visual", None), ("clap_paper", "stage1", None),
                                                   ("soft_prompt", "stage1", None), ("clap_paper", "readout", None),
-                                                  ("soft_prompt", "visual_readout", 1), ("clap_paper", "readout", 1)])
+                                                  ("soft_prompt", "visual_readout", 1), ("clap_paper", "readout", 1),
+                                                  ("clap_paper", "camera_columns", None),
+                                                  ("soft_prompt", "cameras", 1)])
 def test_prediction_gives_each_frame_its_own_rows_and_survives_the_catalog(setup, tmp_path, method, feature, block):
     model, data, inputs, future = setup
     settings = dataclasses.replace(FAST, prompt_mixture=2, mixture_feature=feature, mixture_layer=block)
@@ -80,9 +82,12 @@ def test_prediction_gives_each_frame_its_own_rows_and_survives_the_catalog(setup
         emb = model.embed(data.batch(np.arange(N)))
         if feature != "stage1":  # the frame's own rows, with no prompt; the readout from the full forward
             assert pair.mixture.feature == feature and pair.mixture.prompt is None
-            parts = {"visual": model.cache_prefix(emb).visual[layer],
-                     "readout": model.run(emb, [], layer=layer).readout}
-            feats = torch.cat([parts[f] for f in feature.split("_")], dim=1)
+            parts = {"visual": [model.cache_prefix(emb).visual[layer]],
+                     "readout": [model.run(emb, [], layer=layer).readout],
+                     "cameras": [model.cache_prefix(emb).visual[layer], model.camera_means(emb).flatten(1)],
+                     "camera_columns": [model.cache_prefix(emb).visual[layer],
+                                        model.camera_means(emb, 4).flatten(1)]}
+            feats = torch.cat(parts.get(feature) or [parts[f][0] for f in feature.split("_")], dim=1)
             assert pair.mixture.weight.shape[0] == feats.shape[1]
         else:  # h(P_A) with stage 1's P_A: the gate's, which CLAP's trained-on prompt no longer equals
             assert pair.mixture.feature == "stage1_suffix"

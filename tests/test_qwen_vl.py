@@ -266,3 +266,20 @@ def test_bad_templates_are_refused_with_a_reason(model):
         model.run(plain)
     with pytest.raises(ValueError, match="layer"):
         model.run(emb, layer=LAYERS)
+
+
+def test_camera_means_pool_each_images_rows_and_the_first_images_columns(model):
+    emb = model.embed(fake_batch())
+    got = model.camera_means(emb, front_columns=2)
+    # by hand, from the image-token rows of the prefix in template order
+    visual = emb.prefix[0][emb.layout.visual_mask[0]].float()
+    counts = [t * h * w // 4 for t, h, w in GRIDS]
+    images = visual.split(counts)
+    t, h, w = GRIDS[0]
+    first = images[0].reshape(t, h // 2, w // 2, -1)
+    half = (w // 2 + 1) // 2  # tensor_split puts the odd column in the first group
+    want = [x.mean(dim=0) for x in images] + [first[:, :, :half].mean(dim=(0, 1, 2)),
+                                              first[:, :, half:].mean(dim=(0, 1, 2))]
+    assert got.shape == (3, len(GRIDS) + 2, emb.prefix.shape[-1])
+    torch.testing.assert_close(got[0], torch.stack(want))
+    assert not torch.allclose(got[0, 0], got[0, 1])  # the cameras' rows differ

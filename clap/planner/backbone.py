@@ -71,6 +71,13 @@ class Backbone(Protocol):
         """
         ...
 
+    def camera_means(self, emb: Embedded, front_columns: int = 0) -> torch.Tensor:
+        """(B, G, d) fp32: the mean input row (before block 0) of each camera's visual rows, cameras in the prefix's
+        order (CAM_F0 first in this project's batches); with ``front_columns`` > 0, then the first camera's rows
+        pooled in that many groups of image columns, left to right. A prompt mixture reads them (which camera, and
+        which side of the road ahead, a change comes from)."""
+        ...
+
     def notice(self, batch: dict[str, torch.Tensor], words: list[str]) -> dict[str, torch.Tensor]:
         """The batch with an explicit notice (scene words as hint tokens) inserted in the suffix."""
         ...

@@ -243,6 +243,23 @@ class QwenVLBackbone(nn.Module):
         return QwenVLEmbedded(prefix=prefix, suffix=embed_tokens(suffix_ids), n_queries=n_queries,
                               base=base.to(prefix.device), suffix_ids=suffix_ids, layout=layout)
 
+    def camera_means(self, emb: QwenVLEmbedded, front_columns: int = 0) -> torch.Tensor:
+        """See ``Backbone.camera_means``: each image's rows are its merged patches, row-major, in the template's
+        camera order; every frame must have the same image sizes."""
+        grid = emb.layout.image_grid_thw  # (B, n_images, 3)
+        if not torch.equal(grid, grid[:1].expand_as(grid)):
+            raise ValueError("camera_means needs the same image sizes in every frame of the batch")
+        merge = self.vlm.config.vision_config.spatial_merge_size
+        b, d = emb.prefix.shape[0], emb.prefix.shape[-1]
+        counts = (grid[0].prod(-1) // merge**2).tolist()
+        images = emb.prefix[emb.layout.visual_mask].float().view(b, -1, d).split(counts, dim=1)
+        groups = [x.mean(dim=1) for x in images]
+        if front_columns:
+            t, h, w = grid[0, 0].tolist()
+            first = images[0].reshape(b, t, h // merge, w // merge, d)
+            groups += [c.mean(dim=(1, 2, 3)) for c in first.tensor_split(front_columns, dim=3)]
+        return torch.stack(groups, dim=1)
+
     @torch.no_grad()
     def cache_prefix(self, emb: QwenVLEmbedded) -> QwenVLPrefixCache:
         layout = self._layout(emb, None)

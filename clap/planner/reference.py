@@ -180,6 +180,20 @@ class ReferencePlanner(nn.Module):
             visual.append(x[:, 1:].float().mean(dim=1))
         return PrefixCache(tuple(kv), tuple(visual), p)
 
+    def camera_means(self, emb: Embedded, front_columns: int = 0) -> torch.Tensor:
+        """See ``Backbone.camera_means``: the prefix holds the system row, CAM_F0's patches row-major, then the
+        three side cameras' patches."""
+        (fh, fw), p, d = self.cfg.front_hw, self.cfg.patch, self.d_model
+        rows, cols = fh // p, fw // p
+        b = emb.prefix.shape[0]
+        front = emb.prefix[:, 1:1 + rows * cols].float()
+        side = emb.prefix[:, 1 + rows * cols:].float().reshape(b, 3, -1, d)
+        groups = [front.mean(dim=1), *side.mean(dim=2).unbind(dim=1)]
+        if front_columns:
+            grid = front.reshape(b, rows, cols, d)
+            groups += [c.mean(dim=(1, 2)) for c in grid.tensor_split(front_columns, dim=2)]
+        return torch.stack(groups, dim=1)
+
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
             cache: PrefixCache | None = None, readout_only: bool = False) -> BackboneOutput:

@@ -19,7 +19,7 @@ from clap.train.settings import ClapSettings
 
 BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
 
-# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-21 on the validation split)
+# What `clap` changes from the paper's recipe (docs/method.md, research rounds 2-22 on the validation split)
 CLAP_CHANGES = MappingProxyType({
     "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
     "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
@@ -35,13 +35,17 @@ CLAP_CHANGES = MappingProxyType({
     # frame's visual rows (clap/train/mixture.py). A constant prompt cannot both brake for one scene and leave
     # another alone; this one can, so it goes on every frame, without the gate (round 21)
     "prompt_mixture": 4,
+    # the weights read the visual mean and each camera's mean input row, the front camera's also in four column
+    # groups: which camera and which side of the road a change is on (round 22: 0.77x -> 0.75x on hard frames)
+    "mixture_feature": "camera_columns",
     # and L_plan on every training frame, normal ones too, so the mixture learns to leave normal frames alone
     "plan_frames": "all",
 })
 # clap's frame-conditioned prompt and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg
 # differ
 SOFT_MIXTURE_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in ("lr", "batch_size", "init_scale",
-                                                                       "prompt_mixture", "plan_frames")})
+                                                                       "prompt_mixture", "mixture_feature",
+                                                                       "plan_frames")})
 # The per-frame gate of rounds 1-20: the prompts only where stage 1's view of the frame says "challenging", with
 # p > 0.9, and stage 2 on the training frames the gate accepts (clap/train/gate.py)
 GATE_CHANGES = MappingProxyType({"apply_rule": "gate", "gate_threshold": 0.9, "stage2_frames": "gate_accepted"})

@@ -68,7 +68,9 @@ class ClapSettings:
     # "readout" is the frozen planner's own h at that block (no prompt): unlike the visual rows it has also read the
     # suffix (command, ego status, history), so it knows the speed a timing roadblock turns on; unlike h(P_A) nothing
     # was trained to separate the training frames with it. "visual_readout" concatenates the two
-    mixture_feature: Literal["visual", "stage1", "readout", "visual_readout"] = "visual"
+    # "cameras" adds each camera's mean input row to the visual mean, "camera_columns" also the front camera's in
+    # four column groups: which camera, and which side of the road ahead, a change comes from
+    mixture_feature: Literal["visual", "stage1", "readout", "visual_readout", "cameras", "camera_columns"] = "visual"
     # the block the mixture's feature is read at (None: the readout block `layer`)
     mixture_layer: int | None = None
     # L2 penalty on the mixture's (standardised) weights, added to stage 2's objective at every step

@@ -209,20 +209,28 @@ def stage1_view(model: ReferencePlanner, emb: Embedded, p_a: torch.Tensor, n_res
     return out.prompt_readout if readout == "prompt_rows" else out.readout
 
 
+# the frame features read from the frame's own rows alone, with no prompt (the others read h(P_A))
+FRAME_FEATURES = ("visual", "readout", "visual_readout", "cameras", "camera_columns")
+
+
 @torch.no_grad()
 def frame_feature(model: ReferencePlanner, emb: Embedded, cache: PrefixCache | None, feature: str, layer: int,
                   prompt: torch.Tensor | None = None, n_reserved: int = 0) -> torch.Tensor:
     """(B, d_f) a per-frame rule's input from the frame's own inputs: the mean of its visual rows at block ``layer``
     (``feature="visual"``), the frozen planner's readout there with no prompt (``"readout"``), both concatenated
-    (``"visual_readout"``), or h(P_A) as stage 1 reads it with the stored ``prompt`` (``"stage1_suffix"`` or
-    ``"stage1_prompt_rows"``). The gate and the prompt mixture share it."""
-    if feature in ("visual", "readout", "visual_readout"):
+    (``"visual_readout"``), the visual mean followed by each camera's mean input row (``"cameras"``) and also the
+    front camera's in four column groups (``"camera_columns"``, Backbone.camera_means), or h(P_A) as stage 1 reads
+    it with the stored ``prompt`` (``"stage1_suffix"`` or ``"stage1_prompt_rows"``). The gate and the prompt
+    mixture share it."""
+    if feature in FRAME_FEATURES:
         cache = cache if cache is not None else model.cache_prefix(emb)
         parts = []
         if feature != "readout":
             parts.append(cache.visual[layer])
-        if feature != "visual":
+        if feature in ("readout", "visual_readout"):
             parts.append(model.run(emb, [], layer=layer, cache=cache, readout_only=True).readout)
+        if feature in ("cameras", "camera_columns"):
+            parts.append(model.camera_means(emb, 4 if feature == "camera_columns" else 0).flatten(1))
         return torch.cat(parts, dim=1)
     if not feature.startswith("stage1_"):
         raise ValueError(f"unknown frame feature {feature!r}")
