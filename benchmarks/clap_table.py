@@ -22,6 +22,35 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+def print_normal_views(evaluation, methods: list[str]) -> None:
+    """The normal frames without the roadblock holding the largest share of the frozen planner's normal-frame error
+    (it can carry the normal column alone, docs/method.md round 21), and those before and after the event."""
+    frozen_normal = evaluation[(evaluation.method == "frozen") & (evaluation.subset == "normal")]
+    if frozen_normal.empty:
+        return
+    heavy = (frozen_normal.ade * frozen_normal.n_frames).groupby(frozen_normal.roadblock_id).sum().idxmax()
+
+    def seed_mean(rows):
+        per_seed = [(g.ade * g.n_frames).sum() / g.n_frames.sum() for _, g in rows.groupby("seed")]
+        return sum(per_seed) / len(per_seed), int(rows[rows.seed == rows.seed.min()].n_frames.sum())
+
+    print(f"\nnormal frames without {heavy}, and before / after the event (vs frozen, mean over seeds):")
+    print("| method | without | before the event | after the event |\n|---|---|---|---|")
+    for m in methods:
+        cells = []
+        for subset, skip in (("normal", heavy), ("normal_before", None), ("normal_after", None)):
+            rows = evaluation[(evaluation.method == m) & (evaluation.subset == subset)
+                              & (evaluation.roadblock_id != skip)]
+            base = evaluation[(evaluation.method == "frozen") & (evaluation.subset == subset)
+                              & (evaluation.roadblock_id != skip)]
+            if rows.empty or base.empty:
+                cells.append("-")
+                continue
+            (v, n), (f, _) = seed_mean(rows), seed_mean(base)
+            cells.append(f"{v:.3f} m ({v / f:.2f}x, {n} frames)")
+        print(f"| {m} | " + " | ".join(cells) + " |")
+
+
 def main() -> None:
     # as the CLI does: no telemetry heartbeat from the temporary server (it fails on a busy sqlite file)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -75,6 +104,7 @@ def main() -> None:
     evaluation = read_evaluation(catalog, split, planner.backbone_hash)
     for line in coverage_warnings(evaluation):
         print(f"not comparable: {line}")
+    print_normal_views(evaluation, list(report.means))
     rates = gate_rates(evaluation)
     if rates:
         print(f"\nper-frame rule on the {split} labels (share of frames given the prompts, mean over seeds):")
