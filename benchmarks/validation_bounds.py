@@ -18,8 +18,6 @@ import dataclasses
 import os
 import platform
 import sys
-import time
-from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -77,41 +75,24 @@ def _one_roadblock(args):
 
 
 def main() -> None:
-    import multiprocessing
-
     parser = argparse.ArgumentParser()
     parser.add_argument("--workdir", type=Path, required=True)
     parser.add_argument("--methods", default="clap,soft_prompt_gated")
     parser.add_argument("--fit-epochs", type=int, default=300)
-    parser.add_argument("--planner", default=None)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
-    from clap.catalog import Catalog
-    from clap.planner.artifacts import latest_planner
-    from clap.train.frames import read_partition, roadblocks_of
-    from clap.train.partition import write_oracle_partition, write_validation_split
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from validation_frames import per_roadblock, pooled as pooled_over
 
-    catalog_root = str(args.workdir / "catalog")
-    catalog = Catalog(catalog_root)
-    planner = latest_planner(catalog, args.planner)
-    pv = write_oracle_partition(catalog, args.workdir / "world" / "oracle" / "labels.parquet", "research")
-    vv = write_validation_split(catalog, pv, "research")
-    roadblocks = roadblocks_of(read_partition(catalog, pv))
     methods = [m for m in args.methods.split(",") if m]
-    work = [(catalog_root, planner, rb, methods, args.fit_epochs, pv, vv) for rb in roadblocks]
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        results = dict(pool.map(_one_roadblock, work))
-    wall = time.perf_counter() - t0
-
+    setup, results, n_h, n_n, wall = per_roadblock(args.workdir, _one_roadblock, (methods, args.fit_epochs),
+                                                   args.workers)
+    planner, roadblocks = setup.planner, setup.roadblocks
     rows = [k for k in results[roadblocks[0]] if k not in ("n_hard", "n_normal", "fit plan loss first/last")]
-    n_h = {rb: results[rb]["n_hard"] for rb in roadblocks}
-    n_n = {rb: results[rb]["n_normal"] for rb in roadblocks}
 
     def pooled(key, j, counts):
-        pairs = [(results[rb][key][j], counts[rb]) for rb in roadblocks if counts[rb]]
-        return sum(v * c for v, c in pairs) / sum(c for _, c in pairs)
+        return pooled_over(results, roadblocks, key, j, counts)
 
     f_h, f_n = pooled("frozen", 0, n_h), pooled("frozen", 1, n_n)
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "

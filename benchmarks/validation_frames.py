@@ -66,3 +66,29 @@ def clap_settings(seed: int):
     from clap.train.settings import ClapSettings
 
     return dataclasses.replace(METHOD_SPECS["clap"].settings(ClapSettings()), seed=seed)
+
+
+def pooled(results: dict, roadblocks: list[str], key: str, j: int, counts: dict[str, int]) -> float:
+    """Frame-weighted mean over roadblocks of ``results[rb][key][j]`` (a per-roadblock mean), weighted by
+    ``counts[rb]``; roadblocks with no frames of that kind are left out."""
+    pairs = [(results[rb][key][j], counts[rb]) for rb in roadblocks if counts[rb]]
+    return sum(v * c for v, c in pairs) / sum(c for _, c in pairs)
+
+
+def per_roadblock(workdir: Path, one, extra: tuple, workers: int = 2):
+    """Run ``one((catalog root, planner, roadblock, *extra, partition version, validation version))`` for every
+    roadblock in ``workers`` processes; ``one`` returns (roadblock, results with "n_hard" and "n_normal").
+    Returns (setup, results keyed by roadblock, hard-frame counts, normal-frame counts, wall seconds)."""
+    import multiprocessing
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    setup = validation_setup(workdir)
+    work = [(str(workdir / "catalog"), setup.planner, rb, *extra, setup.partition_version, setup.validation_version)
+            for rb in setup.roadblocks]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = dict(pool.map(one, work))
+    n_hard = {rb: results[rb]["n_hard"] for rb in setup.roadblocks}
+    n_normal = {rb: results[rb]["n_normal"] for rb in setup.roadblocks}
+    return setup, results, n_hard, n_normal, time.perf_counter() - t0
