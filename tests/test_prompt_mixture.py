@@ -122,6 +122,11 @@ def test_mixture_settings_are_checked(setup):
             ClapSettings(**bad)
     with pytest.raises(ValueError, match="must be >= 0"):
         ClapSettings(prompt_mixture=2, mixture_l2=-1.0)
+    with pytest.raises(ValueError, match="where stage 1 trained it"):
+        ClapSettings(prompt_mixture=2, mixture_feature="stage1", mixture_layer=1)
+    with pytest.raises(ValueError, match="outside the planner's blocks"):  # refused before stage 1 trains
+        train_method(model, inputs, dataclasses.replace(FAST, prompt_mixture=2, mixture_layer=model.n_layers),
+                     "clap_paper")
     with pytest.raises(ValueError, match="P_A of its gate"):  # the soft prompt alone has no P_A to read with
         train_method(model, inputs, dataclasses.replace(FAST, prompt_mixture=2, mixture_feature="stage1"),
                      "soft_prompt")

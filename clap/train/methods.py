@@ -50,6 +50,9 @@ def train_method_batched(model: ReferencePlanner, inputs: RoadblockInputs, setti
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     check_batchable(settings_list)
+    if settings_list[0].prompt_mixture and not 0 <= settings_list[0].mixture_block < model.n_layers:
+        raise ValueError(f"mixture_layer {settings_list[0].mixture_block} outside the planner's blocks "
+                         f"0..{model.n_layers - 1}")
     if method == "soft_prompt" and any(s.stage2_p_a != "frozen" for s in settings_list):
         raise ValueError("stage2_p_a applies to CLAP's recipes; the soft prompt has no P_A")
     before = model.weights_hash()
@@ -152,8 +155,8 @@ class _MixtureReads:
 
 def _mixture_reads(model: ReferencePlanner, inputs: RoadblockInputs, settings_list: list[ClapSettings],
                    p_as: list[torch.Tensor | None]) -> _MixtureReads:
-    """Each configuration's mixture feature: read from the frame's rows alone (the visual rows' mean, the frozen
-    readout, or both), or h(P_A) as stage 1 reads it with ``p_as``."""
+    """Each configuration's mixture feature: read from the frame's rows alone (stages.FRAME_FEATURES: the visual
+    rows' mean, the cameras' mean input rows, the frozen readout), or h(P_A) as stage 1 reads it with ``p_as``."""
     layer = settings_list[0].mixture_block  # shared by the batch (stages.SHARED_FIELDS)
     reads: list[tuple[str, torch.Tensor | None, int]] = []
     for s, p_a in zip(settings_list, p_as):

@@ -6,9 +6,10 @@ fitted to the very frames it is scored on (docs/method.md, round 11). Here the r
 
     P(frame) = P + sum_k a_k(frame) B_k,   a(frame) = W z(frame),
 
-with z the frame's standardised feature: the mean of its visual rows at the readout block (which no prompt can
-change), or h(P_A) as stage 1 reads it. Either is computed once per frame from the frame's own inputs and the
-stored P_A, so it runs at deployment without labels. W starts at zero, so training starts from the constant prompt
+with z the frame's standardised feature (ClapSettings.mixture_feature): the mean of its visual rows at a block
+(which no prompt can change), optionally with its cameras' mean input rows (`clap`'s, which also say where in the
+view a change is) or the frozen planner's readout, or h(P_A) as stage 1 reads it. Each is computed once per frame
+from the frame's own inputs and the stored P_A, so it runs at deployment without labels. W starts at zero, so training starts from the constant prompt
 (clap.train.stages.stage2_batched trains W and the B_k). The mixture's tensors are stored with the prompt pair.
 """
 
@@ -27,8 +28,9 @@ class PromptMixture:
     basis: torch.Tensor  # (K, r, d): the basis prompts, r = rows of the prompt they shift
     mean: torch.Tensor  # (d_f,) feature standardisation, from the training frames
     std: torch.Tensor  # (d_f,)
-    layer: int = 0  # the block the feature is read at
-    feature: str = "visual"  # "visual", "stage1_suffix" or "stage1_prompt_rows" (h(P_A) as stage 1 reads it)
+    layer: int = 0  # the block the visual mean, readout or h(P_A) is read at (camera means are input rows)
+    # stages.FRAME_FEATURES, or "stage1_suffix" / "stage1_prompt_rows" (h(P_A) as stage 1 reads it)
+    feature: str = "visual"
     prompt: torch.Tensor | None = None  # the P_A a stage-1 feature is read with (1, m, d)
     n_reserved: int = 0  # rows of P_B reserved (left out, positions kept) behind P_A when reading
 

@@ -60,18 +60,19 @@ class ClapSettings:
     # the input rows only (prefix tuning); P_A stays an input prompt, since stage 1 reads block `layer`
     deep_prompt: bool = False
     # stage 2's prompt (P_B, or the one trained prompt) conditioned on the frame: its rows plus a per-frame mixture
-    # of this many basis prompts, weighted linearly by the frame's standardised visual features (clap/train/mixture.py);
+    # of this many basis prompts, weighted linearly by the frame's standardised features (clap/train/mixture.py);
     # 0 keeps the prompt constant, as the paper has it
     prompt_mixture: int = 0
-    # what the mixture's weights read: the frame's visual-row mean at the readout block, or h(P_A) as stage 1 reads it
-    # (with stage 1's P_A; for the soft prompt, the P_A its early gate reads)
+    # what the mixture's weights read: the frame's visual-row mean at the mixture's block, or h(P_A) as stage 1 reads
+    # it (with stage 1's P_A at stage 1's block; for the soft prompt, the P_A its early gate reads)
     # "readout" is the frozen planner's own h at that block (no prompt): unlike the visual rows it has also read the
     # suffix (command, ego status, history), so it knows the speed a timing roadblock turns on; unlike h(P_A) nothing
     # was trained to separate the training frames with it. "visual_readout" concatenates the two
     # "cameras" adds each camera's mean input row to the visual mean, "camera_columns" also the front camera's in
     # four column groups: which camera, and which side of the road ahead, a change comes from
     mixture_feature: Literal["visual", "stage1", "readout", "visual_readout", "cameras", "camera_columns"] = "visual"
-    # the block the mixture's feature is read at (None: the readout block `layer`)
+    # the block the mixture's visual mean or readout is read at (None: the readout block `layer`); camera means are
+    # always the input rows
     mixture_layer: int | None = None
     # L2 penalty on the mixture's (standardised) weights, added to stage 2's objective at every step
     mixture_l2: float = 0.0
@@ -101,6 +102,9 @@ class ClapSettings:
             raise ValueError("mixture_layer and mixture_l2 need prompt_mixture > 0")
         if self.mixture_l2 < 0 or (self.mixture_layer is not None and self.mixture_layer < 0):
             raise ValueError("mixture_l2 and mixture_layer must be >= 0")
+        if self.mixture_feature == "stage1" and self.mixture_layer not in (None, self.layer):
+            raise ValueError("mixture_feature='stage1' reads h(P_A) where stage 1 trained it: mixture_layer must be "
+                             "None or equal to layer")
         if self.prompt_mixture and self.deep_prompt:
             raise ValueError("prompt_mixture needs input prompts (deep_prompt=False)")
         if self.stage1_keep < 0:

@@ -445,7 +445,7 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
     steps over the same epochs either way. ``leads`` (with ``p_as=None``): each configuration's (1, r, d) rows placed
     before its fresh ``rows`` and trained with them as one prompt (CLAP with P_A trained on in stage 2). With
     ``prompt_mixture`` K > 0 each configuration also trains K basis prompts and their per-frame weights, which
-    read ``mixture_features`` (per configuration (N, d_f); None: the visual rows' mean at the readout block),
+    read ``mixture_features`` (per configuration (N, d_f); None: the visual rows' mean at the mixture's block),
     returned as its ``TrainedMixture`` (otherwise None)."""
     check_batchable(settings_list)
     shared = settings_list[0]
