@@ -14,7 +14,7 @@ from clap.evaluate.predict import predict_frames
 from clap.train.artifacts import load_prompts, store_prompts
 from clap.train.methods import train_method
 from clap.train.settings import ClapSettings
-from clap.train.stages import mixed_prompt, prepare, stage1_view, stage2
+from clap.train.stages import frame_feature, mixed_prompt, prepare, stage1_view, stage2, stage2_batched
 from tests.test_planner import fake_data, random_planner
 
 N = 24
@@ -133,6 +133,19 @@ def test_mixture_settings_are_checked(setup):
     with pytest.raises(ValueError, match="stage2_batched"):
         stage2(model, inputs, None, None, dataclasses.replace(FAST, prompt_mixture=2), torch.Generator(), 0.0, 0.0,
                rows=4)
+
+
+def test_stage2_alone_reads_the_feature_its_settings_name(setup):
+    model, _, inputs, _ = setup
+    settings = dataclasses.replace(FAST, stage2_epochs=1, prompt_mixture=2, mixture_feature="camera_columns")
+    _, _, (mixture,) = stage2_batched(model, inputs, None, [None], [settings], [torch.Generator()], [0.0], [0.0],
+                                      rows=4)
+    want = frame_feature(model, inputs.emb, inputs.cache, "camera_columns", settings.layer)
+    assert mixture.weight.shape == (want.shape[1], 2) and want.shape[1] == 9 * model.d_model
+    torch.testing.assert_close(mixture.mean, want.mean(dim=0))
+    with pytest.raises(ValueError, match="pass mixture_features"):
+        stage2_batched(model, inputs, None, [None], [dataclasses.replace(settings, mixture_feature="stage1")],
+                       [torch.Generator()], [0.0], [0.0], rows=4)
 
 
 def test_the_l2_penalty_holds_the_mixture_weights_back(setup):

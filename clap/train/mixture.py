@@ -9,8 +9,9 @@ fitted to the very frames it is scored on (docs/method.md, round 11). Here the r
 with z the frame's standardised feature (ClapSettings.mixture_feature): the mean of its visual rows at a block
 (which no prompt can change), optionally with its cameras' mean input rows (`clap`'s, which also say where in the
 view a change is) or the frozen planner's readout, or h(P_A) as stage 1 reads it. Each is computed once per frame
-from the frame's own inputs and the stored P_A, so it runs at deployment without labels. W starts at zero, so training starts from the constant prompt
-(clap.train.stages.stage2_batched trains W and the B_k). The mixture's tensors are stored with the prompt pair.
+from the frame's own inputs and the stored P_A, so it runs at deployment without labels. W starts at zero, so
+training starts from the constant prompt (clap.train.stages.stage2_batched trains W and the B_k). The mixture's
+tensors are stored with the prompt pair.
 """
 
 from __future__ import annotations

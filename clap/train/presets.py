@@ -32,8 +32,9 @@ CLAP_CHANGES = MappingProxyType({
     # the rows the soft prompt moves, and prompts on this planner are limited by reach (rounds 11, 12, 20)
     "stage2_p_a": "trained",
     # the prompt conditioned on the frame: its rows plus a per-frame mixture of 4 basis prompts weighted by the
-    # frame's own inputs (clap/train/mixture.py; what they read is the next entry). A constant prompt cannot both brake for one scene and leave
-    # another alone; this one can, so it goes on every frame, without the gate (round 21)
+    # frame's own inputs (clap/train/mixture.py; what they read is the next entry). A constant prompt cannot both
+    # brake for one scene and leave another alone; this one can, so it goes on every frame, without the gate
+    # (round 21)
     "prompt_mixture": 4,
     # the weights read the visual mean and each camera's mean input row, the front camera's also in four column
     # groups: which camera and which side of the road a change is on (round 22: 0.77x -> 0.75x on hard frames)

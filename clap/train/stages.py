@@ -445,7 +445,7 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
     steps over the same epochs either way. ``leads`` (with ``p_as=None``): each configuration's (1, r, d) rows placed
     before its fresh ``rows`` and trained with them as one prompt (CLAP with P_A trained on in stage 2). With
     ``prompt_mixture`` K > 0 each configuration also trains K basis prompts and their per-frame weights, which
-    read ``mixture_features`` (per configuration (N, d_f); None: the visual rows' mean at the mixture's block),
+    read ``mixture_features`` (per configuration (N, d_f); None: the feature its settings name, read here),
     returned as its ``TrainedMixture`` (otherwise None)."""
     check_batchable(settings_list)
     shared = settings_list[0]
@@ -460,8 +460,11 @@ def stage2_batched(model: ReferencePlanner, inputs: RoadblockInputs, p_as: list[
     if shared.prompt_mixture:
         # features no prompt being trained can change, standardised on the training frames; the weights start at
         # zero, so each frame starts with the constant prompt
-        if mixture_features is None:
-            mixture_features = [inputs.cache.visual[shared.mixture_block]] * len(settings_list)
+        if mixture_features is None:  # what each configuration's settings name, read from the frames alone
+            if any(s.mixture_feature == "stage1" for s in settings_list):
+                raise ValueError("a stage-1 mixture feature is h(P_A) read with stage 1's P_A: pass mixture_features")
+            mixture_features = [frame_feature(model, inputs.emb, inputs.cache, s.mixture_feature, s.mixture_block)
+                                for s in settings_list]
         stats = [feature_stats(f) for f in mixture_features]
         fixed = dataclasses.replace(fixed, mixture_z=[(f.float() - mean) / std
                                                       for f, (mean, std) in zip(mixture_features, stats)])
