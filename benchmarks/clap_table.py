@@ -69,6 +69,8 @@ def main() -> None:
     from clap.evaluate.summary import relative
     from clap.planner.artifacts import latest_planner
     from clap.train.settings import ClapSettings
+    # as `clap` does: a new PREFECT_HOME's first start outlasts Prefect's 20 s default on a 2-core VM (flows/cli.py)
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
     from flows.clap import clap_flow
 
     world, catalog_root = args.workdir / "world", str(args.workdir / "catalog")

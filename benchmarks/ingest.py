@@ -103,7 +103,8 @@ def phase(name: str, root: Path, work: Path) -> dict:
         frames = result.n_frames
     elif name in ("flow", "flow_rerun"):
         os.environ.update(PREFECT_HOME=str(work / "prefect"), DO_NOT_TRACK="1",
-                          PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_LOGGING_LEVEL="WARNING")
+                          PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_LOGGING_LEVEL="WARNING",
+                          PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="180")
         from clap.navsim.settings import IngestSettings
         from flows.ingest import ingest_flow
 

@@ -123,3 +123,19 @@ def test_world_generate_writes_a_world(tmp_path):
     assert "challenging frames in pretrain" in result.output
     again = invoke("world", "generate", "--preset", "tiny", "--out", tmp_path / "w")
     assert again.exit_code == 1 and "already holds a world" in again.output
+
+
+def test_prefect_gets_time_to_migrate_a_new_database(monkeypatch):
+    """A fresh PREFECT_HOME's first ephemeral start outlasted Prefect's 20 s default on a 2-core VM."""
+    from prefect.settings import Settings
+
+    from flows.cli import _quiet_prefect
+
+    monkeypatch.delenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", raising=False)
+    _quiet_prefect()
+    # read back through Prefect's own settings model, so a misspelt variable name fails here
+    assert Settings().server.ephemeral.startup_timeout_seconds >= 120
+
+    monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "45")
+    _quiet_prefect()
+    assert Settings().server.ephemeral.startup_timeout_seconds == 45  # the user's own setting wins
