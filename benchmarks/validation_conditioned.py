@@ -11,9 +11,14 @@ Variants, all starting from the constant prompt:
 - ``basisK``: plus a mixture of K basis prompts weighted linearly by that feature (what ``prompt_mixture`` trains);
 - a ``deep`` prefix (``deepconst``, ``deepbasisK``): the prompt, and the basis prompts, have rows of their own at the
   input of every block (prefix tuning), not only at block 0's;
+- ``free``: plus an offset of its own for every training frame (no feature at all): the most any prompt of this
+  shape can do for frames it has seen, whatever it conditions on. It has no value for a frame it has not seen, so
+  its held-out columns are the shared rows alone;
 - a ``cams`` suffix: the feature also holds each camera's mean patch embedding at the input, so the weights can see
   which camera (and so which side) a change comes from; ``cols``: that, plus the front camera's patches pooled in
-  four groups of columns (left to right).
+  four groups of columns (left to right); an ``att`` before them (``basis4att``, ``basis4attcols``): the feature
+  also holds 4 attention poolings of the cameras' patch rows at the input, each with a learned query, trained with
+  the rest, so the weights can look at a region instead of a fixed pooling.
 
 Usage: python benchmarks/validation_conditioned.py --workdir demo_data --variants const,basis4,rows --seeds 0 --epochs 150
 """
@@ -47,6 +52,8 @@ def _one(args):
     variant = variant.removesuffix("cols") + ("cams" if cols else "")
     cams = variant.endswith("cams")
     variant = variant.removesuffix("cams")
+    att = variant.endswith("att")
+    variant = variant.removesuffix("att")
     deep = variant.startswith("deep")
     variant = variant.removeprefix("deep")
     setup = validation_setup(Path(workdir))
@@ -60,11 +67,21 @@ def _one(args):
     params = [prompt]
     n_cams = 4  # CAM_F0 and the three side cameras, in the order the prefix holds their patches
     d_f = d * (1 + n_cams + (4 if cols else 0)) if cams else d
+    n_att = 4 if att else 0
+    if att:
+        att_queries = torch.nn.Parameter(torch.randn(n_att, d, generator=g) * 0.02)
+        params += [att_queries]
+        patch_scale = tr.emb.prefix[:, 1:].float().std().item()
     if variant.startswith("basis"):
         k = int(variant[5:])
-        w_a = torch.nn.Parameter(torch.zeros(d_f, k))
+        w_a = torch.nn.Parameter(torch.zeros(d_f + n_att * d, k))
         basis = torch.nn.Parameter(torch.randn(k, size, generator=g) * 0.1)
         params += [w_a, basis]
+    elif variant == "free":
+        # sparse, so that a frame's offset moves only on the steps its frame is in (dense Adam would drift every
+        # frame's offset along its stale momentum at every step)
+        offsets = torch.nn.Embedding(len(tr), size, sparse=True)
+        torch.nn.init.zeros_(offsets.weight)
     elif variant != "const":
         hidden = 8 if variant == "rows8" else 32
         w1 = torch.nn.Parameter(torch.randn(d_f, hidden, generator=g) / d_f ** 0.5)
@@ -83,27 +100,43 @@ def _one(args):
             parts.append(grid.mean(dim=(1, 3)).flatten(1))
         return torch.cat(parts, dim=1)
 
+    def pooled(emb):
+        """(B, n_att * d) the learned attention poolings of the patch rows, on the patches' own scale."""
+        patches = emb.prefix[:, 1:].float() / patch_scale
+        weights = torch.softmax(patches @ att_queries.T / d ** 0.5, dim=1)  # (B, n_patches, n_att)
+        return (weights.transpose(1, 2) @ patches).flatten(1)
+
     f_tr = feature(tr.emb, tr.cache)
     mu, sd = f_tr.mean(0), f_tr.std(0).clamp_min(1e-6)
+    if att:  # the poolings move while training: they keep the patches' scale instead of a fixed standardisation
+        mu, sd = torch.cat([mu, torch.zeros(n_att * d)]), torch.cat([sd, torch.ones(n_att * d)])
 
-    def rows_for(emb, cache, b):
-        if variant == "const":
+    def rows_for(emb, cache, b, train_idx=None):
+        if variant == "const" or (variant == "free" and train_idx is None):
             return prompt
-        z = (feature(emb, cache) - mu) / sd
+        if variant == "free":
+            return prompt + offsets(train_idx).view(len(train_idx), *shape)
+        f = feature(emb, cache)
+        z = ((torch.cat([f, pooled(emb)], dim=1) if att else f) - mu) / sd
         offset = (z @ w_a) @ basis if variant.startswith("basis") else torch.relu(z @ w1) @ w2
         return prompt + offset.view(b, *shape) if variant != "shared" else prompt + offset.view(b, 1, d)
 
-    opt = torch.optim.Adam(params, lr=1e-2)
+    opts = [torch.optim.Adam(params, lr=1e-2)]
+    if variant == "free":
+        opts.append(torch.optim.SparseAdam(list(offsets.parameters()), lr=1e-2))
     frames = torch.arange(len(tr)) if train_all else torch.nonzero(tr.challenging).flatten()
     for _ in range(epochs):
         order = frames[torch.randperm(len(frames), generator=g)]
         for i in range(0, len(order), 8):
             idx = order[i:i + 8]
             emb, cache = tr.take(idx)
-            loss = _ade(model.run(emb, [rows_for(emb, cache, len(idx))], cache=cache).trajectory, tr.future[idx]).mean()
-            opt.zero_grad()
+            rows = rows_for(emb, cache, len(idx), idx)
+            loss = _ade(model.run(emb, [rows], cache=cache).trajectory, tr.future[idx]).mean()
+            for opt in opts:
+                opt.zero_grad()
             loss.backward()
-            opt.step()
+            for opt in opts:
+                opt.step()
     out = {}
     with torch.no_grad():
         for name, inputs in (("train", tr), ("val", va)):
@@ -113,7 +146,8 @@ def _one(args):
                     out[(name, kind)] = (0.0, 0.0)
                     continue
                 emb, cache = inputs.take(idx)
-                a = _ade(model.run(emb, [rows_for(emb, cache, len(idx))], cache=cache).trajectory, inputs.future[idx])
+                rows = rows_for(emb, cache, len(idx), idx if inputs is tr else None)
+                a = _ade(model.run(emb, [rows], cache=cache).trajectory, inputs.future[idx])
                 f = _ade(model.run(emb, [], cache=cache).trajectory, inputs.future[idx])
                 out[(name, kind)] = (a.sum().item(), f.sum().item())
     return rb, label, seed, out
