@@ -43,6 +43,8 @@ def test_the_pipeline_fills_the_catalog(demo_dir):
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
     assert cat.read_table("planners").num_rows == 1
+    trained_by = cat.lineage("planners").extra  # weights depend on the CPU kernels torch used: say which
+    assert trained_by["cpu_capability"] and trained_by["torch_version"] and trained_by["torch_threads"] >= 1
     preds = cat.read_table("predictions").to_pandas()
     assert set(preds.method) == {"frozen", "constant_velocity"} and set(preds.split) == {"pretrain", "trainval", "test"}
     samples = cat.read_table("samples").num_rows

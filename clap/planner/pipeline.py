@@ -52,7 +52,11 @@ def pretrain_planner(catalog: Catalog, geofence: str | Path, settings: PlannerSe
     losses = train(model, data, settings.pretrain, scene_words(geofence), "pretrain planner", show_progress)
     seconds = time.perf_counter() - t0
     config_hash = stable_hash(dataclasses.asdict(settings))
-    lineage = _lineage("tasks.planner.pretrain", catalog, code, config_hash, ("samples", "frames"), n_samples=len(data))
+    # The same seed and data give other weights where torch dispatches to other CPU kernels (AVX2 against the
+    # default ones gave two hashes on one machine, 2026-12-17): the lineage says which ones trained these.
+    lineage = _lineage("tasks.planner.pretrain", catalog, code, config_hash, ("samples", "frames"), n_samples=len(data),
+                       torch_version=torch.__version__, cpu_capability=torch.backends.cpu.get_cpu_capability(),
+                       torch_threads=torch.get_num_threads())
     return save_planner(catalog, model, "reference", dataclasses.asdict(settings.pretrain), "pretrain", losses,
                         seconds, lineage)
 
