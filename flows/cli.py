@@ -84,8 +84,9 @@ def _quiet_prefect() -> None:
     """Prefect settings for an interactive run; set before Prefect is imported."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
-    # A first run against a new PREFECT_HOME migrates a fresh SQLite database before the ephemeral API answers:
-    # 25-30 s on a 2-core VM (2026-12-17), past Prefect's 20 s default, so `clap demo` failed on a fresh machine.
+    # A first run against a new PREFECT_HOME migrates a fresh SQLite database before the ephemeral API answers: a
+    # one-task flow took 31-34 s there on a 2-core VM (2026-12-17) and timed out at Prefect's 20 s default, so
+    # `clap demo` failed on a fresh machine.
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
     if not _state["debug"]:
         os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
