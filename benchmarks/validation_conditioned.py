@@ -11,9 +11,9 @@ Variants, all starting from the constant prompt:
 - ``basisK``: plus a mixture of K basis prompts weighted linearly by that feature (what ``prompt_mixture`` trains);
 - a ``deep`` prefix (``deepconst``, ``deepbasisK``): the prompt, and the basis prompts, have rows of their own at the
   input of every block (prefix tuning), not only at block 0's;
-- ``free``: plus an offset of its own for every training frame (no feature at all): the most any prompt of this
-  shape can do for frames it has seen, whatever it conditions on. It has no value for a frame it has not seen, so
-  its held-out columns are the shared rows alone;
+- ``free``: plus an offset of its own for every training frame (no feature at all), trained with sparse Adam: how
+  far a prompt of this shape free to differ in every frame fits the frames it has seen, with the same budget. It
+  has no value for a frame it has not seen, so its held-out columns are the shared rows alone;
 - a ``cams`` suffix: the feature also holds each camera's mean patch embedding at the input, so the weights can see
   which camera (and so which side) a change comes from; ``cols``: that, plus the front camera's patches pooled in
   four groups of columns (left to right); an ``att`` before them (``basis4att``, ``basis4attcols``): the feature
