@@ -98,20 +98,23 @@ datasets:
 
   planners:
     kind: table
-    description: Pretrained (then frozen) planners, one row per trained weights file.
+    description: Frozen backbones, one row per trained weights file, with what rebuilds each (clap.planner.factory).
     producer: flows.planner.pretrain_flow / tasks.planner.pretrain
     partition_by: []
     columns:
-      - {name: backbone_hash, type: string, nullable: false, doc: "hash of the state dict"}
-      - {name: name, type: string, nullable: false, doc: "reference, finetuned, ..."}
-      - {name: config_json, type: string, nullable: false}
+      - {name: backbone_hash, type: string, nullable: false, doc: "hash of every weight of the backbone (a VLM's and its decoder's)"}
+      - {name: kind, type: string, nullable: false, doc: "reference, qwen2_5_vl or qwen3_vl"}
+      - {name: name, type: string, nullable: false, doc: "reference, or the VLM's folder name"}
+      - {name: config_json, type: string, nullable: false, doc: "the kind's config: the reference planner's, or a VLM's template, tokens, image sizes and decoder"}
       - {name: settings_json, type: string, nullable: false}
-      - {name: weights_path, type: string, nullable: false, doc: "safetensors file, relative to the catalog root"}
+      - {name: weights_path, type: string, nullable: false, doc: "safetensors file, relative to the catalog root: the whole reference planner, or a VLM's trajectory decoder"}
       - {name: weights_sha256, type: string, nullable: false}
+      - {name: model_dir, type: string, nullable: true, doc: "the local folder a VLM's frozen weights are read from; null for the reference planner"}
       - {name: n_parameters, type: int64, nullable: false}
       - {name: train_split, type: string, nullable: false}
       - {name: train_losses, type: "list<float64>", nullable: false}
       - {name: train_seconds, type: float64, nullable: false}
+      - {name: trained_at, type: string, nullable: false, doc: "UTC, ISO 8601: the newest planner is the latest of these (a scan returns rows in no set order)"}
 
   planner_weights:
     kind: files
@@ -134,14 +137,14 @@ datasets:
       - {name: ade, type: float64, nullable: false}
       - {name: fde, type: float64, nullable: false}
 
-  planner_reports:
+  planner_diagnostics:
     kind: table
-    description: The frozen planner's report on the test frames of the scenario roadblocks.
-    producer: tasks.planner.report
+    description: The frozen planner as a target for CLAP, on the test frames of the scenario roadblocks.
+    producer: tasks.planner.diagnose
     partition_by: []
     columns:
       - {name: backbone_hash, type: string, nullable: false}
-      - {name: metrics_json, type: string, nullable: false, doc: "hard_ade, normal_ade, cv_normal_ade, probe_accuracy, finetune_hard_ade, ..."}
+      - {name: metrics_json, type: string, nullable: false, doc: "hard_ade, normal_ade, cv_normal_ade, probe_accuracy, finetune_hard_ade (null for a VLM), ..."}
 
   partition:
     kind: table
@@ -168,14 +171,14 @@ datasets:
 
   prompts:
     kind: table
-    description: One trained prompt set per scope (roadblock or merged), method, seed and pool (the deployable artefact and its metadata).
+    description: One trained prompt set per scope (roadblock or merged), method, seed and protocol (the deployable artefact and its metadata).
     producer: tasks.clap.commit
-    partition_by: [pool, method]
+    partition_by: [protocol, method]
     columns:
       - {name: roadblock_id, type: string, nullable: false, doc: "the roadblock, or __merged__ for one prompt over every roadblock"}
       - {name: method, type: string, nullable: false}
       - {name: seed, type: int64, nullable: false}
-      - {name: pool, type: string, nullable: false, doc: "trainval (evaluated on test) or train (evaluated on the validation split)"}
+      - {name: protocol, type: string, nullable: false, doc: "test (trained on trainval, evaluated on test) or validation (trained on the validation split's train role, evaluated on its held-out traversal)"}
       - {name: m, type: int64, nullable: false}
       - {name: n, type: int64, nullable: false}
       - {name: layer, type: int64, nullable: false}
@@ -187,7 +190,7 @@ datasets:
       - {name: n_train_frames, type: int64, nullable: false}
       - {name: train_losses_json, type: string, nullable: false}
       - {name: train_seconds, type: float64, nullable: false}
-      - {name: path, type: string, nullable: false, doc: "safetensors (P_A, P_B, d_star), relative to the catalog root"}
+      - {name: path, type: string, nullable: false, doc: "safetensors (the prompts, d_star, gate, mixture), relative to the catalog root"}
 
   prompt_weights:
     kind: files

@@ -8,12 +8,12 @@ from prefect import flow
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from clap.evaluate.commit import RunCommit
+from clap.jobs.commit import RunCommit
+from clap.methods.registry import ALL_METHODS
+from clap.methods.settings import ClapSettings
+from clap.partition.frames import EvalProtocol
 from clap.planner.artifacts import PlannerRef
 from clap.progress import progress
-from clap.train.frames import Pool
-from clap.train.jobs import EVAL_METHODS
-from clap.train.settings import ClapSettings
 from tasks.clap import build_partition, build_validation_split, commit, plan_run, train_and_evaluate
 
 
@@ -32,15 +32,15 @@ class ClapRun:
 # Each job's compute runs in a worker process (tasks/workers.py); two threads keep both workers busy.
 @flow(name="clap", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
 def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str,
-              methods: tuple[str, ...] = EVAL_METHODS, seeds: tuple[int, ...] = (0,),
-              settings: ClapSettings = ClapSettings(), pool: Pool = "trainval",
+              methods: tuple[str, ...] = ALL_METHODS, seeds: tuple[int, ...] = (0,),
+              settings: ClapSettings = ClapSettings(), protocol: EvalProtocol = "test",
               show_progress: bool | None = None) -> ClapRun:
     partition_version = build_partition(catalog_root, oracle)
     validation_version = build_validation_split(catalog_root, partition_version)
-    plan = plan_run(catalog_root, partition_version, geofence, methods, seeds, pool)
+    plan = plan_run(catalog_root, planner, partition_version, geofence, methods, seeds, protocol)
     futures = [train_and_evaluate.submit(catalog_root, planner, job, settings, partition_version,
                                          validation_version, plan.roadblocks, plan.notice) for job in plan.jobs]
-    with progress(f"prompt jobs ({pool})", len(futures), show_progress) as advance:
+    with progress(f"prompt jobs ({protocol} protocol)", len(futures), show_progress) as advance:
         for _ in as_completed(futures):
             advance()
     failed = [(j, f) for j, f in zip(plan.jobs, futures) if not f.state.is_completed()]

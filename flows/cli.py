@@ -19,7 +19,7 @@ from rich.table import Table
 
 from clap.catalog import DEFAULT_ROOT, Catalog
 from clap.errors import ClapError
-from clap.train.presets import DEFAULT_METHODS
+from clap.methods.registry import DEFAULT_METHODS
 
 app = typer.Typer(help="CLAP pipeline: NAVSIM ingestion, labeling, prompt training and evaluation.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
@@ -301,23 +301,24 @@ def planner_predict(split: list[str] = typer.Option(["pretrain", "trainval", "te
     out.print("predictions: " + ", ".join(f"{s} v{v}" for s, v in versions.items()))
 
 
-@planner_app.command("report")
+@planner_app.command("diagnose")
 @cli_errors
-def planner_report_cmd(world: Path = typer.Option(..., "--world", help="World folder (its oracle labels)."),
-                       planner: Optional[str] = typer.Option(None, "--planner"), catalog: str = CatalogOpt,
-                       as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON.")) -> None:
-    """Frozen planner on the scenario roadblocks' test frames, with baselines, probe and upper bound."""
+def planner_diagnose(world: Path = typer.Option(..., "--world", help="World folder (its oracle labels)."),
+                     planner: Optional[str] = typer.Option(None, "--planner"), catalog: str = CatalogOpt,
+                     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON.")) -> None:
+    """The frozen planner as a target for CLAP, on the scenario roadblocks' test frames: the hard / normal gap,
+    constant velocity, a roadblock probe and the fine-tuned upper bound."""
     from clap.planner.artifacts import latest_planner
 
     geofence, oracle = _world_files(world)
     ref = latest_planner(Catalog(catalog), planner)
     _quiet_prefect()
-    from flows.planner import report_flow
+    from flows.planner import diagnose_flow
 
-    print_report(report_flow(catalog, ref, oracle, geofence), ref.backbone_hash, as_json)
+    print_diagnostics(diagnose_flow(catalog, ref, oracle, geofence), ref.backbone_hash, as_json)
 
 
-def print_report(metrics: dict, backbone: str, as_json: bool = False) -> None:
+def print_diagnostics(metrics: dict, backbone: str, as_json: bool = False) -> None:
     if as_json:
         import json
 
@@ -335,8 +336,9 @@ def print_report(metrics: dict, backbone: str, as_json: bool = False) -> None:
         ("constant velocity: challenging / normal", f"{m['cv_hard_ade']:.3f} / {m['cv_normal_ade']:.3f}",
          "planner < CV on normal"),
         ("roadblock probe on pooled visual rows", f"{m['probe_accuracy']:.1%}", ">= 90%"),
-        ("fine-tuned upper bound: challenging ADE", f"{m['finetune_hard_ade']:.3f} "
-         f"(-{m['finetune_hard_reduction']:.0%})", ">= 40% lower"),
+        ("fine-tuned upper bound: challenging ADE", "not measured (the backbone's weights are never trained)"
+         if m["finetune_hard_ade"] is None else f"{m['finetune_hard_ade']:.3f} (-{m['finetune_hard_reduction']:.0%})",
+         ">= 40% lower"),
     ]
     for r in rows:
         table.add_row(*r)
@@ -348,17 +350,13 @@ prompts_app = typer.Typer(help="Train per-roadblock prompts (CLAP and its baseli
                           no_args_is_help=True)
 app.add_typer(prompts_app, name="prompts")
 MethodsOpt = typer.Option(",".join(DEFAULT_METHODS), "--methods",
-                          help="Comma-separated methods (clap/train/presets.py lists them all).")
+                          help="Comma-separated methods (clap/methods/registry.py lists them all).")
 
 
 def _methods(text: str) -> tuple[str, ...]:
-    from clap.train.jobs import EVAL_METHODS
+    from clap.methods.registry import parse_methods
 
-    methods = tuple(m.strip() for m in text.split(",") if m.strip())
-    unknown = sorted(set(methods) - set(EVAL_METHODS))
-    if unknown or not methods:
-        raise ClapError(f"unknown methods {unknown or '(none given)'}; expected some of {', '.join(EVAL_METHODS)}")
-    return methods
+    return parse_methods(text)
 
 
 def _seeds(n: int) -> tuple[int, ...]:
@@ -372,19 +370,22 @@ def _seeds(n: int) -> tuple[int, ...]:
 def prompts_train(world: Path = typer.Option(..., "--world", help="World folder (oracle labels, map)."),
                   catalog: str = CatalogOpt, methods: str = MethodsOpt,
                   seeds: int = typer.Option(1, "--seeds", help="Seeds 0..N-1 per trained method."),
-                  pool: str = typer.Option("trainval", "--pool",
-                                           help="trainval (evaluate on test) or train (evaluate on the validation split)."),
+                  protocol: str = typer.Option("test", "--protocol",
+                                               help="test (train on trainval, evaluate on test) or validation (train "
+                                                    "on the validation split's train role, evaluate on its held-out "
+                                                    "traversal)."),
                   planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest)."),
                   stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs"),
                   stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs")) -> None:
     """One cached job per roadblock x method x seed: train, evaluate on held-out frames, commit both tables."""
     import dataclasses
 
+    from clap.methods.settings import ClapSettings
+    from clap.partition.frames import PROTOCOLS
     from clap.planner.artifacts import latest_planner
-    from clap.train.settings import ClapSettings
 
-    if pool not in ("trainval", "train"):
-        raise ClapError(f"--pool must be trainval or train, not {pool!r}")
+    if protocol not in PROTOCOLS:
+        raise ClapError(f"--protocol must be one of {', '.join(PROTOCOLS)}, not {protocol!r}")
     geofence, oracle = _world_files(world)
     ref = latest_planner(Catalog(catalog), planner)
     settings = ClapSettings()
@@ -393,7 +394,7 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
     _quiet_prefect()
     from flows.clap import clap_flow
 
-    run = clap_flow(catalog, ref, oracle, geofence, _methods(methods), _seeds(seeds), settings, pool)
+    run = clap_flow(catalog, ref, oracle, geofence, _methods(methods), _seeds(seeds), settings, protocol)
     out.print(f"{len(run.job_states)} jobs ({run.trained} trained, {len(run.job_states) - run.trained} cached); "
               f"committed {', '.join(run.commit.written) or 'nothing new'}")
 
@@ -418,10 +419,10 @@ def evaluate(catalog: str = CatalogOpt,
         print(json.dumps({"methods": {m: {k: v[k] for k in ("hard", "normal", "overall")} for m, v in means.items()},
                           "gates": gate_rates(df)}))
         return
-    from clap.evaluate.report import write_report
+    from clap.evaluate.report import write_evaluation_report
 
     target = out_dir or Path(catalog).resolve().parent / "report"
-    report = write_report(cat, target, split, planner, figure_method)
+    report = write_evaluation_report(cat, target, split, planner, figure_method)
     print_means(report.means, split)
     out.print(f"report: {report.markdown}")
 
@@ -455,9 +456,9 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     chosen, seed_list = _methods(methods), _seeds(seeds)
     budgets = {}
     if quick:
+        from clap.methods.settings import ClapSettings
         from clap.planner.pipeline import PlannerSettings
         from clap.planner.train import TrainSettings
-        from clap.train.settings import ClapSettings
 
         budgets = {"settings": PlannerSettings(pretrain=TrainSettings(epochs=1),
                                                finetune=TrainSettings(epochs=1, hint_rate=0.0)),
@@ -470,7 +471,7 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
         c = ing.commit
         out.print(f"ingested {split}: {c.n_frames:,} frames, {c.n_samples:,} samples, {c.n_routes:,} routes, "
                   f"{c.n_quarantined:,} quarantined ({ing.cached} of {c.n_logs} logs cached)")
-    print_report(run.report, run.planner.backbone_hash)
+    print_diagnostics(run.diagnostics, run.planner.backbone_hash)
     out.print(f"prompt jobs: {len(run.clap.job_states)} ({run.clap.trained} trained)")
     print_means(run.means)
     out.print(f"world {run.world}; catalog {run.catalog}")

@@ -11,15 +11,15 @@ from prefect import flow
 from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pipeline import PlannerSettings
+from clap.methods.registry import DEFAULT_METHODS
+from clap.methods.settings import ClapSettings
 from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS
-from clap.train.presets import DEFAULT_METHODS
-from clap.train.settings import ClapSettings
 from flows.clap import ClapRun, clap_flow
 from flows.ingest import IngestRun, ingest_flow
-from flows.planner import predict_flow, pretrain_flow, report_flow
+from flows.planner import diagnose_flow, predict_flow, pretrain_flow
 from flows.world import world_flow
-from tasks.evaluate import report as evaluation_report
+from tasks.evaluate import evaluation_report
 
 
 @dataclass(frozen=True, slots=True)
@@ -28,7 +28,7 @@ class DemoRun:
     catalog: str
     ingests: dict[str, IngestRun]
     planner: PlannerRef
-    report: dict
+    diagnostics: dict  # the frozen planner as a target (clap planner diagnose)
     clap: ClapRun
     evaluation: str  # the report's Markdown file
     means: dict[str, dict[str, float]]  # method -> hard / normal / overall ADE, mean over seeds
@@ -49,8 +49,8 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     planner = pretrain_flow(catalog, geofence, settings)
     predict_flow(catalog, planner, SPLITS)
     oracle = str(Path(world) / "oracle" / "labels.parquet")
-    report = report_flow(catalog, planner, oracle, geofence, settings)
+    diagnostics = diagnose_flow(catalog, planner, oracle, geofence, settings)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress)
     figure_method = "clap" if "clap" in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method)
-    return DemoRun(world, catalog, ingests, planner, report, clap, str(evaluation.markdown), evaluation.means)
+    return DemoRun(world, catalog, ingests, planner, diagnostics, clap, str(evaluation.markdown), evaluation.means)

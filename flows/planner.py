@@ -1,4 +1,4 @@
-"""Reference-planner flows: pretrain and freeze, predict a split, report."""
+"""Planner flows: pretrain and freeze, predict a split, diagnose."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from prefect import flow
 
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pipeline import PlannerSettings
-from tasks.planner import predict, pretrain, report
+from tasks.planner import diagnose, predict, pretrain
 
 
 @flow(name="planner-pretrain", validate_parameters=False)
@@ -19,7 +19,7 @@ def predict_flow(catalog_root: str, planner: PlannerRef, splits: tuple[str, ...]
     return {split: predict(catalog_root, planner, split) for split in splits}
 
 
-@flow(name="planner-report", validate_parameters=False)
-def report_flow(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str,
-                settings: PlannerSettings = PlannerSettings()) -> dict:
-    return report(catalog_root, planner, oracle, geofence, settings)
+@flow(name="planner-diagnose", validate_parameters=False)
+def diagnose_flow(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str,
+                  settings: PlannerSettings = PlannerSettings()) -> dict:
+    return diagnose(catalog_root, planner, oracle, geofence, settings)

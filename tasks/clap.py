@@ -1,5 +1,5 @@
 """Prefect tasks of CLAP prompt training and evaluation: partition, validation split, one job per
-roadblock x method x seed, the run's commit, and the report."""
+roadblock x method x seed, the run's commit."""
 
 from __future__ import annotations
 
@@ -9,25 +9,24 @@ from dataclasses import dataclass
 from prefect import task
 
 from clap.catalog import Catalog
-from clap.evaluate.commit import RunCommit, commit_runs
 from clap.evaluate.notice import NOTICE_FILE, notice_hints, words_for_roadblocks
 from clap.hashing import file_digest, stable_hash
+from clap.jobs.commit import RunCommit, commit_runs
+from clap.jobs.run import JobResult, PromptJob, check_methods, longest_first, plan_jobs, run_job_at
+from clap.methods.settings import ClapSettings
+from clap.partition.frames import MERGED, EvalProtocol, read_partition, roadblocks_of, training_frame_counts
+from clap.partition.oracle import write_oracle_partition, write_validation_split
 from clap.planner.artifacts import PlannerRef
 from clap.planner.data import scene_words
-from clap.train.frames import MERGED, Pool, read_partition, roadblocks_of, training_frame_counts
-from clap.train.jobs import JobResult, PromptJob, longest_first, plan_jobs, run_job_at
-from clap.train.partition import write_oracle_partition, write_validation_split
-from clap.train.settings import ClapSettings
 from clap.version import code_version
 from tasks.cache import partition_content
 from tasks.policy import retry_on_io_error
 from tasks.workers import run_in_worker
 
-CLAP_CODE = ("clap.train", "clap.evaluate", "clap.planner", "clap.metrics", "clap.catalog", "data_catalog")
-
 
 def _code() -> str:
-    return code_version(*CLAP_CODE)
+    # this module and everything it imports, found from the import graph (clap/version.py)
+    return code_version(__name__)
 
 
 def _content(catalog: Catalog, table: str, version: int | None) -> str:
@@ -54,15 +53,17 @@ def build_validation_split(catalog_root: str, partition_version: int) -> int:
 
 
 @task
-def plan_run(catalog_root: str, partition_version: int, geofence: str, methods: tuple[str, ...],
-             seeds: tuple[int, ...], pool: Pool) -> RunPlan:
+def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geofence: str,
+             methods: tuple[str, ...], seeds: tuple[int, ...], protocol: EvalProtocol) -> RunPlan:
     cat = Catalog(catalog_root)
-    roles = cat.read_table("validation_split").to_pandas() if pool == "train" else None
+    # a method the backbone cannot run is refused here, before any job trains
+    check_methods(planner, list(methods))
+    roles = cat.read_table("validation_split").to_pandas() if protocol == "validation" else None
     partition = read_partition(cat, partition_version)
     roadblocks = roadblocks_of(partition, roles)
     notice = words_for_roadblocks({rb: k for rb, k in scene_words(geofence).items() if rb in roadblocks},
                                   notice_hints())
-    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), pool),
+    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol),
                          {rb: n for rb, n in training_frame_counts(partition, roles).items() if rb in roadblocks})
     return RunPlan(tuple(roadblocks), notice, tuple(jobs))
 
@@ -73,7 +74,7 @@ def job_key(context, parameters) -> str:
     return "clap-job-" + stable_hash(
         dataclasses.asdict(job), parameters["planner"].backbone_hash, dataclasses.asdict(parameters["settings"]),
         _content(cat, "partition", parameters["partition_version"]),
-        _content(cat, "validation_split", parameters["validation_version"]) if job.pool == "train" else None,
+        _content(cat, "validation_split", parameters["validation_version"]) if job.protocol == "validation" else None,
         # the frames themselves: a re-ingestion under the same oracle labels must retrain
         [partition_content(cat, "samples", split) for split in ("trainval", "test")],
         sorted(parameters["roadblocks"]) if job.scope == MERGED else None,

@@ -18,7 +18,11 @@ from tasks.policy import retry_on_io_error
 # No timeout_seconds here: these tasks run in worker threads doing blocking file
 # I/O, which a Prefect timeout cannot interrupt (it only warns on every run).
 # Tasks that call services get client-side timeouts instead.
-INGEST_CODE = ("clap.navsim", "clap.catalog", "clap.catalog_spec", "clap.hashing", "clap.gcpause", "data_catalog")
+
+
+def _code() -> str:
+    # this module and everything it imports, found from the import graph (clap/version.py)
+    return code_version(__name__)
 
 
 def _strategy(settings: IngestSettings):
@@ -32,7 +36,7 @@ def log_cache_key(context, parameters) -> str:
     catalog = Catalog(parameters["catalog_root"])
     return "ingest-log-" + stable_hash(
         log.fingerprint, log.navsim_root, log.split, log.log_name, ingest_config_hash(settings, _strategy(settings)),
-        code_version(*INGEST_CODE), catalog.instance_id(), length=32,
+        _code(), catalog.instance_id(), length=32,
     )
 
 
@@ -60,6 +64,6 @@ def commit(staged: list[StagedLog], settings: IngestSettings, catalog_root: str,
     return commit_ingest(
         Catalog(catalog_root), staged, settings,
         config_hash=ingest_config_hash(settings, _strategy(settings)),
-        code_version=code_version(*INGEST_CODE),
+        code_version=_code(),
         navsim_root=str(Path(navsim_root).resolve()),
     )

@@ -1,4 +1,5 @@
-"""Prefect tasks of the reference planner: pretrain, predict, report."""
+"""Prefect tasks of the frozen planner: pretrain (the reference planner, or a VLM's trajectory decoder), predict,
+diagnose."""
 
 from __future__ import annotations
 
@@ -9,15 +10,14 @@ from prefect import task
 from clap.catalog import Catalog
 from clap.hashing import file_digest, stable_hash
 from clap.planner.artifacts import PlannerRef
-from clap.planner.pipeline import PlannerSettings, planner_report, predict_split, pretrain_planner
+from clap.planner.pipeline import PlannerSettings, diagnose_planner, predict_split, pretrain_planner
 from clap.version import code_version
 from tasks.cache import partition_content
 
-PLANNER_CODE = ("clap.planner", "clap.metrics", "clap.catalog", "clap.navsim.ingest", "data_catalog")
-
 
 def _code() -> str:
-    return code_version(*PLANNER_CODE)
+    # this module and everything it imports, found from the import graph (clap/version.py)
+    return code_version(__name__)
 
 
 def pretrain_key(context, parameters) -> str:
@@ -33,9 +33,9 @@ def predict_key(context, parameters) -> str:
                                     parameters["planner"].backbone_hash, _code(), cat.instance_id(), length=32)
 
 
-def report_key(context, parameters) -> str:
+def diagnose_key(context, parameters) -> str:
     cat = Catalog(parameters["catalog_root"])
-    return "report-" + stable_hash(
+    return "diagnose-" + stable_hash(
         parameters["planner"].backbone_hash, partition_content(cat, "predictions", "test"),
         [partition_content(cat, "samples", s) for s in ("trainval", "test")], file_digest(parameters["oracle"]),
         file_digest(parameters["geofence"]),
@@ -52,6 +52,6 @@ def predict(catalog_root: str, planner: PlannerRef, split: str) -> int:
     return predict_split(Catalog(catalog_root), planner, split, _code())
 
 
-@task(cache_key_fn=report_key, persist_result=True)
-def report(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str, settings: PlannerSettings) -> dict:
-    return planner_report(Catalog(catalog_root), planner, oracle, geofence, settings, _code())
+@task(cache_key_fn=diagnose_key, persist_result=True)
+def diagnose(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str, settings: PlannerSettings) -> dict:
+    return diagnose_planner(Catalog(catalog_root), planner, oracle, geofence, settings, _code())

@@ -11,18 +11,22 @@ from clap.sim.ensure import MARKER, ensure_world, world_key
 from clap.sim.presets import WorldPreset
 from clap.version import code_version
 
-WORLD_CODE = ("clap.sim", "clap.navsim.writer")
+
+
+def _code() -> str:
+    # this module and everything it imports, found from the import graph (clap/version.py)
+    return code_version(__name__)
 
 
 def world_cache_key(context, parameters) -> str:
     """Generation key x the resolved folder x what its marker says now: a deleted or replaced world misses."""
     out = Path(parameters["out"]).resolve()
     marker = out / MARKER
-    return "world-" + stable_hash(world_key(parameters["preset"], parameters["seed"], code_version(*WORLD_CODE)),
+    return "world-" + stable_hash(world_key(parameters["preset"], parameters["seed"], _code()),
                                   str(out), marker.read_text() if marker.exists() else "missing", length=32)
 
 
 @task(cache_key_fn=world_cache_key, persist_result=True, retries=1, retry_delay_seconds=2)
 def generate(preset: WorldPreset, seed: int, out: str) -> str:
     # the folder's own marker makes this idempotent even when Prefect's result store is gone
-    return str(ensure_world(preset, seed, out, code_version(*WORLD_CODE)))
+    return str(ensure_world(preset, seed, out, _code()))

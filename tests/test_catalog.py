@@ -272,7 +272,7 @@ def test_the_shipped_catalog_declares_the_ingestion_tables():
 
     loaded = CatalogSpec.load(str(data_catalog.spec_path()))
     for name in ("frames", "samples", "routes", "quarantine", "ingest_shards", "planners", "predictions",
-                 "planner_reports", "partition", "prompts"):
+                 "planner_diagnostics", "partition", "prompts"):
         assert name in loaded.datasets
 
 

@@ -42,7 +42,7 @@ def test_every_command_has_help(path):
 def test_expected_commands_exist():
     names = {" ".join(p) for p in _all_command_paths()}
     assert {"catalog list", "catalog show", "catalog history", "catalog export", "ingest", "demo",
-            "world generate", "planner train", "planner predict", "planner report"} <= names
+            "world generate", "planner train", "planner predict", "planner diagnose", "prompts train", "evaluate"} <= names
 
 
 def test_errors_are_one_line_with_a_non_zero_exit(tmp_path):
@@ -106,6 +106,7 @@ def test_ingest_exits_non_zero_only_when_nothing_could_be_ingested(sample, tmp_p
     assert "error: nothing could be ingested" in nothing.output
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("prefect_harness")
 def test_demo_runs_the_main_job(tmp_path):
     result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick")

@@ -11,10 +11,11 @@ from clap.errors import ClapError
 from clap.evaluate.notice import hint_words, notice_hints, words_for_roadblocks
 from clap.evaluate.subsets import subset_rows
 from clap.evaluate.summary import coverage_warnings, gate_rates, method_means
-from clap.planner.reference import SCENE_WORDS
-from clap.train.frames import MERGED, _phases, roadblocks_of, training_frame_counts
-from clap.train.jobs import EVAL_METHODS, longest_first, plan_jobs
-from tests.test_planner import fake_data, random_planner
+from clap.jobs.run import longest_first, plan_jobs
+from clap.methods.registry import ALL_METHODS
+from clap.partition.frames import MERGED, _phases, roadblocks_of, training_frame_counts
+from clap.planner.data import SCENE_WORDS
+from tests.planner_fakes import fake_data, random_planner
 
 
 def test_subset_rows_split_normal_frames_by_phase():
@@ -67,7 +68,7 @@ def test_gate_rates_count_the_frames_the_rule_gave_the_prompts_against_the_label
 
 
 def test_plan_jobs_one_per_roadblock_method_and_seed():
-    jobs = plan_jobs(["r1", "r2"], list(EVAL_METHODS), [0, 1, 2], "trainval")
+    jobs = plan_jobs(["r1", "r2"], list(ALL_METHODS), [0, 1, 2], "test")
     by = pd.DataFrame([{"method": j.method, "scope": j.scope, "seed": j.seed} for j in jobs])
     counts = by.groupby("method").size().to_dict()
     per_roadblock = ("soft_prompt", "soft_prompt_gated", "soft_prompt_mixture", "clap_paper", "clap_paper_no_stage1",
@@ -75,13 +76,12 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
     assert counts == {"frozen": 2, "notice": 2, "merged": 3, "clap_merged": 3, **{m: 6 for m in per_roadblock}}
     assert set(by[by.method.isin(["merged", "clap_merged"])].scope) == {MERGED}
     assert len(set(jobs)) == len(jobs)
-    with pytest.raises(ValueError, match="unknown methods"):
-        plan_jobs(["r1"], ["clap_magic"], [0], "trainval")
+    with pytest.raises(ClapError, match="unknown method 'clap_magic'"):
+        plan_jobs(["r1"], ["clap_magic"], [0], "test")
 
 
 def test_longest_jobs_are_submitted_first_and_nothing_is_lost():
-    jobs = plan_jobs(["small", "big"], ["frozen", "clap", "soft_prompt", "clap_merged", "clap_paper"], [0, 1],
-                     "trainval")
+    jobs = plan_jobs(["small", "big"], ["frozen", "clap", "soft_prompt", "clap_merged", "clap_paper"], [0, 1], "test")
     ordered = longest_first(jobs, {"small": 40, "big": 90})
     assert sorted(ordered, key=jobs.index) == jobs  # a reordering, nothing added or dropped
     kinds = [(j.method, j.scope) for j in ordered]
@@ -94,7 +94,7 @@ def test_longest_jobs_are_submitted_first_and_nothing_is_lost():
     assert [j.seed for j in ordered[:2]] == [0, 1]  # ties keep their order
 
 
-def test_training_frame_counts_follow_the_pool():
+def test_training_frame_counts_follow_the_protocol():
     part = pd.DataFrame({"token": list("abcdef"), "split": ["trainval"] * 5 + ["test"],
                          "roadblock_id": ["r1", "r1", "r1", "r2", "r2", "r1"],
                          "is_challenging": [True, False, False, True, False, True]})
@@ -131,7 +131,7 @@ def test_every_scenario_kind_has_a_notice_hint_with_a_planner_word():
         assert any(w in SCENE_WORDS for w in hint_words(hints[kind])), kind
 
 
-def test_roadblocks_of_the_train_pool_need_both_classes_in_train_and_a_held_out_traversal():
+def test_roadblocks_of_the_validation_protocol_need_both_classes_in_train_and_a_held_out_traversal():
     part = pd.DataFrame({"token": list("abcdefg"), "roadblock_id": ["a"] * 4 + ["b"] * 3, "split": ["trainval"] * 7,
                          "is_challenging": [True, False, True, False, True, False, False]})
     roles = pd.DataFrame({"token": list("abcdefg"), "role": ["train", "train", "val", "val", "train", "val", "train"]})
@@ -146,38 +146,41 @@ def test_roadblocks_of_the_train_pool_need_both_classes_in_train_and_a_held_out_
 def test_the_cli_and_the_demo_default_to_clap_with_its_ablations_and_the_soft_prompt_given_its_rule():
     import inspect
 
-    from clap.train.presets import DEFAULT_METHODS
+    from clap.methods.registry import DEFAULT_METHODS
     from flows.cli import MethodsOpt
     from flows.demo import demo_flow
 
     assert tuple(MethodsOpt.default.split(",")) == DEFAULT_METHODS
     assert inspect.signature(demo_flow.fn).parameters["methods"].default == DEFAULT_METHODS
     assert {"clap", "clap_no_stage1", "clap_random_dir", "soft_prompt", "soft_prompt_mixture", "frozen"} <= set(
-        DEFAULT_METHODS) and set(DEFAULT_METHODS) <= set(EVAL_METHODS)
+        DEFAULT_METHODS) and set(DEFAULT_METHODS) <= set(ALL_METHODS)
 
 
 def test_a_method_changes_how_it_trains_but_never_the_shared_budget():
-    from clap.train.jobs import PromptJob
-    from clap.train.presets import METHOD_SPECS, MethodSpec
-    from clap.train.settings import ClapSettings
+    from clap.jobs.run import PromptJob
+    from clap.methods.registry import METHODS, Method, ablation_groups, scope_pairs
+    from clap.methods.settings import ClapSettings, SettingsError
 
     base = ClapSettings(m=4, n=6, stage1_epochs=3, stage2_epochs=5)
-    for method in EVAL_METHODS:
-        s = PromptJob("r1", method, 2, "trainval").settings(base)
+    for method in ALL_METHODS:
+        s = PromptJob("r1", method, 2, "test").settings(base)
         assert (s.m, s.n, s.stage1_epochs, s.stage2_epochs, s.seed) == (4, 6, 3, 5, 2), method
-    clap, soft, clap_gated, soft_gated = (PromptJob("r1", m, 0, "trainval").settings(base) for m in (
+    clap, soft, clap_gated, soft_gated = (PromptJob("r1", m, 0, "test").settings(base) for m in (
         "clap", "soft_prompt_mixture", "clap_gated", "soft_prompt_gated"))
     # the soft prompt gets clap's frame-conditioned prompt, frames and optimiser; the gated pair shares the gate
-    assert soft.prompt_mixture == clap.prompt_mixture > 0 and soft.plan_frames == clap.plan_frames == "all"
-    assert soft.mixture_feature == clap.mixture_feature == clap_gated.mixture_feature == "camera_columns"
+    assert soft.mixture == clap.mixture == clap_gated.mixture and soft.mixture.k > 0
+    assert soft.plan_frames == clap.plan_frames == "all"
     assert (soft.lr, soft.batch_size, soft.init_scale) == (clap.lr, clap.batch_size, clap.init_scale)
-    assert soft.apply_rule == clap.apply_rule == "always"
-    assert soft_gated.apply_rule == clap_gated.apply_rule == "gate"
-    assert (soft_gated.gate_threshold, soft_gated.stage2_frames) == (clap_gated.gate_threshold, clap_gated.stage2_frames)
-    assert PromptJob("r1", "clap_paper", 0, "trainval").settings(base) == base
-    assert METHOD_SPECS["clap_merged"].merged and METHOD_SPECS["clap_merged"].changes == METHOD_SPECS["clap"].changes
-    with pytest.raises(ValueError, match="budget"):
-        MethodSpec("soft_prompt", (("stage2_epochs", 500),))
+    assert soft.gate is None and clap.gate is None
+    assert soft_gated.gate == clap_gated.gate and clap_gated.gate.threshold == 0.9
+    assert PromptJob("r1", "clap_paper", 0, "test").settings(base) == base
+    assert METHODS["clap_merged"].merged and METHODS["clap_merged"].changes == METHODS["clap"].changes
+    assert ablation_groups()["clap"] == ("clap", "clap_no_stage1", "clap_random_dir")
+    assert ("clap_merged", "clap") in scope_pairs() and ("merged", "clap_paper") in scope_pairs()
+    with pytest.raises(SettingsError, match="budget"):
+        Method("x", "soft_prompt", {"stage2_epochs": 500})
+    with pytest.raises(SettingsError, match="unknown settings"):
+        Method("x", "soft_prompt", {"prompt_mixture": 4})
 
 
 def test_a_method_left_from_a_run_over_other_roadblocks_is_flagged_as_not_comparable():

@@ -9,13 +9,13 @@ import pytest
 from typer.testing import CliRunner
 
 from clap.catalog import Catalog
+from clap.methods.registry import ALL_METHODS as EVAL_METHODS
+from clap.methods.settings import ClapSettings
 from clap.planner.pipeline import PlannerSettings
 from clap.planner.train import TrainSettings
 from clap.sim.presets import preset
-from clap.train.jobs import EVAL_METHODS
-from clap.train.settings import ClapSettings
 
-pytestmark = pytest.mark.usefixtures("prefect_harness")
+pytestmark = [pytest.mark.usefixtures("prefect_harness"), pytest.mark.slow]
 FAST = PlannerSettings(pretrain=TrainSettings(epochs=1), finetune=TrainSettings(epochs=1, hint_rate=0.0))
 FAST_CLAP = ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)
 SEEDS = (0, 1)
@@ -35,7 +35,7 @@ def demo_dir(tmp_path_factory):
 
 
 def _state(catalog: Catalog) -> dict:
-    return {name: catalog.version(name) for name in ("frames", "samples", "planners", "predictions", "planner_reports",
+    return {name: catalog.version(name) for name in ("frames", "samples", "planners", "predictions", "planner_diagnostics",
                                                      "partition", "validation_split", "prompts", "evaluation")}
 
 
@@ -51,7 +51,8 @@ def test_the_pipeline_fills_the_catalog(demo_dir):
     assert len(preds) == 2 * samples
     assert (preds.backbone_hash == run.planner.backbone_hash).all()
     for key in ("hard_ade", "normal_ade", "cv_normal_ade", "probe_accuracy", "finetune_hard_ade"):
-        assert key in run.report
+        assert key in run.diagnostics
+    assert run.diagnostics["finetune_hard_ade"] is not None  # the reference planner's weights can be fine-tuned
     assert (workdir / "world" / "world.json").exists()
 
 
@@ -80,9 +81,9 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
     # each method trained with its own changes on top of the run's shared budget
     clap_settings = json.loads(prompts[prompts.method == "clap"].settings_json.iloc[0])
     paper_settings = json.loads(prompts[prompts.method == "clap_paper"].settings_json.iloc[0])
-    assert clap_settings["prompt_mixture"] > 0 and paper_settings["prompt_mixture"] == 0
+    assert clap_settings["mixture"]["k"] > 0 and paper_settings["mixture"] is None
     gated_settings = json.loads(prompts[prompts.method == "clap_gated"].settings_json.iloc[0])
-    assert gated_settings["apply_rule"] == "gate" and paper_settings["apply_rule"] == "always"
+    assert gated_settings["gate"]["threshold"] == 0.9 and paper_settings["gate"] is None
     assert (clap_settings["m"], clap_settings["stage2_epochs"]) == (paper_settings["m"], paper_settings["stage2_epochs"])
     assert (prompts.backbone_hash == run.planner.backbone_hash).all()
     assert run.clap.trained == len(run.clap.job_states)
@@ -102,18 +103,18 @@ def test_a_rerun_with_nothing_changed_trains_and_commits_nothing(demo_dir):
     marker = (workdir / "world" / "world.json").stat().st_mtime_ns
     second = _demo(workdir)
     assert _state(cat) == before
-    assert second.planner == first.planner and second.report == first.report
+    assert second.planner == first.planner and second.diagnostics == first.diagnostics
     assert second.clap.trained == 0 and second.clap.commit.written == ()
     assert second.means == first.means
     assert all(run.cached == run.commit.n_logs for run in second.ingests.values()), {s: r.log_states for s, r in second.ingests.items()}
     assert (workdir / "world" / "world.json").stat().st_mtime_ns == marker
 
 
-def test_planner_report_json_has_the_documented_keys(demo_dir):
+def test_planner_diagnose_json_has_the_documented_keys(demo_dir):
     from flows.cli import app
 
     workdir, first = demo_dir
-    result = CliRunner().invoke(app, ["planner", "report", "--world", str(workdir / "world"),
+    result = CliRunner().invoke(app, ["planner", "diagnose", "--world", str(workdir / "world"),
                                       "--catalog", str(workdir / "catalog"), "--json"])
     assert result.exit_code == 0, result.output
     metrics = json.loads(result.output.strip().splitlines()[-1])
@@ -142,14 +143,16 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
 
 
 def test_prompt_jobs_train_on_trainval_and_never_see_test_frames(demo_dir):
-    from clap.train.frames import load_frames
+    from clap.partition.frames import load_frames
+    from clap.planner.factory import reference_config
 
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
     part = cat.read_table("partition").to_pandas().set_index("token")
     rb = sorted(part.roadblock_id.unique())[0]
-    train = load_frames(cat, run.planner.config, run.clap.partition_version, [rb], "train", "trainval")
-    held = load_frames(cat, run.planner.config, run.clap.partition_version, [rb], "eval", "trainval")
+    cameras = reference_config(run.planner.config).cameras
+    train = load_frames(cat, cameras, run.clap.partition_version, [rb], "train", "test")
+    held = load_frames(cat, cameras, run.clap.partition_version, [rb], "eval", "test")
     assert set(part.loc[train.data.tokens, "split"]) == {"trainval"}
     assert set(part.loc[held.data.tokens, "split"]) == {"test"}
     assert train.challenging.tolist() == part.loc[train.data.tokens, "is_challenging"].tolist()
@@ -159,19 +162,20 @@ def test_prompt_jobs_train_on_trainval_and_never_see_test_frames(demo_dir):
 def test_a_gated_job_stores_its_gate_and_reports_what_it_gated(demo_dir):
     import dataclasses
 
-    from clap.train.artifacts import load_prompts
-    from clap.train.jobs import PromptJob, run_job
+    from clap.jobs.run import PromptJob, run_job
+    from clap.methods.settings import GateSettings
+    from clap.prompting.prompt_set import load_prompts
 
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
     rb = sorted(cat.read_table("partition").to_pandas().roadblock_id.unique())[0]
-    settings = dataclasses.replace(FAST_CLAP, apply_rule="gate")
-    result = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "trainval"), settings,
+    settings = dataclasses.replace(FAST_CLAP, gate=GateSettings(threshold=0.5))
+    result = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), settings,
                      run.clap.partition_version, run.clap.validation_version, [rb], {})
     assert load_prompts(cat, result.prompts, "clap_paper").gate is not None
     rows = {r.subset: r.n_frames for r in result.rows}
     gated = rows.get("hard_gated_on", 0) + rows.get("normal_gated_on", 0)
     assert 0 <= rows.get("hard_gated_on", 0) <= rows["hard"] and gated <= rows["hard"] + rows.get("normal", 0)
-    ungated = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "trainval"), FAST_CLAP,
+    ungated = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), FAST_CLAP,
                       run.clap.partition_version, run.clap.validation_version, [rb], {})
     assert not {"hard_gated_on", "normal_gated_on"} & {r.subset for r in ungated.rows}

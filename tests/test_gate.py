@@ -9,12 +9,12 @@ import torch
 
 from clap.catalog import Catalog
 from clap.evaluate.predict import predict_frames
-from clap.train.artifacts import load_prompts, store_prompts
+from clap.methods.settings import ClapSettings, GateSettings
+from clap.prompting.prompt_set import load_prompts, store_prompts
+from clap.train.batching import prepare
 from clap.train.gate import fit_gate
-from clap.train.methods import train_method
-from clap.train.settings import ClapSettings
-from clap.train.stages import prepare
-from tests.test_planner import CFG, fake_data, random_planner
+from clap.train.recipes import train_method
+from tests.planner_fakes import CFG, fake_data, random_planner
 
 
 def test_a_gate_separates_separable_frames_even_when_one_class_dominates():
@@ -30,18 +30,17 @@ def _inputs(model, n=12):
     data = fake_data(n)
     idx = np.arange(n)
     challenging = torch.tensor([i % 3 == 0 for i in idx])
-    return data, prepare(model, data.batch(idx), data.future, challenging, challenging.long())
+    return data, prepare(model, model.inputs(data, idx), data.future, challenging, challenging.long())
 
 
 def test_gated_prompts_reach_only_accepted_frames_and_round_trip(tmp_path):
     model = random_planner(0)
     data, inputs = _inputs(model)
-    settings = ClapSettings(m=3, n=2, stage1_epochs=2, stage2_epochs=2, apply_rule="gate", gate_feature="stage1",
-                            stage1_readout="prompt_rows")
+    settings = ClapSettings(m=3, n=2, stage1_epochs=2, stage2_epochs=2, gate=GateSettings(threshold=0.45))
     before = model.weights_hash()
     pair = train_method(model, inputs, settings, "clap_paper")
     assert model.weights_hash() == before
-    assert pair.gate is not None and pair.gate.feature == "stage1_prompt_rows"
+    assert pair.gate is not None and pair.gate.feature == "stage1_suffix" and pair.gate.threshold == 0.45
     torch.testing.assert_close(pair.gate.prompt, pair.prompts[0])
     back = load_prompts(Catalog(tmp_path / "c"), store_prompts(Catalog(tmp_path / "c"), pair), "clap_paper")
     assert back.gate is not None and back.gate.feature == pair.gate.feature
@@ -55,7 +54,7 @@ def test_gated_prompts_reach_only_accepted_frames_and_round_trip(tmp_path):
     np.testing.assert_allclose(gated.trajectory[~on], frozen.trajectory[~on], atol=1e-6)
     # predict_frames reuses one prefix pass for all three forwards: the same as full forwards without a cache
     with torch.no_grad():
-        emb = model.embed(data.batch(np.arange(len(data))))
+        emb = model.embed(model.inputs(data, np.arange(len(data))))
         full = model.run(emb, list(back.prompts), layer=settings.layer).trajectory.numpy()
         bare = model.run(emb, [], layer=settings.layer).trajectory.numpy()
     np.testing.assert_allclose(always.trajectory, full, atol=1e-5)
@@ -66,12 +65,12 @@ def test_gated_prompts_reach_only_accepted_frames_and_round_trip(tmp_path):
 def test_the_soft_prompt_can_be_given_the_same_rule():
     model = random_planner(1)
     _, inputs = _inputs(model)
-    for feature in ("stage1", "visual"):
-        s = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1, apply_rule="gate", gate_feature=feature)
-        pair = train_method(model, inputs, s, "soft_prompt")
-        assert len(pair.prompts) == 1 and pair.gate is not None
-        assert (pair.gate.prompt is None) == (feature == "visual")
-        assert pair.gate.weight.shape == (CFG.d_model,)
+    s = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1, gate=GateSettings())
+    pair = train_method(model, inputs, s, "soft_prompt")
+    assert len(pair.prompts) == 1 and pair.gate is not None
+    # the soft prompt has no P_A of its own: its gate reads one stage 1 trained for the gate only
+    assert pair.gate.prompt.shape == (1, 3, CFG.d_model) and pair.gate.n_reserved == 2
+    assert pair.gate.weight.shape == (CFG.d_model,)
 
 
 def test_a_stricter_threshold_accepts_a_subset_and_is_stored_with_the_gate(tmp_path):
@@ -88,15 +87,14 @@ def test_a_stricter_threshold_accepts_a_subset_and_is_stored_with_the_gate(tmp_p
 def test_the_gate_penalty_comes_from_the_settings():
     model = random_planner(1)
     _, inputs = _inputs(model)
-    base = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1, apply_rule="gate", gate_feature="visual")
-    weak = train_method(model, inputs, base, "soft_prompt").gate
-    strong = train_method(model, inputs, dataclasses.replace(base, gate_l2=10.0), "soft_prompt").gate
-    assert strong.weight.norm() < 0.5 * weak.weight.norm()
-    with_default = fit_gate(inputs.cache.visual[base.layer], inputs.challenging, "visual")
-    torch.testing.assert_close(weak.weight, with_default.weight)
-    # the stage-1 feature, on both the early and the late path
-    for frames in ("all", "gate_accepted"):
-        s = dataclasses.replace(base, gate_feature="stage1", stage2_frames=frames)
-        weak = train_method(model, inputs, s, "clap_paper").gate
-        strong = train_method(model, inputs, dataclasses.replace(s, gate_l2=10.0), "clap_paper").gate
+    base = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1, gate=GateSettings())
+    for recipe in ("clap_paper", "soft_prompt"):
+        weak = train_method(model, inputs, base, recipe).gate
+        strong = train_method(model, inputs, dataclasses.replace(base, gate=GateSettings(l2=10.0)), recipe).gate
         assert strong.weight.norm() < 0.5 * weak.weight.norm()
+        # the gate is the logistic regression on h(P_A) with the default penalty
+        from clap.prompting.features import stage1_view
+
+        features = stage1_view(model, inputs.emb, weak.prompt, weak.n_reserved, weak.layer, inputs.cache)
+        with_default = fit_gate(features, inputs.challenging, "stage1_suffix")
+        torch.testing.assert_close(weak.weight, with_default.weight)

@@ -1,6 +1,6 @@
 import pandas as pd
 
-from clap.train.partition import partition_from_oracle, validation_split
+from clap.partition.oracle import partition_from_oracle, validation_split
 
 
 def test_partition_from_oracle_keeps_scenario_roadblocks(tmp_path):

@@ -6,38 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from clap.planner.data import PlannerData
-from clap.planner.reference import N_HINTS, SCENE_WORDS, PlannerConfig, ReferencePlanner
-from clap.planner.train import TrainSettings, predict, train, trajectory_loss
+from clap.planner.backbone import Capability
+from clap.planner.data import N_HINTS, SCENE_WORDS
+from clap.planner.predict import predict
+from clap.planner.reference import ReferencePlanner
+from clap.planner.train import TrainSettings, train, trajectory_loss
 from tests.backbone_checks import check_prompt_gradients
-
-CFG = PlannerConfig(d_model=32, n_layers=2, n_heads=2, front_hw=(32, 64), side_hw=(16, 32), max_filler=4)
-
-
-def fake_data(n: int = 24, seed: int = 0) -> PlannerData:
-    g = torch.Generator().manual_seed(seed)
-    speed = torch.rand(n, generator=g) * 10
-    future = torch.zeros(n, 8, 3)
-    future[..., 0] = speed[:, None] * 0.5 * torch.arange(1, 9)
-    future[..., 1] = 0.2 * torch.arange(1, 9) ** 1.5  # a bend constant velocity cannot follow
-    return PlannerData(
-        tokens=[f"t{i}" for i in range(n)], roadblock_ids=["rb"] * n,
-        front=torch.randint(0, 255, (n, 3, *CFG.front_hw), generator=g, dtype=torch.uint8),
-        side=torch.randint(0, 255, (n, 3, 3, *CFG.side_hw), generator=g, dtype=torch.uint8),
-        command=torch.ones(n, dtype=torch.long), ego=torch.stack([speed, *torch.zeros(3, n)], dim=1),
-        history=torch.zeros(n, 4, 3), future=future,
-    )
-
-
-def random_planner(seed: int = 0, frozen: bool = False) -> ReferencePlanner:
-    """A tiny planner with every matrix random: the zero-initialised head would hide gradient paths."""
-    torch.manual_seed(seed)
-    m = ReferencePlanner(CFG)
-    for p in m.parameters():
-        if p.dim() > 1:
-            torch.nn.init.normal_(p, std=0.05)
-        p.requires_grad_(not frozen)
-    return m.eval()
+from tests.planner_fakes import CFG, fake_data, random_planner
 
 
 @pytest.fixture
@@ -139,3 +114,13 @@ def test_trajectory_loss_by_hand():
     pred[..., 1] = 4.0
     pred[..., 2] = 0.2
     assert trajectory_loss(pred, gt, heading_weight=0.5).item() == pytest.approx(5.0 + 0.1)
+
+
+def test_the_reference_planner_declares_every_capability_and_its_inputs(model):
+    assert model.kind == "reference" and model.capabilities == frozenset(Capability)
+    assert model.cameras.front_hw == CFG.front_hw and model.cameras.side_hw == CFG.side_hw
+    data = fake_data(3)
+    batch = model.inputs(data, np.arange(3), notice=[["stop_sign"], [], ["construction", "slow_bus"]])
+    assert batch["hints"].tolist() == [[SCENE_WORDS.index("stop_sign"), 0], [0, 0],
+                                       [SCENE_WORDS.index("construction"), SCENE_WORDS.index("slow_bus")]]
+    assert torch.equal(model.inputs(data, [1])["front"], data.front[[1]])

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from tests.backbone_checks import check_cached_equals_full
-from tests.test_planner import CFG, fake_data, random_planner
+from tests.planner_fakes import CFG, fake_data, random_planner
 
 
 @pytest.fixture

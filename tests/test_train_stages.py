@@ -9,30 +9,33 @@ import pytest
 import torch
 
 from clap.evaluate.predict import predict_frames
-from clap.train.methods import METHODS, train_method
-from clap.train.settings import ClapSettings
-from clap.train.stages import (_stage2_loss, directions, init_prompt, prepare, readout_without_b, stage1_batched,
-                               stage2_batched)
-from tests.test_planner import CFG, fake_data, random_planner
+from clap.methods.registry import RECIPES
+from clap.methods.settings import ClapSettings, GateSettings, SettingsError
+from clap.train.batching import Config, init_prompt
+from clap.train.recipes import train_method
+from clap.train.stage1 import directions, readouts_without_p_b
+from clap.train.stage2 import Stage2Config, stage2_terms, train_stage2
+from tests.planner_fakes import CFG, random_planner, roadblock
 
 # full batches: the epoch losses then measure the objective itself, not which frames shared a batch
 FAST = ClapSettings(m=4, n=4, stage1_epochs=8, stage2_epochs=12, batch_size=24, lr=1e-2, tau=0.5, init_scale=0.1)
+GATED = dataclasses.replace(FAST, gate=GateSettings())
 
 
 @pytest.fixture(scope="module")
 def setup():
     model = random_planner(0, frozen=True)
-    data = fake_data(24, seed=2)
-    challenging = torch.zeros(24, dtype=torch.bool)
-    challenging[::3] = True
-    future = data.future.clone()
-    future[challenging, :, 0] *= 0.3  # challenging frames brake: the planner's prior gets them wrong
-    labels = torch.where(challenging, torch.zeros(24, dtype=torch.long), torch.ones(24, dtype=torch.long))
-    inputs = prepare(model, data.batch(np.arange(24)), future, challenging, labels)
+    data, inputs = roadblock(model)
     return model, data, inputs
 
 
-@pytest.mark.parametrize("method", METHODS)
+def _lone_prompt(settings, seed, rows=4, mask=None):
+    """A stage-2 configuration training one prompt of ``rows`` rows alone in the slot (the soft prompt's)."""
+    config = Config(settings, torch.Generator().manual_seed(seed))
+    return Stage2Config(config, init_prompt(rows, random_planner(0, frozen=True), config), mask=mask)
+
+
+@pytest.mark.parametrize("method", RECIPES)
 def test_each_method_trains_and_leaves_the_planner_frozen(setup, method):
     model, data, inputs = setup
     before = model.weights_hash()
@@ -72,24 +75,9 @@ def test_directions_are_orthonormal_with_fixed_signs():
 def test_h_without_p_b_equals_masking_a_real_p_b(setup):
     model, _, inputs = setup
     p_a, p_b = torch.randn(1, FAST.m, CFG.d_model), torch.randn(1, FAST.n, CFG.d_model)
-    without = readout_without_b(model, inputs, p_a, FAST)
+    (without,) = readouts_without_p_b(model, inputs, [p_a], [Config.of(FAST)])
     masked = model.run(inputs.emb, [p_a, p_b], layer=FAST.layer, masked_prompts=(1,)).readout
     torch.testing.assert_close(without, masked, rtol=1e-5, atol=1e-5)
-
-
-def test_settings_are_checked():
-    with pytest.raises(ValueError):
-        ClapSettings(m=0)
-    with pytest.raises(ValueError):
-        ClapSettings(extra_weight=1.0)
-    with pytest.raises(ValueError, match="needs apply_rule='gate'"):
-        ClapSettings(stage2_frames="gate_accepted")
-    with pytest.raises(ValueError, match="dir_margin"):
-        ClapSettings(dir_margin=0.0)
-    with pytest.raises(ValueError, match="needs a gate's stage2_frames"):
-        ClapSettings(apply_rule="gate", stage2_threshold=0.5)
-    with pytest.raises(ValueError, match=r"stage2_threshold must lie in \(0, 1\)"):
-        ClapSettings(apply_rule="gate", stage2_frames="gate_accepted", stage2_threshold=1.0)
 
 
 def _loss_terms(setup, settings, mask=None, seed=0):
@@ -100,7 +88,10 @@ def _loss_terms(setup, settings, mask=None, seed=0):
     traj = torch.randn(len(inputs), 8, 3, generator=gen)
     d_star = directions(h0, inputs.challenging, 2)
     idx = torch.arange(len(inputs))
-    return h, _stage2_loss(traj, h, h0, idx, inputs, d_star, settings, 0.1, 0.1, None, mask)
+    config = Stage2Config(Config.of(settings), torch.zeros(1, 4, CFG.d_model), d_star=d_star, lambda_dir=0.1,
+                          lambda_reg=0.1, mask=mask)
+    terms = stage2_terms(traj, h, h0, idx, inputs, config)
+    return h, (terms.total, terms.plan, terms.direction, terms.reg)
 
 
 def test_a_train_mask_restricts_every_stage2_term_to_the_frames_it_marks(setup):
@@ -159,55 +150,22 @@ def test_the_hinged_direction_term_stops_pushing_past_its_margin(setup):
 
 def test_stage2_on_no_frames_leaves_p_b_at_its_init_and_gated_frames_are_recorded(setup):
     model, _, inputs = setup
-    none = [torch.zeros(len(inputs), dtype=torch.bool)]
-    (p_b,), _, _ = stage2_batched(model, inputs, None, [None], [FAST], [torch.Generator().manual_seed(3)], [0.0], [0.0],
-                               rows=4, train_masks=none)
-    init = init_prompt(4, model, inputs, FAST, torch.Generator().manual_seed(3))
+    none = torch.zeros(len(inputs), dtype=torch.bool)
+    (p_b,), _, _ = train_stage2(model, inputs, [_lone_prompt(FAST, 3, mask=none)])
+    init = init_prompt(4, model, Config(FAST, torch.Generator().manual_seed(3)))
     torch.testing.assert_close(p_b, init.detach())
-    gated = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted")
     for method in ("clap_paper", "soft_prompt"):
-        pair = train_method(model, inputs, gated, method)
+        pair = train_method(model, inputs, GATED, method)
         accepted = pair.gate.accept(pair.gate.features(model, inputs.emb, inputs.cache))
         assert pair.losses["stage2_frames"] == [float(accepted.sum())] and 0 < accepted.sum() < len(inputs)
 
 
-def test_stage2_threshold_picks_stage2_frames_but_not_the_deployed_gate(setup):
-    model, _, inputs = setup
-    strict = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted", gate_threshold=0.9)
-    wide = dataclasses.replace(strict, stage2_threshold=0.2)
-    for method in ("clap_paper", "soft_prompt"):
-        a, b = train_method(model, inputs, strict, method), train_method(model, inputs, wide, method)
-        p = b.gate.probability(b.gate.features(model, inputs.emb, inputs.cache))
-        # the same gate (same seed, fitted before stage 2), deployed at 0.9, while stage 2 trained on p > 0.2
-        torch.testing.assert_close(a.gate.weight, b.gate.weight)
-        assert b.gate.threshold == 0.9
-        assert a.losses["stage2_frames"] == [float((p > 0.9).sum())]
-        assert b.losses["stage2_frames"] == [float((p > 0.2).sum())]
-        assert (p > 0.2).sum() > (p > 0.9).sum()
-        assert not torch.equal(a.prompts[-1], b.prompts[-1])
-
-
-def test_stage2_on_the_accepted_hard_frames_keeps_every_normal_frame(setup):
-    model, _, inputs = setup
-    accepted = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted", gate_threshold=0.9)
-    hard_only = dataclasses.replace(accepted, stage2_frames="gate_accepted_hard")
-    for method in ("clap_paper", "soft_prompt"):
-        a, b = train_method(model, inputs, accepted, method), train_method(model, inputs, hard_only, method)
-        on = b.gate.accept(b.gate.features(model, inputs.emb, inputs.cache))
-        assert a.losses["stage2_frames"] == [float(on.sum())]
-        assert b.losses["stage2_frames"] == [float((on & inputs.challenging).sum() + (~inputs.challenging).sum())]
-        assert b.losses["stage2_frames"] != a.losses["stage2_frames"]
-        if method == "clap_paper":  # L_reg acts on b's normal frames; a's gate accepts hardly any of them
-            assert min(b.losses["reg"]) > 0
-
-
 def test_a_gate_that_accepts_no_hard_training_frame_leaves_stage2_all_frames(setup, monkeypatch):
-    from clap.train.gate import Gate
+    from clap.prompting.gate import Gate
 
     model, _, inputs = setup
     monkeypatch.setattr(Gate, "probability", lambda self, features: torch.zeros(len(features)))
-    gated = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted")
-    pair = train_method(model, inputs, gated, "soft_prompt")
+    pair = train_method(model, inputs, GATED, "soft_prompt")
     assert pair.losses["stage2_frames"] == [float(len(inputs))]
     assert pair.losses["plan"][-1] < pair.losses["plan"][0]  # P_B was trained, not left at its init
 
@@ -220,8 +178,7 @@ def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
     still = dataclasses.replace(FAST, batch_size=3, stage2_epochs=1, lr=1e-12)
     mask = torch.zeros(len(inputs), dtype=torch.bool)
     mask[:7] = True  # three hard frames (0, 3, 6) and four normal ones
-    (p,), (log,), _ = stage2_batched(model, inputs, None, [None], [still], [torch.Generator().manual_seed(5)], [0.0],
-                                  [0.0], rows=4, train_masks=[mask])
+    (p,), (log,), _ = train_stage2(model, inputs, [_lone_prompt(still, 5, mask=mask)])
     with torch.no_grad():
         out = model.run(inputs.emb, [p], layer=still.layer)
         frozen = model.run(inputs.emb, [], layer=still.layer)
@@ -230,32 +187,14 @@ def test_stage2_epoch_logs_average_each_term_over_its_own_frames(setup):
     assert log.plan[0] == pytest.approx(ade[hard].mean().item(), rel=1e-4)
     reg = (out.readout - frozen.readout)[normal].square().sum(dim=1).mean().item()
     assert log.reg[0] == pytest.approx(reg, rel=1e-3)
-    (p,), (log,), _ = stage2_batched(model, inputs, None, [None], [dataclasses.replace(still, plan_frames="all")],
-                                  [torch.Generator().manual_seed(5)], [0.0], [0.0], rows=4, train_masks=[mask])
+    (p,), (log,), _ = train_stage2(model, inputs, [_lone_prompt(dataclasses.replace(still, plan_frames="all"), 5,
+                                                                 mask=mask)])
     assert log.plan[0] == pytest.approx(ade[mask].mean().item(), rel=1e-4)
-
-
-def test_stage1_keep_holds_the_trajectories_with_p_a_alone_near_the_frozen_planners(setup):
-    model, _, inputs = setup
-    plain = dataclasses.replace(FAST, stage1_epochs=20, lr=3e-2, init_scale=1.0)
-    kept = dataclasses.replace(plain, stage1_keep=3.0)
-
-    def drift(settings):
-        (p_a,), _ = stage1_batched(model, inputs, [settings], [torch.Generator().manual_seed(1)])
-        with torch.no_grad():
-            alone = model.run(inputs.emb, [p_a, torch.zeros(1, settings.n, CFG.d_model)], layer=settings.layer,
-                              dropped_prompts=(1,)).trajectory
-            frozen = model.run(inputs.emb, [], layer=settings.layer).trajectory
-        return torch.linalg.norm(alone[..., :2] - frozen[..., :2], dim=-1).mean().item()
-
-    assert drift(kept) < 0.5 * drift(plain)
-    with pytest.raises(ValueError, match="stage1_keep"):
-        ClapSettings(stage1_keep=-1.0)
 
 
 def test_stage2_may_train_p_a_on_as_the_lead_rows_of_one_prompt(setup):
     model, _, inputs = setup
-    trained = dataclasses.replace(FAST, apply_rule="gate", stage2_frames="gate_accepted", stage2_p_a="trained")
+    trained = dataclasses.replace(GATED, stage2_p_a="trained")
     pair = train_method(model, inputs, trained, "clap_paper")
     (prompt,) = pair.prompts
     assert prompt.shape == (1, FAST.m + FAST.n, CFG.d_model)
@@ -267,14 +206,16 @@ def test_stage2_may_train_p_a_on_as_the_lead_rows_of_one_prompt(setup):
     torch.testing.assert_close(pair.prompts[0][:, :FAST.m], pair.gate.prompt)
     with pytest.raises(ValueError, match="no P_A"):
         train_method(model, inputs, trained, "soft_prompt")
-    with pytest.raises(ValueError, match="input prompts"):
-        dataclasses.replace(trained, deep_prompt=True)
 
 
-def test_a_late_gate_reads_stage1s_p_a_when_stage2_trains_it_on(setup):
-    model, _, inputs = setup
-    late = dataclasses.replace(FAST, apply_rule="gate", stage2_p_a="trained")  # stage2_frames "all": gate after
-    pair = train_method(model, inputs, late, "clap_paper")
-    (p_a,), _ = stage1_batched(model, inputs, [late], [torch.Generator().manual_seed(late.seed)])
-    torch.testing.assert_close(pair.gate.prompt, p_a)
-    assert not torch.allclose(pair.prompts[0][:, :FAST.m], p_a)  # the lead rows moved on in stage 2
+def test_settings_are_checked_with_one_line_errors():
+    with pytest.raises(SettingsError):
+        ClapSettings(m=0)
+    with pytest.raises(SettingsError, match="dir_margin"):
+        ClapSettings(dir_margin=0.0)
+    with pytest.raises(SettingsError, match=r"gate.threshold must lie in \(0, 1\)"):
+        GateSettings(threshold=1.0)
+    with pytest.raises(SettingsError, match="plan_frames"):
+        ClapSettings(plan_frames="everything")
+    with pytest.raises(SettingsError, match="gate must be a GateSettings"):
+        ClapSettings(gate=0.9)

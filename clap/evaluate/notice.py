@@ -7,9 +7,11 @@ from pathlib import Path
 
 import yaml
 
+import prompts
 from clap.errors import ClapError
 
-NOTICE_FILE = Path(__file__).resolve().parents[2] / "prompts" / "notice.yaml"
+# the prompts package's own file: the package is in every importer's code version (clap/version.py)
+NOTICE_FILE = Path(prompts.__file__).resolve().parent / "notice.yaml"
 
 
 def notice_hints(path: str | Path = NOTICE_FILE) -> dict[str, str]:

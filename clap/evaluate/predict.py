@@ -1,4 +1,4 @@
-"""Trajectories of the frozen planner with a method's prompts or notice applied, on labelled frames."""
+"""Trajectories of the frozen backbone with a method's prompts or notice applied, on labelled frames."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import torch
 
 from clap.metrics import ade, fde
+from clap.planner.backbone import Backbone
 from clap.planner.data import PlannerData
-from clap.planner.reference import ReferencePlanner
-from clap.train.methods import PromptPair
+from clap.prompting.prompt_set import PromptSet
 
 
 @dataclass(frozen=True)
@@ -22,37 +22,45 @@ class Predictions:
     applied: np.ndarray | None = None  # (N,) bool: frames the gate gave the prompts (None: no gate)
 
 
+def _chunks(data: PlannerData, batch_size: int, by_roadblock: bool) -> list[np.ndarray]:
+    """Frame indices in batches; with ``by_roadblock``, no batch mixes roadblocks (a notice is one roadblock's
+    text, and a backbone that reads it as tokens needs the same tokens in every row of a batch)."""
+    if not by_roadblock:
+        return [np.arange(s, min(s + batch_size, len(data))) for s in range(0, len(data), batch_size)]
+    out = []
+    for rb in dict.fromkeys(data.roadblock_ids):
+        idx = np.array([i for i, r in enumerate(data.roadblock_ids) if r == rb])
+        out += [idx[s:s + batch_size] for s in range(0, len(idx), batch_size)]
+    return out
+
+
 @torch.no_grad()
-def predict_frames(model: ReferencePlanner, data: PlannerData, pair: PromptPair | None, layer: int,
+def predict_frames(model: Backbone, data: PlannerData, pset: PromptSet | None, layer: int,
                    notice: dict[str, list[str]] | None = None, batch_size: int = 256) -> Predictions:
-    """Every frame with ``pair``'s prompts spliced in (None: none), or with its roadblock's notice words."""
-    trajs, reads, applied = [], [], []
-    hint_rows = {}
-    if notice is not None:  # one hint row per roadblock, as the backbone tokenises its words
-        hint_rows = {rb: model.notice(data.batch([0]), notice.get(rb, []))["hints"][0]
-                     for rb in set(data.roadblock_ids)}
-    for start in range(0, len(data), batch_size):
-        idx = np.arange(start, min(start + batch_size, len(data)))
-        batch = data.batch(idx)
-        if notice is not None:
-            batch = {**batch, "hints": torch.stack([hint_rows[data.roadblock_ids[i]] for i in idx])}
-        prompts = list(pair.prompts) if pair is not None else []
+    """Every frame with ``pset``'s prompts spliced in (None: none), or with its roadblock's notice words."""
+    order, trajs, reads, applied = [], [], [], []
+    for idx in _chunks(data, batch_size, notice is not None):
+        words = None if notice is None else [notice.get(data.roadblock_ids[i], []) for i in idx]
+        batch = model.inputs(data, idx, words)
+        prompts = list(pset.prompts) if pset is not None else []
         emb = model.embed(batch)
         # the visual rows never depend on the prompts: one prefix pass serves the prompted forward, the gate's
         # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py)
         cache = model.cache_prefix(emb)
-        if pair is not None and pair.mixture is not None:  # the last prompt, conditioned on each frame
-            prompts[-1] = pair.mixture.prompt_rows(prompts[-1], pair.mixture.features(model, emb, cache))
+        if pset is not None and pset.mixture is not None:  # the last prompt, conditioned on each frame
+            prompts[-1] = pset.mixture.prompt_rows(prompts[-1], pset.mixture.features(model, emb, cache))
         out = model.run(emb, prompts, layer=layer, cache=cache)
         traj = out.trajectory
-        if pair is not None and pair.gate is not None:  # frames the rule rejects keep the frozen output
-            accept = pair.gate.accept(pair.gate.features(model, emb, cache))
+        if pset is not None and pset.gate is not None:  # frames the rule rejects keep the frozen output
+            accept = pset.gate.accept(pset.gate.features(model, emb, cache))
             if not accept.all():
                 traj = torch.where(accept[:, None, None], traj, model.run(emb, [], layer=layer, cache=cache).trajectory)
-            applied.append(accept.numpy())
-        trajs.append(traj.numpy())
-        reads.append(out.readout.numpy())
-    traj = np.concatenate(trajs).astype(np.float64)
+            applied.append(accept.cpu().numpy())
+        order.append(idx)
+        trajs.append(traj.float().cpu().numpy())
+        reads.append(out.readout.float().cpu().numpy())
+    back = np.argsort(np.concatenate(order), kind="stable")  # chunks by roadblock: back to the frames' order
+    traj = np.concatenate(trajs).astype(np.float64)[back]
     gt = data.future.numpy()
-    return Predictions(traj, np.concatenate(reads), ade(traj, gt), fde(traj, gt),
-                       np.concatenate(applied) if applied else None)
+    return Predictions(traj, np.concatenate(reads)[back], ade(traj, gt), fde(traj, gt),
+                       np.concatenate(applied)[back] if applied else None)

@@ -16,20 +16,17 @@ import torch
 from clap.catalog import Catalog, FileRef
 from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
-from clap.evaluate.summary import (coverage_warnings, gate_rates, method_means, method_order, per_roadblock,
-                                  read_evaluation, relative)
-from clap.planner.artifacts import latest_planner, load_planner
-from clap.train.artifacts import load_prompts
-from clap.train.frames import MERGED, load_frames
-from clap.train.stages import stage1_view
-
-ABLATIONS = {"clap": ("clap", "clap_no_stage1", "clap_random_dir"),
-             "clap_paper": ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir")}
-SCOPES = (("merged", "clap_paper"), ("clap_merged", "clap"))  # (one prompt set for all, per roadblock)
+from clap.evaluate.summary import coverage_warnings, gate_rates, method_means, per_roadblock, read_evaluation, relative
+from clap.methods.registry import ablation_groups, method_order, scope_pairs
+from clap.partition.frames import MERGED, load_frames
+from clap.planner.artifacts import latest_planner
+from clap.planner.factory import load_backbone
+from clap.prompting.features import stage1_view
+from clap.prompting.prompt_set import load_prompts
 
 
 @dataclass(frozen=True, slots=True)
-class Report:
+class EvaluationReport:
     markdown: Path
     figures: tuple[Path, ...]
     means: dict[str, dict[str, float]]
@@ -79,12 +76,12 @@ def _roadblock_table(table: pd.DataFrame) -> list[str]:
     return lines
 
 
-def _prompt_refs(catalog: Catalog, method: str, pool: str) -> tuple[dict[str, FileRef], int]:
-    """Scope -> prompt file of ``method``'s lowest seed in ``pool``, and the readout layer it was trained at."""
+def _prompt_refs(catalog: Catalog, method: str, protocol: str) -> tuple[dict[str, FileRef], int]:
+    """Scope -> prompt file of ``method``'s lowest seed under ``protocol``, and the readout layer it was trained at."""
     if catalog.version("prompts") is None:
         return {}, 0
     rows = catalog.read_table("prompts").to_pandas()
-    rows = rows[(rows.method == method) & (rows.pool == pool)]
+    rows = rows[(rows.method == method) & (rows.protocol == protocol)]
     if rows.empty:
         return {}, 0
     rows = rows[rows.seed == rows.seed.min()]
@@ -105,45 +102,45 @@ def _front_images(catalog: Catalog, split: str, tokens: list[str]) -> dict[str, 
 def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: str, out: Path) -> list[Path]:
     """Trajectories and embeddings need the planner, the held-out frames and ``method``'s prompts."""
     ref = latest_planner(catalog, df.backbone_hash.iloc[0])
-    model = load_planner(catalog, ref)
-    pool = "trainval" if split == "test" else "train"
+    model = load_backbone(catalog, ref)
+    protocol = "test" if split == "test" else "validation"
     roadblocks = sorted(df.roadblock_id.unique())
-    held = load_frames(catalog, ref.config, int(df.partition_version.iloc[0]), roadblocks, "eval", pool)
-    refs, layer = _prompt_refs(catalog, method, pool)
+    held = load_frames(catalog, model.cameras, int(df.partition_version.iloc[0]), roadblocks, "eval", protocol)
+    refs, layer = _prompt_refs(catalog, method, protocol)
     frozen = predict_frames(model, held.data, None, layer)
     paths = [figures.embedding_by_roadblock(frozen.readout, held.data.roadblock_ids, out / "embedding_roadblocks.png",
                                             f"frozen planner: readout h at layer {layer} of {split} frames, PCA")]
     panels, views = [], {"frozen h": [], f"h(P_A) of {method}": [], f"prompt mixture of {method}": []}
     for rb in roadblocks:
         idx = held.where(rb)
-        pair_ref = refs.get(rb, refs.get(MERGED))
+        set_ref = refs.get(rb, refs.get(MERGED))
         hard = held.challenging[idx]
         views["frozen h"].append((rb, frozen.readout[idx], hard))
-        if pair_ref is None:
+        if set_ref is None:
             continue
-        pair = load_prompts(catalog, pair_ref, method)
+        pset = load_prompts(catalog, set_ref, method)
         sub = held.data.subset(idx)
         with torch.no_grad():
-            emb = model.embed(sub.batch(np.arange(len(sub))))
+            emb = model.embed(model.inputs(sub, np.arange(len(sub))))
             cache = model.cache_prefix(emb)  # one prefix pass for both views below
-            # stage 1's view: P_A with P_B left out, positions kept; when stage 2 trained P_A on, the pair keeps
+            # stage 1's view: P_A with P_B left out, positions kept; when stage 2 trained P_A on, the set keeps
             # stage 1's own P_A beside its prompt (or, in files written before it did, its gate holds it)
             stage1_p_a = None
-            if len(pair.prompts) == 2:
-                stage1_p_a, reserved = pair.prompts[0], pair.prompts[1].shape[1]
-            elif pair.stage1_p_a is not None:
-                stage1_p_a = pair.stage1_p_a
-                reserved = pair.prompts[0].shape[1] - stage1_p_a.shape[1]
-            elif pair.d_star is not None and pair.gate is not None and pair.gate.prompt is not None:
-                stage1_p_a, reserved = pair.gate.prompt, pair.gate.n_reserved
+            if len(pset.prompts) == 2:
+                stage1_p_a, reserved = pset.prompts[0], pset.prompts[1].shape[1]
+            elif pset.stage1_p_a is not None:
+                stage1_p_a = pset.stage1_p_a
+                reserved = pset.prompts[0].shape[1] - stage1_p_a.shape[1]
+            elif pset.d_star is not None and pset.gate is not None and pset.gate.prompt is not None:
+                stage1_p_a, reserved = pset.gate.prompt, pset.gate.n_reserved
             if stage1_p_a is not None:
-                h_a = stage1_view(model, emb, stage1_p_a, reserved, layer, cache=cache).numpy()
+                h_a = stage1_view(model, emb, stage1_p_a, reserved, layer, cache=cache).float().cpu().numpy()
                 views[f"h(P_A) of {method}"].append((rb, h_a, hard))
-            if pair.mixture is not None:  # each frame's weights on the basis prompts: the prompt it was given
-                coeff = pair.mixture.coefficients(pair.mixture.features(model, emb, cache)).numpy()
+            if pset.mixture is not None:  # each frame's weights on the basis prompts: the prompt it was given
+                coeff = pset.mixture.coefficients(pset.mixture.features(model, emb, cache)).float().cpu().numpy()
                 views[f"prompt mixture of {method}"].append((rb, coeff, hard))
         if hard.any():
-            with_prompts = predict_frames(model, sub, pair, layer)
+            with_prompts = predict_frames(model, sub, pset, layer)
             hard_idx = np.flatnonzero(hard)
             # the challenging frame of median frozen error: typical, not the best case
             order = hard_idx[np.argsort(frozen.ade[idx][hard_idx])]
@@ -161,8 +158,8 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
     return paths
 
 
-def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
-                 figure_method: str = "clap") -> Report:
+def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
+                            figure_method: str = "clap") -> EvaluationReport:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     df = read_evaluation(catalog, split, backbone_hash)
@@ -181,7 +178,7 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
           "## Table 1: every method", "", *_table1(means), "",
           *[f"- **Not comparable:** {line}." for line in coverage_warnings(df)], "", "![methods](methods.png)", ""]
     frozen = {"frozen": means["frozen"]} if "frozen" in means else {}
-    for base, names in ABLATIONS.items():
+    for base, names in ablation_groups().items():
         ablation = {m: means[m] for m in names if m in means}
         if len(ablation) > 1:
             md += [f"## Table 2: ablation of the two stages of `{base}`", "",
@@ -189,7 +186,7 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
                    "stage 2 on L_plan + λ2 L_reg; "
                    f"`{names[2]}`: d* replaced by random orthonormal directions.", "",
                    *_table1({**frozen, **ablation}), ""]
-    for merged, per_rb in SCOPES:
+    for merged, per_rb in scope_pairs():
         if merged in means and per_rb in means:
             md += [f"## Merged scope vs per-roadblock prompts (`{per_rb}`)", "",
                    f"`{merged}`: the {per_rb} recipe trained once on every roadblock's frames and applied everywhere.",
@@ -218,4 +215,4 @@ def write_report(catalog: Catalog, out: str | Path, split: str = "test", backbon
     path = out / "report.md"
     path.write_text("\n".join(md))
     (out / "summary.json").write_text(json.dumps({"methods": means, "gates": rates}, indent=2, sort_keys=True))
-    return Report(path, tuple(figs), means)
+    return EvaluationReport(path, tuple(figs), means)

@@ -7,7 +7,7 @@ import pandas as pd
 
 from clap.catalog import Catalog
 from clap.errors import ClapError
-from clap.train.jobs import EVAL_METHODS
+from clap.methods.registry import method_order
 
 
 def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | None = None) -> pd.DataFrame:
@@ -27,11 +27,6 @@ def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | 
     if df.empty:
         raise ClapError(f"no evaluation rows for planner {backbone_hash!r} in split {split!r}")
     return df.reset_index(drop=True)
-
-
-def method_order(methods) -> list[str]:
-    known = [m for m in EVAL_METHODS if m in set(methods)]
-    return known + sorted(set(methods) - set(known))
 
 
 def _weighted(g: pd.DataFrame) -> tuple[float, int]:

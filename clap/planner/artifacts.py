@@ -1,67 +1,74 @@
-"""Planner weights as catalog artefacts: safetensors bytes at a content address plus a `planners` row."""
+"""Planner weights as catalog artefacts: safetensors bytes at a content address plus a `planners` row.
+
+A row records what rebuilds its backbone: the registered kind, its config, the weights the catalog holds (the whole
+reference planner; for a VLM, the trajectory decoder trained on its frozen features) and, for a VLM, the local
+folder its frozen weights are read from. The backbone hash covers every weight, so a prompt file trained against
+one row is only ever applied to those weights (clap.planner.factory checks it on every load).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 from dataclasses import dataclass
+from datetime import datetime, timezone
 
 import pyarrow as pa
+import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from clap.catalog import Catalog, FileRef, Lineage
 from clap.errors import ClapError
-from clap.planner.reference import PlannerConfig, ReferencePlanner, count_parameters
 
 
 @dataclass(frozen=True, slots=True)
 class PlannerRef:
-    """A reference to stored weights, small enough to pass between tasks."""
+    """A reference to a stored backbone, small enough to pass between tasks."""
 
     backbone_hash: str
     weights_path: str
     weights_sha256: str
     config_json: str
+    kind: str = "reference"
+    model_dir: str | None = None  # the local folder of a VLM's frozen weights; None for the reference planner
 
     @property
-    def config(self) -> PlannerConfig:
-        raw = json.loads(self.config_json)
-        return PlannerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    def config(self) -> dict:
+        return json.loads(self.config_json)
 
 
-def save_planner(catalog: Catalog, model: ReferencePlanner, name: str, settings: dict, split: str,
-                 losses: list[float], seconds: float, lineage: Lineage) -> PlannerRef:
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    data = st_save(state, metadata={"config": json.dumps(model.cfg.to_dict(), sort_keys=True)})
+def save_planner(catalog: Catalog, kind: str, state: dict[str, torch.Tensor], config: dict, backbone_hash: str,
+                 n_parameters: int, settings: dict, split: str, losses: list[float], seconds: float,
+                 lineage: Lineage, model_dir: str | None = None, name: str | None = None) -> PlannerRef:
+    """Store ``state`` (the weights the catalog keeps for this kind) and append the row that rebuilds it."""
+    config_json = json.dumps(config, sort_keys=True)
+    data = st_save({k: v.detach().contiguous() for k, v in state.items()}, metadata={"config": config_json,
+                                                                                      "kind": kind})
     ref = catalog.put_file("planner_weights", data, "safetensors")
-    out = PlannerRef(model.weights_hash(), ref.path, ref.digest, json.dumps(model.cfg.to_dict(), sort_keys=True))
+    out = PlannerRef(backbone_hash, ref.path, ref.digest, config_json, kind, model_dir)
     row = {
-        "backbone_hash": [out.backbone_hash], "name": [name], "config_json": [out.config_json],
+        "backbone_hash": [backbone_hash], "kind": [kind], "name": [name or kind], "config_json": [config_json],
         "settings_json": [json.dumps(settings, sort_keys=True)], "weights_path": [ref.path],
-        "weights_sha256": [ref.digest], "n_parameters": [count_parameters(model)], "train_split": [split],
-        "train_losses": [losses], "train_seconds": [seconds],
+        "weights_sha256": [ref.digest], "model_dir": [model_dir], "n_parameters": [n_parameters],
+        "train_split": [split], "train_losses": [losses], "train_seconds": [seconds],
+        "trained_at": [datetime.now(timezone.utc).isoformat(timespec="microseconds")],
     }
     catalog.write_table("planners", pa.table(row), lineage, mode="append")
     return out
 
 
-def load_planner(catalog: Catalog, ref: PlannerRef) -> ReferencePlanner:
+def stored_weights(catalog: Catalog, ref: PlannerRef) -> dict[str, torch.Tensor]:
+    """The safetensors the catalog holds for ``ref``, checked against their recorded sha256."""
     data = catalog.read_file(FileRef("planner_weights", ref.weights_path, ref.weights_sha256, 0))
     if hashlib.sha256(data).hexdigest() != ref.weights_sha256:
         raise ClapError(f"planner weights {ref.weights_path} do not match their sha256 {ref.weights_sha256[:12]}")
-    model = ReferencePlanner(ref.config)
-    model.load_state_dict(st_load(data))
-    model.eval()
-    for p in model.parameters():
-        p.requires_grad_(False)
-    if model.weights_hash() != ref.backbone_hash:
-        raise ClapError(f"planner {ref.weights_path} loads with hash {model.weights_hash()}, not {ref.backbone_hash}")
-    return model
+    return st_load(data)
 
 
-def latest_planner(catalog: Catalog, backbone_hash: str | None = None) -> PlannerRef:
-    """The newest planner in the catalog, or the one with ``backbone_hash`` (a prefix is enough)."""
+def latest_planner(catalog: Catalog, backbone_hash: str | None = None, kind: str | None = None) -> PlannerRef:
+    """The newest planner in the catalog, or the newest of ``kind``, or the one with ``backbone_hash`` (a prefix is
+    enough)."""
     if catalog.version("planners") is None:
         raise ClapError(f"no planner in the catalog at {catalog.root}; run `clap planner train` first")
     rows = catalog.read_table("planners").to_pylist()
@@ -69,5 +76,11 @@ def latest_planner(catalog: Catalog, backbone_hash: str | None = None) -> Planne
         rows = [r for r in rows if r["backbone_hash"].startswith(backbone_hash)]
         if not rows:
             raise ClapError(f"no planner with hash {backbone_hash!r} in the catalog at {catalog.root}")
-    r = rows[-1]
-    return PlannerRef(r["backbone_hash"], r["weights_path"], r["weights_sha256"], r["config_json"])
+    if kind:
+        rows = [r for r in rows if r["kind"] == kind]
+        if not rows:
+            raise ClapError(f"no {kind} planner in the catalog at {catalog.root}; train one with "
+                            f"`clap planner train --backbone {kind}`")
+    r = max(rows, key=lambda row: row["trained_at"])  # a table scan returns rows in no set order
+    return PlannerRef(r["backbone_hash"], r["weights_path"], r["weights_sha256"], r["config_json"], r["kind"],
+                      r["model_dir"])

@@ -1,4 +1,4 @@
-"""The Backbone protocol: what CLAP needs from a frozen planner.
+"""The Backbone protocol: what CLAP needs from a frozen planner, and what only some backbones can do.
 
 Sequence layout at the transformer input (docs/method.md, readout section):
 
@@ -9,14 +9,59 @@ The prefix never depends on the prompts (causal attention), so it is embedded
 once per frame. The readout h is the mean over the suffix rows (every row after
 the prompts) of the output of decoder block ``layer`` (Hugging Face
 ``hidden_states[layer + 1]``), in fp32.
+
+Everything above the planner layer (training, evaluation, the gate, the prompt
+mixture) is typed against ``Backbone``. What a backbone may lack is a declared
+``Capability``; a method that needs one names it, and ``require`` refuses the
+run before any training starts.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from enum import Enum
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
+
+from clap.errors import ClapError
+
+if TYPE_CHECKING:  # a type only: the data module imports the catalog, which the protocol does not need
+    from clap.planner.data import CameraSizes, PlannerData
+
+
+class Capability(str, Enum):
+    """What only some backbones can do."""
+
+    # cache_prefix: the prefix rows' keys and values once per frame, reused by every step (stage 1, stage 2, the
+    # gate and the mixture's features); the training code needs it
+    PREFIX_CACHE = "prefix_cache"
+    # cache_prefix on a prefix extended by prompt rows keeps their positions, so stage 2 caches the frozen P_A with
+    # the prefix (true where position ids are row indices; not with Qwen-VL's M-RoPE, which reads token ids)
+    PREFIX_EXTENSION = "prefix_extension"
+    # BackboneOutput.prompt_readout: the mean of the first prompt's own rows at the readout block
+    PROMPT_ROW_READOUT = "prompt_row_readout"
+    # prompts of shape (B, n_layers, r, d): rows of their own at the input of every block (prefix tuning)
+    DEEP_PROMPTS = "deep_prompts"
+    # run(readout_only=True) stops after the readout block instead of running every block
+    EARLY_EXIT = "early_exit"
+    # camera_means: each camera's mean input row, and the front camera's column groups
+    CAMERA_MEANS = "camera_means"
+
+
+class CapabilityError(ClapError, ValueError):
+    """A method asked for something the backbone cannot do; raised before any training."""
+
+
+def require(method: str, needs: frozenset[Capability] | set[Capability], kind: str,
+            capabilities: frozenset[Capability], backbone_hash: str = "") -> None:
+    """Refuse ``method`` on a backbone of ``kind`` with ``capabilities`` when it lacks one the method needs, naming the
+    method, the backbone and the capability."""
+    missing = sorted(c.value for c in needs if c not in capabilities)
+    if missing:
+        name = f"{kind} backbone {backbone_hash}".strip()
+        raise CapabilityError(f"method {method!r} needs the backbone capability {', '.join(missing)}, which the "
+                              f"{name} does not have")
 
 
 @dataclass(frozen=True)
@@ -28,6 +73,10 @@ class Embedded:
     n_queries: int  # the last n_queries suffix rows are the trajectory queries
     base: torch.Tensor  # (B, 8, 3) trajectory prior the head's output is added to
 
+    def select(self, idx: torch.Tensor) -> "Embedded":
+        """The frames ``idx`` of the batch (a backbone's own subclass keeps what else it carries per frame)."""
+        return Embedded(self.prefix[idx], self.suffix[idx], self.n_queries, self.base[idx])
+
 
 @dataclass(frozen=True)
 class BackboneOutput:
@@ -35,33 +84,44 @@ class BackboneOutput:
     readout: torch.Tensor  # (B, d) mean over the suffix rows at the chosen layer, fp32
     visual: torch.Tensor  # (B, d) mean over the visual rows at the chosen layer (probes, ablations)
     # (B, d) mean over the rows of the first prompt in the sequence at the chosen layer: those rows attend to the
-    # visual rows, so unlike the prefix they are frame-dependent; None when no prompt is in the sequence
+    # visual rows, so unlike the prefix they are frame-dependent; None when no prompt is in the sequence or the
+    # backbone lacks Capability.PROMPT_ROW_READOUT
     prompt_readout: torch.Tensor | None = None
 
 
 class Backbone(Protocol):
+    kind: str  # the registered kind that rebuilds it (clap.planner.factory)
     d_model: int
     n_layers: int
+    capabilities: frozenset[Capability]
+    cameras: "CameraSizes"  # the image sizes its inputs are decoded at
 
     def weights_hash(self) -> str:
         """A stable hash of the frozen weights; asserted unchanged around every run."""
+        ...
+
+    def inputs(self, data: "PlannerData", idx, notice: list[list[str]] | None = None) -> dict[str, torch.Tensor]:
+        """The model's own input batch for frames ``idx`` of ``data``; with ``notice``, each frame's hint words
+        inserted as an explicit notice (the same words for every frame of one call where the backbone needs it)."""
         ...
 
     def embed(self, batch: dict[str, torch.Tensor]) -> Embedded:
         ...
 
     def cache_prefix(self, emb: Embedded) -> Any:
-        """Per-layer keys/values of the prefix rows, computed once per frame (they never see a prompt)."""
+        """Per-layer keys/values of the prefix rows, computed once per frame (they never see a prompt). The result
+        has ``select(idx)``, ``visual`` (per block, (B, d) mean over the visual rows) and ``length``."""
         ...
 
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
             cache: Any = None, readout_only: bool = False) -> BackboneOutput:
-        """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix. A backbone may
-        also take deep prompts, (B or 1, n_layers, r, d): rows of their own at the input of every block (the
-        reference planner does; one that does not refuses them with a ValueError).
+        """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix. With
+        ``Capability.DEEP_PROMPTS`` a prompt may also be (B or 1, n_layers, r, d): rows of its own at the input of
+        every block; a backbone without it refuses them with a ValueError.
 
-        ``readout_only`` lets a backbone stop after block ``layer`` (no trajectory): stage 1 needs nothing more.
+        ``readout_only`` lets a backbone with ``Capability.EARLY_EXIT`` stop after block ``layer`` (no
+        trajectory): stage 1 needs nothing more. Others run on and return the trajectory anyway.
 
         ``masked_prompts`` names prompts (by index) whose attention columns are
         masked for every query while all position ids stay those of the full
@@ -74,10 +134,9 @@ class Backbone(Protocol):
     def camera_means(self, emb: Embedded, front_columns: int = 0) -> torch.Tensor:
         """(B, G, d) fp32: the mean input row (before block 0) of each camera's visual rows, cameras in the prefix's
         order (CAM_F0 first in this project's batches); with ``front_columns`` > 0, then the first camera's rows
-        pooled in that many groups of image columns, left to right. A prompt mixture reads them (which camera, and
-        which side of the road ahead, a change comes from)."""
+        pooled in that many groups of image columns, left to right (``Capability.CAMERA_MEANS``)."""
         ...
 
     def notice(self, batch: dict[str, torch.Tensor], words: list[str]) -> dict[str, torch.Tensor]:
-        """The batch with an explicit notice (scene words as hint tokens) inserted in the suffix."""
+        """The batch with an explicit notice (scene words) inserted in the suffix, the same words for every frame."""
         ...

@@ -18,17 +18,32 @@ import torch
 from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.gcpause import gc_paused
-from clap.planner.reference import N_HINTS, SCENE_WORDS, PlannerConfig
 from clap.progress import progress
 
 SIDE_CAMERAS = ("cam_l0", "cam_r0", "cam_b0")
+# the scene words a map's roadblock kind is read as (the reference planner has a hint token for each)
+SCENE_WORDS = ("none", "clear", "construction", "stop_sign", "blocked_lane", "crosswalk", "sharp_curve", "slow_bus")
+N_HINTS = 2  # hint rows in the reference planner's suffix; id 0 ("none") fills unused ones
+
+
+@dataclass(frozen=True, slots=True)
+class CameraSizes:
+    """The sizes a backbone's camera images are decoded at: CAM_F0, and CAM_L0 / CAM_R0 / CAM_B0."""
+
+    front_hw: tuple[int, int]
+    side_hw: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        for name, (h, w) in (("front", self.front_hw), ("side", self.side_hw)):
+            if h < 1 or w < 1:
+                raise ValueError(f"{name} camera size {h}x{w} must be positive")
 
 
 @dataclass(frozen=True)
 class PlannerData:
     tokens: list[str]
     roadblock_ids: list[str | None]
-    front: torch.Tensor  # (N, 3, H, W) uint8
+    front: torch.Tensor  # (N, 3, H, W) uint8, BGR as OpenCV decodes it
     side: torch.Tensor  # (N, 3, 3, h, w) uint8: L0, R0, B0
     command: torch.Tensor  # (N,) int64
     ego: torch.Tensor  # (N, 4) vx, vy, ax, ay
@@ -60,7 +75,7 @@ def _load_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (hw[1], hw[0]), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
 
 
-def load_split(catalog: Catalog, split: str, cfg: PlannerConfig, roadblocks: set[str] | None = None,
+def load_split(catalog: Catalog, split: str, cameras: CameraSizes, roadblocks: set[str] | None = None,
                show_progress: bool | None = None) -> PlannerData:
     """Every sample of ``split`` (optionally only those in ``roadblocks``), images decoded and resized."""
     flt = pads.field("split") == split
@@ -73,14 +88,14 @@ def load_split(catalog: Catalog, split: str, cfg: PlannerConfig, roadblocks: set
     samples = samples.sort_values(["log_name", "timestamp_us"]).reset_index(drop=True)
     f = frames.loc[samples.token]
     n = len(samples)
-    front = np.empty((n, 3, *cfg.front_hw), np.uint8)
-    side = np.empty((n, 3, 3, *cfg.side_hw), np.uint8)
+    front = np.empty((n, 3, *cameras.front_hw), np.uint8)
+    side = np.empty((n, 3, 3, *cameras.side_hw), np.uint8)
     with progress(f"decode {split} images", n, show_progress) as advance:
         for i, (root, row) in enumerate(zip(f.sensor_root, f.itertuples())):
             base = Path(root)
-            front[i] = _load_image(base / row.cam_f0, cfg.front_hw)
+            front[i] = _load_image(base / row.cam_f0, cameras.front_hw)
             for k, cam in enumerate(SIDE_CAMERAS):
-                side[i, k] = _load_image(base / getattr(row, cam), cfg.side_hw)
+                side[i, k] = _load_image(base / getattr(row, cam), cameras.side_hw)
             advance()
     with gc_paused():
         history = np.array([[list(r) for r in h] for h in samples.history], dtype=np.float32)

@@ -1,7 +1,9 @@
-"""Planner stages over the catalog: pretrain and freeze, predict every sample, report.
+"""Planner stages over the catalog: pretrain the reference planner and freeze it, predict every sample, and
+diagnose the frozen planner as a target for CLAP.
 
 Each function takes references (catalog, planner ref, settings) and writes one
-catalog commit, so the Prefect tasks around them stay thin.
+catalog commit, so the Prefect tasks around them stay thin. Prediction and the
+diagnostics read any backbone through ``clap.planner.factory``.
 """
 
 from __future__ import annotations
@@ -22,11 +24,13 @@ from clap.errors import ClapError
 from clap.hashing import stable_hash
 from clap.metrics import ade, constant_velocity, fde
 from clap.navsim.ingest import nested_list_array
-from clap.planner.artifacts import PlannerRef, load_planner, save_planner
+from clap.planner.artifacts import PlannerRef, save_planner
 from clap.planner.data import PlannerData, load_split, scene_words
+from clap.planner.factory import load_backbone
+from clap.planner.predict import predict
 from clap.planner.probe import fit_probe, probe_predict
-from clap.planner.reference import PlannerConfig, ReferencePlanner
-from clap.planner.train import TrainSettings, predict, train
+from clap.planner.reference import PlannerConfig, ReferencePlanner, count_parameters
+from clap.planner.train import TrainSettings, train
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,29 +40,37 @@ class PlannerSettings:
     finetune: TrainSettings = TrainSettings(epochs=30, lr=5e-4, hint_rate=0.0)
 
 
-def _lineage(producer: str, catalog: Catalog, code: str, config_hash: str, inputs: tuple[str, ...], **extra) -> Lineage:
+def lineage_of(producer: str, catalog: Catalog, code: str, config_hash: str, inputs: tuple[str, ...],
+               **extra) -> Lineage:
     return Lineage(producer=producer, code_version=code, config_hash=config_hash,
                    inputs={name: catalog.version(name) for name in inputs}, extra=extra)
+
+
+def training_machine() -> dict:
+    """What trained the weights: the same seed and data give other weights where torch dispatches to other CPU
+    kernels (AVX2 against the default ones gave two hashes on one machine, docs/benchmarks.md)."""
+    import torch
+
+    return {"torch_version": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch_threads": torch.get_num_threads()}
 
 
 def pretrain_planner(catalog: Catalog, geofence: str | Path, settings: PlannerSettings, code: str,
                      show_progress: bool | None = None) -> PlannerRef:
     import torch
 
-    data = load_split(catalog, "pretrain", settings.config, show_progress=show_progress)
+    data = load_split(catalog, "pretrain", settings.config.cameras, show_progress=show_progress)
     torch.manual_seed(settings.pretrain.seed)
     model = ReferencePlanner(settings.config)
     t0 = time.perf_counter()
     losses = train(model, data, settings.pretrain, scene_words(geofence), "pretrain planner", show_progress)
     seconds = time.perf_counter() - t0
     config_hash = stable_hash(dataclasses.asdict(settings))
-    # The same seed and data give other weights where torch dispatches to other CPU kernels (AVX2 against the
-    # default ones gave two hashes on one machine, 2026-12-17): the lineage says which ones trained these.
-    lineage = _lineage("tasks.planner.pretrain", catalog, code, config_hash, ("samples", "frames"), n_samples=len(data),
-                       torch_version=torch.__version__, cpu_capability=torch.backends.cpu.get_cpu_capability(),
-                       torch_threads=torch.get_num_threads())
-    return save_planner(catalog, model, "reference", dataclasses.asdict(settings.pretrain), "pretrain", losses,
-                        seconds, lineage)
+    lineage = lineage_of("tasks.planner.pretrain", catalog, code, config_hash, ("samples", "frames"),
+                         n_samples=len(data), **training_machine())
+    return save_planner(catalog, "reference", model.state_dict(), model.cfg.to_dict(), model.weights_hash(),
+                        count_parameters(model), dataclasses.asdict(settings.pretrain), "pretrain", losses, seconds,
+                        lineage, name="reference")
 
 
 def _prediction_rows(data: PlannerData, traj: np.ndarray, split: str, backbone: str, method: str, seed: int) -> pa.Table:
@@ -74,9 +86,9 @@ def _prediction_rows(data: PlannerData, traj: np.ndarray, split: str, backbone: 
 def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
                   show_progress: bool | None = None) -> int:
     """Frozen-planner and constant-velocity predictions for every sample of ``split``; returns the version."""
-    model = load_planner(catalog, ref)
+    model = load_backbone(catalog, ref)
     before = model.weights_hash()
-    data = load_split(catalog, split, ref.config, show_progress=show_progress)
+    data = load_split(catalog, split, model.cameras, show_progress=show_progress)
     traj, _ = predict(model, data)
     if model.weights_hash() != before:
         raise RuntimeError("planner weights changed during inference")
@@ -84,14 +96,17 @@ def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
     table = pa.concat_tables([_prediction_rows(data, traj, split, ref.backbone_hash, "frozen", 0),
                               _prediction_rows(data, cv, split, ref.backbone_hash, "constant_velocity", 0)])
     lineage = dataclasses.replace(
-        _lineage("tasks.planner.predict", catalog, code, ref.backbone_hash, ("samples", "frames", "planners")),
+        lineage_of("tasks.planner.predict", catalog, code, ref.backbone_hash, ("samples", "frames", "planners")),
         partition={"split": split})
     return catalog.write_table("predictions", table, lineage, replace_where={"split": split})
 
 
-def planner_report(catalog: Catalog, ref: PlannerRef, oracle_path: str | Path, geofence: str | Path,
-                   settings: PlannerSettings, code: str, show_progress: bool | None = None) -> dict:
-    """The frozen planner on the test frames of the scenario roadblocks (the oracle is read here, for evaluation)."""
+def diagnose_planner(catalog: Catalog, ref: PlannerRef, oracle_path: str | Path, geofence: str | Path,
+                     settings: PlannerSettings, code: str, show_progress: bool | None = None) -> dict:
+    """The frozen planner as a target for CLAP, on the test frames of the scenario roadblocks (the oracle is read
+    here, for evaluation only): the hard / normal gap, constant velocity, a roadblock probe on its visual rows and,
+    for the reference planner, every weight fine-tuned on trainval as an upper bound (None for a VLM, whose
+    weights this project never trains)."""
     oracle = pd.read_parquet(oracle_path).set_index("token")
     scenario_rbs = set(oracle.loc[oracle.scenario != "ordinary", "roadblock_id"])
     preds = catalog.read_table("predictions").to_pandas()
@@ -108,28 +123,30 @@ def planner_report(catalog: Catalog, ref: PlannerRef, oracle_path: str | Path, g
         "normal_after_ade": float(normal[normal.phase == "after"].ade.mean()),
         "cv_hard_ade": float(cv[cv.is_challenging].ade.mean()), "cv_normal_ade": float(cv[~cv.is_challenging].ade.mean()),
     }
-    model = load_planner(catalog, ref)
-    trainval = load_split(catalog, "trainval", ref.config, roadblocks=scenario_rbs, show_progress=show_progress)
-    test = load_split(catalog, "test", ref.config, roadblocks=scenario_rbs, show_progress=show_progress)
+    model = load_backbone(catalog, ref)
+    trainval = load_split(catalog, "trainval", model.cameras, roadblocks=scenario_rbs, show_progress=show_progress)
+    test = load_split(catalog, "test", model.cameras, roadblocks=scenario_rbs, show_progress=show_progress)
     _, f_train = predict(model, trainval)
     _, f_test = predict(model, test)
     probe = fit_probe(f_train, trainval.roadblock_ids)
     metrics["probe_accuracy"] = float(np.mean([a == b for a, b in zip(probe_predict(probe, f_test), test.roadblock_ids)]))
-    # upper bound: fine-tune every weight of a copy on trainval, evaluate on the same test frames
-    tuned = copy.deepcopy(model)
-    for p in tuned.parameters():
-        p.requires_grad_(True)
-    train(tuned, trainval, settings.finetune, scene_words(geofence), "fine-tune upper bound", show_progress)
-    traj, _ = predict(tuned, test)
-    a = ade(traj, test.future.numpy())
-    challenging = oracle.loc[test.tokens, "is_challenging"].to_numpy()
-    metrics["finetune_hard_ade"] = float(a[challenging].mean())
-    metrics["finetune_normal_ade"] = float(a[~challenging].mean())
     metrics["hard_over_normal"] = metrics["hard_ade"] / metrics["normal_ade"]
-    metrics["finetune_hard_reduction"] = 1 - metrics["finetune_hard_ade"] / metrics["hard_ade"]
-    lineage = _lineage("tasks.planner.report", catalog, code, stable_hash(dataclasses.asdict(settings.finetune)),
-                       ("predictions", "planners"), oracle=str(oracle_path))
-    catalog.write_table("planner_reports", pa.table({"backbone_hash": [ref.backbone_hash],
-                                                     "metrics_json": [json.dumps(metrics, sort_keys=True)]}),
+    metrics.update(finetune_hard_ade=None, finetune_normal_ade=None, finetune_hard_reduction=None)
+    if isinstance(model, ReferencePlanner):
+        # upper bound: fine-tune every weight of a copy on trainval, evaluate on the same test frames
+        tuned = copy.deepcopy(model)
+        for p in tuned.parameters():
+            p.requires_grad_(True)
+        train(tuned, trainval, settings.finetune, scene_words(geofence), "fine-tune upper bound", show_progress)
+        traj, _ = predict(tuned, test)
+        a = ade(traj, test.future.numpy())
+        challenging = oracle.loc[test.tokens, "is_challenging"].to_numpy()
+        metrics["finetune_hard_ade"] = float(a[challenging].mean())
+        metrics["finetune_normal_ade"] = float(a[~challenging].mean())
+        metrics["finetune_hard_reduction"] = 1 - metrics["finetune_hard_ade"] / metrics["hard_ade"]
+    lineage = lineage_of("tasks.planner.diagnose", catalog, code, stable_hash(dataclasses.asdict(settings.finetune)),
+                         ("predictions", "planners"), oracle=str(oracle_path))
+    catalog.write_table("planner_diagnostics", pa.table({"backbone_hash": [ref.backbone_hash],
+                                                         "metrics_json": [json.dumps(metrics, sort_keys=True)]}),
                         lineage, mode="append")
     return metrics

@@ -54,7 +54,9 @@ from torch import nn
 from transformers.cache_utils import DynamicCache
 from transformers.modeling_utils import PreTrainedModel
 
-from clap.planner.backbone import BackboneOutput, Embedded
+from clap.errors import ClapError
+from clap.planner.backbone import BackboneOutput, Capability, Embedded
+from clap.planner.data import CameraSizes, PlannerData
 from clap.planner.reference import constant_velocity_prior
 
 SUPPORTED_MODEL_TYPES = ("qwen2_5_vl", "qwen3_vl")
@@ -139,20 +141,42 @@ class LinearTrajectoryDecoder(nn.Module):
         return self.proj(query_rows.flatten(1)).view(-1, 8, 3)
 
 
+class MLPTrajectoryDecoder(nn.Module):
+    """All query rows -> a hidden layer -> (B, 8, 3): a decoder with room to read a real VLM's features."""
+
+    def __init__(self, d_model: int, n_queries: int, hidden: int = 256) -> None:
+        super().__init__()
+        self.n_queries = n_queries
+        self.hidden = nn.Linear(n_queries * d_model, hidden)
+        self.out = nn.Linear(hidden, 8 * 3)
+
+    def forward(self, query_rows: torch.Tensor) -> torch.Tensor:  # (B, n_queries, d) -> (B, 8, 3)
+        return self.out(torch.nn.functional.gelu(self.hidden(query_rows.flatten(1)))).view(-1, 8, 3)
+
+
 class QwenVLBackbone(nn.Module):
     """Implements ``clap.planner.backbone.Backbone`` over a frozen Qwen2.5-VL / Qwen3-VL.
 
     ``model`` is a ``Qwen2_5_VLForConditionalGeneration`` / ``Qwen3VLForConditionalGeneration`` or their base
     ``*Model``; only the base model is kept (the LM head is never used). Every weight, the decoder's included, is
-    frozen here: prompts are the only thing a caller trains.
+    frozen here: prompts are the only thing a caller trains. ``encoder`` (clap.planner.qwen_inputs) turns the
+    world's frames into the model's batch; without one the backbone reads batches a caller built.
+
+    It cannot cache a prompt with the prefix (M-RoPE positions come from token ids), take deep prompts, or stop after
+    the readout block (Hugging Face's decoder runs every layer).
     """
 
+    capabilities = frozenset({Capability.PREFIX_CACHE, Capability.PROMPT_ROW_READOUT, Capability.CAMERA_MEANS})
+
     def __init__(self, model: PreTrainedModel, decoder: nn.Module, tokens: PromptTokens,
-                 tokenizer: Tokenizer | None = None, notice_template: str = " Notice: {words}.") -> None:
+                 tokenizer: Tokenizer | None = None, notice_template: str = " Notice: {words}.",
+                 encoder=None) -> None:
         super().__init__()
         model_type = getattr(model.config, "model_type", None)
         if model_type not in SUPPORTED_MODEL_TYPES:
             raise ValueError(f"expected a model of type {SUPPORTED_MODEL_TYPES}, got {model_type!r}")
+        self.kind = model_type
+        self.encoder = encoder
         self.vlm = model.base_model  # the ForConditionalGeneration's .model, or the base model itself
         if "mm_token_type_ids" not in inspect.signature(self.vlm.get_rope_index).parameters:
             raise ValueError("this adapter targets the transformers 5.x Qwen-VL API (get_rope_index with "
@@ -203,6 +227,23 @@ class QwenVLBackbone(nn.Module):
         return self.vlm.language_model
 
     # ------------------------------------------------------------ Backbone
+    @property
+    def cameras(self) -> CameraSizes:
+        return self._encoder().template.cameras
+
+    def inputs(self, data: PlannerData, idx, notice: list[list[str]] | None = None) -> dict[str, torch.Tensor]:
+        """The frames through the model's own image processor and tokenizer (clap.planner.qwen_inputs); a notice
+        is written into each frame's text."""
+        batch = self._encoder()(data, idx, notice)
+        device = self.language_model.embed_tokens.weight.device
+        return {k: v.to(device) for k, v in batch.items()}
+
+    def _encoder(self):
+        if self.encoder is None:
+            raise ClapError("this QwenVLBackbone has no frame encoder, so it cannot read the world's cameras; load "
+                            "it with clap.planner.factory.load_backbone (or pass encoder=)")
+        return self.encoder
+
     def weights_hash(self) -> str:
         """sha256 over every saved tensor of the VLM and the decoder (names, dtypes, shapes, bytes)."""
         h = hashlib.sha256()
@@ -331,14 +372,43 @@ class QwenVLBackbone(nn.Module):
                                   cache=past, use_cache=cache is not None, output_hidden_states=[layer + 1],
                                   tie_last_hidden_states=False, **kwargs)
 
-        # 4. readout and visual pooling at block ``layer``; 5. trajectory from the query rows
+        # 4. readout, visual pooling and the first kept prompt's rows at block ``layer``; 5. trajectory from the
+        # query rows
         hidden = out.hidden_states[layer + 1]
         readout = hidden[:, -n_suffix:].float().mean(dim=1)
         visual = cache.visual[layer] if cache is not None else self._visual_mean(hidden, layout)
-        trajectory = self.decoder(out.last_hidden_state[:, -emb.n_queries:])
+        prompt_readout = None
+        if kept_prompts:
+            first_row = n_prefix - first  # the first kept prompt starts right after the prefix
+            prompt_readout = hidden[:, first_row:first_row + kept_prompts[0].shape[1]].float().mean(dim=1)
+        trajectory = self._decode(out.last_hidden_state[:, -emb.n_queries:])
+        return BackboneOutput(trajectory=trajectory.float() + emb.base, readout=readout, visual=visual,
+                              prompt_readout=prompt_readout)
+
+    def _decode(self, query_rows: torch.Tensor) -> torch.Tensor:
+        weight = next(self.decoder.parameters())
+        trajectory = self.decoder(query_rows.to(weight.dtype))
         if trajectory.shape[1:] != (8, 3):
             raise ValueError(f"the trajectory decoder must return (B, 8, 3), got {tuple(trajectory.shape)}")
-        return BackboneOutput(trajectory=trajectory.float() + emb.base, readout=readout, visual=visual)
+        return trajectory
+
+    @torch.no_grad()
+    def query_rows(self, emb: QwenVLEmbedded, cache: QwenVLPrefixCache | None = None) -> torch.Tensor:
+        """(B, n_queries, d) the final (normed) hidden states of the query rows with no prompt: what the decoder
+        reads, so a decoder trains on them without running the frozen VLM again."""
+        layout = self._layout(emb, cache)
+        n_prefix, n_suffix = emb.prefix.shape[1], emb.suffix.shape[1]
+        ids = torch.cat([layout.prefix_ids, emb.suffix_ids], dim=1)
+        types = torch.cat([layout.visual_mask.int(), torch.zeros_like(emb.suffix_ids, dtype=torch.int)], dim=1)
+        positions, _ = self.vlm.get_rope_index(ids, types, image_grid_thw=layout.image_grid_thw.flatten(0, 1))
+        rows = emb.suffix if cache is not None else torch.cat([emb.prefix, emb.suffix], dim=1)
+        first = n_prefix if cache is not None else 0
+        past = None if cache is None else DynamicCache(ddp_cache_data=cache.kv,
+                                                       config=self.vlm.config.get_text_config())
+        kwargs = {} if cache is not None else self._deepstack_kwargs(layout, extra_rows=n_suffix)
+        out = self.language_model(inputs_embeds=rows, position_ids=positions[:, :, first:], cache=past,
+                                  use_cache=cache is not None, **kwargs)
+        return out.last_hidden_state[:, -emb.n_queries:]
 
     def forward(self, batch: dict[str, torch.Tensor], prompts: list[torch.Tensor] | None = None,
                 layer: int | None = None, masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:

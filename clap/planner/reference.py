@@ -16,10 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clap.planner.backbone import BackboneOutput, Embedded
-
-SCENE_WORDS = ("none", "clear", "construction", "stop_sign", "blocked_lane", "crosswalk", "sharp_curve", "slow_bus")
-N_HINTS = 2  # hint rows in the suffix; id 0 ("none") fills unused ones
+from clap.planner.backbone import BackboneOutput, Capability, Embedded
+from clap.planner.data import N_HINTS, SCENE_WORDS, CameraSizes, PlannerData
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,6 +39,10 @@ class PlannerConfig:
         for h, w in (self.front_hw, self.side_hw):
             if h % self.patch or w % self.patch:
                 raise ValueError(f"image size {h}x{w} must be a multiple of the patch size {self.patch}")
+
+    @property
+    def cameras(self) -> CameraSizes:
+        return CameraSizes(self.front_hw, self.side_hw)
 
     @property
     def n_visual(self) -> int:
@@ -111,7 +113,11 @@ class PrefixCache:
 
 
 class ReferencePlanner(nn.Module):
-    """Implements ``clap.planner.backbone.Backbone``."""
+    """Implements ``clap.planner.backbone.Backbone``, with every capability."""
+
+    kind = "reference"
+    # positions are row indices (rotary), so rows appended to a cached prefix keep theirs
+    capabilities = frozenset(Capability)
 
     def __init__(self, cfg: PlannerConfig = PlannerConfig()) -> None:
         super().__init__()
@@ -140,6 +146,17 @@ class ReferencePlanner(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     # ------------------------------------------------------------ Backbone
+    @property
+    def cameras(self) -> CameraSizes:
+        return self.cfg.cameras
+
+    def inputs(self, data: PlannerData, idx, notice: list[list[str]] | None = None) -> dict[str, torch.Tensor]:
+        """``data.batch(idx)``; with ``notice``, each frame's words as its hint tokens (see ``notice``)."""
+        batch = data.batch(idx)
+        if notice is not None:
+            batch["hints"] = torch.stack([self._hint_row(words, batch["hints"][0]) for words in notice])
+        return batch
+
     def weights_hash(self) -> str:
         h = hashlib.sha256()
         for name, tensor in sorted(self.state_dict().items()):
@@ -267,10 +284,16 @@ class ReferencePlanner(nn.Module):
 
     def notice(self, batch: dict[str, torch.Tensor], words: list[str]) -> dict[str, torch.Tensor]:
         """Hint tokens for the words of the hint vocabulary (SCENE_WORDS); other words have no token here."""
+        row = self._hint_row(words, batch["hints"][0])
+        return {**batch, "hints": row.expand_as(batch["hints"]).clone()}
+
+    @staticmethod
+    def _hint_row(words: list[str], like: torch.Tensor) -> torch.Tensor:
+        """(N_HINTS,) the hint ids of ``words`` that have a token, id 0 ("none") in the rows left over."""
         ids = [SCENE_WORDS.index(w) for w in words if w in SCENE_WORDS and w != "none"][:N_HINTS]
-        hints = torch.zeros_like(batch["hints"])
-        hints[:, : len(ids)] = torch.tensor(ids)
-        return {**batch, "hints": hints}
+        row = torch.zeros_like(like)
+        row[: len(ids)] = torch.tensor(ids, dtype=like.dtype)
+        return row
 
     def filler_rows(self, n: int, batch: int, generator: torch.Generator) -> torch.Tensor:
         """(batch, n, d) embeddings of random filler tokens: text-like rows for the prompt slot."""

@@ -1,4 +1,4 @@
-"""Pretraining, fine-tuning and batched prediction of the reference planner.
+"""Pretraining and fine-tuning of the reference planner (every weight trained).
 
 Pretraining puts a random-length run of filler rows (embedded random "text"
 tokens, zero rows included) into the prompt slot of every batch, so rows
@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from clap.planner.data import PlannerData
-from clap.planner.reference import SCENE_WORDS, ReferencePlanner
+from clap.planner.data import SCENE_WORDS, PlannerData
+from clap.planner.reference import ReferencePlanner
 from clap.progress import progress
 
 
@@ -84,17 +84,3 @@ def train(model: ReferencePlanner, data: PlannerData, settings: TrainSettings, w
             losses.append(total / len(data))
     model.eval()
     return losses
-
-
-@torch.no_grad()
-def predict(model: ReferencePlanner, data: PlannerData, batch_size: int = 256,
-            hints: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Trajectories (N, 8, 3) and pooled visual rows at the last layer (N, d)."""
-    model.eval()
-    trajs, feats = [], []
-    for start in range(0, len(data), batch_size):
-        idx = np.arange(start, min(len(data), start + batch_size))
-        out = model(data.batch(idx, None if hints is None else hints[idx]))
-        trajs.append(out.trajectory.numpy())
-        feats.append(out.visual.numpy())
-    return np.concatenate(trajs), np.concatenate(feats)

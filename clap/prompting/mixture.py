@@ -6,12 +6,11 @@ fitted to the very frames it is scored on (docs/method.md, round 11). Here the r
 
     P(frame) = P + sum_k a_k(frame) B_k,   a(frame) = W z(frame),
 
-with z the frame's standardised feature (ClapSettings.mixture_feature): the mean of its visual rows at a block
-(which no prompt can change), optionally with its cameras' mean input rows (`clap`'s, which also say where in the
-view a change is) or the frozen planner's readout, or h(P_A) as stage 1 reads it. Each is computed once per frame
-from the frame's own inputs and the stored P_A, so it runs at deployment without labels. W starts at zero, so
-training starts from the constant prompt (clap.train.stages.stage2_batched trains W and the B_k). The mixture's
-tensors are stored with the prompt pair.
+with z the frame's standardised feature (clap/prompting/features.py; the shipped methods read the visual rows' mean
+and the cameras' mean input rows, which no prompt can change). It is computed once per frame from the frame's own
+inputs (and a stored P_A, for a stage-1 view), so it runs at deployment without labels. W starts at zero, so
+training starts from the constant prompt (clap.train.stage2 trains W and the B_k). The mixture's tensors are stored
+with the prompt set.
 """
 
 from __future__ import annotations
@@ -20,7 +19,13 @@ from dataclasses import dataclass
 
 import torch
 
-from clap.train.stages import frame_feature, mixed_prompt
+from clap.prompting.features import read_feature
+
+
+def mixed_prompt(base: torch.Tensor, weight: torch.Tensor, basis: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """(B, r, d) ``base`` (1, r, d) plus, per frame of the standardised features ``z`` (B, d_f), the basis prompts
+    (K, r, d) weighted by ``z @ weight`` (B, K): a frame-conditioned prompt. Training and prediction share it."""
+    return base + torch.einsum("bk,krd->brd", z @ weight, basis)
 
 
 @dataclass(frozen=True)
@@ -29,9 +34,8 @@ class PromptMixture:
     basis: torch.Tensor  # (K, r, d): the basis prompts, r = rows of the prompt they shift
     mean: torch.Tensor  # (d_f,) feature standardisation, from the training frames
     std: torch.Tensor  # (d_f,)
-    layer: int = 0  # the block the visual mean, readout or h(P_A) is read at (camera means are input rows)
-    # stages.FRAME_FEATURES, or "stage1_suffix" / "stage1_prompt_rows" (h(P_A) as stage 1 reads it)
-    feature: str = "visual"
+    layer: int = 0  # the block the visual mean or h(P_A) is read at (camera means are input rows)
+    feature: str = "camera_columns"  # a registered frame feature (clap/prompting/features.py)
     prompt: torch.Tensor | None = None  # the P_A a stage-1 feature is read with (1, m, d)
     n_reserved: int = 0  # rows of P_B reserved (left out, positions kept) behind P_A when reading
 
@@ -42,7 +46,7 @@ class PromptMixture:
     @torch.no_grad()
     def features(self, model, emb, cache) -> torch.Tensor:
         """(B, d_f) the frames' feature: only the frames' own inputs and the stored P_A."""
-        return frame_feature(model, emb, cache, self.feature, self.layer, self.prompt, self.n_reserved)
+        return read_feature(model, emb, cache, self.feature, self.layer, self.prompt, self.n_reserved)
 
     def prompt_rows(self, base: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """(B, r, d) the rows each frame gets: ``base`` (1, r, d) plus its mixture of the basis prompts."""

@@ -1,10 +1,8 @@
 """One prompt job: train a method's prompts for one scope and seed, then evaluate them on held-out frames.
 
-A job is the unit the flow caches and retries (one per roadblock x method x
-seed; one per seed for the merged scope). It writes only its content-addressed
-prompt file and returns a small record; the flow's commit step writes the
-``prompts`` and ``evaluation`` tables once for the whole run, so concurrent
-jobs never race on a table commit.
+A job is the unit the flow caches and retries (one per roadblock x method x seed; one per seed for the merged
+scope). It writes only its content-addressed prompt file and returns a small record; the flow's commit step writes
+the ``prompts`` and ``evaluation`` tables once for the whole run, so concurrent jobs never race on a table commit.
 """
 
 from __future__ import annotations
@@ -17,20 +15,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from clap.catalog import Catalog, FileRef
+from clap.errors import ClapError
 from clap.evaluate.predict import predict_frames
 from clap.evaluate.subsets import SubsetRow, subset_rows
 from clap.hashing import stable_hash
-from clap.planner.artifacts import PlannerRef, load_planner
-from clap.train.artifacts import store_prompts
-from clap.train.frames import MERGED, Pool, load_frames
-from clap.train.methods import METHODS, train_method
-from clap.train.presets import METHOD_SPECS
-from clap.train.settings import ClapSettings
-from clap.train.stages import prepare
-
-# every method the evaluation compares, in the report's order (clap/train/presets.py)
-EVAL_METHODS = tuple(METHOD_SPECS)
-UNTRAINED = tuple(m for m, spec in METHOD_SPECS.items() if spec.recipe is None)
+from clap.methods.registry import METHODS, method
+from clap.methods.settings import ClapSettings
+from clap.partition.frames import MERGED, EvalProtocol, eval_split, load_frames
+from clap.planner.artifacts import PlannerRef
+from clap.planner.backbone import require
+from clap.planner.factory import capabilities, load_backbone
+from clap.prompting.prompt_set import store_prompts
+from clap.train.batching import prepare
+from clap.train.recipes import train_method
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,20 +35,15 @@ class PromptJob:
     scope: str  # a roadblock id, or MERGED
     method: str
     seed: int
-    pool: Pool
+    protocol: EvalProtocol
 
     @property
     def eval_split(self) -> str:
-        return "test" if self.pool == "trainval" else "val"
-
-    @property
-    def recipe(self) -> str | None:
-        """The training method behind the job's name (None for an untrained method)."""
-        return METHOD_SPECS[self.method].recipe
+        return eval_split(self.protocol)
 
     def settings(self, base: ClapSettings) -> ClapSettings:
         """The run's settings with this method's changes and this job's seed."""
-        return dataclasses.replace(METHOD_SPECS[self.method].settings(base), seed=self.seed)
+        return dataclasses.replace(method(self.method).settings(base), seed=self.seed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,32 +57,32 @@ class JobResult:
     rows: tuple[SubsetRow, ...]
 
 
-def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], pool: Pool) -> list[PromptJob]:
-    unknown = sorted(set(methods) - set(EVAL_METHODS))
-    if unknown:
-        raise ValueError(f"unknown methods {unknown}; expected some of {EVAL_METHODS}")
+def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], protocol: EvalProtocol) -> list[PromptJob]:
     jobs = []
-    for method in methods:
-        if method in UNTRAINED:  # deterministic: one seed says it all
-            jobs += [PromptJob(rb, method, 0, pool) for rb in roadblocks]
-        elif METHOD_SPECS[method].merged:
-            jobs += [PromptJob(MERGED, method, s, pool) for s in seeds]
+    for name in methods:
+        spec = method(name)
+        if not spec.trained:  # deterministic: one seed says it all
+            jobs += [PromptJob(rb, name, 0, protocol) for rb in roadblocks]
+        elif spec.merged:
+            jobs += [PromptJob(MERGED, name, s, protocol) for s in seeds]
         else:
-            jobs += [PromptJob(rb, method, s, pool) for rb in roadblocks for s in seeds]
+            jobs += [PromptJob(rb, name, s, protocol) for rb in roadblocks for s in seeds]
     return jobs
 
 
 # Relative training cost per frame and epoch budget: the soft prompt recomputes all m + n of its rows every step
 # (and runs a stage 1 for its gate), CLAP with a frozen P_A caches it with the prefix and recomputes n, CLAP that
-# trains P_A on in stage 2 recomputes all m + n (validation, 3 seeds: 33 s, 16 s and 23 s per roadblock job)
+# trains P_A on in stage 2 recomputes all m + n (measured on the validation split: 33 s, 16 s and 23 s per
+# roadblock job)
 _COST_PER_FRAME = {"soft_prompt": 2.0}
 _COST_TRAINED_P_A = 1.5
 
 
 def _cost_per_frame(job: PromptJob) -> float:
-    if dict(METHOD_SPECS[job.method].changes).get("stage2_p_a") == "trained":
+    spec = METHODS[job.method]
+    if spec.changes.get("stage2_p_a") == "trained":
         return _COST_TRAINED_P_A
-    return _COST_PER_FRAME.get(job.recipe, 1.0)
+    return _COST_PER_FRAME.get(spec.recipe, 1.0)
 
 
 def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[PromptJob]:
@@ -104,7 +96,7 @@ def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[P
     total = sum(train_frames.values())
 
     def cost(job: PromptJob) -> float:
-        if job.recipe is None:
+        if not METHODS[job.method].trained:
             return 0.0
         frames = total if job.scope == MERGED else train_frames.get(job.scope, 0)
         return frames * _cost_per_frame(job)
@@ -112,30 +104,39 @@ def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[P
     return sorted(jobs, key=cost, reverse=True)
 
 
+def check_methods(planner: PlannerRef, methods: list[str]) -> None:
+    """Refuse, before any training, a method that needs something the backbone cannot do."""
+    for name in methods:
+        require(name, method(name).needs, planner.kind, capabilities(planner.kind), planner.backbone_hash)
+
+
 def run_job(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: ClapSettings, partition_version: int,
             validation_version: int | None, roadblocks: list[str], notice: dict[str, list[str]]) -> JobResult:
-    """Train (unless the method needs no training) and evaluate one job; the planner is asserted frozen."""
-    model = load_planner(catalog, planner)
+    """Train (unless the method needs no training) and evaluate one job; the backbone is asserted frozen."""
+    spec = method(job.method)
+    check_methods(planner, [job.method])
+    model = load_backbone(catalog, planner)
     before = model.weights_hash()
     scope = roadblocks if job.scope == MERGED else [job.scope]
     settings = job.settings(settings)
-    pair, n_train, losses, seconds = None, 0, {}, 0.0
-    if job.method not in UNTRAINED:
-        if job.recipe not in METHODS:
-            raise ValueError(f"job {job}: no training recipe {job.recipe!r}")
-        train = load_frames(catalog, planner.config, partition_version, scope, "train", job.pool, validation_version)
+    pset, n_train, losses, seconds = None, 0, {}, 0.0
+    if spec.trained:
+        train = load_frames(catalog, model.cameras, partition_version, scope, "train", job.protocol,
+                            validation_version)
         idx = np.arange(len(train))
         challenging, codes = train.torch_labels(idx)
-        inputs = prepare(model, train.data.batch(idx), train.data.future, challenging, codes)
+        inputs = prepare(model, model.inputs(train.data, idx), train.data.future, challenging, codes)
         t0 = time.perf_counter()
-        pair = train_method(model, inputs, settings, job.recipe)
-        seconds, n_train, losses = time.perf_counter() - t0, len(train), pair.losses
-        pair = dataclasses.replace(pair, method=job.method, seconds=seconds)
-    held = load_frames(catalog, planner.config, partition_version, scope, "eval", job.pool, validation_version)
-    pred = predict_frames(model, held.data, pair, settings.layer, notice if job.method == "notice" else None)
+        pset = train_method(model, inputs, settings, spec.recipe)
+        seconds, n_train, losses = time.perf_counter() - t0, len(train), pset.losses
+        pset = dataclasses.replace(pset, method=job.method, seconds=seconds)
+    held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol, validation_version)
+    if job.method == "notice" and any(rb not in notice for rb in scope):
+        raise ClapError(f"job {job}: the notice method has no hint words for roadblock {job.scope}")
+    pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)
     if model.weights_hash() != before:
-        raise RuntimeError(f"job {job}: the frozen planner's weights changed")
-    ref = store_prompts(catalog, pair) if pair is not None else None
+        raise RuntimeError(f"job {job}: the frozen backbone's weights changed")
+    ref = store_prompts(catalog, pset) if pset is not None else None
     rows = subset_rows(held.data.roadblock_ids, pred.ade, pred.fde, held.challenging, held.phase, pred.applied)
     return JobResult(job, ref, json.dumps(dataclasses.asdict(settings), sort_keys=True), n_train,
                      json.dumps(losses), seconds, tuple(rows))

@@ -1,6 +1,6 @@
 """Commit a run's job results as the ``prompts`` and ``evaluation`` tables, one partition per method.
 
-Each (pool, method) partition is replaced as a whole by the run's rows for it,
+Each (protocol, method) partition is replaced as a whole by the run's rows for it,
 so the tables hold the newest run of every method while history keeps the
 older ones. The commit is idempotent: a partition whose newest commit has the
 same content key is not written again.
@@ -18,12 +18,12 @@ import pyarrow as pa
 from clap.catalog import Catalog, Lineage
 from clap.hashing import stable_hash
 from clap.planner.artifacts import PlannerRef
-from clap.train.jobs import JobResult, settings_hash
+from clap.jobs.run import JobResult, settings_hash
 
 
 @dataclass(frozen=True, slots=True)
 class RunCommit:
-    versions: dict[str, int]  # "table/pool-or-split/method" -> version holding the rows
+    versions: dict[str, int]  # "table/protocol-or-split/method" -> version holding the rows
     written: tuple[str, ...]  # partitions written by this call (empty on an unchanged rerun)
 
 
@@ -32,8 +32,9 @@ def _prompt_rows(results: list[JobResult], planner: PlannerRef, partition_versio
     for r in results:
         settings = json.loads(r.settings_json)
         rows.append({
-            "roadblock_id": r.job.scope, "method": r.job.method, "seed": r.job.seed, "pool": r.job.pool,
+            "roadblock_id": r.job.scope, "method": r.job.method, "seed": r.job.seed, "protocol": r.job.protocol,
             "m": settings["m"], "n": settings["n"], "layer": settings["layer"],
+            # what h is read from: the suffix rows after P_B (settings written by research code may say otherwise)
             "readout": "suffix" if settings.get("stage1_readout", "suffix") == "suffix" else
                        "suffix; stage 1 and gate: P_A rows",
             "backbone_hash": planner.backbone_hash, "partition_version": partition_version,
@@ -61,9 +62,9 @@ def commit_runs(catalog: Catalog, results: list[JobResult], planner: PlannerRef,
                 code: str) -> RunCommit:
     groups: dict[tuple[str, str], list[JobResult]] = defaultdict(list)
     for r in results:
-        groups[(r.job.pool, r.job.method)].append(r)
+        groups[(r.job.protocol, r.job.method)].append(r)
     versions, written = {}, []
-    for (pool, method), group in sorted(groups.items()):
+    for (protocol, method), group in sorted(groups.items()):
         group.sort(key=lambda r: (r.job.scope, r.job.seed))
         key = stable_hash(planner.backbone_hash, partition_version, code,
                           [(dataclasses.asdict(r.job), r.prompts.digest if r.prompts else None, r.settings_json,
@@ -71,7 +72,7 @@ def commit_runs(catalog: Catalog, results: list[JobResult], planner: PlannerRef,
         split = group[0].job.eval_split
         targets = [("evaluation", {"split": split, "method": method}, _evaluation_rows)]
         if group[0].prompts is not None:
-            targets.insert(0, ("prompts", {"pool": pool, "method": method}, _prompt_rows))
+            targets.insert(0, ("prompts", {"protocol": protocol, "method": method}, _prompt_rows))
         for table, partition, build in targets:
             name = f"{table}/{'/'.join(partition.values())}"
             previous = catalog.latest_commit_for(table, partition)

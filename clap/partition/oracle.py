@@ -15,8 +15,8 @@ import pyarrow.dataset as pads
 
 from clap.catalog import Catalog, Lineage
 from clap.errors import ClapError
-from clap.version import code_version
 from clap.hashing import file_digest, stable_hash
+from clap.version import code_version
 
 
 def partition_from_oracle(oracle_path: str | Path, scenario_only: bool = True) -> pa.Table:
@@ -65,7 +65,7 @@ def write_oracle_partition(catalog: Catalog, oracle_path: str | Path, code: str)
     """The oracle's partition as the ``partition`` table's ``oracle`` source; unchanged input writes nothing."""
     # keyed on what shapes the rows (the oracle and this module), not on the caller's wider code version, so
     # an edit elsewhere does not commit an identical partition under a new version
-    key = stable_hash(file_digest(oracle_path), code_version("clap.train.partition"), length=32)
+    key = stable_hash(file_digest(oracle_path), code_version("clap.partition.oracle"), length=32)
     return _write_once(catalog, "partition", partition_from_oracle(oracle_path), key, {"source": "oracle"}, code,
                        {"oracle": file_digest(oracle_path)})
 
@@ -79,6 +79,6 @@ def write_validation_split(catalog: Catalog, partition_version: int, code: str, 
     if ingested is None:
         raise ClapError(f"no trainval samples in the catalog at {catalog.root}; ingest the trainval split first")
     key = stable_hash(catalog.lineage("partition", partition_version).content_key, partition_version, source,
-                      ingested.lineage.content_key, code_version("clap.train.partition"), length=32)
+                      ingested.lineage.content_key, code_version("clap.partition.oracle"), length=32)
     return _write_once(catalog, "validation_split", validation_split(partition, samples), key, {}, code,
                        {"partition": partition_version, "samples": catalog.version("samples")})

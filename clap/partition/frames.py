@@ -18,11 +18,19 @@ import torch
 
 from clap.catalog import Catalog
 from clap.errors import ClapError
-from clap.planner.data import PlannerData, load_split
-from clap.planner.reference import PlannerConfig
+from clap.planner.data import CameraSizes, PlannerData, load_split
 
 MERGED = "__merged__"  # the scope of one prompt set trained on every roadblock at once
-Pool = Literal["trainval", "train"]  # train on all of trainval (evaluate on test), or on train (evaluate on val)
+# How a run holds frames out. "test": train on every trainval frame, evaluate on the test split (the numbers we
+# report). "validation": train on the validation split's train role, evaluate on its held-out traversal (where
+# method choices are made; no test frame is read).
+EvalProtocol = Literal["test", "validation"]
+PROTOCOLS: tuple[EvalProtocol, ...] = ("test", "validation")
+
+
+def eval_split(protocol: EvalProtocol) -> str:
+    """The split a protocol's evaluation rows are written under: ``test`` or ``val``."""
+    return "test" if protocol == "test" else "val"
 
 
 @dataclass(frozen=True)
@@ -67,7 +75,7 @@ def _training_rows(partition: pd.DataFrame, roles: pd.DataFrame | None) -> pd.Da
 def roadblocks_of(partition: pd.DataFrame, roles: pd.DataFrame | None = None) -> list[str]:
     """Roadblocks whose training frames hold both challenging and normal frames (SupCon and d* need both).
 
-    With the validation split's ``roles`` (pool ``train``), the training frames are the train role, and a
+    With the validation split's ``roles`` (the validation protocol), the training frames are the train role, and a
     roadblock also needs a held-out traversal (a non-empty val role).
     """
     held = set()
@@ -99,29 +107,32 @@ def _phases(frames: pd.DataFrame) -> np.ndarray:
     return out.astype(str)
 
 
-def load_frames(catalog: Catalog, cfg: PlannerConfig, partition_version: int, roadblock_ids: list[str],
-                which: Literal["train", "eval"], pool: Pool, validation_version: int | None = None,
+def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, roadblock_ids: list[str],
+                which: Literal["train", "eval"], protocol: EvalProtocol, validation_version: int | None = None,
                 show_progress: bool | None = False) -> LabelledFrames:
-    """A pool's training frames (``which='train'``) or its held-out frames (``which='eval'``) of ``roadblock_ids``.
+    """A protocol's training frames (``which='train'``) or its held-out frames (``which='eval'``) of
+    ``roadblock_ids``, images decoded at ``cameras``.
 
-    pool ``trainval``: train on every trainval frame, evaluate on test.
-    pool ``train``: train on the validation split's train role, evaluate on its val role.
+    ``test``: train on every trainval frame, evaluate on test.
+    ``validation``: train on the validation split's train role, evaluate on its val role.
     """
+    if protocol not in PROTOCOLS:
+        raise ClapError(f"unknown protocol {protocol!r}; expected one of {PROTOCOLS}")
     part = read_partition(catalog, partition_version)
     part = part[part.roadblock_id.isin(roadblock_ids)]
-    split = "test" if (pool == "trainval" and which == "eval") else "trainval"
+    split = "test" if (protocol == "test" and which == "eval") else "trainval"
     part = part[part.split == split]
-    if pool == "train":
+    if protocol == "validation":
         if catalog.version("validation_split") is None:
             raise ClapError(f"no validation_split in the catalog at {catalog.root}")
         roles = catalog.read_table("validation_split", version=validation_version).to_pandas()
         keep = roles[roles.role == ("train" if which == "train" else "val")].token
         part = part[part.token.isin(set(keep))]
     if part.empty:
-        role = f", role {'train' if which == 'train' else 'val'} of the validation split" if pool == "train" else ""
+        role = f", role {'train' if which == 'train' else 'val'} of the validation split" if protocol == "validation" else ""
         raise ClapError(f"no {split} frames{role} for roadblocks {', '.join(roadblock_ids[:3])}"
                         f"{' ...' if len(roadblock_ids) > 3 else ''} in partition v{partition_version}")
-    data = load_split(catalog, split, cfg, roadblocks=set(roadblock_ids), show_progress=show_progress)
+    data = load_split(catalog, split, cameras, roadblocks=set(roadblock_ids), show_progress=show_progress)
     tokens = set(part.token)
     data = data.subset([i for i, t in enumerate(data.tokens) if t in tokens])
     if len(data) != len(tokens):

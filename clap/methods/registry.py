@@ -1,0 +1,168 @@
+"""The methods the evaluation compares, in one registry: name -> training recipe, the settings it changes, its scope.
+
+A run's ClapSettings carry the budget (prompt rows, epochs) that every method shares; a method changes only how it
+trains and applies its prompts (learning rate, batch size, per-frame rule, ...), never the budget, so that methods
+compared in one run had the same rows and epochs. `clap` is the project's method (docs/method.md says what it
+changes from the paper and the validation evidence for each change); `clap_paper` is the paper's recipe read
+literally. Every rule or loss `clap` adds is offered to the soft prompt too (`soft_prompt_mixture`: the frame-
+conditioned prompt and the optimiser; `soft_prompt_gated`: the per-frame gate, which `clap_gated` keeps for CLAP),
+so that a win is attributed to what earned it.
+
+The registry's order is the report's order; the ablation and merged-scope tables read ``ablates`` and ``merges``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Literal
+
+from clap.errors import ClapError
+from clap.methods.settings import ClapSettings, GateSettings, MixtureSettings, SettingsError
+from clap.planner.backbone import Capability
+
+# The training recipes (clap/train/recipes.py): the paper's two stages, its two ablations, and the soft prompt
+Recipe = Literal["clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt"]
+RECIPES: tuple[Recipe, ...] = ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt")
+BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
+_SETTINGS_FIELDS = frozenset(f.name for f in dataclasses.fields(ClapSettings))
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    recipe: Recipe | None  # None: nothing is trained (frozen, notice)
+    changes: Mapping[str, object] = field(default_factory=dict)  # ClapSettings fields and their values
+    merged: bool = False  # one prompt set trained on every roadblock at once and applied everywhere
+    default: bool = False  # run by `clap demo` and `clap prompts train` unless --methods says otherwise
+    ablates: str | None = None  # the method whose stage this one ablates (Table 2)
+    merges: str | None = None  # the per-roadblock method this one trains once over every roadblock
+    needs: frozenset[Capability] = frozenset()  # what the backbone must be able to do (refused before training)
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.changes) - _SETTINGS_FIELDS)
+        if unknown:
+            raise SettingsError(f"method {self.name!r} changes unknown settings {unknown}")
+        budget = sorted(set(self.changes) & set(BUDGET_FIELDS))
+        if budget:
+            raise SettingsError(f"method {self.name!r} may not change the run's budget {budget}")
+        if self.recipe is not None and self.recipe not in RECIPES:
+            raise SettingsError(f"method {self.name!r}: no training recipe {self.recipe!r}; expected one of "
+                                f"{RECIPES}")
+
+    @property
+    def trained(self) -> bool:
+        return self.recipe is not None
+
+    def settings(self, base: ClapSettings) -> ClapSettings:
+        """The run's settings with this method's changes."""
+        return dataclasses.replace(base, **dict(self.changes))
+
+
+def _trained_needs(changes: Mapping[str, object]) -> frozenset[Capability]:
+    """Every trained recipe caches the prefix; the frame-conditioned prompt reads the cameras' mean rows."""
+    needs = {Capability.PREFIX_CACHE}
+    if changes.get("mixture") is not None:
+        needs.add(Capability.CAMERA_MEANS)
+    return frozenset(needs)
+
+
+def _method(name: str, recipe: Recipe | None, changes: Mapping[str, object] = MappingProxyType({}),
+            **kwargs) -> Method:
+    needs = _trained_needs(changes) if recipe is not None else frozenset()
+    return Method(name, recipe, MappingProxyType(dict(changes)), needs=needs, **kwargs)
+
+
+_OPTIMISER = {
+    "lr": 1e-2,  # the paper's 1e-3 moves no prompt on this planner within the budget
+    "batch_size": 8,  # a roadblock has 40-180 training frames: 32 gives 2-6 steps an epoch
+    # rows drawn from N(0, 0.1^2): the blocks layer-normalise them, so the same Adam step turns a short row ten
+    # times further than a N(0, 1) row
+    "init_scale": 0.1,
+}
+# What `clap` changes from the paper's recipe (docs/method.md gives the validation evidence for each)
+CLAP_CHANGES = MappingProxyType({
+    **_OPTIMISER,
+    "normalise_h": True,  # L_dir and L_reg on the unit sphere, as SupCon reads h; raw h lets -L_dir grow unbounded
+    "dir_margin": 0.1,  # L_dir stops pulling h along d* once it has moved 0.1 there, leaving P_B to L_plan
+    # stage 2 trains P_A on with P_B (one prompt that starts as [P_A, fresh P_B]): with P_A frozen, stage 2 moves half
+    # the rows the soft prompt moves, and prompts on this planner are limited by reach
+    "stage2_p_a": "trained",
+    # the prompt conditioned on the frame: a constant prompt cannot both brake for one scene and leave another
+    # alone; this one can, so it goes on every frame, without the gate
+    "mixture": MixtureSettings(k=4),
+    # and L_plan on every training frame, normal ones too, so the mixture learns to leave normal frames alone
+    "plan_frames": "all",
+})
+# clap's frame-conditioned prompt and optimiser for the unconstrained soft prompt: only stage 1, d*, L_dir and L_reg
+# differ
+SOFT_MIXTURE_CHANGES = MappingProxyType({k: CLAP_CHANGES[k] for k in (*_OPTIMISER, "mixture", "plan_frames")})
+# The per-frame gate: the prompts only where stage 1's view of the frame says "challenging", with p > 0.9
+GATE = GateSettings(threshold=0.9)
+# `clap` behind the gate, stage 2 on the gate's frames and L_plan on their hard ones
+CLAP_GATED_CHANGES = MappingProxyType({**{k: v for k, v in CLAP_CHANGES.items() if k != "plan_frames"},
+                                       "gate": GATE})
+
+METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
+    _method("frozen", None, default=True),
+    _method("notice", None, default=True),
+    _method("soft_prompt", "soft_prompt", default=True),
+    # the soft prompt (a constant prompt) with clap's optimiser and the gate
+    _method("soft_prompt_gated", "soft_prompt", {**_OPTIMISER, "gate": GATE}),
+    _method("soft_prompt_mixture", "soft_prompt", SOFT_MIXTURE_CHANGES, default=True),
+    _method("merged", "clap_paper", merged=True, merges="clap_paper"),
+    _method("clap_paper", "clap_paper", default=True),
+    _method("clap_paper_no_stage1", "clap_paper_no_stage1", ablates="clap_paper"),
+    _method("clap_paper_random_dir", "clap_paper_random_dir", ablates="clap_paper"),
+    _method("clap_merged", "clap_paper", CLAP_CHANGES, merged=True, merges="clap", default=True),
+    _method("clap", "clap_paper", CLAP_CHANGES, default=True),
+    _method("clap_no_stage1", "clap_paper_no_stage1", CLAP_CHANGES, ablates="clap", default=True),
+    _method("clap_random_dir", "clap_paper_random_dir", CLAP_CHANGES, ablates="clap", default=True),
+    _method("clap_gated", "clap_paper", CLAP_GATED_CHANGES),
+)})
+
+# What `clap demo` and `clap prompts train` run unless told otherwise: the project's method, its ablations, the
+# soft prompt with and without clap's frame-conditioned prompt, the merged scope and the paper's recipe for reference.
+# benchmarks/clap_table.py runs every method: the gated ones and the paper's ablations too.
+DEFAULT_METHODS = tuple(name for name, m in METHODS.items() if m.default)
+ALL_METHODS = tuple(METHODS)
+
+
+def method(name: str) -> Method:
+    """The registered method ``name``; an unknown name is a one-line error with the nearest names."""
+    try:
+        return METHODS[name]
+    except KeyError:
+        close = difflib.get_close_matches(name, list(METHODS), n=2)
+        hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+        raise ClapError(f"unknown method {name!r}{hint} (known: {', '.join(METHODS)})") from None
+
+
+def parse_methods(text: str | Iterable[str]) -> tuple[str, ...]:
+    """Method names from a comma-separated list (or an iterable), each checked against the registry."""
+    names = [m.strip() for m in (text.split(",") if isinstance(text, str) else text) if m.strip()]
+    if not names:
+        raise ClapError(f"no method given; expected some of {', '.join(METHODS)}")
+    for name in names:
+        method(name)
+    return tuple(dict.fromkeys(names))
+
+
+def method_order(names: Iterable[str]) -> list[str]:
+    """``names`` in the registry's order, unregistered ones (rows of an older registry) after them."""
+    present = set(names)
+    return [m for m in METHODS if m in present] + sorted(present - set(METHODS))
+
+
+def ablation_groups() -> dict[str, tuple[str, ...]]:
+    """Method -> (itself, the methods that ablate it), for the ablation table."""
+    return {base: (base, *(m.name for m in METHODS.values() if m.ablates == base))
+            for base in dict.fromkeys(m.ablates for m in METHODS.values() if m.ablates)}
+
+
+def scope_pairs() -> tuple[tuple[str, str], ...]:
+    """(merged method, the per-roadblock method it merges), for the merged-scope table."""
+    return tuple((m.name, m.merges) for m in METHODS.values() if m.merges)
