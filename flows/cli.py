@@ -272,28 +272,109 @@ def _world_files(world: Path) -> tuple[str, str]:
     return str(geofence), str(oracle)
 
 
+BackboneOpt = typer.Option("reference", "--backbone", help="reference (trained here), qwen2_5_vl or qwen3_vl "
+                                                              "(a frozen VLM read from --model-dir).")
+ModelDirOpt = typer.Option(None, "--model-dir", help="Local folder of a saved Hugging Face VLM (weights, tokenizer, "
+                                                     "image processor); nothing is downloaded.")
+FindBackboneOpt = typer.Option(None, "--backbone", help="Use the newest planner of this kind (default: the newest).")
+FrontSizeOpt = typer.Option(None, "--front-size", help="VLM input size of CAM_F0 as HxW (multiples of the vision "
+                                                       "tower's patch x merge; default 224x448).")
+SideSizeOpt = typer.Option(None, "--side-size", help="VLM input size of CAM_L0/R0/B0 as HxW (default 112x224).")
+
+
+def _size(text: str | None, option: str) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        h, w = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ClapError(f"{option} must be HxW in pixels, e.g. 224x448, not {text!r}") from None
+    return h, w
+
+
+def _vlm_settings(front_size: str | None, side_size: str | None, epochs: int | None = None):
+    """The VLM planner's settings with the sizes and decoder epochs the command line gives."""
+    import dataclasses
+
+    from clap.planner.qwen_planner import QwenPlannerSettings
+
+    settings = QwenPlannerSettings()
+    sizes = {k: v for k, v in (("front_hw", _size(front_size, "--front-size")),
+                               ("side_hw", _size(side_size, "--side-size"))) if v is not None}
+    template = dataclasses.replace(settings.template, **sizes)
+    return dataclasses.replace(settings, template=template, **({} if epochs is None else {"epochs": epochs}))
+
+
+def _check_backbone(backbone: str, model_dir: Path | None) -> str | None:
+    """The VLM folder for ``backbone``, checked; None for the reference planner (which takes none)."""
+    from clap.planner.factory import check_kind
+
+    check_kind(backbone)
+    if backbone == "reference":
+        if model_dir is not None:
+            raise ClapError("--model-dir is for a VLM backbone (--backbone qwen2_5_vl or qwen3_vl); the reference "
+                            "planner is trained here")
+        return None
+    if model_dir is None:
+        raise ClapError(f"--backbone {backbone} reads a frozen VLM from a local folder: pass --model-dir")
+    from clap.planner.qwen_planner import check_model_dir
+
+    return str(check_model_dir(model_dir, backbone))
+
+
+def _planner(catalog: str, backbone_hash: str | None, backbone: str | None, model_dir: Path | None):
+    """The planner a command runs: the newest (of ``backbone``, or with ``backbone_hash``), its VLM read from
+    ``model_dir`` when given (the load checks it holds the same weights)."""
+    import dataclasses
+
+    from clap.planner.artifacts import latest_planner
+
+    ref = latest_planner(Catalog(catalog), backbone_hash, backbone)
+    if model_dir is not None:
+        if ref.kind == "reference":
+            raise ClapError(f"planner {ref.backbone_hash} is the reference planner: it has no --model-dir")
+        from clap.planner.qwen_planner import check_model_dir
+
+        ref = dataclasses.replace(ref, model_dir=str(check_model_dir(model_dir, ref.kind)))
+    return ref
+
+
 @planner_app.command("train")
 @cli_errors
 def planner_train(world: Path = typer.Option(..., "--world", help="World folder (for the map's scene words)."),
-                  catalog: str = CatalogOpt) -> None:
-    """Pretrain the reference planner on the ingested `pretrain` split, then freeze it."""
+                  catalog: str = CatalogOpt, backbone: str = BackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
+                  decoder: Optional[Path] = typer.Option(None, "--decoder", help="A trajectory decoder's safetensors "
+                                                         "to use instead of training one (VLM backbones)."),
+                  front_size: Optional[str] = FrontSizeOpt, side_size: Optional[str] = SideSizeOpt,
+                  epochs: Optional[int] = typer.Option(None, "--epochs", help="Decoder epochs (VLM backbones).")) -> None:
+    """Pretrain the reference planner on the ingested `pretrain` split, then freeze it; or freeze a VLM from a local
+    folder and train only its trajectory decoder on the world's cameras."""
     geofence, _ = _world_files(world)
+    folder = _check_backbone(backbone, model_dir)
+    if decoder is not None and folder is None:
+        raise ClapError("--decoder is for a VLM backbone")
     _quiet_prefect()
-    from flows.planner import pretrain_flow
+    if folder is None:
+        from flows.planner import pretrain_flow
 
-    ref = pretrain_flow(catalog, geofence)
-    out.print(f"planner {ref.backbone_hash}: {ref.weights_path}")
+        ref = pretrain_flow(catalog, geofence)
+    else:
+        from flows.planner import vlm_planner_flow
+
+        ref = vlm_planner_flow(catalog, backbone, folder, _vlm_settings(front_size, side_size, epochs),
+                               None if decoder is None else str(decoder.resolve()))
+    out.print(f"planner {ref.backbone_hash} ({ref.kind}): {ref.weights_path}"
+              + (f", VLM from {ref.model_dir}" if ref.model_dir else ""))
 
 
 @planner_app.command("predict")
 @cli_errors
 def planner_predict(split: list[str] = typer.Option(["pretrain", "trainval", "test"], "--split"),
                     planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest)."),
+                    backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
                     catalog: str = CatalogOpt) -> None:
     """Frozen-planner and constant-velocity predictions with ADE/FDE for every sample of the splits."""
-    from clap.planner.artifacts import latest_planner
-
-    ref = latest_planner(Catalog(catalog), planner)
+    ref = _planner(catalog, planner, backbone, model_dir)
     _quiet_prefect()
     from flows.planner import predict_flow
 
@@ -305,13 +386,12 @@ def planner_predict(split: list[str] = typer.Option(["pretrain", "trainval", "te
 @cli_errors
 def planner_diagnose(world: Path = typer.Option(..., "--world", help="World folder (its oracle labels)."),
                      planner: Optional[str] = typer.Option(None, "--planner"), catalog: str = CatalogOpt,
+                     backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
                      as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON.")) -> None:
     """The frozen planner as a target for CLAP, on the scenario roadblocks' test frames: the hard / normal gap,
     constant velocity, a roadblock probe and the fine-tuned upper bound."""
-    from clap.planner.artifacts import latest_planner
-
     geofence, oracle = _world_files(world)
-    ref = latest_planner(Catalog(catalog), planner)
+    ref = _planner(catalog, planner, backbone, model_dir)
     _quiet_prefect()
     from flows.planner import diagnose_flow
 
@@ -375,6 +455,7 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
                                                     "on the validation split's train role, evaluate on its held-out "
                                                     "traversal)."),
                   planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest)."),
+                  backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
                   stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs"),
                   stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs")) -> None:
     """One cached job per roadblock x method x seed: train, evaluate on held-out frames, commit both tables."""
@@ -382,12 +463,11 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
 
     from clap.methods.settings import ClapSettings
     from clap.partition.frames import PROTOCOLS
-    from clap.planner.artifacts import latest_planner
 
     if protocol not in PROTOCOLS:
         raise ClapError(f"--protocol must be one of {', '.join(PROTOCOLS)}, not {protocol!r}")
     geofence, oracle = _world_files(world)
-    ref = latest_planner(Catalog(catalog), planner)
+    ref = _planner(catalog, planner, backbone, model_dir)
     settings = ClapSettings()
     overrides = {k: v for k, v in (("stage1_epochs", stage1_epochs), ("stage2_epochs", stage2_epochs)) if v is not None}
     settings = dataclasses.replace(settings, **overrides)
@@ -405,12 +485,15 @@ def evaluate(catalog: str = CatalogOpt,
              out_dir: Optional[Path] = typer.Option(None, "--out", help="Report folder (default: CATALOG/../report)."),
              split: str = typer.Option("test", "--split", help="test, or val for the validation split."),
              planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest rows)."),
+             backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
              figure_method: str = typer.Option("clap", "--figure-method", help="Method drawn in blue."),
              as_json: bool = typer.Option(False, "--json", help="Print the mean over seeds per method as JSON.")) -> None:
     """The evaluation report (Markdown + PNG): Table 1, the ablation, merged vs per-roadblock, figures."""
     from clap.evaluate.summary import gate_rates, method_means, read_evaluation
 
     cat = Catalog(catalog)
+    ref = _planner(catalog, planner, backbone, model_dir) if (backbone or model_dir) else None
+    planner = ref.backbone_hash if ref is not None else planner
     if as_json:
         import json
 
@@ -422,7 +505,8 @@ def evaluate(catalog: str = CatalogOpt,
     from clap.evaluate.report import write_evaluation_report
 
     target = out_dir or Path(catalog).resolve().parent / "report"
-    report = write_evaluation_report(cat, target, split, planner, figure_method)
+    report = write_evaluation_report(cat, target, split, planner, figure_method,
+                                     model_dir=ref.model_dir if ref is not None else None)
     print_means(report.means, split)
     out.print(f"report: {report.markdown}")
 
@@ -449,20 +533,26 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
          methods: str = MethodsOpt,
          seeds: int = typer.Option(1, "--seeds", help="Prompt-training seeds per method."),
          quick: bool = typer.Option(False, "--quick", help="Smoke-test budgets (1 pretraining epoch, 2 + 2 prompt "
-                                                          "epochs of 4 + 4 rows): checks the wiring, not the method.")) -> None:
+                                                          "epochs of 4 + 4 rows): checks the wiring, not the method."),
+         backbone: str = BackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
+         front_size: Optional[str] = FrontSizeOpt, side_size: Optional[str] = SideSizeOpt) -> None:
     """The whole pipeline: world, ingestion, frozen planner, CLAP and every baseline, evaluation report."""
     from clap.sim.presets import preset
 
     chosen, seed_list = _methods(methods), _seeds(seeds)
+    folder = _check_backbone(backbone, model_dir)
     budgets = {}
+    if folder is not None:
+        budgets = {"backbone": backbone, "model_dir": folder,
+                   "vlm_settings": _vlm_settings(front_size, side_size, 1 if quick else None)}
     if quick:
         from clap.methods.settings import ClapSettings
-        from clap.planner.pipeline import PlannerSettings
+        from clap.planner.pretrain import PlannerSettings
         from clap.planner.train import TrainSettings
 
-        budgets = {"settings": PlannerSettings(pretrain=TrainSettings(epochs=1),
-                                               finetune=TrainSettings(epochs=1, hint_rate=0.0)),
-                   "clap_settings": ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)}
+        budgets.update(settings=PlannerSettings(pretrain=TrainSettings(epochs=1),
+                                                finetune=TrainSettings(epochs=1, hint_rate=0.0)),
+                       clap_settings=ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2))
     _quiet_prefect()
     from flows.demo import demo_flow
 

@@ -10,14 +10,14 @@ from prefect import flow
 
 from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
-from clap.planner.pipeline import PlannerSettings
+from clap.planner.pretrain import PlannerSettings
 from clap.methods.registry import DEFAULT_METHODS
 from clap.methods.settings import ClapSettings
 from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS
 from flows.clap import ClapRun, clap_flow
 from flows.ingest import IngestRun, ingest_flow
-from flows.planner import diagnose_flow, predict_flow, pretrain_flow
+from flows.planner import diagnose_flow, predict_flow, pretrain_flow, vlm_planner_flow
 from flows.world import world_flow
 from tasks.evaluate import evaluation_report
 
@@ -37,7 +37,10 @@ class DemoRun:
 @flow(name="demo", validate_parameters=False)
 def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: PlannerSettings = PlannerSettings(),
               show_progress: bool | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
-              seeds: tuple[int, ...] = (0,), clap_settings: ClapSettings = ClapSettings()) -> DemoRun:
+              seeds: tuple[int, ...] = (0,), clap_settings: ClapSettings = ClapSettings(),
+              backbone: str = "reference", model_dir: str | None = None, vlm_settings=None) -> DemoRun:
+    """``backbone``: the reference planner, pretrained here; or a frozen VLM (qwen2_5_vl, qwen3_vl) read from
+    ``model_dir``, with its trajectory decoder trained here (``vlm_settings``: clap.planner.qwen_planner's)."""
     world = world_flow(preset, seed, str(Path(workdir) / "world"))
     catalog = str(Path(workdir) / "catalog")
     geofence = str(Path(world) / "maps" / "roadblocks.geojson")
@@ -46,7 +49,10 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
                            show_progress=show_progress)
         for split in SPLITS
     }
-    planner = pretrain_flow(catalog, geofence, settings)
+    if backbone == "reference":
+        planner = pretrain_flow(catalog, geofence, settings)
+    else:
+        planner = vlm_planner_flow(catalog, backbone, model_dir, vlm_settings)
     predict_flow(catalog, planner, SPLITS)
     oracle = str(Path(world) / "oracle" / "labels.parquet")
     diagnostics = diagnose_flow(catalog, planner, oracle, geofence, settings)

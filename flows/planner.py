@@ -1,17 +1,27 @@
-"""Planner flows: pretrain and freeze, predict a split, diagnose."""
+"""Planner flows: pretrain and freeze (the reference planner, or a frozen VLM's decoder), predict a split, diagnose."""
 
 from __future__ import annotations
 
 from prefect import flow
 
 from clap.planner.artifacts import PlannerRef
-from clap.planner.pipeline import PlannerSettings
-from tasks.planner import diagnose, predict, pretrain
+from clap.planner.pretrain import PlannerSettings
+from tasks.frozen import diagnose, predict
+from tasks.planner import pretrain
 
 
 @flow(name="planner-pretrain", validate_parameters=False)
 def pretrain_flow(catalog_root: str, geofence: str, settings: PlannerSettings = PlannerSettings()) -> PlannerRef:
     return pretrain(catalog_root, geofence, settings)
+
+
+@flow(name="vlm-planner", validate_parameters=False)
+def vlm_planner_flow(catalog_root: str, family: str, model_dir: str, settings=None,
+                     decoder: str | None = None) -> PlannerRef:
+    from clap.planner.qwen_planner import QwenPlannerSettings
+    from tasks.vlm import pretrain_vlm
+
+    return pretrain_vlm(catalog_root, family, model_dir, settings or QwenPlannerSettings(), decoder)
 
 
 @flow(name="planner-predict", validate_parameters=False)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from prefect import task
 
 from clap.catalog import Catalog
+from clap.errors import ClapError
 from clap.evaluate.notice import NOTICE_FILE, notice_hints, words_for_roadblocks
 from clap.hashing import file_digest, stable_hash
 from clap.jobs.commit import RunCommit, commit_runs
@@ -61,6 +62,11 @@ def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geo
     roles = cat.read_table("validation_split").to_pandas() if protocol == "validation" else None
     partition = read_partition(cat, partition_version)
     roadblocks = roadblocks_of(partition, roles)
+    if not roadblocks:
+        need = ("both challenging and normal frames in its train role and a held-out traversal (two trainval "
+                "traversals at least)" if protocol == "validation" else "both challenging and normal trainval frames")
+        raise ClapError(f"no roadblock of partition v{partition_version} can be trained under the {protocol} "
+                        f"protocol: each needs {need}")
     notice = words_for_roadblocks({rb: k for rb, k in scene_words(geofence).items() if rb in roadblocks},
                                   notice_hints())
     jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol),

@@ -1,5 +1,8 @@
-"""Prefect tasks of the frozen planner: pretrain (the reference planner, or a VLM's trajectory decoder), predict,
-diagnose."""
+"""Prefect tasks that pretrain the planner: the reference planner (every weight), or a frozen VLM's trajectory decoder.
+
+Each lives in its own module's import graph: the reference planner's key never sees the Qwen-VL code, so an edit
+there does not retrain it (clap/version.py derives a key's code from what its module imports).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +13,7 @@ from prefect import task
 from clap.catalog import Catalog
 from clap.hashing import file_digest, stable_hash
 from clap.planner.artifacts import PlannerRef
-from clap.planner.pipeline import PlannerSettings, diagnose_planner, predict_split, pretrain_planner
+from clap.planner.pretrain import PlannerSettings, pretrain_planner
 from clap.version import code_version
 from tasks.cache import partition_content
 
@@ -27,31 +30,6 @@ def pretrain_key(context, parameters) -> str:
         dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
 
 
-def predict_key(context, parameters) -> str:
-    cat = Catalog(parameters["catalog_root"])
-    return "predict-" + stable_hash(partition_content(cat, "samples", parameters["split"]), parameters["split"],
-                                    parameters["planner"].backbone_hash, _code(), cat.instance_id(), length=32)
-
-
-def diagnose_key(context, parameters) -> str:
-    cat = Catalog(parameters["catalog_root"])
-    return "diagnose-" + stable_hash(
-        parameters["planner"].backbone_hash, partition_content(cat, "predictions", "test"),
-        [partition_content(cat, "samples", s) for s in ("trainval", "test")], file_digest(parameters["oracle"]),
-        file_digest(parameters["geofence"]),
-        dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
-
-
 @task(cache_key_fn=pretrain_key, persist_result=True)
 def pretrain(catalog_root: str, geofence: str, settings: PlannerSettings) -> PlannerRef:
     return pretrain_planner(Catalog(catalog_root), geofence, settings, _code())
-
-
-@task(task_run_name="predict-{split}", cache_key_fn=predict_key, persist_result=True)
-def predict(catalog_root: str, planner: PlannerRef, split: str) -> int:
-    return predict_split(Catalog(catalog_root), planner, split, _code())
-
-
-@task(cache_key_fn=diagnose_key, persist_result=True)
-def diagnose(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str, settings: PlannerSettings) -> dict:
-    return diagnose_planner(Catalog(catalog_root), planner, oracle, geofence, settings, _code())

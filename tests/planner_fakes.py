@@ -69,7 +69,7 @@ _TEXT = dict(vocab_size=VOCAB, hidden_size=D, intermediate_size=2 * D, num_hidde
              initializer_range=0.1)  # larger than the default 0.02 so differences are well above float noise
 _VISION = dict(depth=1, hidden_size=32, intermediate_size=64, num_heads=2, patch_size=PATCH, spatial_merge_size=MERGE,
                temporal_patch_size=TEMPORAL, out_hidden_size=D)
-_IDS = dict(image_token_id=259, video_token_id=260, vision_start_token_id=257, vision_end_token_id=258)
+QWEN_IDS = dict(image_token_id=259, video_token_id=260, vision_start_token_id=257, vision_end_token_id=258)
 
 
 def tiny_vlm(family: str, seed: int = 0):
@@ -82,12 +82,12 @@ def tiny_vlm(family: str, seed: int = 0):
         cfg = Qwen2_5_VLConfig(
             text_config={**_TEXT, "rope_parameters": {"rope_type": "default", "mrope_section": [2, 3, 3],
                                                      "rope_theta": 10000.0}},
-            vision_config={**_VISION, "window_size": 16, "fullatt_block_indexes": [0]}, **_IDS)
+            vision_config={**_VISION, "window_size": 16, "fullatt_block_indexes": [0]}, **QWEN_IDS)
         return Qwen2_5_VLForConditionalGeneration(cfg).eval()
     cfg = Qwen3VLConfig(
         text_config={**_TEXT, "head_dim": D // 4, "rope_parameters": {
             "rope_type": "default", "mrope_section": [4, 2, 2], "mrope_interleaved": True, "rope_theta": 10000.0}},
-        vision_config={**_VISION, "num_position_embeddings": 16, "deepstack_visual_indexes": [0]}, **_IDS)
+        vision_config={**_VISION, "num_position_embeddings": 16, "deepstack_visual_indexes": [0]}, **QWEN_IDS)
     return Qwen3VLForConditionalGeneration(cfg).eval()
 
 
@@ -104,7 +104,7 @@ def byte_level_tokenizer():
     tok.decoder = decoders.ByteLevel()
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|endoftext|>", pad_token="<|endoftext|>")
     fast.add_special_tokens({"additional_special_tokens": list(SPECIALS[1:])})
-    assert fast.convert_tokens_to_ids("<|image_pad|>") == _IDS["image_token_id"]
+    assert fast.convert_tokens_to_ids("<|image_pad|>") == QWEN_IDS["image_token_id"]
     return fast
 
 
@@ -121,3 +121,49 @@ def write_tiny_vlm(family: str, out: Path, seed: int = 0) -> Path:
     # the folder must say what it is, as a real download does
     assert json.loads((out / "config.json").read_text())["model_type"] == family
     return out
+
+
+def tiny_template(**changes):
+    """The Qwen template for the tiny models: cameras of a few patches, room for the byte-level tokenizer's text."""
+    from clap.planner.qwen_inputs import QwenTemplate
+
+    return QwenTemplate(**{"front_hw": (32, 64), "side_hw": (16, 32), "suffix_tokens": 256, "n_queries": 4,
+                           **changes})
+
+
+def tiny_qwen_backbone(family: str, seed: int = 0, template=None, decoder_hidden: int = 16):
+    """A frozen tiny Qwen-VL backbone that reads PlannerData through the real frame encoder, built in memory."""
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    from clap.planner.qwen_planner import VLMParts, make_decoder
+
+    template = template or tiny_template()
+    processor = Qwen2VLImageProcessorPil(patch_size=PATCH, merge_size=MERGE, temporal_patch_size=TEMPORAL,
+                                         min_pixels=PATCH * PATCH * MERGE * MERGE, max_pixels=1 << 20)
+    parts = VLMParts.of(tiny_vlm(family, seed), byte_level_tokenizer(), processor)
+    torch.manual_seed(seed + 100)
+    return parts.backbone(template, make_decoder(D, template.n_queries, decoder_hidden))
+
+
+def ingested_world(out: Path, preset_name="tiny", seed: int = 0) -> tuple[Path, Path]:
+    """(world folder, catalog root): a world written and every split ingested through the library, no Prefect.
+    ``preset_name``: a preset's name, or a WorldPreset."""
+    from clap.catalog import Catalog
+    from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+    from clap.navsim.discover import discover_logs
+    from clap.navsim.roadblocks import make_strategy
+    from clap.navsim.settings import IngestSettings
+    from clap.sim.presets import preset
+    from clap.sim.world import SPLITS, generate_world
+
+    world, root = Path(out) / "world", Path(out) / "catalog"
+    generate_world(preset(preset_name) if isinstance(preset_name, str) else preset_name, seed, world,
+                   show_progress=False)
+    catalog = Catalog(root)
+    geofence = str(world / "maps" / "roadblocks.geojson")
+    for split in SPLITS:
+        settings = IngestSettings(split=split, strategy="geofence", geofence=geofence)
+        strategy = make_strategy("geofence", geofence)
+        staged = [stage_log(catalog, ref, settings, strategy) for ref in discover_logs(world, split)]
+        commit_ingest(catalog, staged, settings, ingest_config_hash(settings, strategy), "tests", str(world))
+    return world, root

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from clap.catalog import Catalog
 from clap.methods.registry import ALL_METHODS as EVAL_METHODS
 from clap.methods.settings import ClapSettings
-from clap.planner.pipeline import PlannerSettings
+from clap.planner.pretrain import PlannerSettings
 from clap.planner.train import TrainSettings
 from clap.sim.presets import preset
 

@@ -1,4 +1,5 @@
-"""The library layer never imports Prefect (or the layers above it) and reads no environment at import time."""
+"""The library layer never imports Prefect (or the layers above it), its packages import each other in one direction
+only, and it reads no environment at import time."""
 
 from __future__ import annotations
 
@@ -26,8 +27,94 @@ def _imports(tree: ast.AST) -> list[tuple[int, str]]:
     return found
 
 
+# clap's packages from the bottom up: a module may import its own package and the layers below it, never a layer
+# above or a sibling of its own layer (clap.train and clap.evaluate know nothing of each other; clap.jobs, which
+# trains and then evaluates, sits above both)
+LAYERS = (
+    ("clap", "clap.errors", "clap.hashing", "clap.version", "clap.progress", "clap.gcpause", "clap.metrics"),
+    ("clap.catalog_spec",),
+    ("clap.catalog",),
+    ("clap.navsim",),
+    ("clap.sim",),
+    ("clap.planner",),
+    ("clap.partition",),
+    ("clap.methods", "clap.prompting"),
+    ("clap.train", "clap.evaluate"),
+    ("clap.jobs",),
+)
+DATA_PACKAGES = ("data_catalog", "prompts")  # declarations and prompt text any layer may read
+
+
+def _unit(module: str) -> str:
+    """The layered unit a module belongs to: its subpackage of clap (clap.train), or the module (clap.catalog)."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if len(parts) > 2 or (REPO / "clap" / parts[-1]).is_dir() else module
+
+
+def _library_graph() -> dict[str, set[str]]:
+    from clap.version import _imported_names
+
+    graph = {}
+    for path in LIB_FILES:
+        module = ".".join(path.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
+        graph[module] = _imported_names(path, module, REPO)
+    return graph
+
+
 def test_library_files_exist():
     assert len(LIB_FILES) > 10
+
+
+def test_every_library_package_has_a_layer():
+    units = {_unit(m) for m in _library_graph()}
+    layered = {u for layer in LAYERS for u in layer}
+    assert units == layered, f"unlayered: {sorted(units - layered)}; gone: {sorted(layered - units)}"
+
+
+def test_library_packages_import_downwards_only():
+    rank = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
+    offenders = []
+    for module, imports in _library_graph().items():
+        mine = _unit(module)
+        for name in imports:
+            if name.split(".")[0] in DATA_PACKAGES:
+                continue
+            theirs = _unit(name)
+            if theirs == mine or theirs == "clap":
+                continue
+            if rank[theirs] >= rank[mine]:
+                offenders.append(f"{module} imports {name} ({theirs} is not below {mine})")
+    assert not offenders, "\n".join(offenders)
+
+
+def test_the_module_graph_has_no_cycle():
+    graph = _library_graph()
+    state: dict[str, int] = {}
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = 1
+        for name in graph.get(module, ()):
+            if name not in graph:
+                continue
+            if state.get(name) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path, module, name]))
+            if name not in state:
+                visit(name, [*path, module])
+        state[module] = 2
+
+    for module in graph:
+        if module not in state:
+            visit(module, [])
+
+
+def test_the_layer_check_catches_an_upward_import(tmp_path):
+    """The check reads real import statements: a training module importing the evaluation is an offence."""
+    from clap.version import _imported_names
+
+    bad = tmp_path / "clap" / "train" / "x.py"
+    bad.parent.mkdir(parents=True)
+    bad.write_text("def f():\n    from clap.evaluate.predict import predict_frames\n")
+    assert "clap.evaluate.predict" in _imported_names(bad, "clap.train.x", REPO)
 
 
 def test_clap_never_imports_prefect_or_upper_layers():

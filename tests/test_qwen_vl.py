@@ -10,50 +10,21 @@ from __future__ import annotations
 import pytest
 import torch
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers
-from transformers import (
-    PreTrainedTokenizerFast,
-    Qwen2_5_VLConfig,
-    Qwen2_5_VLForConditionalGeneration,
-    Qwen3VLConfig,
-    Qwen3VLForConditionalGeneration,
-)
+from transformers import PreTrainedTokenizerFast
 
 from clap.planner.backbone import Embedded
 from clap.planner.qwen_vl import LinearTrajectoryDecoder, PromptTokens, QwenVLBackbone, QwenVLEmbedded
 from tests.backbone_checks import check_cached_equals_full, check_prompt_gradients
+from tests.planner_fakes import QWEN_IDS, D, LAYERS, tiny_vlm
 
-D, LAYERS, VOCAB = 64, 2, 160
-IMAGE, VIDEO, VISION_START, VISION_END = 150, 151, 152, 153
-TOKENS = PromptTokens(slot=154, query=155)
+IMAGE, VIDEO = QWEN_IDS["image_token_id"], QWEN_IDS["video_token_id"]
+VISION_START, VISION_END = QWEN_IDS["vision_start_token_id"], QWEN_IDS["vision_end_token_id"]
+TOKENS = PromptTokens(slot=270, query=271)
 N_QUERIES = 3
 GRIDS = ((1, 4, 6), (1, 4, 4))  # two cameras of different sizes: 6 and 4 image tokens after the 2x2 merge
 PATCH_DIM = 3 * 2 * 4 * 4  # channels * temporal patch * patch * patch
 WORDS = ["[UNK]", "notice", ":", ".", "construction", "stop", "sign", "slow", "bus"]
 VOCAB_WORDS = {w: 20 + i for i, w in enumerate(WORDS)}
-
-_TEXT = dict(vocab_size=VOCAB, hidden_size=D, intermediate_size=2 * D, num_hidden_layers=LAYERS, num_attention_heads=4,
-             num_key_value_heads=2, max_position_embeddings=512, bos_token_id=1, eos_token_id=2,
-             initializer_range=0.1)  # larger than the default 0.02 so differences are well above float noise
-_VISION = dict(depth=1, hidden_size=32, intermediate_size=64, num_heads=2, patch_size=4, spatial_merge_size=2,
-               temporal_patch_size=2, out_hidden_size=D)
-_IDS = dict(image_token_id=IMAGE, video_token_id=VIDEO, vision_start_token_id=VISION_START,
-            vision_end_token_id=VISION_END)
-
-
-def tiny_vlm(family: str, seed: int = 0):
-    """A random two-layer VLM of the given family; M-RoPE sections sum to head_dim / 2 = 8."""
-    torch.manual_seed(seed)
-    if family == "qwen2_5_vl":
-        cfg = Qwen2_5_VLConfig(
-            text_config={**_TEXT, "rope_parameters": {"rope_type": "default", "mrope_section": [2, 3, 3],
-                                                     "rope_theta": 10000.0}},
-            vision_config={**_VISION, "window_size": 16, "fullatt_block_indexes": [0]}, **_IDS)
-        return Qwen2_5_VLForConditionalGeneration(cfg).eval()
-    cfg = Qwen3VLConfig(
-        text_config={**_TEXT, "head_dim": D // 4, "rope_parameters": {
-            "rope_type": "default", "mrope_section": [4, 2, 2], "mrope_interleaved": True, "rope_theta": 10000.0}},
-        vision_config={**_VISION, "num_position_embeddings": 16, "deepstack_visual_indexes": [0]}, **_IDS)
-    return Qwen3VLForConditionalGeneration(cfg).eval()
 
 
 def word_tokenizer() -> PreTrainedTokenizerFast:

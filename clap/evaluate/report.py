@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -99,9 +100,12 @@ def _front_images(catalog: Catalog, split: str, tokens: list[str]) -> dict[str, 
     return out
 
 
-def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: str, out: Path) -> list[Path]:
+def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: str, out: Path,
+                        model_dir: str | None = None) -> list[Path]:
     """Trajectories and embeddings need the planner, the held-out frames and ``method``'s prompts."""
     ref = latest_planner(catalog, df.backbone_hash.iloc[0])
+    if model_dir is not None:  # the VLM read from another folder (the load checks it holds the same weights)
+        ref = dataclasses.replace(ref, model_dir=model_dir)
     model = load_backbone(catalog, ref)
     protocol = "test" if split == "test" else "validation"
     roadblocks = sorted(df.roadblock_id.unique())
@@ -159,7 +163,7 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
 
 
 def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
-                            figure_method: str = "clap") -> EvaluationReport:
+                            figure_method: str = "clap", model_dir: str | None = None) -> EvaluationReport:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     df = read_evaluation(catalog, split, backbone_hash)
@@ -170,7 +174,7 @@ def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "tes
         sorted(table.index, key=lambda i: (i[0], method_order(methods).index(i[1]) if i[1] in methods else 99))))
     figs = [figures.method_bars(means, out / "methods.png"), figures.roadblock_ratios(table, out / "roadblocks.png")]
     if figure_method in methods:
-        figs += _figures_from_model(catalog, df, split, figure_method, out)
+        figs += _figures_from_model(catalog, df, split, figure_method, out, model_dir)
     md = [f"# CLAP evaluation on the {split} frames", "",
           f"Catalog `{catalog.root}`, planner `{df.backbone_hash.iloc[0]}`, partition v{int(df.partition_version.iloc[0])}, "
           f"{df.roadblock_id.nunique()} roadblocks; written {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "

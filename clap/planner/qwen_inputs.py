@@ -34,12 +34,14 @@ class QwenTemplate:
     front_hw: tuple[int, int] = (224, 448)
     side_hw: tuple[int, int] = (112, 224)
     system: str = "You drive the ego vehicle. Plan its path for the next 4 seconds."
-    suffix_tokens: int = 96  # text after the slot, padded to this many tokens (the notice included)
+    # text after the slot, padded to this many tokens (the notice included); None: sized when the decoder is trained,
+    # from the longest text of the pretraining frames with the longest notice
+    suffix_tokens: int | None = None
     n_queries: int = 8
 
     def __post_init__(self) -> None:
-        if self.suffix_tokens < 1 or self.n_queries < 1:
-            raise ClapError("the template needs suffix_tokens >= 1 and n_queries >= 1")
+        if (self.suffix_tokens is not None and self.suffix_tokens < 1) or self.n_queries < 1:
+            raise ClapError("the template needs suffix_tokens >= 1 (or None) and n_queries >= 1")
 
     @property
     def cameras(self) -> CameraSizes:
@@ -94,19 +96,28 @@ class QwenFrameEncoder:
             text += f"{name} camera: {self.vision_start}{self.image_token * n}{self.vision_end}\n"
         return self._ids(text)
 
+    def _suffix_ids(self, data: PlannerData, i: int, words: list[str] | None) -> list[int]:
+        return self._ids(suffix_text(int(data.command[i]), data.ego[i].numpy(), data.history[i].numpy(), words))
+
+    def longest_suffix(self, data: PlannerData, notices: list[list[str]]) -> int:
+        """The most tokens any frame's text after the slot takes, with the longest of ``notices`` (or none)."""
+        longest_notice = max(notices, key=lambda w: len(self._ids(" ".join(w))), default=None)
+        return max(len(self._suffix_ids(data, i, longest_notice)) for i in range(len(data)))
+
     def __call__(self, data: PlannerData, idx, notice: list[list[str]] | None = None) -> dict[str, torch.Tensor]:
+        if self.template.suffix_tokens is None:
+            raise ClapError("the template's suffix_tokens is not sized yet (the decoder's training sizes it)")
         idx = list(np.asarray(idx).reshape(-1))
         images = self._images(data, idx)
         n_images = images["image_grid_thw"].shape[0] // max(len(idx), 1)
         prefix = self._prefix_ids(images["image_grid_thw"][:n_images])
         rows = []
         for j, i in enumerate(idx):
-            words = None if notice is None else notice[j]
-            text = self._ids(suffix_text(int(data.command[i]), data.ego[i].numpy(), data.history[i].numpy(), words))
+            text = self._suffix_ids(data, i, None if notice is None else notice[j])
             budget = self.template.suffix_tokens
             if len(text) > budget:
                 raise ClapError(f"frame {data.tokens[i]}: the text after the prompt slot is {len(text)} tokens, over "
-                                f"the template's suffix_tokens={budget}; raise it in the planner settings")
+                                f"the template's suffix_tokens={budget} (sized when its decoder was trained)")
             rows.append(prefix + [self.tokens.slot] + text + [self.pad_id] * (budget - len(text))
                         + [self.tokens.query] * self.template.n_queries)
         return {"input_ids": torch.tensor(rows, dtype=torch.long), **images, "ego": data.ego[idx].float()}

@@ -25,7 +25,7 @@ from clap.errors import ClapError
 from clap.hashing import stable_hash
 from clap.planner.artifacts import PlannerRef, save_planner
 from clap.planner.data import load_split
-from clap.planner.pipeline import lineage_of, training_machine
+from clap.planner.pretrain import lineage_of, training_machine
 from clap.planner.qwen_inputs import QUERY_TOKEN, SLOT_TOKEN, QwenFrameEncoder, QwenTemplate
 from clap.planner.qwen_vl import LinearTrajectoryDecoder, MLPTrajectoryDecoder, PromptTokens, QwenVLBackbone
 from clap.planner.train import trajectory_loss
@@ -74,14 +74,35 @@ def check_model_dir(model_dir: str | Path, family: str) -> Path:
 
 
 @dataclass(frozen=True)
-class _Parts:
+class VLMParts:
+    """A VLM, its tokenizer (with the prompt-slot and query tokens) and its image processor."""
+
     model: object
     tokenizer: object
     image_processor: object
     tokens: PromptTokens
 
+    @classmethod
+    def of(cls, model, tokenizer, image_processor) -> "VLMParts":
+        # the prompt slot and the trajectory queries get reserved tokens; Qwen's embedding matrix has rows past the
+        # tokenizer's vocabulary, so no resize is needed (QwenVLBackbone checks the ids fit)
+        missing = [t for t in (SLOT_TOKEN, QUERY_TOKEN) if t not in tokenizer.get_vocab()]
+        if missing:
+            tokenizer.add_special_tokens({"additional_special_tokens": missing}, replace_extra_special_tokens=False)
+        tokens = PromptTokens(slot=tokenizer.convert_tokens_to_ids(SLOT_TOKEN),
+                              query=tokenizer.convert_tokens_to_ids(QUERY_TOKEN))
+        return cls(model, tokenizer, image_processor, tokens)
 
-def _load_parts(model_dir: Path, family: str, dtype: str) -> _Parts:
+    def backbone(self, template: QwenTemplate, decoder: torch.nn.Module) -> QwenVLBackbone:
+        """The frozen backbone over these parts, reading the world's frames through ``template``."""
+        def tokenize(text: str) -> list[int]:
+            return self.tokenizer.encode(text, add_special_tokens=False)
+
+        encoder = QwenFrameEncoder(self.image_processor, self.tokenizer, template, self.tokens)
+        return QwenVLBackbone(self.model, decoder, self.tokens, tokenizer=tokenize, encoder=encoder)
+
+
+def _load_parts(model_dir: Path, family: str, dtype: str) -> VLMParts:
     from transformers import AutoImageProcessor, AutoTokenizer
     from transformers.models.auto.modeling_auto import AutoModelForImageTextToText
     from transformers.utils import logging as hf_logging
@@ -89,23 +110,8 @@ def _load_parts(model_dir: Path, family: str, dtype: str) -> _Parts:
     hf_logging.disable_progress_bar()  # the pipeline draws its own bars, and scheduled runs' logs stay clean
     model = AutoModelForImageTextToText.from_pretrained(model_dir, local_files_only=True, dtype=_DTYPES[dtype])
     tokenizer = AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
-    # the prompt slot and the trajectory queries get reserved tokens; Qwen's embedding matrix has rows past the
-    # tokenizer's vocabulary, so no resize is needed (QwenVLBackbone checks the ids fit)
-    missing = [t for t in (SLOT_TOKEN, QUERY_TOKEN) if t not in tokenizer.get_vocab()]
-    if missing:
-        tokenizer.add_special_tokens({"additional_special_tokens": missing}, replace_extra_special_tokens=False)
-    tokens = PromptTokens(slot=tokenizer.convert_tokens_to_ids(SLOT_TOKEN),
-                          query=tokenizer.convert_tokens_to_ids(QUERY_TOKEN))
     image_processor = AutoImageProcessor.from_pretrained(model_dir, local_files_only=True)
-    return _Parts(model, tokenizer, image_processor, tokens)
-
-
-def _backbone(parts: _Parts, template: QwenTemplate, decoder: torch.nn.Module) -> QwenVLBackbone:
-    def tokenize(text: str) -> list[int]:
-        return parts.tokenizer.encode(text, add_special_tokens=False)
-
-    encoder = QwenFrameEncoder(parts.image_processor, parts.tokenizer, template, parts.tokens)
-    return QwenVLBackbone(parts.model, decoder, parts.tokens, tokenizer=tokenize, encoder=encoder)
+    return VLMParts.of(model, tokenizer, image_processor)
 
 
 def make_decoder(d_model: int, n_queries: int, hidden: int) -> torch.nn.Module:
@@ -166,10 +172,17 @@ def _fit_decoder(decoder: torch.nn.Module, rows: torch.Tensor, base: torch.Tenso
     return losses
 
 
+# tokens left free beyond the longest text seen when the template is sized: a frame elsewhere can take a few more
+# (a sign character, a longer command)
+_SUFFIX_MARGIN = 8
+
+
 def train_decoder(catalog: Catalog, family: str, model_dir: str | Path, settings: QwenPlannerSettings, code: str,
-                  decoder_file: str | Path | None = None, show_progress: bool | None = None) -> PlannerRef:
+                  decoder_file: str | Path | None = None, notices: list[list[str]] = (),
+                  show_progress: bool | None = None) -> PlannerRef:
     """Freeze the VLM in ``model_dir``, fit a trajectory decoder on the ``pretrain`` frames (or take the one in
-    ``decoder_file``) and store the planner; returns its reference."""
+    ``decoder_file``) and store the planner; returns its reference. ``notices``: the hint words any roadblock's
+    notice may insert, so the template leaves room for the longest."""
     path = check_model_dir(model_dir, family)
     parts = _load_parts(path, family, settings.dtype)
     text = parts.model.config.get_text_config()
@@ -181,16 +194,21 @@ def train_decoder(catalog: Catalog, family: str, model_dir: str | Path, settings
         decoder = decoder_from_state(load_file(str(decoder_file)), d_model, n_queries, str(decoder_file))
     else:
         decoder = make_decoder(d_model, n_queries, settings.decoder_hidden)
-    backbone = _backbone(parts, settings.template, decoder)
     t0 = time.perf_counter()
     losses: list[float] = []
     data = load_split(catalog, "pretrain", settings.template.cameras, show_progress=show_progress)
+    template = settings.template
+    if template.suffix_tokens is None:
+        encoder = QwenFrameEncoder(parts.image_processor, parts.tokenizer, template, parts.tokens)
+        longest = encoder.longest_suffix(data, list(notices))
+        template = dataclasses.replace(template, suffix_tokens=longest + _SUFFIX_MARGIN)
+    backbone = parts.backbone(template, decoder)
     if decoder_file is None:
         rows, base = _features(backbone, data, settings.feature_batch, show_progress)
         losses = _fit_decoder(decoder, rows, base, data.future, settings, show_progress)
     decoder.requires_grad_(False)
     seconds = time.perf_counter() - t0
-    config = {"template": settings.template.to_dict(), "tokens": {"slot": parts.tokens.slot,
+    config = {"template": template.to_dict(), "tokens": {"slot": parts.tokens.slot,
                                                                   "query": parts.tokens.query},
               "decoder_hidden": decoder.hidden.out_features if hasattr(decoder, "hidden") else 0,
               "dtype": settings.dtype}
@@ -217,4 +235,4 @@ def load_qwen_planner(ref: PlannerRef, decoder_state: dict[str, torch.Tensor]) -
     template = QwenTemplate(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["template"].items()})
     d_model = parts.model.config.get_text_config().hidden_size
     decoder = decoder_from_state(decoder_state, d_model, template.n_queries, ref.weights_path)
-    return _backbone(parts, template, decoder)
+    return parts.backbone(template, decoder)

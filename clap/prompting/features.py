@@ -33,7 +33,7 @@ def stage1_view(model: Backbone, emb: Embedded, p_a: torch.Tensor, n_reserved: i
                 cache: Any = None) -> torch.Tensor:
     """(B, d) h(P_A) as stage 1 reads it: P_B's ``n_reserved`` rows left out with every position kept, read from
     the suffix rows. Training, the gate and the report share it."""
-    slot = torch.zeros(1, n_reserved, p_a.shape[-1])
+    slot = torch.zeros(1, n_reserved, p_a.shape[-1], device=p_a.device, dtype=p_a.dtype)
     return model.run(emb, [p_a, slot], layer=layer, dropped_prompts=(1,), cache=cache, readout_only=True).readout
 
 

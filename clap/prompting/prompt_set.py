@@ -43,19 +43,20 @@ class PromptSet:
 
 
 def prompt_bytes(pset: PromptSet) -> bytes:
-    tensors = {(_NAMES[i] if len(pset.prompts) == 2 else "P"): p.contiguous() for i, p in enumerate(pset.prompts)}
+    tensors = {(_NAMES[i] if len(pset.prompts) == 2 else "P"): p for i, p in enumerate(pset.prompts)}
     if pset.d_star is not None:
-        tensors["d_star"] = pset.d_star.contiguous()
+        tensors["d_star"] = pset.d_star
     if pset.stage1_p_a is not None:
-        tensors["stage1_P_A"] = pset.stage1_p_a.clone().contiguous()  # a gate may hold the same tensor
+        tensors["stage1_P_A"] = pset.stage1_p_a.clone()  # a gate may hold the same tensor
     metadata = {"method": pset.method}
     if pset.gate is not None:
-        tensors.update({k: v.contiguous() for k, v in pset.gate.tensors().items()})
+        tensors.update(pset.gate.tensors())
         metadata["gate_feature"] = pset.gate.feature
     if pset.mixture is not None:
-        tensors.update({k: v.contiguous() for k, v in pset.mixture.tensors().items()})
+        tensors.update(pset.mixture.tensors())
         metadata["mixture_feature"] = pset.mixture.feature
-    return st_save(tensors, metadata=metadata)
+    # the file is the same whatever device trained the prompts
+    return st_save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
 
 
 def store_prompts(catalog: Catalog, pset: PromptSet) -> FileRef:

@@ -46,7 +46,14 @@ class RoadblockInputs:
 def prepare(model: Backbone, batch: dict[str, torch.Tensor], future: torch.Tensor, challenging: torch.Tensor,
             labels: torch.Tensor) -> RoadblockInputs:
     emb = model.embed(batch)
-    return RoadblockInputs(emb, model.cache_prefix(emb), future, challenging.bool(), labels.long())
+    device = emb.prefix.device  # labels and targets live beside the backbone's rows (a GPU's, for a real VLM)
+    return RoadblockInputs(emb, model.cache_prefix(emb), future.to(device), challenging.bool().to(device),
+                           labels.long().to(device))
+
+
+def device_of(model: Backbone) -> torch.device:
+    """Where the backbone's weights are: tensors the training code makes go there too."""
+    return next(model.parameters()).device
 
 
 @dataclass(frozen=True)
@@ -72,8 +79,9 @@ def check_batchable(settings: list[ClapSettings], fields: tuple[str, ...] = SHAR
 
 
 def init_prompt(rows: int, model: Backbone, config: Config) -> torch.nn.Parameter:
-    """(1, rows, d) rows drawn from N(0, init_scale^2) with the configuration's generator."""
-    x = torch.randn(1, rows, model.d_model, generator=config.generator)
+    """(1, rows, d) rows drawn from N(0, init_scale^2) with the configuration's generator (a CPU generator, so a
+    seed gives the same rows on every device)."""
+    x = torch.randn(1, rows, model.d_model, generator=config.generator).to(device_of(model))
     return torch.nn.Parameter(x * config.settings.init_scale)
 
 

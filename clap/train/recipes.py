@@ -134,7 +134,8 @@ def train_methods(model: Backbone, inputs: RoadblockInputs, settings_list: list[
         if recipe == "clap_paper_no_stage1":
             d_stars, lambda_dirs = [None] * len(configs), [0.0] * len(configs)
         elif recipe == "clap_paper_random_dir":
-            d_stars = [random_directions(c.settings.k_dirs, model.d_model, c.generator) for c in configs]
+            d_stars = [random_directions(c.settings.k_dirs, model.d_model, c.generator, inputs.future.device)
+                       for c in configs]
             lambda_dirs = [c.settings.lambda_dir for c in configs]
         else:
             # stage 2 compares against this same h(P_A), so it is handed on rather than computed again

@@ -13,8 +13,8 @@ from collections.abc import Callable
 import torch
 
 from clap.planner.backbone import Backbone
-from clap.train.batching import (Config, RoadblockInputs, adam, check_batchable, joint_batches, per_row, run_on,
-                                 stacked, summed)
+from clap.train.batching import (Config, RoadblockInputs, adam, check_batchable, device_of, joint_batches, per_row,
+                                 run_on, stacked, summed)
 from clap.train.supcon import supcon_loss
 
 # (model, inputs, P_As, configs, per-configuration mini-batch indices) -> each configuration's loss
@@ -28,7 +28,7 @@ def supcon_step(model: Backbone, inputs: RoadblockInputs, p_as: list[torch.Tenso
     rows reserved but left out). ``use_cache=False`` runs the full sequence (tests compare the two)."""
     shared = configs[0].settings
     rows = len(idx_per_config[0])
-    slot_b = torch.zeros(1, shared.n, model.d_model)
+    slot_b = torch.zeros(1, shared.n, model.d_model, device=device_of(model))
     out = run_on(model, inputs, stacked(idx_per_config), [per_row(p_as, rows), slot_b], shared.layer, dropped=(1,),
                  use_cache=use_cache, readout_only=True)
     # SupCon contrasts frames within one configuration's batch only, never across configurations
@@ -67,7 +67,7 @@ def readouts_without_p_b(model: Backbone, inputs: RoadblockInputs, p_as: list[to
     shared = configs[0].settings
     n = len(inputs)
     idx = torch.arange(n)
-    slot_b = torch.zeros(1, shared.n, model.d_model)
+    slot_b = torch.zeros(1, shared.n, model.d_model, device=device_of(model))
     h = run_on(model, inputs, idx if len(p_as) == 1 else idx.repeat(len(p_as)), [per_row(p_as, n), slot_b],
                shared.layer, dropped=(1,), readout_only=True).readout
     return list(h.split(n))
@@ -86,7 +86,7 @@ def directions(h: torch.Tensor, challenging: torch.Tensor, k: int) -> torch.Tens
     return d * sign[:, None]
 
 
-def random_directions(k: int, dim: int, gen: torch.Generator) -> torch.Tensor:
-    """(k, dim) random orthonormal directions: the random-d* ablation."""
+def random_directions(k: int, dim: int, gen: torch.Generator, device: torch.device | None = None) -> torch.Tensor:
+    """(k, dim) random orthonormal directions: the random-d* ablation (drawn on the CPU generator)."""
     q, _ = torch.linalg.qr(torch.randn(dim, k, generator=gen))
-    return q.T.contiguous()
+    return q.T.contiguous().to(device or "cpu")

@@ -203,8 +203,8 @@ def stage2_state(model: Backbone, inputs: RoadblockInputs, configs: list[Stage2C
         stats = [feature_stats(c.mixture_features) for c in configs]
         z = [(c.mixture_features.float() - mean) / std for c, (mean, std) in zip(configs, stats)]
         k = shared.mixture.k
-        mixtures = [(torch.nn.Parameter(torch.zeros(c.mixture_features.shape[1], k)),
-                     torch.nn.Parameter(torch.randn(k, *p.shape[1:], generator=c.config.generator)
+        mixtures = [(torch.nn.Parameter(torch.zeros(c.mixture_features.shape[1], k, device=p.device)),
+                     torch.nn.Parameter(torch.randn(k, *p.shape[1:], generator=c.config.generator).to(p.device)
                                         * c.config.settings.init_scale))
                     for c, p in zip(configs, prompts)]
     return Stage2State(prompts, mixtures, z, h_refs, through_p_a), stats

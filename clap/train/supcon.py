@@ -22,14 +22,14 @@ def supcon_loss(h: torch.Tensor, challenging: torch.Tensor, labels: torch.Tensor
         raise ValueError("h, challenging and labels must have the same length")
     z = F.normalize(h.float(), dim=1) if normalise else h.float()
     n = z.shape[0]
-    eye = torch.eye(n, dtype=torch.bool)
+    eye = torch.eye(n, dtype=torch.bool, device=z.device)
     logits = (z @ z.T) / tau
     logits = logits.masked_fill(eye, float("-inf"))
     logits = logits - logits.max(dim=1, keepdim=True).values.detach()
     log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)
     same = labels[:, None] == labels[None, :]
     pair = challenging[:, None] & challenging[None, :] & ~eye
-    w = torch.where(same, torch.ones(()), torch.full((), float(lam))) * pair
+    w = torch.where(same, torch.ones((), device=z.device), torch.full((), float(lam), device=z.device)) * pair
     w_sum = w.sum(dim=1)
     anchors = challenging & (w_sum > 0)
     if not anchors.any():

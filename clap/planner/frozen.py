@@ -1,9 +1,7 @@
-"""Planner stages over the catalog: pretrain the reference planner and freeze it, predict every sample, and
-diagnose the frozen planner as a target for CLAP.
+"""The frozen planner over the catalog: predict every sample of a split, and diagnose it as a target for CLAP.
 
-Each function takes references (catalog, planner ref, settings) and writes one
-catalog commit, so the Prefect tasks around them stay thin. Prediction and the
-diagnostics read any backbone through ``clap.planner.factory``.
+Each function takes references (catalog, planner ref, settings) and writes one catalog commit, so the Prefect tasks
+around them stay thin. Both read any backbone through ``clap.planner.factory``.
 """
 
 from __future__ import annotations
@@ -11,66 +9,25 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from clap.catalog import Catalog, Lineage
+from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.hashing import stable_hash
 from clap.metrics import ade, constant_velocity, fde
 from clap.navsim.ingest import nested_list_array
-from clap.planner.artifacts import PlannerRef, save_planner
+from clap.planner.artifacts import PlannerRef
 from clap.planner.data import PlannerData, load_split, scene_words
 from clap.planner.factory import load_backbone
 from clap.planner.predict import predict
+from clap.planner.pretrain import PlannerSettings, lineage_of
 from clap.planner.probe import fit_probe, probe_predict
-from clap.planner.reference import PlannerConfig, ReferencePlanner, count_parameters
-from clap.planner.train import TrainSettings, train
-
-
-@dataclass(frozen=True, slots=True)
-class PlannerSettings:
-    config: PlannerConfig = PlannerConfig()
-    pretrain: TrainSettings = TrainSettings()
-    finetune: TrainSettings = TrainSettings(epochs=30, lr=5e-4, hint_rate=0.0)
-
-
-def lineage_of(producer: str, catalog: Catalog, code: str, config_hash: str, inputs: tuple[str, ...],
-               **extra) -> Lineage:
-    return Lineage(producer=producer, code_version=code, config_hash=config_hash,
-                   inputs={name: catalog.version(name) for name in inputs}, extra=extra)
-
-
-def training_machine() -> dict:
-    """What trained the weights: the same seed and data give other weights where torch dispatches to other CPU
-    kernels (AVX2 against the default ones gave two hashes on one machine, docs/benchmarks.md)."""
-    import torch
-
-    return {"torch_version": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "torch_threads": torch.get_num_threads()}
-
-
-def pretrain_planner(catalog: Catalog, geofence: str | Path, settings: PlannerSettings, code: str,
-                     show_progress: bool | None = None) -> PlannerRef:
-    import torch
-
-    data = load_split(catalog, "pretrain", settings.config.cameras, show_progress=show_progress)
-    torch.manual_seed(settings.pretrain.seed)
-    model = ReferencePlanner(settings.config)
-    t0 = time.perf_counter()
-    losses = train(model, data, settings.pretrain, scene_words(geofence), "pretrain planner", show_progress)
-    seconds = time.perf_counter() - t0
-    config_hash = stable_hash(dataclasses.asdict(settings))
-    lineage = lineage_of("tasks.planner.pretrain", catalog, code, config_hash, ("samples", "frames"),
-                         n_samples=len(data), **training_machine())
-    return save_planner(catalog, "reference", model.state_dict(), model.cfg.to_dict(), model.weights_hash(),
-                        count_parameters(model), dataclasses.asdict(settings.pretrain), "pretrain", losses, seconds,
-                        lineage, name="reference")
+from clap.planner.reference import ReferencePlanner
+from clap.planner.train import train
 
 
 def _prediction_rows(data: PlannerData, traj: np.ndarray, split: str, backbone: str, method: str, seed: int) -> pa.Table:
