@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.clap-installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-fast bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,10 +18,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --workdir demo_data
 
+# Every test, the slow ones (flows through Prefect, demo runs) included; CI runs this.
 # pytest exits 5 when it collected nothing: say so, and fail.
 test: $(STAMP)
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
+
+# The edit loop: everything but the tests marked slow (about 1.5 min on 2 cores).
+test-fast: $(STAMP)
+	@$(PY) -m pytest -q -m "not slow"; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 bench: $(STAMP)
 	$(PY) benchmarks/ingest.py

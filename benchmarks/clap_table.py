@@ -4,7 +4,8 @@ Runs the cached CLAP flow (jobs already trained by `clap demo` with the same
 settings come from the cache), writes the report, and prints Table 1 with the
 seconds each method's training took per roadblock (from the prompts table).
 
-Usage: python benchmarks/clap_table.py --workdir demo_data [--seeds 3] [--methods a,b] [--pool trainval]
+Usage: python -m benchmarks.clap_table --workdir demo_data [--seeds 3] [--methods a,b] [--protocol test]
+       python -m benchmarks.clap_table --quick   # a tiny world made here, smoke-test budgets: checks it runs
 Run it with the same PREFECT_HOME as the demo (`make demo` uses ./.prefect) to reuse the demo's jobs.
 """
 
@@ -14,12 +15,10 @@ import argparse
 import json
 import os
 import platform
-import sys
+import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def print_normal_views(evaluation, methods: list[str]) -> None:
@@ -51,41 +50,66 @@ def print_normal_views(evaluation, methods: list[str]) -> None:
         print(f"| {m} | " + " | ".join(cells) + " |")
 
 
-def main() -> None:
+def quick_workdir() -> Path:
+    """A tiny world, ingested, with a reference planner pretrained for one epoch: what --quick runs on."""
+    from clap.catalog import Catalog
+    from clap.planner.pretrain import PlannerSettings, pretrain_planner
+    from clap.planner.train import TrainSettings
+    from clap.sim.catalog import ingest_world
+    from clap.sim.presets import preset
+    from clap.sim.world import generate_world
+
+    workdir = Path(tempfile.mkdtemp(prefix="clap-bench-table-"))
+    generate_world(preset("tiny"), 0, workdir / "world", show_progress=False)
+    catalog = ingest_world(workdir / "world", Catalog(workdir / "catalog"), "bench")
+    pretrain_planner(catalog, workdir / "world" / "maps" / "roadblocks.geojson",
+                     PlannerSettings(pretrain=TrainSettings(epochs=1)), "bench", show_progress=False)
+    return workdir
+
+
+def main(argv: list[str] | None = None) -> None:
     # as the CLI does: no telemetry heartbeat from the temporary server (it fails on a busy sqlite file)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
-    from clap.train.jobs import EVAL_METHODS
+    from clap.methods.registry import ALL_METHODS
 
     parser = argparse.ArgumentParser()
-    parser.add_argument("--workdir", type=Path, required=True, help="a `clap demo` work folder (world/ and catalog/)")
-    parser.add_argument("--methods", default=",".join(EVAL_METHODS))
+    parser.add_argument("--workdir", type=Path, help="a `clap demo` work folder (world/ and catalog/)")
+    parser.add_argument("--methods", default=",".join(ALL_METHODS))
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--pool", default="trainval", choices=("trainval", "train"))
-    args = parser.parse_args()
+    parser.add_argument("--protocol", default="test", choices=("test", "validation"))
+    parser.add_argument("--quick", action="store_true", help="a tiny world made here, 1 seed, 4 + 4 rows, 2 + 2 "
+                                                             "epochs: checks the benchmark runs")
+    args = parser.parse_args(argv)
+    if args.workdir is None and not args.quick:
+        parser.error("--workdir is required (or --quick)")
 
     from clap.catalog import Catalog
-    from clap.evaluate.report import write_report
+    from clap.evaluate.report import write_evaluation_report
     from clap.evaluate.summary import relative
+    from clap.methods.settings import ClapSettings
     from clap.planner.artifacts import latest_planner
-    from clap.train.settings import ClapSettings
     # as `clap` does: a new PREFECT_HOME's first start outlasts Prefect's 20 s default on a 2-core VM (flows/cli.py)
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
     from flows.clap import clap_flow
 
+    settings = ClapSettings()
+    if args.quick:
+        args.workdir, args.seeds = quick_workdir(), 1
+        settings = ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)
     world, catalog_root = args.workdir / "world", str(args.workdir / "catalog")
     catalog = Catalog(catalog_root)
     planner = latest_planner(catalog)
     methods = tuple(m for m in args.methods.split(",") if m)
     t0 = time.perf_counter()
     run = clap_flow(catalog_root, planner, str(world / "oracle" / "labels.parquet"),
-                    str(world / "maps" / "roadblocks.geojson"), methods, tuple(range(args.seeds)), ClapSettings(),
-                    args.pool, show_progress=False)
+                    str(world / "maps" / "roadblocks.geojson"), methods, tuple(range(args.seeds)), settings,
+                    args.protocol, show_progress=False)
     wall = time.perf_counter() - t0
-    split = "test" if args.pool == "trainval" else "val"
-    report = write_report(catalog, args.workdir / f"report_{split}", split, planner.backbone_hash)
+    split = "test" if args.protocol == "test" else "val"
+    report = write_evaluation_report(catalog, args.workdir / f"report_{split}", split, planner.backbone_hash)
     prompts = catalog.read_table("prompts").to_pandas()
-    prompts = prompts[(prompts.pool == args.pool) & (prompts.backbone_hash == planner.backbone_hash)]
+    prompts = prompts[(prompts.protocol == args.protocol) & (prompts.backbone_hash == planner.backbone_hash)]
     seconds = prompts.groupby("method").train_seconds.mean().to_dict()
 
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "

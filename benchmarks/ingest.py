@@ -17,7 +17,7 @@ run, each phase in its own subprocess so that its peak RSS is its own:
   flow_rerun  the flow run a second time in the same process on unchanged logs:
            every log task Cached, nothing committed (time of the second run only)
 
-Usage: python benchmarks/ingest.py [--logs 100] [--frames 1000] [--out DIR] [--repeat 3]
+Usage: python -m benchmarks.ingest [--logs 100] [--frames 1000] [--out DIR] [--repeat 3] [--quick]
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 PHASES = ("raw", "raw_nogc", "parse", "library_fifth", "library", "flow", "flow_rerun")
 
@@ -129,13 +128,14 @@ def run_phase(name: str, root: Path, work: Path) -> dict:
     if name != "raw":  # a fresh catalog each time: a rerun must not hit the idempotent no-op
         shutil.rmtree(work / f"catalog-{name}", ignore_errors=True)
         shutil.rmtree(work / "prefect", ignore_errors=True)
-    out = subprocess.run([sys.executable, __file__, "--phase", name, "--out", str(root), "--work", str(work)],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-m", "benchmarks.ingest", "--phase", name, "--out", str(root), "--work",
+                          str(work)], capture_output=True, text=True, check=True, cwd=REPO)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true", help="3 logs x 60 frames, once: checks the benchmark runs")
     parser.add_argument("--logs", type=int, default=100)
     parser.add_argument("--frames", type=int, default=1000)
     parser.add_argument("--out", type=Path, default=None, help="log set folder (kept if given)")
@@ -143,7 +143,9 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--phase", choices=PHASES)
     parser.add_argument("--phases", default=",".join(PHASES), help="comma-separated subset to run")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.logs, args.frames, args.repeat = 3, 60, 1
 
     if args.phase:
         print(json.dumps(phase(args.phase, args.out, args.work)))

@@ -12,7 +12,7 @@
 Goals (CLAP issue): cached step >= 3x faster than uncached at 256 visual tokens; one roadblock's clap_paper
 run <= 20 s on 2 cores.
 
-Usage: python benchmarks/prefix_cache.py [--repeats 15] [--frames 80] [--quick]
+Usage: python -m benchmarks.prefix_cache [--repeats 15] [--frames 80] [--quick]
 """
 
 from __future__ import annotations
@@ -21,20 +21,16 @@ import argparse
 import dataclasses
 import os
 import platform
-import statistics
 import sys
 import time
 from datetime import datetime, timezone
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 STEP_CONFIG = dict(front_hw=(128, 320), side_hw=(64, 128))  # 160 + 3 * 32 = 256 visual tokens
 
 
 def frozen_random_planner(cfg, seed: int = 0):
     """Every matrix random (the trained planner's zero-initialised head would hide gradient paths), frozen as
-    `load_planner` freezes a stored one."""
+    the factory freezes a stored one."""
     import torch
 
     from clap.planner.reference import ReferencePlanner
@@ -50,80 +46,47 @@ def frozen_random_planner(cfg, seed: int = 0):
 
 def synthetic_roadblock(model, n_frames: int, seed: int = 1):
     """A roadblock's worth of random frames, ~40% challenging with three fine labels, prepared (embedded and
-    prefix-cached) as `clap_table.py` prepares real ones."""
+    prefix-cached) as a prompt job prepares real ones."""
     import torch
 
-    from clap.planner.reference import N_HINTS
-    from clap.train.stages import prepare
+    from clap.planner.data import PlannerData
+    from clap.train.batching import prepare
 
-    cfg, g = model.cfg, torch.Generator().manual_seed(seed)
-    batch = {
-        "front": torch.randint(0, 255, (n_frames, 3, *cfg.front_hw), generator=g, dtype=torch.uint8),
-        "side": torch.randint(0, 255, (n_frames, 3, 3, *cfg.side_hw), generator=g, dtype=torch.uint8),
-        "command": torch.randint(0, 4, (n_frames,), generator=g),
-        "ego": torch.rand(n_frames, 4, generator=g) * torch.tensor([10.0, 1.0, 1.0, 1.0]),
-        "history": torch.rand(n_frames, 4, 3, generator=g), "hints": torch.zeros(n_frames, N_HINTS, dtype=torch.long),
-    }
+    cameras, g = model.cameras, torch.Generator().manual_seed(seed)
+    ego = torch.rand(n_frames, 4, generator=g) * torch.tensor([10.0, 1.0, 1.0, 1.0])
     future = torch.zeros(n_frames, 8, 3)
-    future[..., 0] = batch["ego"][:, :1] * 0.5 * torch.arange(1, 9)
+    future[..., 0] = ego[:, :1] * 0.5 * torch.arange(1, 9)
     challenging = torch.rand(n_frames, generator=g) < 0.4
     future[challenging, :, 0] *= 0.3  # challenging frames brake
+    data = PlannerData(
+        tokens=[f"t{i}" for i in range(n_frames)], roadblock_ids=["rb"] * n_frames,
+        front=torch.randint(0, 255, (n_frames, 3, *cameras.front_hw), generator=g, dtype=torch.uint8),
+        side=torch.randint(0, 255, (n_frames, 3, 3, *cameras.side_hw), generator=g, dtype=torch.uint8),
+        command=torch.randint(0, 4, (n_frames,), generator=g), ego=ego,
+        history=torch.rand(n_frames, 4, 3, generator=g), future=future)
     labels = torch.randint(0, 3, (n_frames,), generator=g)
-    return prepare(model, batch, future, challenging, labels)
+    return prepare(model, model.inputs(data, range(n_frames)), future, challenging, labels)
 
 
 def step_timings(repeats: int, n_frames: int) -> tuple[int, dict[str, float]]:
     """Median seconds of one step per variant, at STEP_CONFIG's visual token count."""
-    import torch
-
+    from benchmarks.steps import step_variants, time_steps
+    from clap.methods.settings import ClapSettings
     from clap.planner.reference import PlannerConfig
-    from clap.train.settings import ClapSettings
-    from clap.train.stages import init_prompt, random_directions, stage1_step_losses, stage2_fixed, stage2_step_losses
 
     cfg = PlannerConfig(**STEP_CONFIG)
     model = frozen_random_planner(cfg)
     inputs = synthetic_roadblock(model, n_frames)
-    settings = ClapSettings()
-    gen = torch.Generator().manual_seed(0)
-    p_a = init_prompt(settings.m, model, inputs, settings, gen)
-    p_b = init_prompt(settings.n, model, inputs, settings, gen)
-    idx = [torch.randperm(n_frames, generator=gen)[:settings.batch_size]]
-    d_star = [random_directions(settings.k_dirs, model.d_model, gen)]
-    lambdas = ([settings.lambda_dir], [settings.lambda_reg])
-    fixed_prefix = stage2_fixed(model, inputs, [p_a.detach()], d_star, [settings], *lambdas, cache_p_a=False)
-    fixed_p_a = stage2_fixed(model, inputs, [p_a.detach()], d_star, [settings], *lambdas, cache_p_a=True)
-
-    def stage1_step(use_cache):
-        p_a.grad = None
-        stage1_step_losses(model, inputs, [p_a], [settings], idx, use_cache=use_cache)[0].backward()
-
-    def stage2_step(fixed, use_cache):
-        p_b.grad = None
-        stage2_step_losses(model, inputs, [p_a.detach()], [p_b], [settings], idx, fixed, use_cache)[0][0].backward()
-
-    variants = {
-        "stage 1, uncached": lambda: stage1_step(False),
-        "stage 1, prefix cached": lambda: stage1_step(True),
-        "stage 2, uncached": lambda: stage2_step(fixed_prefix, False),
-        "stage 2, prefix cached": lambda: stage2_step(fixed_prefix, True),
-        "stage 2, prefix + P_A cached": lambda: stage2_step(fixed_p_a, True),
-    }
-    times: dict[str, list[float]] = {name: [] for name in variants}
-    for round_ in range(repeats + 2):
-        for name, step in variants.items():  # interleaved: a background load slows every variant alike
-            t0 = time.perf_counter()
-            step()
-            if round_ >= 2:  # the first two rounds warm the allocator and kernels
-                times[name].append(time.perf_counter() - t0)
-    return cfg.n_visual, {name: statistics.median(ts) for name, ts in times.items()}
+    timings = time_steps(model, step_variants(model, inputs, ClapSettings()), repeats)
+    return cfg.n_visual, {name: t["seconds"] for name, t in timings.items()}
 
 
 def run_timings(n_frames: int, quick: bool) -> dict[str, float]:
     import torch
 
+    from clap.methods.settings import ClapSettings
     from clap.planner.reference import PlannerConfig
-    from clap.train.methods import train_method, train_method_batched
-    from clap.train.settings import ClapSettings
+    from clap.train.recipes import train_method, train_methods
 
     model = frozen_random_planner(PlannerConfig())
     inputs = synthetic_roadblock(model, n_frames)
@@ -139,7 +102,7 @@ def run_timings(n_frames: int, quick: bool) -> dict[str, float]:
         sequential.append(train_method(model, inputs, s, "clap_paper"))
         seconds.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    batched = train_method_batched(model, inputs, seeds, "clap_paper")
+    batched = train_methods(model, inputs, seeds, "clap_paper")
     batched_seconds = time.perf_counter() - t0
     max_diff = max((a - b).abs().max().item() for x, y in zip(sequential, batched) for a, b in zip(x.prompts, y.prompts))
     return {"warm-up (1 + 1 epochs, first in process)": warmup, "clap_paper, seed 0": seconds[0],
@@ -147,19 +110,22 @@ def run_timings(n_frames: int, quick: bool) -> dict[str, float]:
             "max |prompt| difference batched vs sequential": max_diff, "threads": torch.get_num_threads()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--frames", type=int, default=80)
-    parser.add_argument("--quick", action="store_true", help="5 + 10 epochs instead of the paper's 50 + 100")
-    args = parser.parse_args()
+    parser.add_argument("--quick", action="store_true", help="5 + 10 epochs instead of the paper's 50 + 100, "
+                                                             "3 repeats, 24 frames: checks the benchmark runs")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.repeats, args.frames = min(args.repeats, 3), min(args.frames, 24)
 
     load_before = os.getloadavg()[0]
     n_visual, steps = step_timings(args.repeats, args.frames)
     runs = run_timings(args.frames, args.quick)
     load_after = os.getloadavg()[0]
 
-    print(f"Command: `{' '.join(['.venv/bin/python', 'benchmarks/prefix_cache.py', *sys.argv[1:]])}`")
+    print(f"Command: `{' '.join(['python -m benchmarks.prefix_cache', *(argv if argv is not None else sys.argv[1:])])}`")
     print(f"Machine: {platform.node()}, {os.cpu_count()} cores, torch {runs['threads']} threads; "
           f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; 1-min load average {load_before:.1f} before, "
           f"{load_after:.1f} after")

@@ -4,44 +4,42 @@ Runs the stages of `clap demo` one after another in this process, timing each:
 world generation (2 worker processes), ingestion of the three splits (library
 path), decoding the pretrain images, pretraining, and the report's extra work.
 
-Usage: python benchmarks/world_planner.py [--preset demo] [--seed 0] [--out DIR]
+Usage: python -m benchmarks.world_planner [--preset demo] [--seed 0] [--out DIR] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--preset", default="demo")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None)
-    args = parser.parse_args()
+    parser.add_argument("--quick", action="store_true", help="the tiny preset, 1 pretraining epoch")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.preset = "tiny"
 
     import torch
 
     from clap.catalog import Catalog
-    from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
-    from clap.navsim.discover import discover_logs
-    from clap.navsim.roadblocks import make_strategy
-    from clap.navsim.settings import IngestSettings
     from clap.planner.data import load_split, scene_words
-    from clap.planner.pipeline import PlannerSettings
+    from clap.planner.pretrain import PlannerSettings
     from clap.planner.reference import ReferencePlanner
     from clap.planner.train import train
+    from clap.sim.catalog import ingest_world
     from clap.sim.presets import preset
-    from clap.sim.world import SPLITS, generate_world
+    from clap.sim.world import generate_world
 
     out = args.out or Path(tempfile.mkdtemp(prefix="clap-bench-world-"))
     times = {}
@@ -52,16 +50,14 @@ def main() -> None:
     geofence = out / "world" / "maps" / "roadblocks.geojson"
     catalog = Catalog(out / "catalog")
     t0 = time.perf_counter()
-    for split in SPLITS:
-        settings = IngestSettings(split=split, strategy="geofence", geofence=str(geofence))
-        strategy = make_strategy("geofence", settings.geofence)
-        staged = [stage_log(catalog, ref, settings, strategy) for ref in discover_logs(out / "world", split)]
-        commit_ingest(catalog, staged, settings, ingest_config_hash(settings, strategy), "bench", str(out / "world"))
+    ingest_world(out / "world", catalog, "bench")
     times["ingestion (3 splits)"] = time.perf_counter() - t0
 
     ps = PlannerSettings()
+    if args.quick:
+        ps = dataclasses.replace(ps, pretrain=dataclasses.replace(ps.pretrain, epochs=1))
     t0 = time.perf_counter()
-    data = load_split(catalog, "pretrain", ps.config, show_progress=False)
+    data = load_split(catalog, "pretrain", ps.config.cameras, show_progress=False)
     times["decode pretrain images"] = time.perf_counter() - t0
     torch.manual_seed(0)
     model = ReferencePlanner(ps.config)

@@ -42,3 +42,10 @@ def sample_readonly(tmp_path_factory) -> SampleDataset:
 def sample(tmp_path: Path) -> SampleDataset:
     """A private copy of the NAVSIM sample that a test may modify."""
     return write_sample(tmp_path / "navsim")
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that starts the Prefect test server is slow: the server alone takes seconds to start."""
+    for item in items:
+        if "prefect_harness" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)

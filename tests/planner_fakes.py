@@ -149,21 +149,12 @@ def ingested_world(out: Path, preset_name="tiny", seed: int = 0) -> tuple[Path, 
     """(world folder, catalog root): a world written and every split ingested through the library, no Prefect.
     ``preset_name``: a preset's name, or a WorldPreset."""
     from clap.catalog import Catalog
-    from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
-    from clap.navsim.discover import discover_logs
-    from clap.navsim.roadblocks import make_strategy
-    from clap.navsim.settings import IngestSettings
+    from clap.sim.catalog import ingest_world
     from clap.sim.presets import preset
-    from clap.sim.world import SPLITS, generate_world
+    from clap.sim.world import generate_world
 
     world, root = Path(out) / "world", Path(out) / "catalog"
     generate_world(preset(preset_name) if isinstance(preset_name, str) else preset_name, seed, world,
                    show_progress=False)
-    catalog = Catalog(root)
-    geofence = str(world / "maps" / "roadblocks.geojson")
-    for split in SPLITS:
-        settings = IngestSettings(split=split, strategy="geofence", geofence=geofence)
-        strategy = make_strategy("geofence", geofence)
-        staged = [stage_log(catalog, ref, settings, strategy) for ref in discover_logs(world, split)]
-        commit_ingest(catalog, staged, settings, ingest_config_hash(settings, strategy), "tests", str(world))
+    ingest_world(world, Catalog(root), "tests")
     return world, root

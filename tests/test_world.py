@@ -67,6 +67,7 @@ def test_every_log_reads_back_through_the_navsim_reader(tiny_world):
     assert agree / total > 0.99  # only frames exactly on a roadblock border may differ
 
 
+@pytest.mark.slow  # generates the world twice
 def test_same_seed_and_preset_give_identical_files(tiny_world, tmp_path):
     again = tmp_path / "again"
     generate_world(TINY, 3, again, workers=1, show_progress=False)

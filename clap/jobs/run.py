@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,14 +20,14 @@ from clap.errors import ClapError
 from clap.evaluate.predict import predict_frames
 from clap.evaluate.subsets import SubsetRow, subset_rows
 from clap.hashing import stable_hash
-from clap.methods.registry import METHODS, method
+from clap.methods.registry import METHODS, Recipe, method
 from clap.methods.settings import ClapSettings
 from clap.partition.frames import MERGED, EvalProtocol, eval_split, load_frames
 from clap.planner.artifacts import PlannerRef
-from clap.planner.backbone import require
+from clap.planner.backbone import Backbone, require
 from clap.planner.factory import capabilities, load_backbone
-from clap.prompting.prompt_set import store_prompts
-from clap.train.batching import prepare
+from clap.prompting.prompt_set import PromptSet, store_prompts
+from clap.train.batching import RoadblockInputs, prepare
 from clap.train.recipes import train_method
 
 
@@ -113,22 +114,32 @@ def check_methods(planner: PlannerRef, methods: list[str]) -> None:
 def run_job(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: ClapSettings, partition_version: int,
             validation_version: int | None, roadblocks: list[str], notice: dict[str, list[str]]) -> JobResult:
     """Train (unless the method needs no training) and evaluate one job; the backbone is asserted frozen."""
-    spec = method(job.method)
     check_methods(planner, [job.method])
+    return run_recipe(catalog, planner, job, job.settings(settings), method(job.method).recipe, partition_version,
+                      validation_version, roadblocks, notice)
+
+
+Trainer = Callable[[Backbone, RoadblockInputs, ClapSettings, Recipe], PromptSet]
+
+
+def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: ClapSettings, recipe: Recipe | None,
+               partition_version: int, validation_version: int | None, roadblocks: list[str],
+               notice: dict[str, list[str]], train: Trainer = train_method) -> JobResult:
+    """``run_job`` with its recipe, settings and trainer given (research variants are not registered methods):
+    train with ``recipe`` (None: nothing is trained), then evaluate on the job's held-out frames."""
     model = load_backbone(catalog, planner)
     before = model.weights_hash()
     scope = roadblocks if job.scope == MERGED else [job.scope]
-    settings = job.settings(settings)
     pset, n_train, losses, seconds = None, 0, {}, 0.0
-    if spec.trained:
-        train = load_frames(catalog, model.cameras, partition_version, scope, "train", job.protocol,
-                            validation_version)
-        idx = np.arange(len(train))
-        challenging, codes = train.torch_labels(idx)
-        inputs = prepare(model, model.inputs(train.data, idx), train.data.future, challenging, codes)
+    if recipe is not None:
+        frames = load_frames(catalog, model.cameras, partition_version, scope, "train", job.protocol,
+                             validation_version)
+        idx = np.arange(len(frames))
+        challenging, codes = frames.torch_labels(idx)
+        inputs = prepare(model, model.inputs(frames.data, idx), frames.data.future, challenging, codes)
         t0 = time.perf_counter()
-        pset = train_method(model, inputs, settings, spec.recipe)
-        seconds, n_train, losses = time.perf_counter() - t0, len(train), pset.losses
+        pset = train(model, inputs, settings, recipe)
+        seconds, n_train, losses = time.perf_counter() - t0, len(frames), pset.losses
         pset = dataclasses.replace(pset, method=job.method, seconds=seconds)
     held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol, validation_version)
     if job.method == "notice" and any(rb not in notice for rb in scope):

@@ -56,7 +56,8 @@ def fit_gate_and_mask(model: Backbone, inputs: RoadblockInputs, config: Config, 
     so)."""
     s, rule = config.settings, config.settings.gate
     if p_a is None:
-        (p_a,), _ = train_stage1(model, inputs, [config], [parts.init(s.m, model, config)], parts.stage1_step)
+        (p_a,), _ = train_stage1(model, inputs, [config], [parts.init(s.m, model, inputs, config, "p_a")],
+                                 parts.stage1_step)
     features = stage1_view(model, inputs.emb, p_a, s.n, s.layer, inputs.cache)
     gate = fit_gate(features, inputs.challenging, "stage1_suffix", l2=rule.l2, layer=s.layer, prompt=p_a,
                     n_reserved=s.n, threshold=rule.threshold)
@@ -66,9 +67,16 @@ def fit_gate_and_mask(model: Backbone, inputs: RoadblockInputs, config: Config, 
     return gate, mask
 
 
+def shipped_init(rows: int, model: Backbone, inputs: RoadblockInputs, config: Config, role: str) -> torch.nn.Parameter:
+    """Rows drawn from N(0, init_scale^2), whatever their role ("p_a": stage 1's P_A; "p_b": stage 2's trained rows,
+    the soft prompt's included)."""
+    return init_prompt(rows, model, config)
+
+
 @dataclass(frozen=True)
 class TrainingParts:
-    init: Callable[[int, Backbone, Config], torch.nn.Parameter] = init_prompt
+    # (rows, model, inputs, config, role) -> the prompt's starting rows
+    init: Callable[[int, Backbone, RoadblockInputs, Config, str], torch.nn.Parameter] = shipped_init
     stage1_step: Stage1Step = supcon_step
     stage2_step: Stage2Step = stage2_step
     # (model, inputs, config, P_A or None, parts) -> (gate, stage 2's frames), for a configuration with a gate
@@ -115,14 +123,16 @@ def train_methods(model: Backbone, inputs: RoadblockInputs, settings_list: list[
                                               + c.settings.stage2_epochs), c.generator) for c in configs]
         # a stage-1 mixture feature reads the P_A of the gate fitted before stage 2 (the soft prompt has none else)
         reads = _mixture_reads(model, inputs, parts, configs, [g.prompt if g is not None else None for g in gates])
-        stage2 = [Stage2Config(c, parts.init(shared.m + shared.n, model, c), mask=mask, mixture_features=f)
+        stage2 = [Stage2Config(c, parts.init(shared.m + shared.n, model, inputs, c, "p_b"), mask=mask,
+                               mixture_features=f)
                   for c, mask, f in zip(budgets, masks, reads.features)]
         d_stars: list[torch.Tensor | None] = [None] * len(configs)
     else:
         if recipe == "clap_paper_no_stage1":
-            p_as = [parts.init(shared.m, model, c).detach() for c in configs]
+            p_as = [parts.init(shared.m, model, inputs, c, "p_a").detach() for c in configs]
         else:
-            p_as, supcon = train_stage1(model, inputs, configs, [parts.init(shared.m, model, c) for c in configs],
+            p_as, supcon = train_stage1(model, inputs, configs,
+                                        [parts.init(shared.m, model, inputs, c, "p_a") for c in configs],
                                         parts.stage1_step)
             for config_losses, log in zip(losses, supcon):
                 config_losses["supcon"] = log
@@ -147,13 +157,14 @@ def train_methods(model: Backbone, inputs: RoadblockInputs, settings_list: list[
             if h_refs[0] is None:  # the ablations: h(P_A) for L_reg all the same
                 h_refs = readouts_without_p_b(model, inputs, p_as, configs)
             # one prompt of m + n rows that starts as [P_A, fresh P_B]; the set keeps stage 1's P_A beside it
-            inits = [torch.nn.Parameter(torch.cat([p_a.detach(), parts.init(shared.n, model, c).detach()], dim=1))
-                     for p_a, c in zip(p_as, configs)]
+            inits = [torch.nn.Parameter(torch.cat([p_a.detach(), parts.init(shared.n, model, inputs, c, "p_b").detach()],
+                                                  dim=1)) for p_a, c in zip(p_as, configs)]
             stage2 = [Stage2Config(c, init, None, d, lam, c.settings.lambda_reg, h, mask, f)
                       for c, init, d, lam, h, mask, f in zip(configs, inits, d_stars, lambda_dirs, h_refs, masks,
                                                              reads.features)]
         else:
-            stage2 = [Stage2Config(c, parts.init(shared.n, model, c), p_a, d, lam, c.settings.lambda_reg, h, mask, f)
+            stage2 = [Stage2Config(c, parts.init(shared.n, model, inputs, c, "p_b"), p_a, d, lam, c.settings.lambda_reg,
+                                   h, mask, f)
                       for c, p_a, d, lam, h, mask, f in zip(configs, p_as, d_stars, lambda_dirs, h_refs, masks,
                                                             reads.features)]
     trained, logs, mixtures = train_stage2(model, inputs, stage2, parts.stage2_step)

@@ -6,7 +6,7 @@ for several features: the frozen planner's pooled visual rows and suffix readout
 at each block, and h(P_A) after a SupCon stage 1 read from the suffix rows or
 from P_A's own rows (untrained P_A rows as the control). Test frames are never read.
 
-Usage: python benchmarks/validation_gate.py --workdir demo_data [--stage1-epochs 50] [--seed 0]
+Usage: python -m research.validation_gate --workdir demo_data [--stage1-epochs 50] [--seed 0]
 """
 
 from __future__ import annotations
@@ -15,12 +15,9 @@ import argparse
 import dataclasses
 import os
 import platform
-import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def balanced_accuracy(pred, truth) -> float:
@@ -42,13 +39,12 @@ def main() -> None:
     import torch
 
     from clap.train.gate import fit_gate
-    from clap.train.settings import ClapSettings
-    from clap.train.stages import init_prompt, stage1, stage1_features
-    from validation_frames import validation_setup
+    from research.engine import ResearchSettings, initial_p_a, stage1_features, train_p_a
+    from research.validation_frames import validation_setup
 
     setup = validation_setup(args.workdir)
     model, planner, roadblocks = setup.model, setup.planner, setup.roadblocks
-    base = ClapSettings(stage1_epochs=args.stage1_epochs, seed=args.seed, lr=args.lr)
+    base = ResearchSettings(stage1_epochs=args.stage1_epochs, seed=args.seed, lr=args.lr)
     print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; planner "
           f"{planner.backbone_hash}; stage 1 {args.stage1_epochs} epochs, lr {args.lr}, seed {args.seed}; "
           "gate fitted on train role, balanced accuracy on the held-out traversal (val role)")
@@ -66,12 +62,12 @@ def main() -> None:
                 run_v = model.run(val.emb, [], layer=k, cache=val.cache)
             feats[f"frozen_suffix_b{k}"] = (run_t.readout, run_v.readout)
         for readout in ("suffix", "prompt_rows"):
-            gen = torch.Generator().manual_seed(args.seed)  # each arm's stage 1 starts from its control's P_A
+            # each arm's stage 1 starts from its control's P_A (the same seed)
             s = dataclasses.replace(base, stage1_readout=readout)
-            p_rand = init_prompt(s.m, model, train, s, torch.Generator().manual_seed(args.seed)).detach()
+            p_rand = initial_p_a(model, train, s, args.seed)
             feats[f"untrained_P_A_{readout}"] = (stage1_features(model, train, p_rand, s),
                                                  stage1_features(model, val, p_rand, s))
-            p_a, _ = stage1(model, train, s, gen)
+            p_a, _ = train_p_a(model, train, s, args.seed)
             feats[f"stage1_{readout}"] = (stage1_features(model, train, p_a, s), stage1_features(model, val, p_a, s))
         row = []
         for name, (ft, fv) in feats.items():

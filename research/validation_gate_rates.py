@@ -6,17 +6,14 @@ the share of hard and normal frames it accepts on the frames it was fitted on
 and on the held-out traversal (val role). Stage 2 trains on the frames the gate
 accepts in-sample, deployment sees the held-out rates. Test frames are never read.
 
-Usage: python benchmarks/validation_gate_rates.py --workdir demo_data [--seed 0] [--l2 0.01,0.1,1]
+Usage: python -m research.validation_gate_rates --workdir demo_data [--seed 0] [--l2 0.01,0.1,1]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> None:
@@ -27,11 +24,9 @@ def main() -> None:
     parser.add_argument("--thresholds", default="0.5,0.9")
     args = parser.parse_args()
 
-    import torch
-
     from clap.train.gate import fit_gate
-    from clap.train.stages import stage1_batched, stage1_features
-    from validation_frames import clap_settings, validation_setup
+    from research.engine import stage1_features, train_p_a
+    from research.validation_frames import clap_settings, validation_setup
 
     setup = validation_setup(args.workdir)
     model = setup.model
@@ -50,7 +45,7 @@ def main() -> None:
     totals: dict[tuple, list[float]] = {}
     for rb in setup.roadblocks:
         train, held = setup.inputs(rb)
-        p_a = stage1_batched(model, train, [settings], [torch.Generator().manual_seed(settings.seed)])[0][0]
+        p_a, _ = train_p_a(model, train, settings)
         f_train, f_held = stage1_features(model, train, p_a, settings), stage1_features(model, held, p_a, settings)
         for l2 in penalties:
             gate = fit_gate(f_train, train.challenging, "stage1_suffix", l2=l2)

@@ -7,7 +7,7 @@ a practical ceiling for the prompts (an empirical one for this optimiser and bud
 arms train on the validation frames themselves and are scored on them: no method, but they show how much of the
 hard frames' error this planner can fit at all when no generalisation is asked of it.
 
-Usage: python benchmarks/validation_finetune.py --workdir demo_data [--lrs 3e-4,1e-3] [--epochs 100] [--seed 0]
+Usage: python -m research.validation_finetune --workdir demo_data [--lrs 3e-4,1e-3] [--epochs 100] [--seed 0]
 """
 
 from __future__ import annotations
@@ -16,11 +16,9 @@ import argparse
 import copy
 import os
 import platform
-import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _fine_tune(model, data, epochs: int, lr: float, seed: int, score, batch_size: int = 8) -> dict:
@@ -37,7 +35,7 @@ def _fine_tune(model, data, epochs: int, lr: float, seed: int, score, batch_size
     checkpoints, scores = {max(1, epochs // 4), max(1, epochs // 2), epochs}, {}
     for epoch in range(1, epochs + 1):
         for idx in torch.randperm(n, generator=gen).split(batch_size):
-            pred = tuned(data.batch(idx.numpy())).trajectory
+            pred = tuned.run(tuned.embed(tuned.inputs(data, idx.numpy()))).trajectory
             loss = torch.linalg.norm(pred[..., :2] - data.future[idx, :, :2], dim=-1).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -55,16 +53,16 @@ def _one_roadblock(args):
     torch.set_num_threads(1)
     from clap.catalog import Catalog
     from clap.evaluate.predict import predict_frames
-    from clap.planner.artifacts import load_planner
-    from clap.train.frames import load_frames
-    from clap.train.settings import ClapSettings
+    from clap.methods.settings import ClapSettings
+    from clap.partition.frames import load_frames
+    from clap.planner.factory import load_backbone
 
     catalog_root, planner, rb, lrs, epochs, fit_epochs, seed, pv, vv = args
     catalog = Catalog(catalog_root)
-    model = load_planner(catalog, planner)
+    model = load_backbone(catalog, planner)
     layer = ClapSettings().layer
-    train = load_frames(catalog, planner.config, pv, [rb], "train", "train", vv)
-    val = load_frames(catalog, planner.config, pv, [rb], "eval", "train", vv)
+    train = load_frames(catalog, model.cameras, pv, [rb], "train", "validation", vv)
+    val = load_frames(catalog, model.cameras, pv, [rb], "eval", "validation", vv)
     hard = val.challenging
     normal = ~hard
 
@@ -92,8 +90,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from validation_frames import per_roadblock, pooled as pooled_over
+    from research.validation_frames import per_roadblock, pooled as pooled_over
 
     lrs = [float(x) for x in args.lrs.split(",") if x]
     setup, results, n_h, n_n, wall = per_roadblock(args.workdir, _one_roadblock,

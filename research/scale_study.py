@@ -2,10 +2,10 @@
 
 Pretrains reference planners of several sizes the same way (the demo's pretraining settings, the same `pretrain`
 frames, the same seed; only the width, depth and heads differ) into a scratch copy of a demo catalog, then scores
-the named variants on the validation split of each (benchmarks/validation_methods.py; test frames are never read).
+the named variants on the validation split of each (research/validation_methods.py; test frames are never read).
 The demo planner is not changed: the scratch catalog is a copy.
 
-Usage: python benchmarks/scale_study.py --workdir demo_data --scratch /tmp/scale \
+Usage: python -m research.scale_study --workdir demo_data --scratch /tmp/scale \
            --sizes 64x3x4,128x4x4 --variants clap,soft_prompt [--seeds 0] [--pretrain-only]
 """
 
@@ -14,12 +14,9 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def _size(text: str) -> tuple[int, int, int]:
@@ -40,7 +37,7 @@ def planner_of_size(catalog_root: Path, world: Path, size: tuple[int, int, int])
     """The scratch catalog's planner of this size, pretrained now (demo settings) if it has none yet."""
     from clap.catalog import Catalog
     from clap.planner.artifacts import latest_planner
-    from clap.planner.pipeline import PlannerSettings, pretrain_planner
+    from clap.planner.pretrain import PlannerSettings, pretrain_planner
     from clap.planner.reference import PlannerConfig
     from clap.version import code_version
 
@@ -52,7 +49,7 @@ def planner_of_size(catalog_root: Path, world: Path, size: tuple[int, int, int])
             return latest_planner(catalog, row["backbone_hash"]), row["n_parameters"], row["train_seconds"]
     settings = PlannerSettings(config=PlannerConfig(d_model=d, n_layers=layers, n_heads=heads))
     t0 = time.perf_counter()
-    ref = pretrain_planner(catalog, world / "maps" / "roadblocks.geojson", settings, code_version("clap.planner"))
+    ref = pretrain_planner(catalog, world / "maps" / "roadblocks.geojson", settings, code_version("clap.planner.pretrain"))
     row = next(r for r in catalog.read_table("planners").to_pylist() if r["backbone_hash"] == ref.backbone_hash)
     print(f"pretrained {d}x{layers}x{heads}: {row['n_parameters']} parameters in {time.perf_counter() - t0:.0f} s, "
           f"final loss {row['train_losses'][-1]:.3f}", flush=True)
@@ -70,7 +67,7 @@ def main() -> None:
     parser.add_argument("--pretrain-only", action="store_true")
     args = parser.parse_args()
 
-    import validation_methods as vm
+    import research.validation_methods as vm
 
     prepare_scratch(args.workdir, args.scratch)
     sizes = [_size(s) for s in args.sizes.split(",")]

@@ -7,17 +7,14 @@ held-out traversal (val role) with P_A alone (P_B's rows left out, positions
 kept), with the untrained P_A stage 1 starts from, and frozen. Test frames are
 never read.
 
-Usage: python benchmarks/validation_p_a_alone.py --workdir demo_data [--seed 0] [--stage1-keep 0,1]
+Usage: python -m research.validation_p_a_alone --workdir demo_data [--seed 0] [--stage1-keep 0,1]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> None:
@@ -31,8 +28,8 @@ def main() -> None:
 
     import torch
 
-    from clap.train.stages import init_prompt, stage1_batched
-    from validation_frames import clap_settings, validation_setup
+    from research.engine import initial_p_a, train_p_a
+    from research.validation_frames import clap_settings, validation_setup
 
     setup = validation_setup(args.workdir)
     model = setup.model
@@ -51,12 +48,10 @@ def main() -> None:
     for rb in setup.roadblocks:
         train, held = setup.inputs(rb)
         slot_b = torch.zeros(1, base.n, model.d_model)
-        prompts = {"P_A untrained": init_prompt(base.m, model, train, base,
-                                                torch.Generator().manual_seed(base.seed)).detach()}
+        prompts = {"P_A untrained": initial_p_a(model, train, base)}
         for k in keeps:
             s = dataclasses.replace(base, stage1_keep=k)
-            prompts[f"P_A, stage1_keep {k:g}"] = stage1_batched(model, train, [s],
-                                                                [torch.Generator().manual_seed(s.seed)])[0][0]
+            prompts[f"P_A, stage1_keep {k:g}"] = train_p_a(model, train, s)[0]
         cells = []
         with torch.no_grad():
             for arm in arms:

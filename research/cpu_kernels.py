@@ -4,7 +4,7 @@ Trains the small planner of tests/test_planner.py (same data, seed and settings)
 fresh process because torch reads ``ATEN_CPU_CAPABILITY`` at import, and prints the weights hash and final loss.
 Different hashes mean a planner pretrained on another CPU is another planner (docs/benchmarks.md).
 
-Usage: python benchmarks/cpu_kernels.py [--capabilities default,avx2]
+Usage: python -m research.cpu_kernels [--capabilities default,avx2]
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 _TRAIN = """
 import torch
-from tests.test_planner import CFG, fake_data
+from tests.planner_fakes import CFG, fake_data
 from clap.planner.reference import ReferencePlanner
 from clap.planner.train import TrainSettings, train
 torch.set_num_threads(2)

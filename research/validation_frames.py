@@ -11,7 +11,7 @@ from pathlib import Path
 class ValidationSetup:
     catalog: object  # clap.catalog.Catalog
     planner: object  # clap.planner.artifacts.PlannerRef
-    model: object  # the frozen reference planner
+    model: object  # the frozen backbone (clap.planner.factory)
     partition_version: int
     validation_version: int
     roadblocks: list[str]
@@ -26,19 +26,20 @@ class ValidationSetup:
                 f"planner {self.planner.backbone_hash}; {what}")
 
     def inputs(self, roadblock: str):
-        """(train role, held-out traversal) of one roadblock as clap.train.stages.RoadblockInputs."""
+        """(train role, held-out traversal) of one roadblock as clap.train.batching.RoadblockInputs."""
         import numpy as np
 
-        from clap.train.frames import load_frames
-        from clap.train.stages import prepare
+        from clap.partition.frames import load_frames
+        from clap.train.batching import prepare
 
         out = []
         for which in ("train", "eval"):
-            frames = load_frames(self.catalog, self.planner.config, self.partition_version, [roadblock], which,
-                                 "train", self.validation_version)
+            frames = load_frames(self.catalog, self.model.cameras, self.partition_version, [roadblock], which,
+                                 "validation", self.validation_version)
             idx = np.arange(len(frames))
             challenging, labels = frames.torch_labels(idx)
-            out.append(prepare(self.model, frames.data.batch(idx), frames.data.future, challenging, labels))
+            out.append(prepare(self.model, self.model.inputs(frames.data, idx), frames.data.future, challenging,
+                               labels))
         return tuple(out)
 
 
@@ -46,26 +47,27 @@ def validation_setup(workdir: Path) -> ValidationSetup:
     """The newest planner of ``workdir``'s catalog and the oracle partition's validation split (written once,
     reused after), with the roadblocks that have a held-out traversal. Test frames are never read."""
     from clap.catalog import Catalog
-    from clap.planner.artifacts import latest_planner, load_planner
-    from clap.train.frames import read_partition, roadblocks_of
-    from clap.train.partition import write_oracle_partition, write_validation_split
+    from clap.partition.frames import read_partition, roadblocks_of
+    from clap.partition.oracle import write_oracle_partition, write_validation_split
+    from clap.planner.artifacts import latest_planner
+    from clap.planner.factory import load_backbone
 
     catalog = Catalog(workdir / "catalog")
     planner = latest_planner(catalog)
     pv = write_oracle_partition(catalog, workdir / "world" / "oracle" / "labels.parquet", "research")
     vv = write_validation_split(catalog, pv, "research")
-    return ValidationSetup(catalog, planner, load_planner(catalog, planner), pv, vv,
+    return ValidationSetup(catalog, planner, load_backbone(catalog, planner), pv, vv,
                            roadblocks_of(read_partition(catalog, pv)))
 
 
 def clap_settings(seed: int):
-    """`clap`'s settings as the presets ship them, at ``seed``."""
+    """`clap`'s settings as the registry ships them, at ``seed``, as research settings (every research knob off)."""
     import dataclasses
 
-    from clap.train.presets import METHOD_SPECS
-    from clap.train.settings import ClapSettings
+    from clap.methods.registry import METHODS
+    from research.engine import ResearchSettings
 
-    return dataclasses.replace(METHOD_SPECS["clap"].settings(ClapSettings()), seed=seed)
+    return dataclasses.replace(METHODS["clap"].settings(ResearchSettings()), seed=seed)
 
 
 def pooled(results: dict, roadblocks: list[str], key: str, j: int, counts: dict[str, int]) -> float:

@@ -1,30 +1,28 @@
 """Research on the validation split: method variants trained on the train role, scored on the held-out traversal.
 
-Each variant is a training recipe (clap.train.methods.METHODS) plus ClapSettings
-overrides; every variant gets the same budget unless its overrides say otherwise.
+Each variant is a training recipe (clap.methods.registry.RECIPES) plus settings overrides in the flat vocabulary of
+the rounds that named them (research.engine.from_flat reads it); every variant gets the same budget unless its
+overrides say otherwise.
 Runs the jobs in worker processes (two at a time), prints hard / normal ADE on the
 validation frames relative to frozen, and, for gated variants, the gate's hit rates.
 Test frames are never read.
 
-Usage: python benchmarks/validation_methods.py --workdir demo_data --variants NAME[,NAME...] [--seeds 0]
-       python benchmarks/validation_methods.py --list
+Usage: python -m research.validation_methods --workdir demo_data --variants NAME[,NAME...] [--seeds 0]
+       python -m research.validation_methods --list
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import platform
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from clap.train.presets import METHOD_SPECS  # noqa: E402  (after the path insert)
+from clap.methods.registry import METHODS
 
 LR = {"lr": 1e-2}
 # the presets round 10 fixed, the baseline rounds 11-14 vary (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h
@@ -44,8 +42,8 @@ _R20_CLAP = {**ROUND14["clap"][1], "stage2_p_a": "trained"}
 ROUND20 = {"clap": ("clap_paper", _R20_CLAP), "soft_prompt_gated": ROUND14["soft_prompt_gated"],
            "clap_no_stage1": ("clap_paper_no_stage1", _R20_CLAP), "clap_random_dir": ("clap_paper_random_dir", _R20_CLAP)}
 VARIANTS: dict[str, tuple[str, dict]] = {
-    # the evaluated methods themselves (clap/train/presets.py), on the run's default budget
-    **{name: (spec.recipe, dict(spec.changes)) for name, spec in METHOD_SPECS.items()
+    # the evaluated methods themselves (clap/methods/registry.py), on the run's default budget
+    **{name: (spec.recipe, dict(spec.changes)) for name, spec in METHODS.items()
        if spec.recipe is not None and not spec.merged},
     "clap_paper": ("clap_paper", {}),
     "soft_prompt": ("soft_prompt", {}),
@@ -163,7 +161,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
        for name in ("clap", "soft_prompt_gated", "clap_no_stage1", "clap_random_dir")},
     # round 22: what the mixture reads (the frozen planner's readout, which has also read the ego status and history;
     # both; the visual rows at the last block), and an L2 penalty on its weights, for the current presets
-    **{f"{name}_{tag}": (METHOD_SPECS[name].recipe, {**dict(METHOD_SPECS[name].changes), **extra})
+    **{f"{name}_{tag}": (METHODS[name].recipe, {**dict(METHODS[name].changes), **extra})
        for tag, extra in {"readout": {"mixture_feature": "readout"},
                           "vreadout": {"mixture_feature": "visual_readout"},
                           "cams": {"mixture_feature": "cameras"}, "cols": {"mixture_feature": "camera_columns"},
@@ -181,20 +179,32 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 }
 
 
+def variant_settings(name: str, seed: int = 0):
+    """The research settings of variant ``name`` at ``seed``."""
+    import dataclasses
+
+    from research.engine import from_flat
+
+    return dataclasses.replace(from_flat(VARIANTS[name][1]), seed=seed)
+
+
 def _run(args):
     import torch
 
     torch.set_num_threads(1)
     from clap.catalog import Catalog
-    from clap.train.jobs import PromptJob, run_job
+    from clap.jobs.run import PromptJob, run_recipe
+    from clap.planner.backbone import require
+    from clap.planner.factory import capabilities
+    from research.engine import ResearchSettings, train_variant
 
-    catalog_root, planner, rb, recipe, overrides, seed, pv, vv, roadblocks = args
-    from clap.train.settings import ClapSettings
-
-    settings = dataclasses.replace(ClapSettings(), **overrides)
+    catalog_root, planner, rb, name, seed, pv, vv, roadblocks = args
+    recipe = None if name == "frozen" else VARIANTS[name][0]
+    settings = ResearchSettings(seed=seed) if recipe is None else variant_settings(name, seed)
+    require(name, settings.needs, planner.kind, capabilities(planner.kind), planner.backbone_hash)
     t0 = time.perf_counter()
-    result = run_job(Catalog(catalog_root), planner, PromptJob(rb, recipe, seed, "train"), settings, pv, vv,
-                     roadblocks, {})
+    result = run_recipe(Catalog(catalog_root), planner, PromptJob(rb, name, seed, "validation"), settings, recipe,
+                        pv, vv, roadblocks, {}, train_variant)
     return result, time.perf_counter() - t0
 
 
@@ -203,9 +213,9 @@ def run_variants(workdir: Path, planner, names: list[str], seeds: list[int], wor
     Returns (outputs keyed by (variant, roadblock, seed) -> (JobResult, seconds), roadblocks, wall seconds)."""
     import multiprocessing
 
-    from clap.train.frames import read_partition, roadblocks_of
-    from clap.train.partition import write_oracle_partition, write_validation_split
     from clap.catalog import Catalog
+    from clap.partition.frames import read_partition, roadblocks_of
+    from clap.partition.oracle import write_oracle_partition, write_validation_split
 
     catalog_root = str(workdir / "catalog")
     catalog = Catalog(catalog_root)
@@ -215,11 +225,11 @@ def run_variants(workdir: Path, planner, names: list[str], seeds: list[int], wor
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; --list shows them")
-    work = [(catalog_root, planner, rb, "frozen", {}, 0, pv, vv, roadblocks) for rb in roadblocks]
     for name in names:
-        recipe, overrides = VARIANTS[name]
-        work += [(catalog_root, planner, rb, recipe, overrides, s, pv, vv, roadblocks) for rb in roadblocks
-                 for s in seeds]
+        variant_settings(name)  # a variant whose overrides do not make settings fails here, before any job
+    work = [(catalog_root, planner, rb, "frozen", 0, pv, vv, roadblocks) for rb in roadblocks]
+    work += [(catalog_root, planner, rb, name, s, pv, vv, roadblocks) for name in names for rb in roadblocks
+             for s in seeds]
     keys = [("frozen", rb, 0) for rb in roadblocks] + [(n, rb, s) for n in names for rb in roadblocks for s in seeds]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -258,7 +268,7 @@ def print_table(outputs, roadblocks, names: list[str], seeds: list[int], planner
         on_h = [totals(outputs, roadblocks, name, s, "hard_gated_on")[1] for s in seeds]
         on_n = [totals(outputs, roadblocks, name, s, "normal_gated_on")[1] for s in seeds]
         gate = "-"
-        if VARIANTS[name][1].get("apply_rule") == "gate":
+        if variant_settings(name).gate is not None:
             gate = f"{np.mean(on_h) / n_hard:.0%} / {np.mean(on_n) / n_norm:.0%}"
         secs = np.mean([outputs[(name, rb, s)][1] for rb in roadblocks for s in seeds])
         norm_rest = np.mean([totals(outputs, rest, name, s, "normal")[0] for s in seeds])

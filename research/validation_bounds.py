@@ -8,7 +8,7 @@ For every roadblock, on its held-out validation traversal:
   frames. That is no method, since it trains on what it scores; it shows how far this optimiser gets a constant
   prompt of this size on these frames when generalisation is not asked of it (an empirical ceiling, not a proof).
 
-Usage: python benchmarks/validation_bounds.py --workdir demo_data [--methods clap,soft_prompt_gated] [--fit-epochs 300]
+Usage: python -m research.validation_bounds --workdir demo_data [--methods clap,soft_prompt_gated] [--fit-epochs 300]
 """
 
 from __future__ import annotations
@@ -17,11 +17,9 @@ import argparse
 import dataclasses
 import os
 import platform
-import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _one_roadblock(args):
@@ -31,42 +29,41 @@ def _one_roadblock(args):
     torch.set_num_threads(1)
     from clap.catalog import Catalog
     from clap.evaluate.predict import predict_frames
-    from clap.planner.artifacts import load_planner
-    from clap.train.frames import load_frames
-    from clap.train.methods import train_method
-    from clap.train.presets import METHOD_SPECS
-    from clap.train.settings import ClapSettings
-    from clap.train.stages import prepare
+    from clap.methods.registry import METHODS
+    from clap.partition.frames import load_frames
+    from clap.planner.factory import load_backbone
+    from clap.train.batching import prepare
+    from research.engine import ResearchSettings, train_variant
 
     catalog_root, planner, rb, methods, fit_epochs, pv, vv = args
     catalog = Catalog(catalog_root)
-    model = load_planner(catalog, planner)
-    base = ClapSettings()
+    model = load_backbone(catalog, planner)
+    base = ResearchSettings()
 
     def inputs_of(frames):
         idx = np.arange(len(frames))
         challenging, codes = frames.torch_labels(idx)
-        return prepare(model, frames.data.batch(idx), frames.data.future, challenging, codes)
+        return prepare(model, model.inputs(frames.data, idx), frames.data.future, challenging, codes)
 
-    train = load_frames(catalog, planner.config, pv, [rb], "train", "train", vv)
-    val = load_frames(catalog, planner.config, pv, [rb], "eval", "train", vv)
+    train = load_frames(catalog, model.cameras, pv, [rb], "train", "validation", vv)
+    val = load_frames(catalog, model.cameras, pv, [rb], "eval", "validation", vv)
     hard, normal = val.challenging, ~val.challenging
     out = {"n_hard": int(hard.sum()), "n_normal": int(normal.sum())}
     frozen = predict_frames(model, val.data, None, base.layer).ade
     out["frozen"] = (frozen[hard].mean(), frozen[normal].mean() if normal.any() else np.nan)
     train_inputs = inputs_of(train)
     for method in methods:
-        spec = METHOD_SPECS[method]
+        spec = METHODS[method]
         settings = spec.settings(base)
-        pair = train_method(model, train_inputs, settings, spec.recipe)
+        pair = train_variant(model, train_inputs, settings, spec.recipe)
         gated = predict_frames(model, val.data, pair, settings.layer).ade
         always = predict_frames(model, val.data, dataclasses.replace(pair, gate=None), settings.layer).ade
         oracle = np.where(hard, always, frozen)
         out[f"{method} gated"] = (gated[hard].mean(), gated[normal].mean() if normal.any() else np.nan)
         out[f"{method} oracle gate"] = (oracle[hard].mean(), oracle[normal].mean() if normal.any() else np.nan)
-    fit_settings = dataclasses.replace(METHOD_SPECS["soft_prompt_gated"].settings(base), apply_rule="always",
-                                       stage2_frames="all", stage1_epochs=0, stage2_epochs=fit_epochs)
-    fit = train_method(model, inputs_of(val), fit_settings, "soft_prompt")
+    fit_settings = dataclasses.replace(METHODS["soft_prompt_gated"].settings(base), gate=None, stage1_epochs=0,
+                                       stage2_epochs=fit_epochs)
+    fit = train_variant(model, inputs_of(val), fit_settings, "soft_prompt")
     fitted = predict_frames(model, val.data, fit, base.layer).ade
     out["fit on val (always on)"] = (fitted[hard].mean(), fitted[normal].mean() if normal.any() else np.nan)
     out["fit on val, oracle gate"] = (fitted[hard].mean(), frozen[normal].mean() if normal.any() else np.nan)
@@ -82,8 +79,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from validation_frames import per_roadblock, pooled as pooled_over
+    from research.validation_frames import per_roadblock, pooled as pooled_over
 
     methods = [m for m in args.methods.split(",") if m]
     setup, results, n_h, n_n, wall = per_roadblock(args.workdir, _one_roadblock, (methods, args.fit_epochs),

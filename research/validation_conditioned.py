@@ -20,29 +20,25 @@ Variants, all starting from the constant prompt:
   also holds 4 attention poolings of the cameras' patch rows at the input, each with a learned query, trained with
   the rest, so the weights can look at a region instead of a fixed pooling.
 
-Usage: python benchmarks/validation_conditioned.py --workdir demo_data --variants const,basis4,rows --seeds 0 --epochs 150
+Usage: python -m research.validation_conditioned --workdir demo_data --variants const,basis4,rows --seeds 0 --epochs 150
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def _one(args):
     import torch
 
     torch.set_num_threads(1)
-    from validation_frames import validation_setup
-
-    from clap.train.stages import _ade
+    from clap.train.batching import trajectory_ade as _ade
+    from research.validation_frames import validation_setup
 
     workdir, rb, variant, seed, epochs = args
     label = variant
@@ -160,7 +156,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--epochs", type=int, default=150)
     args = parser.parse_args()
-    from validation_frames import validation_setup
+    from research.validation_frames import validation_setup
 
     setup = validation_setup(args.workdir)
     variants, seeds = args.variants.split(","), [int(s) for s in args.seeds.split(",")]

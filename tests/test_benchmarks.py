@@ -1,0 +1,59 @@
+"""Every benchmark runs in its --quick mode, so none can rot between the sessions that measure with it."""
+
+from __future__ import annotations
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def test_prefix_cache(capsys):
+    from benchmarks.prefix_cache import main
+
+    main(["--quick"])
+    out = capsys.readouterr().out
+    assert "stage 2, prefix + P_A cached" in out and "Batched vs sequential" in out
+
+
+def test_backbones(capsys):
+    from benchmarks.backbones import main
+
+    main(["--quick"])
+    out = capsys.readouterr().out
+    for name in ("reference", "qwen2_5_vl", "qwen3_vl"):
+        assert f"| {name}" in out
+
+
+def test_vlm_gpu_in_its_cpu_mode(capsys, tmp_path):
+    import json
+
+    from benchmarks.vlm_gpu import main
+
+    main(["--quick", "--out", str(tmp_path / "vlm.json")])
+    doc = json.loads((tmp_path / "vlm.json").read_text())
+    assert set(doc["roadblock_s"]) == {"stage1_uncached", "stage1_cached", "stage2_uncached", "stage2_cached"}
+    assert "stage 2, prefix cached" in capsys.readouterr().out
+
+
+def test_world_planner(capsys, tmp_path):
+    from benchmarks.world_planner import main
+
+    main(["--quick", "--out", str(tmp_path)])
+    assert "whole chain above" in capsys.readouterr().out
+
+
+def test_ingest(capsys):
+    from benchmarks.ingest import main
+
+    main(["--quick"])
+    out = capsys.readouterr().out
+    assert "| flow_rerun |" in out and "| library |" in out
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_clap_table(capsys):
+    from benchmarks.clap_table import main
+
+    main(["--quick", "--methods", "frozen,clap,clap_gated"])
+    out = capsys.readouterr().out
+    assert "| clap |" in out and "per-frame rule" in out

@@ -1,0 +1,177 @@
+"""The research code: every script imports against the product's API, the research settings with their knobs off
+train exactly as the product does, and each knob the rounds tried still does what docs/method.md says it did."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from clap.methods.registry import METHODS
+from clap.methods.settings import GateSettings, MixtureSettings, SettingsError
+from clap.prompting.features import read_feature
+from clap.train.recipes import train_method
+from research.engine import ResearchSettings, from_flat, train_p_a, train_variant
+from tests.planner_fakes import CFG, random_planner, roadblock
+
+RESEARCH = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "research").glob("*.py"))
+FAST = ResearchSettings(m=4, n=4, stage1_epochs=8, stage2_epochs=12, batch_size=24, lr=1e-2, tau=0.5, init_scale=0.1)
+GATED = dataclasses.replace(FAST, gate=GateSettings())
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = random_planner(0, frozen=True)
+    _, inputs = roadblock(model)
+    return model, inputs
+
+
+@pytest.mark.parametrize("name", RESEARCH)
+def test_every_research_module_imports_with_package_imports_only(name):
+    module = importlib.import_module(f"research.{name}")
+    source = Path(module.__file__).read_text()
+    assert "sys.path" not in source, f"research/{name}.py edits sys.path"
+
+
+@pytest.mark.parametrize("method", ["clap", "clap_gated", "soft_prompt_gated", "clap_paper_random_dir"])
+def test_research_settings_with_their_knobs_off_train_as_the_product_does(setup, method):
+    model, inputs = setup
+    spec = METHODS[method]
+    product = train_method(model, inputs, spec.settings(dataclasses.replace(FAST, stage2_epochs=3)), spec.recipe)
+    research = train_variant(model, inputs, spec.settings(dataclasses.replace(FAST, stage2_epochs=3)), spec.recipe)
+    for a, b in zip(product.prompts, research.prompts):
+        assert torch.equal(a, b)
+    assert product.losses == research.losses
+
+
+def test_the_flat_vocabulary_of_the_rounds_reads_as_nested_settings():
+    s = from_flat({"apply_rule": "gate", "gate_threshold": 0.9, "prompt_mixture": 4, "lr": 1e-2})
+    assert s.gate == GateSettings(threshold=0.9) and s.stage2_frames == "all"  # a late gate, as it was then
+    assert s.mixture == MixtureSettings(k=4) and s.mixture_feature == "visual" and s.lr == 1e-2
+    assert from_flat({"apply_rule": "gate", "stage2_frames": "gate_accepted"}).stage2_frames == "gate_accepted"
+    with pytest.raises(SettingsError, match="need apply_rule"):
+        from_flat({"gate_threshold": 0.9})
+    with pytest.raises(SettingsError, match="stage2_threshold"):
+        ResearchSettings(stage2_threshold=0.5)
+    with pytest.raises(SettingsError, match="input prompts"):
+        ResearchSettings(deep_prompt=True, stage2_p_a="trained")
+
+
+def test_stage2_threshold_picks_stage2_frames_but_not_the_deployed_gate(setup):
+    model, inputs = setup
+    strict = dataclasses.replace(FAST, gate=GateSettings(threshold=0.9))
+    wide = dataclasses.replace(strict, stage2_threshold=0.2)
+    for method in ("clap_paper", "soft_prompt"):
+        a, b = train_variant(model, inputs, strict, method), train_variant(model, inputs, wide, method)
+        p = b.gate.probability(b.gate.features(model, inputs.emb, inputs.cache))
+        torch.testing.assert_close(a.gate.weight, b.gate.weight)  # the same gate, deployed at 0.9
+        assert b.gate.threshold == 0.9
+        assert a.losses["stage2_frames"] == [float((p > 0.9).sum())]
+        assert b.losses["stage2_frames"] == [float((p > 0.2).sum())] and (p > 0.2).sum() > (p > 0.9).sum()
+
+
+def test_stage2_on_the_accepted_hard_frames_keeps_every_normal_frame(setup):
+    model, inputs = setup
+    accepted = dataclasses.replace(FAST, gate=GateSettings(threshold=0.9))
+    hard_only = dataclasses.replace(accepted, stage2_frames="gate_accepted_hard")
+    a, b = train_variant(model, inputs, accepted, "clap_paper"), train_variant(model, inputs, hard_only, "clap_paper")
+    on = b.gate.accept(b.gate.features(model, inputs.emb, inputs.cache))
+    assert a.losses["stage2_frames"] == [float(on.sum())]
+    assert b.losses["stage2_frames"] == [float((on & inputs.challenging).sum() + (~inputs.challenging).sum())]
+    assert min(b.losses["reg"]) > 0  # L_reg acts on the normal frames
+
+
+def test_stage1_keep_holds_the_trajectories_with_p_a_alone_near_the_frozen_planners(setup):
+    model, inputs = setup
+    plain = dataclasses.replace(FAST, stage1_epochs=20, lr=3e-2, init_scale=1.0)
+
+    def drift(settings):
+        p_a, _ = train_p_a(model, inputs, settings, seed=1)
+        with torch.no_grad():
+            alone = model.run(inputs.emb, [p_a, torch.zeros(1, settings.n, CFG.d_model)], dropped_prompts=(1,))
+            frozen = model.run(inputs.emb, [])
+        return torch.linalg.norm(alone.trajectory[..., :2] - frozen.trajectory[..., :2], dim=-1).mean().item()
+
+    assert drift(dataclasses.replace(plain, stage1_keep=3.0)) < 0.5 * drift(plain)
+
+
+def test_a_late_gate_is_fitted_after_stage2_on_stage1s_p_a(setup):
+    model, inputs = setup
+    late = dataclasses.replace(GATED, stage2_frames="all", stage2_p_a="trained")
+    pset = train_variant(model, inputs, late, "clap_paper")
+    assert "stage2_frames" not in pset.losses  # stage 2 saw every frame
+    torch.testing.assert_close(pset.gate.prompt, pset.stage1_p_a)
+    assert not torch.allclose(pset.prompts[0][:, :FAST.m], pset.stage1_p_a)  # the lead rows moved on in stage 2
+
+
+def test_the_gate_may_read_the_frozen_visual_rows_or_p_as_own_rows(setup):
+    model, inputs = setup
+    visual = train_variant(model, inputs, dataclasses.replace(GATED, gate_feature="visual"), "soft_prompt")
+    assert visual.gate.feature == "visual" and visual.gate.prompt is None
+    rows = train_variant(model, inputs, dataclasses.replace(GATED, stage1_readout="prompt_rows"), "clap_paper")
+    assert rows.gate.feature == "stage1_prompt_rows"
+    torch.testing.assert_close(rows.gate.prompt, rows.prompts[0])
+
+
+@pytest.mark.parametrize("method", ["clap_paper", "soft_prompt"])
+def test_stage_2_trains_a_deep_p_b_and_leaves_the_planner_frozen(setup, method):
+    model, inputs = setup
+    before = model.weights_hash()
+    pset = train_variant(model, inputs, dataclasses.replace(FAST, stage2_epochs=3, deep_prompt=True), method)
+    assert model.weights_hash() == before
+    rows = FAST.n if method == "clap_paper" else FAST.m + FAST.n
+    assert pset.prompts[-1].shape == (1, model.n_layers, rows, model.d_model)
+    if method == "clap_paper":
+        assert pset.prompts[0].dim() == 3  # P_A stays an input prompt: stage 1 reads block `layer`
+
+
+@pytest.mark.parametrize("feature,block", [("visual", None), ("readout", 1), ("visual_readout", None),
+                                           ("cameras", 1), ("stage1", None)])
+def test_the_mixture_features_the_rounds_tried_are_read_as_stored(setup, feature, block):
+    model, inputs = setup
+    s = dataclasses.replace(FAST, stage2_epochs=2, mixture=MixtureSettings(k=2), mixture_feature=feature,
+                            mixture_layer=block, stage2_p_a="trained")
+    pset = train_variant(model, inputs, s, "clap_paper")
+    layer = FAST.layer if block is None else block
+    assert pset.mixture.layer == layer
+    want = "stage1_suffix" if feature == "stage1" else feature
+    assert pset.mixture.feature == want
+    feats = read_feature(model, inputs.emb, inputs.cache, want, layer, pset.mixture.prompt, pset.mixture.n_reserved)
+    torch.testing.assert_close(pset.mixture.mean, feats.mean(dim=0))
+
+
+def test_the_l2_penalty_holds_the_mixture_weights_back(setup):
+    model, inputs = setup
+    s = dataclasses.replace(FAST, stage2_epochs=20, lr=1e-1, mixture=MixtureSettings(k=4))
+    free = train_variant(model, inputs, s, "soft_prompt").mixture.weight.norm()
+    held = train_variant(model, inputs, dataclasses.replace(s, mixture_l2=10.0), "soft_prompt").mixture.weight
+    assert held.norm() < 0.5 * free
+
+
+def test_normal_consistency_keeps_the_normal_frames_trajectories(setup):
+    model, inputs = setup
+    s = dataclasses.replace(FAST, stage2_epochs=20, lr=5e-2, plan_frames="challenging")
+    kept = dataclasses.replace(s, extra_loss="normal_consistency", extra_weight=5.0)
+    with torch.no_grad():
+        frozen = model.run(inputs.emb, []).trajectory
+
+    def drift(settings):
+        pset = train_variant(model, inputs, settings, "soft_prompt")
+        with torch.no_grad():
+            traj = model.run(inputs.emb, list(pset.prompts)).trajectory
+        normal = ~inputs.challenging
+        return torch.linalg.norm(traj[normal, :, :2] - frozen[normal, :, :2], dim=-1).mean().item()
+
+    assert drift(kept) < drift(s)
+
+
+def test_token_norm_rows_are_as_long_as_the_planners_own_input_rows(setup):
+    model, inputs = setup
+    from research.engine import initial_p_a
+
+    p_a = initial_p_a(model, inputs, dataclasses.replace(FAST, init="token_norm", init_scale=1.0))
+    np.testing.assert_allclose(p_a.norm(dim=-1).numpy(), inputs.emb.suffix.norm(dim=-1).mean().item(), rtol=1e-5)
