@@ -30,7 +30,7 @@ test-fast: $(STAMP)
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 bench: $(STAMP)
-	$(PY) benchmarks/ingest.py
+	$(PY) -m benchmarks.ingest
 
 clean:
 	rm -rf demo_data .prefect .pytest_cache
