@@ -23,10 +23,9 @@ from datetime import datetime, timezone
 
 
 def _backbones():
-    from tests.planner_fakes import tiny_qwen_backbone
-
     from benchmarks.prefix_cache import frozen_random_planner
     from clap.planner.reference import PlannerConfig
+    from tests.planner_fakes import tiny_qwen_backbone
 
     reference = frozen_random_planner(PlannerConfig(front_hw=(32, 64), side_hw=(16, 32)))
     return {"reference (d 64, 3 blocks)": reference,

@@ -445,6 +445,26 @@ def _seeds(n: int) -> tuple[int, ...]:
     return tuple(range(n))
 
 
+def _run_settings(path: Path | None, **flags):
+    """ClapSettings from a YAML file (if any) and the command line's flags, each checked with a one-line error."""
+    import yaml
+
+    from clap.methods.settings import settings_from_dict
+
+    values = {}
+    if path is not None:
+        if not path.is_file():
+            raise ClapError(f"--settings {path} is not a file")
+        values = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(values, dict):
+            raise ClapError(f"{path}: expected a mapping of setting names to values")
+    values.update({k: v for k, v in flags.items() if v is not None})
+    try:
+        return settings_from_dict(values)
+    except ClapError as exc:
+        raise ClapError(f"{path}: {exc}" if path is not None else str(exc)) from None
+
+
 @prompts_app.command("train")
 @cli_errors
 def prompts_train(world: Path = typer.Option(..., "--world", help="World folder (oracle labels, map)."),
@@ -456,21 +476,20 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
                                                     "traversal)."),
                   planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest)."),
                   backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
+                  settings_file: Optional[Path] = typer.Option(None, "--settings", help="YAML mapping of the run's "
+                                                               "settings (clap/methods/settings.py), e.g. "
+                                                               "`stage2_epochs: 200`; every method's changes apply "
+                                                               "on top."),
                   stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs"),
                   stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs")) -> None:
     """One cached job per roadblock x method x seed: train, evaluate on held-out frames, commit both tables."""
-    import dataclasses
-
-    from clap.methods.settings import ClapSettings
     from clap.partition.frames import PROTOCOLS
 
     if protocol not in PROTOCOLS:
         raise ClapError(f"--protocol must be one of {', '.join(PROTOCOLS)}, not {protocol!r}")
     geofence, oracle = _world_files(world)
     ref = _planner(catalog, planner, backbone, model_dir)
-    settings = ClapSettings()
-    overrides = {k: v for k, v in (("stage1_epochs", stage1_epochs), ("stage2_epochs", stage2_epochs)) if v is not None}
-    settings = dataclasses.replace(settings, **overrides)
+    settings = _run_settings(settings_file, stage1_epochs=stage1_epochs, stage2_epochs=stage2_epochs)
     _quiet_prefect()
     from flows.clap import clap_flow
 

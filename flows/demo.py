@@ -8,11 +8,11 @@ from pathlib import Path
 
 from prefect import flow
 
+from clap.methods.registry import DEFAULT_METHODS
+from clap.methods.settings import ClapSettings
 from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pretrain import PlannerSettings
-from clap.methods.registry import DEFAULT_METHODS
-from clap.methods.settings import ClapSettings
 from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS
 from flows.clap import ClapRun, clap_flow

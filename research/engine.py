@@ -18,13 +18,13 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-import torch.nn.functional as F
 
 from clap.methods.settings import ClapSettings, GateSettings, MixtureSettings, SettingsError
 from clap.planner.backbone import Backbone, Capability
 from clap.prompting.features import FRONT_COLUMNS, read_feature, register_feature
 from clap.prompting.gate import Gate
-from clap.train.batching import Config, RoadblockInputs, device_of, frozen_outputs, init_prompt, per_row, run_on, stacked
+from clap.train.batching import (Config, RoadblockInputs, device_of, frozen_outputs, init_prompt, per_row, run_on,
+                                 stacked)
 from clap.train.gate import fit_gate
 from clap.train.recipes import MixtureRead, TrainingParts, train_methods
 from clap.train.stage1 import supcon_step, train_stage1

@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 
-
 def _size(text: str) -> tuple[int, int, int]:
     d, layers, heads = (int(x) for x in text.split("x"))
     return d, layers, heads

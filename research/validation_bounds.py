@@ -21,7 +21,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 
-
 def _one_roadblock(args):
     import numpy as np
     import torch
@@ -79,7 +78,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
-    from research.validation_frames import per_roadblock, pooled as pooled_over
+    from research.validation_frames import per_roadblock
+    from research.validation_frames import pooled as pooled_over
 
     methods = [m for m in args.methods.split(",") if m]
     setup, results, n_h, n_n, wall = per_roadblock(args.workdir, _one_roadblock, (methods, args.fit_epochs),

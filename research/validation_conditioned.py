@@ -32,7 +32,6 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 
-
 def _one(args):
     import torch
 

@@ -20,7 +20,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 
-
 def _fine_tune(model, data, epochs: int, lr: float, seed: int, score, batch_size: int = 8) -> dict:
     """Train a copy of ``model``, every weight, on L_plan (mean xy displacement) over every frame of ``data``;
     ``score(model)`` after a quarter, half and all of the epochs, keyed by epoch."""
@@ -90,7 +89,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
-    from research.validation_frames import per_roadblock, pooled as pooled_over
+    from research.validation_frames import per_roadblock
+    from research.validation_frames import pooled as pooled_over
 
     lrs = [float(x) for x in args.lrs.split(",") if x]
     setup, results, n_h, n_n, wall = per_roadblock(args.workdir, _one_roadblock,

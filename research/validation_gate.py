@@ -19,7 +19,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 
-
 def balanced_accuracy(pred, truth) -> float:
     pred, truth = pred.bool(), truth.bool()
     tpr = (pred & truth).sum().item() / max(truth.sum().item(), 1)

@@ -15,7 +15,6 @@ import argparse
 from pathlib import Path
 
 
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--workdir", type=Path, required=True)

@@ -21,7 +21,6 @@ from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
-
 from clap.methods.registry import METHODS
 
 LR = {"lr": 1e-2}

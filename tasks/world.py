@@ -12,7 +12,6 @@ from clap.sim.presets import WorldPreset
 from clap.version import code_version
 
 
-
 def _code() -> str:
     # this module and everything it imports, found from the import graph (clap/version.py)
     return code_version(__name__)

@@ -74,8 +74,8 @@ QWEN_IDS = dict(image_token_id=259, video_token_id=260, vision_start_token_id=25
 
 def tiny_vlm(family: str, seed: int = 0):
     """A random two-layer VLM of the given family; M-RoPE sections sum to head_dim / 2 = 8."""
-    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, \
-        Qwen3VLForConditionalGeneration
+    from transformers import (Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig,
+                              Qwen3VLForConditionalGeneration)
 
     torch.manual_seed(seed)
     if family == "qwen2_5_vl":

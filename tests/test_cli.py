@@ -140,3 +140,27 @@ def test_prefect_gets_time_to_migrate_a_new_database(monkeypatch):
     monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "45")
     _quiet_prefect()
     assert Settings().server.ephemeral.startup_timeout_seconds == 45  # the user's own setting wins
+
+
+def test_a_settings_file_is_checked_with_one_line_errors(tmp_path):
+    from flows.cli import _run_settings
+
+    good = tmp_path / "good.yaml"
+    good.write_text("stage2_epochs: 200\ngate: {threshold: 0.8}\n")
+    settings = _run_settings(good, stage1_epochs=7)
+    assert (settings.stage1_epochs, settings.stage2_epochs, settings.gate.threshold) == (7, 200, 0.8)
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("stage2_epoch: 200\n")
+    result = invoke("prompts", "train", "--world", tmp_path, "--settings", typo)
+    # the world is checked first; a settings file with a typo on a real world:
+    from clap.errors import ClapError
+
+    with pytest.raises(ClapError, match=r"unknown setting 'stage2_epoch'; did you mean 'stage2_epochs'\?"):
+        _run_settings(typo)
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+    wrong = tmp_path / "wrong.yaml"
+    wrong.write_text("lr: fast\n")
+    with pytest.raises(ClapError, match="setting 'lr' must be a float"):
+        _run_settings(wrong)
+    with pytest.raises(ClapError, match=r"gate.threshold must lie in \(0, 1\)"):
+        _run_settings(None, **{"gate": {"threshold": 2.0}})

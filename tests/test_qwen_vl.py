@@ -15,7 +15,7 @@ from transformers import PreTrainedTokenizerFast
 from clap.planner.backbone import Embedded
 from clap.planner.qwen_vl import LinearTrajectoryDecoder, PromptTokens, QwenVLBackbone, QwenVLEmbedded
 from tests.backbone_checks import check_cached_equals_full, check_prompt_gradients
-from tests.planner_fakes import QWEN_IDS, D, LAYERS, tiny_vlm
+from tests.planner_fakes import LAYERS, QWEN_IDS, D, tiny_vlm
 
 IMAGE, VIDEO = QWEN_IDS["image_token_id"], QWEN_IDS["video_token_id"]
 VISION_START, VISION_END = QWEN_IDS["vision_start_token_id"], QWEN_IDS["vision_end_token_id"]

@@ -4,11 +4,10 @@ split's camera files are removed first, so a read of any of them would fail the 
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import pytest
-
-import dataclasses
 
 from clap.catalog import Catalog
 from clap.errors import ClapError

@@ -17,8 +17,8 @@ import pyarrow as pa
 
 from clap.catalog import Catalog, Lineage
 from clap.hashing import stable_hash
-from clap.planner.artifacts import PlannerRef
 from clap.jobs.run import JobResult, settings_hash
+from clap.planner.artifacts import PlannerRef
 
 
 @dataclass(frozen=True, slots=True)

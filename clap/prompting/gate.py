@@ -10,9 +10,11 @@ gate's threshold.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
+from clap.planner.backbone import Backbone, Embedded
 from clap.prompting.features import read_feature
 
 
@@ -51,6 +53,6 @@ class Gate:
                    float(t["gate_threshold"][0]))
 
     @torch.no_grad()
-    def features(self, model, emb, cache=None) -> torch.Tensor:
+    def features(self, model: Backbone, emb: Embedded, cache: Any = None) -> torch.Tensor:
         """(B, d) the gate's input for frames embedded as ``emb``: only the frame's inputs and the stored P_A."""
         return read_feature(model, emb, cache, self.feature, self.layer, self.prompt, self.n_reserved)

@@ -16,9 +16,11 @@ with the prompt set.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
+from clap.planner.backbone import Backbone, Embedded
 from clap.prompting.features import read_feature
 
 
@@ -44,7 +46,7 @@ class PromptMixture:
         return self.basis.shape[0]
 
     @torch.no_grad()
-    def features(self, model, emb, cache) -> torch.Tensor:
+    def features(self, model: Backbone, emb: Embedded, cache: Any) -> torch.Tensor:
         """(B, d_f) the frames' feature: only the frames' own inputs and the stored P_A."""
         return read_feature(model, emb, cache, self.feature, self.layer, self.prompt, self.n_reserved)
 

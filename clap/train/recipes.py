@@ -24,8 +24,7 @@ from clap.prompting.mixture import PromptMixture
 from clap.prompting.prompt_set import PromptSet
 from clap.train.batching import Config, RoadblockInputs, check_batchable, init_prompt
 from clap.train.gate import fit_gate
-from clap.train.stage1 import (Stage1Step, directions, random_directions, readouts_without_p_b, supcon_step,
-                               train_stage1)
+from clap.train.stage1 import Stage1Step, directions, random_directions, readouts_without_p_b, supcon_step, train_stage1
 from clap.train.stage2 import Stage2Config, Stage2Step, stage2_step, train_stage2
 
 

@@ -23,8 +23,8 @@ import torch.nn.functional as F
 
 from clap.planner.backbone import Backbone, BackboneOutput, Capability, Embedded
 from clap.prompting.mixture import mixed_prompt
-from clap.train.batching import (Config, RoadblockInputs, adam, check_batchable, frozen_outputs, joint_batches,
-                                 per_row, run_on, stacked, summed, trajectory_ade)
+from clap.train.batching import (Config, RoadblockInputs, adam, check_batchable, frozen_outputs, joint_batches, per_row,
+                                 run_on, stacked, summed, trajectory_ade)
 from clap.train.stage1 import readouts_without_p_b
 
 
