@@ -88,3 +88,15 @@ def test_a_missing_or_wrong_model_folder_is_one_line(run, tmp_path):
     refused = invoke("evaluate", "--catalog", catalog, "--backbone", family, "--model-dir", changed,
                      "--out", tmp_path / "r2")
     assert refused.exit_code == 1 and "not the" in refused.output and "its planners row records" in refused.output
+
+
+def test_the_demo_runs_on_a_vlm_folder(tmp_path):
+    model_dir = write_tiny_vlm("qwen2_5_vl", tmp_path / "model")
+    result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--quick", "--methods", "frozen,clap",
+                    "--backbone", "qwen2_5_vl", "--model-dir", model_dir, *SIZES)
+    assert result.exit_code == 0, result.output
+    # the diagnostics run on the VLM too; its weights are never trained, so there is no fine-tuned bound
+    assert "roadblock probe" in result.output and "not measured" in result.output
+    cat = Catalog(tmp_path / "demo" / "catalog")
+    assert set(cat.read_table("planners").to_pandas().kind) == {"qwen2_5_vl"}
+    assert set(cat.read_table("predictions").to_pandas().split) == {"pretrain", "trainval", "test"}

@@ -108,3 +108,22 @@ def test_a_gated_frame_conditioned_prompt_trains_on_qwen(setup):
     pset = train_method(model, inputs, settings, "clap_paper")
     assert pset.gate.feature == "stage1_suffix" and pset.mixture.feature == "camera_columns"
     assert pset.prompts[0].shape == (1, FAST.m + FAST.n, D)
+
+
+def test_a_users_decoder_loads_by_its_tensors_and_a_wrong_one_is_one_line(tmp_path):
+    from clap.errors import ClapError
+    from clap.planner.qwen_planner import check_model_dir, decoder_from_state, make_decoder
+    from clap.planner.qwen_vl import LinearTrajectoryDecoder, MLPTrajectoryDecoder
+
+    linear, mlp = make_decoder(D, 4, 0), make_decoder(D, 4, 16)
+    assert isinstance(decoder_from_state(linear.state_dict(), D, 4, "f"), LinearTrajectoryDecoder)
+    back = decoder_from_state(mlp.state_dict(), D, 4, "f")
+    assert isinstance(back, MLPTrajectoryDecoder) and back.hidden.out_features == 16
+    with pytest.raises(ClapError, match="does not fit this model's 8 query rows"):
+        decoder_from_state(mlp.state_dict(), D, 8, "decoder.safetensors")
+    with pytest.raises(ClapError, match="expected a trajectory decoder's tensors"):
+        decoder_from_state({"w": torch.zeros(1)}, D, 4, "decoder.safetensors")
+    with pytest.raises(ClapError, match="not a folder"):
+        check_model_dir(tmp_path / "missing", "qwen2_5_vl")
+    with pytest.raises(ClapError, match="holds no config.json"):
+        check_model_dir(tmp_path, "qwen2_5_vl")
