@@ -7,7 +7,7 @@
    background load slows every variant alike; ratios are from the same run.
 2. `train_method(..., "clap_paper")` with ClapSettings() (the paper's recipe: 50 + 100 epochs, m = n = 50) on
    a roadblock-sized input (80 frames, default PlannerConfig, random frozen weights), and three seeds run one
-   after another vs `train_method_batched` (one batched forward per step for all three).
+   after another vs `train_methods` (one batched forward per step for all three).
 
 Goals (CLAP issue): cached step >= 3x faster than uncached at 256 visual tokens; one roadblock's clap_paper
 run <= 20 s on 2 cores.

@@ -99,7 +99,7 @@ datasets:
   planners:
     kind: table
     description: Frozen backbones, one row per trained weights file, with what rebuilds each (clap.planner.factory).
-    producer: flows.planner.pretrain_flow / tasks.planner.pretrain
+    producer: flows.planner.pretrain_flow / tasks.planner.pretrain; flows.planner.vlm_planner_flow / tasks.vlm.pretrain_vlm
     partition_by: []
     columns:
       - {name: backbone_hash, type: string, nullable: false, doc: "hash of every weight of the backbone (a VLM's and its decoder's)"}
@@ -119,12 +119,12 @@ datasets:
   planner_weights:
     kind: files
     description: Planner weights as safetensors (config and hash in the planners table).
-    producer: tasks.planner.pretrain
+    producer: tasks.planner.pretrain, tasks.vlm.pretrain_vlm
 
   predictions:
     kind: table
     description: Per-sample planner predictions with ADE@4s and FDE@4s against the human future.
-    producer: tasks.planner.predict
+    producer: tasks.frozen.predict
     partition_by: [split]
     columns:
       - {name: token, type: string, nullable: false}
@@ -140,7 +140,7 @@ datasets:
   planner_diagnostics:
     kind: table
     description: The frozen planner as a target for CLAP, on the test frames of the scenario roadblocks.
-    producer: tasks.planner.diagnose
+    producer: tasks.frozen.diagnose
     partition_by: []
     columns:
       - {name: backbone_hash, type: string, nullable: false}
@@ -172,7 +172,7 @@ datasets:
   prompts:
     kind: table
     description: One trained prompt set per scope (roadblock or merged), method, seed and protocol (the deployable artefact and its metadata).
-    producer: tasks.clap.commit
+    producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
     partition_by: [protocol, method]
     columns:
       - {name: roadblock_id, type: string, nullable: false, doc: "the roadblock, or __merged__ for one prompt over every roadblock"}
@@ -200,7 +200,7 @@ datasets:
   evaluation:
     kind: table
     description: ADE@4s / FDE@4s per method, roadblock, frame subset and seed on held-out frames (prompts never see them).
-    producer: tasks.clap.commit
+    producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
     partition_by: [split, method]
     columns:
       - {name: method, type: string, nullable: false}

@@ -277,9 +277,10 @@ BackboneOpt = typer.Option("reference", "--backbone", help="reference (trained h
 ModelDirOpt = typer.Option(None, "--model-dir", help="Local folder of a saved Hugging Face VLM (weights, tokenizer, "
                                                      "image processor); nothing is downloaded.")
 FindBackboneOpt = typer.Option(None, "--backbone", help="Use the newest planner of this kind (default: the newest).")
-FrontSizeOpt = typer.Option(None, "--front-size", help="VLM input size of CAM_F0 as HxW (multiples of the vision "
-                                                       "tower's patch x merge; default 224x448).")
-SideSizeOpt = typer.Option(None, "--side-size", help="VLM input size of CAM_L0/R0/B0 as HxW (default 112x224).")
+FrontSizeOpt = typer.Option(None, "--front-size", help="VLM input size of CAM_F0 as HxW, multiples of the vision "
+                                                       "tower's patch x merge (default 8 x 16 of them: 224x448 for "
+                                                       "Qwen2.5-VL, 256x512 for Qwen3-VL).")
+SideSizeOpt = typer.Option(None, "--side-size", help="VLM input size of CAM_L0/R0/B0 as HxW (default 4 x 8 of them).")
 
 
 def _size(text: str | None, option: str) -> tuple[int, int] | None:
@@ -322,6 +323,14 @@ def _check_backbone(backbone: str, model_dir: Path | None) -> str | None:
     return str(check_model_dir(model_dir, backbone))
 
 
+def _vlm_only(folder: str | None, **options) -> None:
+    """Refuse options that only a VLM backbone reads when the reference planner is asked for."""
+    given = [name for name, value in options.items() if value is not None]
+    if folder is None and given:
+        flags = ", ".join("--" + name.replace("_", "-") for name in given)
+        raise ClapError(f"{flags}: for a VLM backbone (--backbone qwen2_5_vl or qwen3_vl), not the reference planner")
+
+
 def _planner(catalog: str, backbone_hash: str | None, backbone: str | None, model_dir: Path | None):
     """The planner a command runs: the newest (of ``backbone``, or with ``backbone_hash``), its VLM read from
     ``model_dir`` when given (the load checks it holds the same weights)."""
@@ -351,8 +360,7 @@ def planner_train(world: Path = typer.Option(..., "--world", help="World folder 
     folder and train only its trajectory decoder on the world's cameras."""
     geofence, _ = _world_files(world)
     folder = _check_backbone(backbone, model_dir)
-    if decoder is not None and folder is None:
-        raise ClapError("--decoder is for a VLM backbone")
+    _vlm_only(folder, decoder=decoder, front_size=front_size, side_size=side_size, epochs=epochs)
     _quiet_prefect()
     if folder is None:
         from flows.planner import pretrain_flow
@@ -451,18 +459,18 @@ def _run_settings(path: Path | None, **flags):
 
     from clap.methods.settings import settings_from_dict
 
-    values = {}
+    settings = settings_from_dict({})
     if path is not None:
         if not path.is_file():
             raise ClapError(f"--settings {path} is not a file")
         values = yaml.safe_load(path.read_text()) or {}
         if not isinstance(values, dict):
             raise ClapError(f"{path}: expected a mapping of setting names to values")
-    values.update({k: v for k, v in flags.items() if v is not None})
-    try:
-        return settings_from_dict(values)
-    except ClapError as exc:
-        raise ClapError(f"{path}: {exc}" if path is not None else str(exc)) from None
+        try:
+            settings = settings_from_dict(values)
+        except ClapError as exc:
+            raise ClapError(f"{path}: {exc}") from None
+    return settings_from_dict({k: v for k, v in flags.items() if v is not None}, settings)
 
 
 @prompts_app.command("train")
@@ -560,6 +568,7 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
 
     chosen, seed_list = _methods(methods), _seeds(seeds)
     folder = _check_backbone(backbone, model_dir)
+    _vlm_only(folder, front_size=front_size, side_size=side_size)
     budgets = {}
     if folder is not None:
         budgets = {"backbone": backbone, "model_dir": folder,

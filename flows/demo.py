@@ -58,5 +58,6 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     diagnostics = diagnose_flow(catalog, planner, oracle, geofence, settings)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress)
     figure_method = "clap" if "clap" in methods else methods[-1]
-    evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method)
+    evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method,
+                                   planner.backbone_hash)
     return DemoRun(world, catalog, ingests, planner, diagnostics, clap, str(evaluation.markdown), evaluation.means)

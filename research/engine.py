@@ -278,8 +278,9 @@ def train_variants(model: Backbone, inputs: RoadblockInputs, settings_list: list
     check_batchable(settings_list, RESEARCH_SHARED + ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size",
                                                       "layer", "stage2_p_a", "mixture"))
     first = settings_list[0]
-    if first.mixture is not None and not 0 <= getattr(first, "mixture_block", first.layer) < model.n_layers:
-        raise SettingsError(f"mixture_layer {first.mixture_block} outside the planner's blocks 0..{model.n_layers - 1}")
+    block = getattr(first, "mixture_block", first.layer)
+    if first.mixture is not None and not 0 <= block < model.n_layers:
+        raise SettingsError(f"mixture_layer {block} outside the planner's blocks 0..{model.n_layers - 1}")
     parts = research_parts()
     psets = train_methods(model, inputs, settings_list, recipe, parts)
     out = []

@@ -164,3 +164,25 @@ def test_a_settings_file_is_checked_with_one_line_errors(tmp_path):
         _run_settings(wrong)
     with pytest.raises(ClapError, match=r"gate.threshold must lie in \(0, 1\)"):
         _run_settings(None, **{"gate": {"threshold": 2.0}})
+    for text, expected in (("dir_margin: x\n", "setting 'dir_margin' must be a float"),
+                           ("gate: {threshold: x}\n", "setting 'gate.threshold' must be a float"),
+                           ("mixture: {k: '4'}\n", "setting 'mixture.k' must be a int"),
+                           ("mixture: 4\n", "setting 'mixture' must be a mapping")):
+        wrong.write_text(text)
+        with pytest.raises(ClapError, match=expected):
+            _run_settings(wrong)
+    # a bad flag beside a good file names the flag, not the file
+    with pytest.raises(ClapError, match="^m >= 1"):
+        _run_settings(good, m=0)
+
+
+def test_vlm_options_are_refused_for_the_reference_planner(tmp_path):
+    world = tmp_path / "world"
+    (world / "maps").mkdir(parents=True)
+    (world / "oracle").mkdir()
+    (world / "maps" / "roadblocks.geojson").write_text("{}")
+    (world / "oracle" / "labels.parquet").write_text("")
+    result = invoke("planner", "train", "--world", world, "--catalog", tmp_path / "c", "--front-size", "224x448")
+    assert result.exit_code == 1 and "--front-size: for a VLM backbone" in result.output
+    result = invoke("planner", "train", "--world", world, "--backbone", "qwen2_5_vl")
+    assert result.exit_code == 1 and "pass --model-dir" in result.output

@@ -11,7 +11,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 LIB_FILES = sorted((REPO / "clap").rglob("*.py"))
-FORBIDDEN_IMPORTS = ("prefect", "tasks", "flows")
+FORBIDDEN_IMPORTS = ("prefect", "tasks", "flows", "research", "benchmarks")
 
 
 def _imports(tree: ast.AST) -> list[tuple[int, str]]:
@@ -115,6 +115,16 @@ def test_the_layer_check_catches_an_upward_import(tmp_path):
     bad.parent.mkdir(parents=True)
     bad.write_text("def f():\n    from clap.evaluate.predict import predict_frames\n")
     assert "clap.evaluate.predict" in _imported_names(bad, "clap.train.x", REPO)
+
+
+def test_the_product_never_imports_research_or_benchmarks():
+    """research/ keeps how the methods were chosen; the product (clap, tasks, flows) must run without it."""
+    offenders = []
+    for path in sorted([*(REPO / "tasks").glob("*.py"), *(REPO / "flows").glob("*.py")]):
+        for line, name in _imports(ast.parse(path.read_text())):
+            if name.split(".")[0] in ("research", "benchmarks"):
+                offenders.append(f"{path.relative_to(REPO)}:{line} imports {name}")
+    assert not offenders, "\n".join(offenders)
 
 
 def test_clap_never_imports_prefect_or_upper_layers():

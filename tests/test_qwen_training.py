@@ -127,3 +127,25 @@ def test_a_users_decoder_loads_by_its_tensors_and_a_wrong_one_is_one_line(tmp_pa
         check_model_dir(tmp_path / "missing", "qwen2_5_vl")
     with pytest.raises(ClapError, match="holds no config.json"):
         check_model_dir(tmp_path, "qwen2_5_vl")
+
+
+def test_camera_sizes_default_to_the_models_patch_grid_and_others_are_refused():
+    from clap.errors import ClapError
+    from clap.planner.qwen_inputs import QwenTemplate
+
+    assert QwenTemplate().resolved(28).cameras == CameraSizes((224, 448), (112, 224))  # Qwen2.5-VL's 14 x 2
+    assert QwenTemplate().resolved(32).cameras == CameraSizes((256, 512), (128, 256))  # Qwen3-VL's 16 x 2
+    with pytest.raises(ClapError, match="not a multiple of this model's 32-pixel"):
+        QwenTemplate(side_hw=(112, 224)).resolved(32)
+    with pytest.raises(ClapError, match="not set yet"):
+        QwenTemplate().cameras
+
+
+def test_a_loaded_prompt_set_moves_to_the_backbones_device_whole(setup):
+    model, _, inputs = setup
+    spec = METHODS["clap_gated"]
+    pset = train_method(model, inputs, spec.settings(FAST), spec.recipe)
+    moved = pset.to("cpu")
+    assert all(torch.equal(a, b) for a, b in zip(moved.prompts, pset.prompts))
+    assert moved.gate.prompt.device.type == "cpu" and moved.mixture.basis.device.type == "cpu"
+    assert moved.gate.threshold == pset.gate.threshold and moved.mixture.feature == pset.mixture.feature

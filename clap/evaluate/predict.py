@@ -39,6 +39,8 @@ def predict_frames(model: Backbone, data: PlannerData, pset: PromptSet | None, l
                    notice: dict[str, list[str]] | None = None, batch_size: int = 256) -> Predictions:
     """Every frame with ``pset``'s prompts spliced in (None: none), or with its roadblock's notice words."""
     order, trajs, reads, applied = [], [], [], []
+    if pset is not None:  # a file loads on the CPU; the backbone's rows may be elsewhere
+        pset = pset.to(next(model.parameters()).device)
     for idx in _chunks(data, batch_size, notice is not None):
         words = None if notice is None else [notice.get(data.roadblock_ids[i], []) for i in idx]
         batch = model.inputs(data, idx, words)

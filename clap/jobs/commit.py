@@ -34,9 +34,7 @@ def _prompt_rows(results: list[JobResult], planner: PlannerRef, partition_versio
         rows.append({
             "roadblock_id": r.job.scope, "method": r.job.method, "seed": r.job.seed, "protocol": r.job.protocol,
             "m": settings["m"], "n": settings["n"], "layer": settings["layer"],
-            # what h is read from: the suffix rows after P_B (settings written by research code may say otherwise)
-            "readout": "suffix" if settings.get("stage1_readout", "suffix") == "suffix" else
-                       "suffix; stage 1 and gate: P_A rows",
+            "readout": "suffix",  # every shipped method reads h from the suffix rows after P_B
             "backbone_hash": planner.backbone_hash, "partition_version": partition_version,
             "settings_hash": settings_hash(r.settings_json), "settings_json": r.settings_json,
             "n_train_frames": r.n_train_frames, "train_losses_json": r.train_losses_json,

@@ -117,15 +117,23 @@ def settings_from_dict(values: dict[str, Any], base: ClapSettings = ClapSettings
         if key in _NESTED and isinstance(value, dict):
             nested = _NESTED[key]
             current = getattr(base, key) or nested()
-            known = {f.name for f in dataclasses.fields(nested)}
-            unknown = sorted(set(value) - known)
+            known = {f.name: getattr(nested(), f.name) for f in dataclasses.fields(nested)}
+            unknown = sorted(set(value) - set(known))
             if unknown:
                 raise SettingsError(f"unknown setting {key}.{unknown[0]}; {key} has {sorted(known)}")
+            for name, v in value.items():
+                _check_type(f"{key}.{name}", v, known[name])
             value = dataclasses.replace(current, **value)
+        elif key in _NESTED and value is not None and not isinstance(value, _NESTED[key]):
+            raise SettingsError(f"setting {key!r} must be a mapping of its fields or null, got {value!r}")
         else:
-            _check_type(key, value, getattr(base, key))
+            _check_type(key, value, _OPTIONAL_NUMBERS.get(key, getattr(base, key)))
         changes[key] = value
     return dataclasses.replace(base, **changes)
+
+
+# fields whose default is None but whose value, when given, is a number
+_OPTIONAL_NUMBERS = {"dir_margin": 0.0}
 
 
 def _check_type(key: str, value: Any, default: Any) -> None:

@@ -53,7 +53,7 @@ def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
     table = pa.concat_tables([_prediction_rows(data, traj, split, ref.backbone_hash, "frozen", 0),
                               _prediction_rows(data, cv, split, ref.backbone_hash, "constant_velocity", 0)])
     lineage = dataclasses.replace(
-        lineage_of("tasks.planner.predict", catalog, code, ref.backbone_hash, ("samples", "frames", "planners")),
+        lineage_of("tasks.frozen.predict", catalog, code, ref.backbone_hash, ("samples", "frames", "planners")),
         partition={"split": split})
     return catalog.write_table("predictions", table, lineage, replace_where={"split": split})
 
@@ -101,7 +101,7 @@ def diagnose_planner(catalog: Catalog, ref: PlannerRef, oracle_path: str | Path,
         metrics["finetune_hard_ade"] = float(a[challenging].mean())
         metrics["finetune_normal_ade"] = float(a[~challenging].mean())
         metrics["finetune_hard_reduction"] = 1 - metrics["finetune_hard_ade"] / metrics["hard_ade"]
-    lineage = lineage_of("tasks.planner.diagnose", catalog, code, stable_hash(dataclasses.asdict(settings.finetune)),
+    lineage = lineage_of("tasks.frozen.diagnose", catalog, code, stable_hash(dataclasses.asdict(settings.finetune)),
                          ("predictions", "planners"), oracle=str(oracle_path))
     catalog.write_table("planner_diagnostics", pa.table({"backbone_hash": [ref.backbone_hash],
                                                          "metrics_json": [json.dumps(metrics, sort_keys=True)]}),

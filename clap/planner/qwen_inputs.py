@@ -7,12 +7,14 @@ Every frame becomes (see ``clap.planner.qwen_vl`` for the layout the adapter rea
     [command, speed, acceleration, history as text, the notice if any, padding] [queries] -> suffix
 
 The four cameras (CAM_F0, CAM_L0, CAM_R0, CAM_B0) are the images the world's loader decoded, at the sizes the
-template names (multiples of the vision tower's patch x merge, so the processor resizes nothing). The text after the
+template names: multiples of the vision tower's patch x merge (28 for Qwen2.5-VL, 32 for Qwen3-VL), so the processor
+resizes nothing; by default 8 x 16 and 4 x 8 of those units (224x448 and 112x224 for Qwen2.5-VL). The text after the
 slot is padded to a fixed number of tokens, so every frame has the same length and a batch needs no padding mask.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -31,8 +33,9 @@ SLOT_TOKEN, QUERY_TOKEN = "<|clap_prompt|>", "<|traj_query|>"
 class QwenTemplate:
     """How a frame becomes tokens and pixels; recorded in the planners row, so a load rebuilds the same inputs."""
 
-    front_hw: tuple[int, int] = (224, 448)
-    side_hw: tuple[int, int] = (112, 224)
+    # camera sizes in pixels; None: sized from the model's patch x merge when the decoder is trained (``resolved``)
+    front_hw: tuple[int, int] | None = None
+    side_hw: tuple[int, int] | None = None
     system: str = "You drive the ego vehicle. Plan its path for the next 4 seconds."
     # text after the slot, padded to this many tokens (the notice included); None: sized when the decoder is trained,
     # from the longest text of the pretraining frames with the longest notice
@@ -43,22 +46,37 @@ class QwenTemplate:
         if (self.suffix_tokens is not None and self.suffix_tokens < 1) or self.n_queries < 1:
             raise ClapError("the template needs suffix_tokens >= 1 (or None) and n_queries >= 1")
 
+    def resolved(self, unit: int) -> "QwenTemplate":
+        """The template with its camera sizes filled in from the vision tower's ``unit`` (patch x merge) pixels, and
+        checked to be multiples of it (the processor would resize anything else)."""
+        front = tuple(self.front_hw) if self.front_hw is not None else (8 * unit, 16 * unit)
+        side = tuple(self.side_hw) if self.side_hw is not None else (4 * unit, 8 * unit)
+        for name, (h, w) in (("front", front), ("side", side)):
+            if h % unit or w % unit:
+                raise ClapError(f"the {name} camera size {h}x{w} is not a multiple of this model's {unit}-pixel "
+                                f"patch x merge; its image processor would resize it (use e.g. {8 * unit}x{16 * unit})")
+        return dataclasses.replace(self, front_hw=front, side_hw=side)
+
     @property
     def cameras(self) -> CameraSizes:
+        if self.front_hw is None or self.side_hw is None:
+            raise ClapError("the template's camera sizes are not set yet (the decoder's training sets them)")
         return CameraSizes(tuple(self.front_hw), tuple(self.side_hw))
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
+def notice_text(words: list[str] | None) -> str:
+    """The notice as the frame's text carries it ("" without one)."""
+    return " Notice: " + " ".join(w.replace("_", " ") for w in words) + "." if words else ""
+
+
 def suffix_text(command: int, ego: np.ndarray, history: np.ndarray, notice: list[str] | None) -> str:
     """The frame's ego status as text, numbers at fixed widths (``ego``: vx, vy, ax, ay; ``history``: (4, 3))."""
     past = " ".join(f"({x:+06.1f},{y:+05.1f})" for x, y, _ in history)
-    text = (f"\nCommand: {COMMANDS[int(command)]}. Speed {ego[0]:+05.1f} m/s, lateral {ego[1]:+05.1f} m/s, "
-            f"acceleration {ego[2]:+05.1f} m/s2. Past path (m): {past}.")
-    if notice:
-        text += " Notice: " + " ".join(w.replace("_", " ") for w in notice) + "."
-    return text
+    return (f"\nCommand: {COMMANDS[int(command)]}. Speed {ego[0]:+05.1f} m/s, lateral {ego[1]:+05.1f} m/s, "
+            f"acceleration {ego[2]:+05.1f} m/s2. Past path (m): {past}." + notice_text(notice))
 
 
 class QwenFrameEncoder:
@@ -101,7 +119,7 @@ class QwenFrameEncoder:
 
     def longest_suffix(self, data: PlannerData, notices: list[list[str]]) -> int:
         """The most tokens any frame's text after the slot takes, with the longest of ``notices`` (or none)."""
-        longest_notice = max(notices, key=lambda w: len(self._ids(" ".join(w))), default=None)
+        longest_notice = max(notices, key=lambda w: len(self._ids(notice_text(w))), default=None)
         return max(len(self._suffix_ids(data, i, longest_notice)) for i in range(len(data)))
 
     def __call__(self, data: PlannerData, idx, notice: list[list[str]] | None = None) -> dict[str, torch.Tensor]:

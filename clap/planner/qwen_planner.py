@@ -196,8 +196,9 @@ def train_decoder(catalog: Catalog, family: str, model_dir: str | Path, settings
         decoder = make_decoder(d_model, n_queries, settings.decoder_hidden)
     t0 = time.perf_counter()
     losses: list[float] = []
-    data = load_split(catalog, "pretrain", settings.template.cameras, show_progress=show_progress)
-    template = settings.template
+    unit = int(getattr(parts.image_processor, "patch_size", 14)) * int(getattr(parts.image_processor, "merge_size", 2))
+    template = settings.template.resolved(unit)
+    data = load_split(catalog, "pretrain", template.cameras, show_progress=show_progress)
     if template.suffix_tokens is None:
         encoder = QwenFrameEncoder(parts.image_processor, parts.tokenizer, template, parts.tokens)
         longest = encoder.longest_suffix(data, list(notices))
@@ -212,7 +213,7 @@ def train_decoder(catalog: Catalog, family: str, model_dir: str | Path, settings
                                                                   "query": parts.tokens.query},
               "decoder_hidden": decoder.hidden.out_features if hasattr(decoder, "hidden") else 0,
               "dtype": settings.dtype}
-    lineage = lineage_of("tasks.planner.pretrain", catalog, code, stable_hash(dataclasses.asdict(settings)),
+    lineage = lineage_of("tasks.vlm.pretrain_vlm", catalog, code, stable_hash(dataclasses.asdict(settings)),
                          ("samples", "frames"), n_samples=len(data), model_dir=str(path),
                          decoder_file=str(decoder_file) if decoder_file else None, **training_machine())
     n_parameters = sum(p.numel() for p in backbone.parameters())

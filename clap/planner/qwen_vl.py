@@ -326,8 +326,8 @@ class QwenVLBackbone(nn.Module):
         if not 0 <= layer < self.n_layers:
             raise ValueError(f"layer {layer} outside 0..{self.n_layers - 1}")
         if any(p.dim() != 3 for p in prompts or []):
-            raise ValueError("the Qwen-VL adapter takes input prompts (B, r, d) only; deep prompts (one set of rows "
-                             "per block, ClapSettings.deep_prompt) are implemented for the reference planner")
+            raise ValueError("the Qwen-VL adapter takes input prompts (B, r, d) only: deep prompts (one set of rows per "
+                             "block, Capability.DEEP_PROMPTS) are the reference planner's")
         prompts = [p.expand(b, -1, -1) if p.shape[0] == 1 else p for p in (prompts or [])]
         for i in (*masked_prompts, *dropped_prompts):
             if not 0 <= i < len(prompts):

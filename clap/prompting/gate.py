@@ -9,6 +9,7 @@ gate's threshold.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,12 @@ class Gate:
     prompt: torch.Tensor | None = None  # the P_A a stage-1 feature is read with (1, m, d)
     n_reserved: int = 0  # rows of P_B reserved (left out, positions kept) behind P_A when reading
     threshold: float = 0.5  # accept a frame when p(challenging) exceeds it
+
+    def to(self, device: torch.device | str) -> "Gate":
+        """The gate with its tensors on ``device`` (where the backbone reads the frames)."""
+        return dataclasses.replace(self, weight=self.weight.to(device), bias=self.bias.to(device),
+                                   mean=self.mean.to(device), std=self.std.to(device),
+                                   prompt=None if self.prompt is None else self.prompt.to(device))
 
     def probability(self, features: torch.Tensor) -> torch.Tensor:
         z = (features.float() - self.mean) / self.std

@@ -15,6 +15,7 @@ with the prompt set.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +41,12 @@ class PromptMixture:
     feature: str = "camera_columns"  # a registered frame feature (clap/prompting/features.py)
     prompt: torch.Tensor | None = None  # the P_A a stage-1 feature is read with (1, m, d)
     n_reserved: int = 0  # rows of P_B reserved (left out, positions kept) behind P_A when reading
+
+    def to(self, device: torch.device | str) -> "PromptMixture":
+        """The mixture with its tensors on ``device`` (where the backbone reads the frames)."""
+        return dataclasses.replace(self, weight=self.weight.to(device), basis=self.basis.to(device),
+                                   mean=self.mean.to(device), std=self.std.to(device),
+                                   prompt=None if self.prompt is None else self.prompt.to(device))
 
     @property
     def k(self) -> int:

@@ -7,6 +7,7 @@ the method has them, and stage 1's own P_A when stage 2 trained it on.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 from dataclasses import dataclass, field
@@ -40,6 +41,16 @@ class PromptSet:
     def __post_init__(self) -> None:
         if len(self.prompts) not in (1, 2):
             raise ValueError(f"a prompt set holds one prompt or a pair (P_A, P_B), got {len(self.prompts)}")
+
+    def to(self, device: torch.device | str) -> "PromptSet":
+        """The set with every tensor on ``device``: a file loads on the CPU, a backbone may read frames elsewhere."""
+        def move(t):
+            return None if t is None else t.to(device)
+
+        return dataclasses.replace(self, prompts=tuple(p.to(device) for p in self.prompts), d_star=move(self.d_star),
+                                   gate=None if self.gate is None else self.gate.to(device),
+                                   mixture=None if self.mixture is None else self.mixture.to(device),
+                                   stage1_p_a=move(self.stage1_p_a))
 
 
 def prompt_bytes(pset: PromptSet) -> bytes:

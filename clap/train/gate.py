@@ -21,8 +21,8 @@ def fit_gate(features: torch.Tensor, challenging: torch.Tensor, feature: str, l2
     # balanced: each class weighs half, so a roadblock that is mostly challenging does not learn "always on"
     w_pos, w_neg = 0.5 / y.mean(), 0.5 / (1 - y.mean())
     sample_w = torch.where(y > 0, w_pos, w_neg)
-    weight = torch.zeros(z.shape[1], requires_grad=True)
-    bias = torch.zeros((), requires_grad=True)
+    weight = torch.zeros(z.shape[1], requires_grad=True, device=z.device)
+    bias = torch.zeros((), requires_grad=True, device=z.device)
     opt = torch.optim.LBFGS([weight, bias], lr=1.0, max_iter=steps, line_search_fn="strong_wolfe")
 
     def closure():
