@@ -141,6 +141,17 @@ class Catalog:
             latest = DeltaTable(uri, storage_options=self.storage_options or None).version()
             raise CatalogError(f"dataset {name!r} has no version {version} (latest is {latest}): {exc}") from None
 
+    def _check_schema(self, name: str, table: DeltaTable, spec: DatasetSpec) -> None:
+        """A table written under another declaration of its columns cannot be read or extended as declared now."""
+        stored = {f.name for f in table.schema().fields}
+        missing, extra = sorted(set(spec.column_names) - stored), sorted(stored - set(spec.column_names))
+        if missing or extra:
+            change = "; ".join(part for part in (f"lacks {', '.join(missing)}" if missing else "",
+                                                 f"has {', '.join(extra)} no longer declared" if extra else "") if part)
+            raise CatalogError(f"table {name!r} at {self.table_uri(name)} was written with other columns than "
+                               f"data_catalog/catalog.yaml declares ({change}): the catalog predates this version of "
+                               "clap; write a new catalog (another --catalog or --workdir) or remove this one")
+
     def version(self, name: str) -> int | None:
         """Latest committed version, or None when the table was never written."""
         table = self._delta(name)
@@ -178,6 +189,9 @@ class Catalog:
             if unknown:
                 raise CatalogError(f"dataset {name!r}: replace_where names undeclared columns {sorted(unknown)}")
             predicate = " AND ".join(f"{k} = '{_sql_str(v)}'" for k, v in sorted(replace_where.items()))
+        existing = self._delta(name)
+        if existing is not None:
+            self._check_schema(name, existing, spec)
         commit_id = uuid.uuid4().hex
         try:
             self._write_delta(name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage,
@@ -267,7 +281,11 @@ class Catalog:
         filter: pads.Expression | None = None,
     ) -> pa.Table:
         spec = self._table_spec(name)
-        table = self.scan(name, version).to_table(columns=columns, filter=filter)
+        delta = self._delta(name, version)
+        if delta is None:
+            raise CatalogError(f"dataset {name!r} has not been written yet under {self.root}")
+        self._check_schema(name, delta, spec)
+        table = delta.to_pyarrow_dataset().to_table(columns=columns, filter=filter)
         wanted = columns or list(spec.column_names)
         return table.select(wanted).cast(pa.schema([spec.schema.field(c) for c in wanted]))
 

@@ -300,3 +300,24 @@ def test_write_returns_the_version_of_its_own_commit(cat):
     versions = [cat.write_table("events", rows("a", [k]), lineage(), mode="append") for k in range(3)]
     assert versions == [0, 1, 2]
     assert [r.commit_id is not None for r in cat.history("events")] == [True] * 3
+
+
+def test_a_table_written_under_another_declaration_is_refused_with_a_reason(tmp_path):
+    """A catalog from before a column was declared can be neither read nor extended as declared now."""
+    import dataclasses
+
+    cat = Catalog(tmp_path / "c")
+    old_spec = cat.spec
+    planners = old_spec.get("planners")
+    fewer = dataclasses.replace(planners, columns=tuple(c for c in planners.columns if c.name != "trained_at"))
+    old = Catalog(tmp_path / "c", spec=dataclasses.replace(old_spec, datasets={**old_spec.datasets, "planners": fewer}))
+    row = {c.name: [None] for c in fewer.columns}
+    row.update(backbone_hash=["h"], kind=["reference"], name=["r"], config_json=["{}"], settings_json=["{}"],
+               weights_path=["p"], weights_sha256=["s"], n_parameters=[1], train_split=["pretrain"],
+               train_losses=[[1.0]], train_seconds=[1.0])
+    old.write_table("planners", pa.table(row), Lineage("old", "old", "old", {}), mode="append")
+    with pytest.raises(CatalogError, match=r"table 'planners' .* \(lacks trained_at\): the catalog predates"):
+        cat.read_table("planners")
+    with pytest.raises(CatalogError, match="lacks trained_at"):
+        cat.write_table("planners", pa.table({**row, "trained_at": ["2026-12-17"]}), Lineage("new", "new", "new", {}),
+                        mode="append")
