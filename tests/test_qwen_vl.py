@@ -176,21 +176,25 @@ def test_weights_hash_covers_bf16_weights():
 
 
 def test_loads_from_a_local_directory(tmp_path):
-    vlm = tiny_vlm("qwen3_vl", seed=3)
-    vlm.save_pretrained(tmp_path)
-    word_tokenizer().save_pretrained(tmp_path)
-    torch.manual_seed(5)
-    decoder = LinearTrajectoryDecoder(D, N_QUERIES)
-    loaded = QwenVLBackbone.from_pretrained(tmp_path, decoder, TOKENS)
-    in_memory = QwenVLBackbone(vlm, decoder, TOKENS)
+    from clap.errors import ClapError
+    from clap.planner.data import CameraSizes
+    from clap.planner.qwen_planner import check_model_dir, load_parts
+    from tests.planner_fakes import fake_data, tiny_qwen_backbone, tiny_template, write_tiny_vlm
+
+    write_tiny_vlm("qwen3_vl", tmp_path, seed=3)
+    in_memory = tiny_qwen_backbone("qwen3_vl", seed=3)
+    loaded = load_parts(check_model_dir(tmp_path, "qwen3_vl"), "qwen3_vl").backbone(tiny_template(),
+                                                                                    in_memory.decoder)
     assert loaded.weights_hash() == in_memory.weights_hash()
-    assert loaded.n_layers == LAYERS and loaded.d_model == D
-    batch, prompt = fake_batch(2), torch.randn(1, 3, D)
+    assert loaded.n_layers == LAYERS and loaded.d_model == D and loaded.tokens == in_memory.tokens
+    batch = loaded.inputs(fake_data(2, cfg=CameraSizes((32, 64), (16, 32))), [0, 1])
+    prompt = torch.randn(1, 3, D)
     torch.testing.assert_close(loaded(batch, [prompt]).trajectory, in_memory(batch, [prompt]).trajectory)
-    # the directory's tokenizer came along: the notice uses it
-    assert loaded.notice(batch, ["construction"])["input_ids"].shape[1] == batch["input_ids"].shape[1] + 4
-    with pytest.raises(ValueError, match="config.json"):
-        QwenVLBackbone.from_pretrained(tmp_path / "missing", decoder, TOKENS)
+    # the folder's tokenizer came along: the notice uses it
+    assert loaded.notice(batch, ["construction"])["input_ids"].shape[1] == \
+        batch["input_ids"].shape[1] + len(loaded.tokenizer(" Notice: construction."))
+    with pytest.raises(ClapError, match="not a folder"):
+        check_model_dir(tmp_path / "missing", "qwen3_vl")
 
 
 def test_a_notice_inserts_real_tokens_before_the_queries(model):

@@ -102,7 +102,8 @@ class VLMParts:
         return QwenVLBackbone(self.model, decoder, self.tokens, tokenizer=tokenize, encoder=encoder)
 
 
-def _load_parts(model_dir: Path, family: str, dtype: str) -> VLMParts:
+def load_parts(model_dir: Path, family: str, dtype: str = "float32") -> VLMParts:
+    """The VLM, tokenizer and image processor of a checked local folder (``check_model_dir``), never the network."""
     from transformers import AutoImageProcessor, AutoTokenizer
     from transformers.models.auto.modeling_auto import AutoModelForImageTextToText
     from transformers.utils import logging as hf_logging
@@ -184,7 +185,7 @@ def train_decoder(catalog: Catalog, family: str, model_dir: str | Path, settings
     ``decoder_file``) and store the planner; returns its reference. ``notices``: the hint words any roadblock's
     notice may insert, so the template leaves room for the longest."""
     path = check_model_dir(model_dir, family)
-    parts = _load_parts(path, family, settings.dtype)
+    parts = load_parts(path, family, settings.dtype)
     text = parts.model.config.get_text_config()
     d_model, n_queries = text.hidden_size, settings.template.n_queries
     torch.manual_seed(settings.seed)
@@ -228,7 +229,7 @@ def load_qwen_planner(ref: PlannerRef, decoder_state: dict[str, torch.Tensor]) -
         raise ClapError(f"planner {ref.backbone_hash} ({ref.kind}) records no model folder")
     config = ref.config
     path = check_model_dir(ref.model_dir, ref.kind)
-    parts = _load_parts(path, ref.kind, config["dtype"])
+    parts = load_parts(path, ref.kind, config["dtype"])
     recorded = PromptTokens(**config["tokens"])
     if parts.tokens != recorded:
         raise ClapError(f"{path}'s tokenizer gives the prompt tokens {parts.tokens}, not the {recorded} planner "

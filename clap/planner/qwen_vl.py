@@ -47,7 +47,6 @@ import hashlib
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch import nn
@@ -197,30 +196,6 @@ class QwenVLBackbone(nn.Module):
                                  f"(0..{vocab - 1})")
         self.requires_grad_(False)
         self.eval()
-
-    @classmethod
-    def from_pretrained(cls, local_dir: str | Path, decoder: nn.Module, tokens: PromptTokens,
-                        dtype: torch.dtype = torch.float32, tokenizer: Tokenizer | None = None,
-                        **kwargs) -> "QwenVLBackbone":
-        """Load the VLM from a local directory (never the network); the tokenizer too when the directory has one.
-
-        ``kwargs`` go to the constructor (e.g. ``notice_template``). Move the result to a device with ``.to()``.
-        """
-        from transformers.models.auto.modeling_auto import AutoModelForImageTextToText
-
-        local_dir = Path(local_dir)
-        if not (local_dir / "config.json").is_file():
-            raise ValueError(f"{local_dir} holds no config.json: not a saved Hugging Face model directory")
-        model = AutoModelForImageTextToText.from_pretrained(local_dir, local_files_only=True, dtype=dtype)
-        if tokenizer is None and (local_dir / "tokenizer_config.json").is_file():
-            from transformers.models.auto.tokenization_auto import AutoTokenizer
-
-            hf_tokenizer = AutoTokenizer.from_pretrained(local_dir, local_files_only=True)
-
-            def tokenizer(text: str) -> list[int]:
-                return hf_tokenizer.encode(text, add_special_tokens=False)
-
-        return cls(model, decoder, tokens, tokenizer=tokenizer, **kwargs)
 
     @property
     def language_model(self) -> nn.Module:
