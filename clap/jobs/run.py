@@ -127,8 +127,7 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
                notice: dict[str, list[str]], train: Trainer = train_method) -> JobResult:
     """``run_job`` with its recipe, settings and trainer given (research variants are not registered methods):
     train with ``recipe`` (None: nothing is trained), then evaluate on the job's held-out frames."""
-    model = load_backbone(catalog, planner)
-    before = model.weights_hash()
+    model = load_backbone(catalog, planner)  # checked against planner.backbone_hash: no second pass over the weights
     scope = roadblocks if job.scope == MERGED else [job.scope]
     pset, n_train, losses, seconds = None, 0, {}, 0.0
     if recipe is not None:
@@ -145,7 +144,7 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
     if job.method == "notice" and any(rb not in notice for rb in scope):
         raise ClapError(f"job {job}: the notice method has no hint words for roadblock {job.scope}")
     pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)
-    if model.weights_hash() != before:
+    if model.weights_hash() != planner.backbone_hash:
         raise RuntimeError(f"job {job}: the frozen backbone's weights changed")
     ref = store_prompts(catalog, pset) if pset is not None else None
     rows = subset_rows(held.data.roadblock_ids, pred.ade, pred.fde, held.challenging, held.phase, pred.applied)
