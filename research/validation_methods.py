@@ -22,6 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from clap.methods.registry import METHODS
+from clap.methods.settings import AdapterSettings
 
 LR = {"lr": 1e-2}
 # the presets round 10 fixed, the baseline rounds 11-14 vary (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h
@@ -172,6 +173,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                                             "extra_weight": 1.0},
                           "cols_mixl20.01": {"mixture_feature": "camera_columns", "mixture_l2": 1e-2}}.items()
        for name in ("clap", "soft_prompt_mixture", "clap_no_stage1", "clap_random_dir")},
+    # issue 15: the low-rank adapter (`lora`: rank 4, lr 1e-3) at other ranks and learning rates
+    **{f"lora_r{r}_lr{lr:g}": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "lr": lr,
+                                                    "adapter": AdapterSettings(rank=r)})
+       for r in (2, 4, 16) for lr in (1e-3, 3e-3, 1e-2)},
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},

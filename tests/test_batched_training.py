@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from clap.methods.registry import RECIPES
+from clap.methods.registry import PROMPT_RECIPES
 from clap.methods.settings import ClapSettings, GateSettings, MixtureSettings
 from clap.train.batching import Config, init_prompt, prepare
 from clap.train.recipes import train_method, train_methods
@@ -82,7 +82,7 @@ def _assert_same_pair(batched, alone):
         np.testing.assert_allclose(batched.losses[name], per_epoch, rtol=0, atol=1e-5, err_msg=name)
 
 
-@pytest.mark.parametrize("method", RECIPES)
+@pytest.mark.parametrize("method", PROMPT_RECIPES)
 @pytest.mark.parametrize("configs", [SEEDS, MIXED, FRAMES, TRAINED_A, MIXTURE, MIXTURE_TRAINED_A],
                          ids=["seeds", "mixed", "frames", "trained_a", "mixture", "mixture_trained_a"])
 def test_batched_configurations_equal_their_own_runs(setup, method, configs):

@@ -96,8 +96,12 @@ def test_a_method_needing_what_the_backbone_lacks_is_refused_naming_all_three(se
     with pytest.raises(CapabilityError, match=r"method 'deep_soft_prompt' needs the backbone capability "
                                               rf"deep_prompts, which the {model.kind} backbone"):
         require(deep.name, deep.needs, model.kind, model.capabilities, model.weights_hash())
-    for name in METHODS:  # every shipped method runs on a Qwen-VL backbone
-        require(name, METHODS[name].needs, model.kind, model.capabilities)
+    for name in METHODS:  # every shipped prompt method runs on a Qwen-VL backbone; the weight adapter does not yet
+        if Capability.WEIGHT_ADAPTER in METHODS[name].needs:
+            with pytest.raises(CapabilityError, match="weight_adapter"):
+                require(name, METHODS[name].needs, model.kind, model.capabilities)
+        else:
+            require(name, METHODS[name].needs, model.kind, model.capabilities)
     assert Capability.PREFIX_EXTENSION not in model.capabilities  # M-RoPE reads token ids: P_A is never cached
     assert {Capability.PREFIX_CACHE, Capability.CAMERA_MEANS} <= model.capabilities
 

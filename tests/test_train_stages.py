@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from clap.evaluate.predict import predict_frames
-from clap.methods.registry import RECIPES
+from clap.methods.registry import PROMPT_RECIPES
 from clap.methods.settings import ClapSettings, GateSettings, SettingsError
 from clap.train.batching import Config, init_prompt
 from clap.train.recipes import train_method
@@ -35,7 +35,7 @@ def _lone_prompt(settings, seed, rows=4, mask=None):
     return Stage2Config(config, init_prompt(rows, random_planner(0, frozen=True), config), mask=mask)
 
 
-@pytest.mark.parametrize("method", RECIPES)
+@pytest.mark.parametrize("method", PROMPT_RECIPES)  # the adapter: tests/test_adapter.py
 def test_each_method_trains_and_leaves_the_planner_frozen(setup, method):
     model, data, inputs = setup
     before = model.weights_hash()

@@ -47,11 +47,13 @@ def predict_frames(model: Backbone, data: PlannerData, pset: PromptSet | None, l
         prompts = list(pset.prompts) if pset is not None else []
         emb = model.embed(batch)
         # the visual rows never depend on the prompts: one prefix pass serves the prompted forward, the gate's
-        # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py)
-        cache = model.cache_prefix(emb)
+        # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py); an adapter
+        # changes them, so its prefix is its own
+        adapted = {} if pset is None or pset.adapter is None else {"adapter": pset.adapter}
+        cache = model.cache_prefix(emb, **adapted)
         if pset is not None and pset.mixture is not None:  # the last prompt, conditioned on each frame
             prompts[-1] = pset.mixture.prompt_rows(prompts[-1], pset.mixture.features(model, emb, cache))
-        out = model.run(emb, prompts, layer=layer, cache=cache)
+        out = model.run(emb, prompts, layer=layer, cache=cache, **adapted)
         traj = out.trajectory
         if pset is not None and pset.gate is not None:  # frames the rule rejects keep the frozen output
             accept = pset.gate.accept(pset.gate.features(model, emb, cache))

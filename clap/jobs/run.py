@@ -75,7 +75,7 @@ def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], proto
 # (and runs a stage 1 for its gate), CLAP with a frozen P_A caches it with the prefix and recomputes n, CLAP that
 # trains P_A on in stage 2 recomputes all m + n (measured on the validation split: 33 s, 16 s and 23 s per
 # roadblock job)
-_COST_PER_FRAME = {"soft_prompt": 2.0}
+_COST_PER_FRAME = {"soft_prompt": 2.0, "low_rank_adapter": 1.5}  # the adapter: measured level with clap
 _COST_TRAINED_P_A = 1.5
 
 

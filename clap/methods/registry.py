@@ -21,12 +21,15 @@ from types import MappingProxyType
 from typing import Literal
 
 from clap.errors import ClapError
-from clap.methods.settings import ClapSettings, GateSettings, MixtureSettings, SettingsError
+from clap.methods.settings import AdapterSettings, ClapSettings, GateSettings, MixtureSettings, SettingsError
 from clap.planner.backbone import Capability
 
-# The training recipes (clap/train/recipes.py): the paper's two stages, its two ablations, and the soft prompt
-Recipe = Literal["clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt"]
-RECIPES: tuple[Recipe, ...] = ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt")
+# The training recipes (clap/train/recipes.py): the paper's two stages, its two ablations, the soft prompt, and a
+# low-rank adapter of the planner's attention in place of any prompt (clap/train/adapter.py)
+Recipe = Literal["clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt", "low_rank_adapter"]
+RECIPES: tuple[Recipe, ...] = ("clap_paper", "clap_paper_no_stage1", "clap_paper_random_dir", "soft_prompt",
+                               "low_rank_adapter")
+PROMPT_RECIPES: tuple[Recipe, ...] = RECIPES[:4]  # those that train prompts (batched over configurations)
 BUDGET_FIELDS = ("m", "n", "stage1_epochs", "stage2_epochs", "seed")
 _SETTINGS_FIELDS = frozenset(f.name for f in dataclasses.fields(ClapSettings))
 
@@ -63,10 +66,13 @@ class Method:
 
 
 def _trained_needs(changes: Mapping[str, object]) -> frozenset[Capability]:
-    """Every trained recipe caches the prefix; the frame-conditioned prompt reads the cameras' mean rows."""
+    """Every trained recipe caches the prefix; the frame-conditioned prompt reads the cameras' mean rows; an adapter
+    needs a backbone that applies one."""
     needs = {Capability.PREFIX_CACHE}
     if changes.get("mixture") is not None:
         needs.add(Capability.CAMERA_MEANS)
+    if changes.get("adapter") is not None:
+        needs.add(Capability.WEIGHT_ADAPTER)
     return frozenset(needs)
 
 
@@ -106,6 +112,11 @@ GATE = GateSettings(threshold=0.9)
 CLAP_GATED_CHANGES = MappingProxyType({**{k: v for k, v in CLAP_CHANGES.items() if k != "plan_frames"},
                                        "gate": GATE})
 
+# A low-rank adapter of the planner's attention in place of a prompt, on the same frames and epochs (L_plan on every
+# training frame, batch 8): how much of the fine-tuning bound a prompt leaves (docs/method.md, issue 15)
+LORA_CHANGES = MappingProxyType({"lr": 1e-3, "batch_size": 8, "plan_frames": "all",
+                                 "adapter": AdapterSettings(rank=4)})
+
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("frozen", None, default=True),
     _method("notice", None, default=True),
@@ -122,6 +133,7 @@ METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("clap_no_stage1", "clap_paper_no_stage1", CLAP_CHANGES, ablates="clap", default=True),
     _method("clap_random_dir", "clap_paper_random_dir", CLAP_CHANGES, ablates="clap", default=True),
     _method("clap_gated", "clap_paper", CLAP_GATED_CHANGES),
+    _method("lora", "low_rank_adapter", LORA_CHANGES),
 )})
 
 # What `clap demo` and `clap prompts train` run unless told otherwise: the project's method, its ablations, the

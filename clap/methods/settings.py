@@ -51,6 +51,21 @@ class MixtureSettings:
 
 
 @dataclass(frozen=True, slots=True)
+class AdapterSettings:
+    """A low-rank adapter in place of prompts (clap/prompting/adapter.py): every block's attention projections get
+    an update of this rank, trained on L_plan for the run's stage 1 + stage 2 epochs (the soft prompt's budget)."""
+
+    rank: int = 4
+    scale: float = 1.0  # the update is scale * U D
+
+    def __post_init__(self) -> None:
+        if self.rank < 1:
+            raise SettingsError(f"adapter.rank must be >= 1, got {self.rank}")
+        if self.scale <= 0:
+            raise SettingsError(f"adapter.scale must be positive, got {self.scale}")
+
+
+@dataclass(frozen=True, slots=True)
 class ClapSettings:
     m: int = 50  # rows of P_A
     n: int = 50  # rows of P_B
@@ -77,6 +92,7 @@ class ClapSettings:
     plan_frames: Literal["challenging", "all"] = "challenging"
     gate: GateSettings | None = None  # None: the prompts on every frame of the roadblock
     mixture: MixtureSettings | None = None  # None: a constant prompt, as the paper has it
+    adapter: AdapterSettings | None = None  # the low-rank adapter recipe's update (no prompt rows then)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -93,13 +109,15 @@ class ClapSettings:
         for name, allowed in (("stage2_p_a", ("frozen", "trained")), ("plan_frames", ("challenging", "all"))):
             if getattr(self, name) not in allowed:
                 raise SettingsError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name, kind in (("gate", GateSettings), ("mixture", MixtureSettings)):
+        for name, kind in _NESTED.items():
             value = getattr(self, name)
             if value is not None and not isinstance(value, kind):
                 raise SettingsError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
+        if self.adapter is not None and (self.gate is not None or self.mixture is not None):
+            raise SettingsError("an adapter takes no gate and no mixture: it changes the planner, not its prompt")
 
 
-_NESTED = {"gate": GateSettings, "mixture": MixtureSettings}
+_NESTED = {"gate": GateSettings, "mixture": MixtureSettings, "adapter": AdapterSettings}
 
 
 def settings_from_dict(values: dict[str, Any], base: ClapSettings = ClapSettings(),

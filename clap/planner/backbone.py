@@ -47,6 +47,9 @@ class Capability(str, Enum):
     EARLY_EXIT = "early_exit"
     # camera_means: each camera's mean input row, and the front camera's column groups
     CAMERA_MEANS = "camera_means"
+    # cache_prefix and run take ``adapter``: a low-rank update of every block's attention projections, applied on the
+    # fly with the frozen weights left as they are (clap/prompting/adapter.py)
+    WEIGHT_ADAPTER = "weight_adapter"
 
 
 class CapabilityError(ClapError, ValueError):
@@ -89,6 +92,16 @@ class BackboneOutput:
     prompt_readout: torch.Tensor | None = None
 
 
+class AttentionUpdate(Protocol):
+    """What a backbone with ``Capability.WEIGHT_ADAPTER`` reads from an adapter (clap/prompting/adapter.py)."""
+
+    n_blocks: int
+
+    def deltas(self, block: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Block ``block``'s additive updates of its attention input (q, k, v) and output projection weights."""
+        ...
+
+
 class Backbone(Protocol):
     kind: str  # the registered kind that rebuilds it (clap.planner.factory)
     d_model: int
@@ -110,7 +123,8 @@ class Backbone(Protocol):
 
     def cache_prefix(self, emb: Embedded) -> Any:
         """Per-layer keys/values of the prefix rows, computed once per frame (they never see a prompt). The result
-        has ``select(idx)``, ``visual`` (per block, (B, d) mean over the visual rows) and ``length``."""
+        has ``select(idx)``, ``visual`` (per block, (B, d) mean over the visual rows) and ``length``. A backbone with
+        ``Capability.WEIGHT_ADAPTER`` also takes ``adapter=``: the prefix under that update (run gets the same)."""
         ...
 
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clap.planner.backbone import BackboneOutput, Capability, Embedded
+from clap.planner.backbone import AttentionUpdate, BackboneOutput, Capability, Embedded
 from clap.planner.data import N_HINTS, SCENE_WORDS, CameraSizes, PlannerData
 
 
@@ -80,18 +80,23 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, cfg.mlp_ratio * d), nn.GELU(), nn.Linear(cfg.mlp_ratio * d, d))
 
     def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
-                past: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, tuple]:
+                past: tuple[torch.Tensor, torch.Tensor] | None = None,
+                delta: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, tuple]:
         """x: (B, T, d) rows with rotary tables ``rope`` of their positions; ``past``: cached (k, v) of earlier rows, each
-        (B or 1, H, P, hd); mask: (T, P + T) bool, True = may attend. Returns the rows and their (k, v)."""
+        (B or 1, H, P, hd); mask: (T, P + T) bool, True = may attend; ``delta``: additive updates of the qkv and proj
+        weights (a low-rank adapter's), the frozen weights untouched. Returns the rows and their (k, v)."""
         b, t, d = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(b, t, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
+        qkv_w, proj_w = (self.qkv.weight, self.proj.weight) if delta is None else \
+            (self.qkv.weight + delta[0], self.proj.weight + delta[1])
+        q, k, v = F.linear(self.ln1(x), qkv_w, self.qkv.bias).view(b, t, 3, self.n_heads, d // self.n_heads) \
+            .permute(2, 0, 3, 1, 4)
         q, k = _rotate(q, rope), _rotate(k, rope)
         keys, values = k, v
         if past is not None:
             keys = torch.cat([past[0].expand(b, -1, -1, -1), k], dim=2)
             values = torch.cat([past[1].expand(b, -1, -1, -1), v], dim=2)
         att = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
-        x = x + self.proj(att.transpose(1, 2).reshape(b, t, d))
+        x = x + F.linear(att.transpose(1, 2).reshape(b, t, d), proj_w, self.proj.bias)
         return x + self.mlp(self.ln2(x)), (k, v)
 
 
@@ -185,14 +190,17 @@ class ReferencePlanner(nn.Module):
         return Embedded(prefix=prefix, suffix=suffix, n_queries=self.cfg.n_queries,
                         base=constant_velocity_prior(ego))
 
-    def cache_prefix(self, emb: Embedded) -> PrefixCache:
+    def cache_prefix(self, emb: Embedded, adapter: AttentionUpdate | None = None) -> PrefixCache:
+        """See ``Backbone.cache_prefix``; with ``adapter``, the prefix rows under its update (the cache then holds
+        for that adapter only)."""
+        self._check_adapter(adapter)
         x = emb.prefix
         p = x.shape[1]
         rope = rotary_tables(torch.arange(p, dtype=torch.float32), self.d_model // self.cfg.n_heads)
         mask = torch.ones(p, p, dtype=torch.bool).tril()
         kv, visual = [], []
-        for block in self.blocks:
-            x, cache = block(x, rope, mask)
+        for k, block in enumerate(self.blocks):
+            x, cache = block(x, rope, mask, delta=None if adapter is None else adapter.deltas(k))
             kv.append(cache)
             visual.append(x[:, 1:].float().mean(dim=1))
         return PrefixCache(tuple(kv), tuple(visual), p)
@@ -213,11 +221,14 @@ class ReferencePlanner(nn.Module):
 
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
-            cache: PrefixCache | None = None, readout_only: bool = False) -> BackboneOutput:
-        """See ``Backbone.run``. ``dropped_prompts`` leaves prompts out of the sequence but keeps
+            cache: PrefixCache | None = None, readout_only: bool = False,
+            adapter: AttentionUpdate | None = None) -> BackboneOutput:
+        """See ``Backbone.run``; ``adapter`` as in ``cache_prefix`` (a ``cache`` must come from the same adapter).
+        ``dropped_prompts`` leaves prompts out of the sequence but keeps
         every other row's position id, which must equal masking them (tests/test_planner.py).
         With ``cache`` (from ``cache_prefix`` of the same frames) only the rows after the
         prefix are computed; the result equals the full forward (tests/test_prefix_cache.py)."""
+        self._check_adapter(adapter)
         b = emb.suffix.shape[0]
         n_prefix = emb.prefix.shape[1] if cache is None else cache.length
         prompts = [p.expand(b, *p.shape[1:]) if p.shape[0] == 1 else p for p in (prompts or [])]
@@ -264,7 +275,8 @@ class ReferencePlanner(nn.Module):
         for k, block in enumerate(self.blocks):
             for c0, c1, p in deep if k else ():  # the rows block k - 1 wrote there are replaced by the prompt's own
                 x = torch.cat([x[:, :c0 - first], p[:, k], x[:, c1 - first:]], dim=1)
-            x, _ = block(x, rope, mask, None if cache is None else cache.kv[k])
+            x, _ = block(x, rope, mask, None if cache is None else cache.kv[k],
+                         None if adapter is None else adapter.deltas(k))
             if k == layer:
                 readout = x[:, t_new - n_suffix:].float().mean(dim=1)
                 visual = x[:, 1:n_prefix].float().mean(dim=1) if cache is None else cache.visual[k]
@@ -277,6 +289,10 @@ class ReferencePlanner(nn.Module):
         # the head predicts a scaled residual over constant velocity
         trajectory = self.head(q) * torch.tensor([4.0, 2.0, 0.3]) + emb.base
         return BackboneOutput(trajectory=trajectory, readout=readout, visual=visual, prompt_readout=prompt_readout)
+
+    def _check_adapter(self, adapter: AttentionUpdate | None) -> None:
+        if adapter is not None and adapter.n_blocks != self.n_layers:
+            raise ValueError(f"the adapter updates {adapter.n_blocks} blocks; this planner has {self.n_layers}")
 
     def forward(self, batch: dict[str, torch.Tensor], prompts: list[torch.Tensor] | None = None,
                 layer: int | None = None, masked_prompts: tuple[int, ...] = ()) -> BackboneOutput:

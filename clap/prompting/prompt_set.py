@@ -2,7 +2,8 @@
 (their ``prompts`` table rows are written by the run's commit, clap.jobs.commit).
 
 The file holds what a vehicle needs to apply them: the prompts in splice order, d*, the gate and the mixture when
-the method has them, and stage 1's own P_A when stage 2 trained it on.
+the method has them, and stage 1's own P_A when stage 2 trained it on; for the low-rank adapter method, the adapter
+in place of prompts.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from clap.catalog import Catalog, FileRef
+from clap.prompting.adapter import LowRankAdapter
 from clap.prompting.gate import Gate
 from clap.prompting.mixture import PromptMixture
 
@@ -37,9 +39,13 @@ class PromptSet:
     # stage 1's P_A (1, m, d) when stage 2 trained P_A on, so the prompts no longer hold it: h(P_A) as stage 1 saw it
     # stays inspectable (the report's embedding figure) whether or not a gate or mixture also keeps a copy
     stage1_p_a: torch.Tensor | None = None
+    adapter: LowRankAdapter | None = None  # the low-rank adapter method's update, with no prompts
 
     def __post_init__(self) -> None:
-        if len(self.prompts) not in (1, 2):
+        if self.adapter is not None:
+            if self.prompts or self.gate is not None or self.mixture is not None:
+                raise ValueError("a prompt set with an adapter holds no prompts, gate or mixture")
+        elif len(self.prompts) not in (1, 2):
             raise ValueError(f"a prompt set holds one prompt or a pair (P_A, P_B), got {len(self.prompts)}")
 
     def to(self, device: torch.device | str) -> "PromptSet":
@@ -50,7 +56,8 @@ class PromptSet:
         return dataclasses.replace(self, prompts=tuple(p.to(device) for p in self.prompts), d_star=move(self.d_star),
                                    gate=None if self.gate is None else self.gate.to(device),
                                    mixture=None if self.mixture is None else self.mixture.to(device),
-                                   stage1_p_a=move(self.stage1_p_a))
+                                   stage1_p_a=move(self.stage1_p_a),
+                                   adapter=None if self.adapter is None else self.adapter.to(device))
 
 
 def prompt_bytes(pset: PromptSet) -> bytes:
@@ -66,6 +73,9 @@ def prompt_bytes(pset: PromptSet) -> bytes:
     if pset.mixture is not None:
         tensors.update(pset.mixture.tensors())
         metadata["mixture_feature"] = pset.mixture.feature
+    if pset.adapter is not None:
+        tensors.update(pset.adapter.tensors())
+        metadata["adapter_scale"] = repr(pset.adapter.scale)
     # the file is the same whatever device trained the prompts
     return st_save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
 
@@ -77,7 +87,10 @@ def store_prompts(catalog: Catalog, pset: PromptSet) -> FileRef:
 def load_prompts(catalog: Catalog, ref: FileRef, method: str) -> PromptSet:
     data = catalog.read_file(ref)
     tensors = st_load(data)
-    prompts = (tensors["P"],) if "P" in tensors else (tensors["P_A"], tensors["P_B"])
+    adapter = None
+    if "adapter_scale" in _metadata(data):
+        adapter = LowRankAdapter.from_tensors(tensors, float(_metadata(data)["adapter_scale"]))
+    prompts = (tensors["P"],) if "P" in tensors else (tensors["P_A"], tensors["P_B"]) if "P_A" in tensors else ()
     gate = None
     if "gate_weight" in tensors:
         gate = Gate.from_tensors(_metadata(data)["gate_feature"], tensors)
@@ -85,7 +98,7 @@ def load_prompts(catalog: Catalog, ref: FileRef, method: str) -> PromptSet:
     if "mixture_weight" in tensors:
         mixture = PromptMixture.from_tensors(_metadata(data)["mixture_feature"], tensors)
     return PromptSet(method, prompts, tensors.get("d_star"), gate=gate, mixture=mixture,
-                     stage1_p_a=tensors.get("stage1_P_A"))
+                     stage1_p_a=tensors.get("stage1_P_A"), adapter=adapter)
 
 
 def _metadata(data: bytes) -> dict[str, str]:

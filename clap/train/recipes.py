@@ -22,6 +22,7 @@ from clap.prompting.features import read_feature, stage1_view
 from clap.prompting.gate import Gate
 from clap.prompting.mixture import PromptMixture
 from clap.prompting.prompt_set import PromptSet
+from clap.train.adapter import train_adapter
 from clap.train.batching import Config, RoadblockInputs, check_batchable, init_prompt
 from clap.train.gate import fit_gate
 from clap.train.stage1 import Stage1Step, directions, random_directions, readouts_without_p_b, supcon_step, train_stage1
@@ -102,6 +103,10 @@ def train_methods(model: Backbone, inputs: RoadblockInputs, settings_list: list[
     """
     if recipe not in RECIPES:
         raise SettingsError(f"unknown recipe {recipe!r}; expected one of {RECIPES}")
+    if recipe == "low_rank_adapter":  # no prompt: each configuration's adapter on its own
+        return [train_adapter(model, inputs, s) for s in settings_list]
+    if any(s.adapter is not None for s in settings_list):
+        raise SettingsError(f"settings.adapter applies to the low_rank_adapter recipe, not {recipe!r}")
     check_batchable(settings_list)
     if recipe == "soft_prompt" and any(s.stage2_p_a != "frozen" for s in settings_list):
         raise SettingsError("stage2_p_a applies to CLAP's recipes; the soft prompt has no P_A")
