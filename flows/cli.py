@@ -538,10 +538,11 @@ def evaluate(catalog: str = CatalogOpt,
     out.print(f"report: {report.markdown}")
 
 
-def print_means(means: dict, split: str = "test") -> None:
+def print_means(means: dict, split: str = "test", world: str | None = None) -> None:
     from clap.evaluate.summary import relative
 
-    table = Table(title=f"ADE@4s on the {split} frames of the scenario roadblocks (mean over seeds)")
+    where = f" of world {world}" if world else ""
+    table = Table(title=f"ADE@4s on the {split} frames of the scenario roadblocks{where} (mean over seeds)")
     for col in ("method", "hard", "vs frozen", "normal", "vs frozen", "overall", "seeds"):
         table.add_column(col)
     ref = means.get("frozen")
@@ -584,6 +585,11 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     _quiet_prefect()
     from flows.demo import demo_flow
 
+    world = f"{preset_name!r} seed {seed}"
+    # seed 0's demo world chose every preset of clap (docs/method.md): its figures are not the method's across worlds
+    tuned = "; the world clap's presets were chosen on, so read docs/method.md for other worlds" \
+        if (preset_name, seed) == ("demo", 0) else ""
+    out.print(f"world: preset {world}{tuned}")
     run = demo_flow(str(workdir.resolve()), preset(preset_name), seed, methods=chosen, seeds=seed_list, **budgets)
     for split, ing in run.ingests.items():
         c = ing.commit
@@ -591,7 +597,7 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
                   f"{c.n_quarantined:,} quarantined ({ing.cached} of {c.n_logs} logs cached)")
     print_diagnostics(run.diagnostics, run.planner.backbone_hash)
     out.print(f"prompt jobs: {len(run.clap.job_states)} ({run.clap.trained} trained)")
-    print_means(run.means)
+    print_means(run.means, world=world)
     out.print(f"world {run.world}; catalog {run.catalog}")
     out.print(f"report: {run.evaluation}")
 

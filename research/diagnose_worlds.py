@@ -65,7 +65,12 @@ def _job(args):
         challenging, codes = tr.torch_labels(idx)
         inputs = prepare(model, model.inputs(tr.data, idx), tr.data.future, challenging, codes)
         t0 = time.perf_counter()
-        pset = train_method(model, inputs, settings, METHODS[name].recipe)
+        try:
+            pset = train_method(model, inputs, settings, METHODS[name].recipe)
+        except ValueError as e:  # d* needs normal training frames; without them the roadblock stays frozen
+            if "both challenging and normal" not in str(e):
+                raise
+            print(f"  world {world} {rb} {name} {protocol}: not trainable ({e}); frozen there", flush=True)
         seconds = time.perf_counter() - t0
     rows = []
     for which, fr in frames.items():

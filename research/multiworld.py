@@ -43,9 +43,26 @@ def world_inputs(root: Path, seed: int):
     return str(out / "catalog"), planner_of(root, seed), pv, vv, roadblocks_of(read_partition(catalog, pv))
 
 
+def run_or_frozen(args):
+    """One job; where a recipe cannot train a roadblock (d* needs normal training frames and the train role has
+    none), the roadblock keeps the frozen planner, as a deployment would, and says so."""
+    from research.validation_methods import _run
+
+    from clap.errors import ClapError
+
+    try:
+        return _run(args)
+    except ClapError as e:
+        if "so it needs both" not in str(e):
+            raise
+        cat, planner, rb, name, seed, pv, vv, rbs = args
+        print(f"  {rb} {name} seed {seed}: not trainable ({e}); frozen there", flush=True)
+        return _run((cat, planner, rb, "frozen", 0, pv, vv, rbs))
+
+
 def run_round(root: Path, worlds: list[int], names: list[str], seeds: list[int], workers: int = 2):
     """Returns ({(world, variant, roadblock, seed): (JobResult, seconds)}, {world: roadblocks}, wall seconds)."""
-    from research.validation_methods import VARIANTS, _run, variant_settings
+    from research.validation_methods import VARIANTS, variant_settings
 
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -63,7 +80,7 @@ def run_round(root: Path, worlds: list[int], names: list[str], seeds: list[int],
     t0 = time.perf_counter()
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         outputs = {}
-        for i, (key, out) in enumerate(zip(keys, pool.map(_run, work)), 1):
+        for i, (key, out) in enumerate(zip(keys, pool.map(run_or_frozen, work)), 1):
             outputs[key] = out
             print(f"  [{i}/{len(work)}] world {key[0]} {key[1]} {key[2]} seed {key[3]}: {out[1]:.0f} s", flush=True)
     return outputs, roadblocks, time.perf_counter() - t0

@@ -113,6 +113,9 @@ def test_demo_runs_the_main_job(tmp_path):
     assert result.exit_code == 0, result.output
     assert "ingested test" in result.output and "roadblock probe" in result.output
     assert "clap_random_dir" in result.output and "report: " in result.output
+    # which world the figures are from, at the start and in the table's title
+    assert "world: preset 'tiny' seed 1" in result.output and "chosen on" not in result.output
+    assert "of world 'tiny' seed 1" in " ".join(result.output.split())
     assert (tmp_path / "demo" / "report" / "report.md").exists()
     assert (tmp_path / "demo" / "catalog" / "tables" / "predictions").is_dir()
     assert (tmp_path / "demo" / "world" / "oracle" / "labels.parquet").exists()

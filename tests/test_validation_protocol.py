@@ -73,3 +73,30 @@ def test_a_world_without_a_second_traversal_cannot_be_validated_and_says_so(tmp_
         clap_flow(str(root), planner, str(world / "oracle" / "labels.parquet"),
                   str(world / "maps" / "roadblocks.geojson"), ("frozen",), (0,), protocol="validation",
                   show_progress=False)
+
+
+def test_clap_on_a_roadblock_without_normal_training_frames_is_refused_naming_it(tmp_path):
+    import pandas as pd
+
+    from clap.jobs.run import PromptJob, run_job
+    from clap.partition.frames import read_partition, roadblocks_of
+    from clap.partition.oracle import write_oracle_partition
+
+    world, root = ingested_world(tmp_path)
+    catalog = Catalog(root)
+    planner = pretrain_planner(catalog, world / "maps" / "roadblocks.geojson",
+                               PlannerSettings(pretrain=TrainSettings(epochs=1)), "tests", show_progress=False)
+    labels = pd.read_parquet(world / "oracle" / "labels.parquet")
+    rb = roadblocks_of(read_partition(catalog, write_oracle_partition(catalog, world / "oracle" / "labels.parquet",
+                                                                      "tests")))[0]
+    labels.loc[labels.roadblock_id == rb, "is_challenging"] = True  # every frame of one roadblock challenging
+    labels.to_parquet(tmp_path / "all_hard.parquet")
+    pv = write_oracle_partition(catalog, tmp_path / "all_hard.parquet", "tests")
+    roadblocks = roadblocks_of(read_partition(catalog, pv))
+    settings = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1)
+    with pytest.raises(ClapError, match=rf"training frames of {rb} \(test protocol\) are \d+ challenging and 0 "
+                                        r"normal; clap contrasts the two to find d\*, so it needs both"):
+        run_job(catalog, planner, PromptJob(rb, "clap", 0, "test"), settings, pv, None, roadblocks, {})
+    # the soft prompt has no d*: it trains there
+    assert run_job(catalog, planner, PromptJob(rb, "soft_prompt", 0, "test"), settings, pv, None, roadblocks,
+                   {}).n_train_frames > 0

@@ -135,6 +135,10 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
                              validation_version)
         idx = np.arange(len(frames))
         challenging, codes = frames.torch_labels(idx)
+        if recipe == "clap_paper" and (challenging.all() or not challenging.any()):
+            raise ClapError(f"job {job}: the training frames of {job.scope} ({job.protocol} protocol) are "
+                            f"{int(challenging.sum())} challenging and {int((~challenging).sum())} normal; "
+                            f"{job.method} contrasts the two to find d*, so it needs both")
         inputs = prepare(model, model.inputs(frames.data, idx), frames.data.future, challenging, codes)
         t0 = time.perf_counter()
         pset = train(model, inputs, settings, recipe)
