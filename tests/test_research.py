@@ -175,3 +175,40 @@ def test_token_norm_rows_are_as_long_as_the_planners_own_input_rows(setup):
 
     p_a = initial_p_a(model, inputs, dataclasses.replace(FAST, init="token_norm", init_scale=1.0))
     np.testing.assert_allclose(p_a.norm(dim=-1).numpy(), inputs.emb.suffix.norm(dim=-1).mean().item(), rtol=1e-5)
+
+
+def test_the_diagnosis_splits_an_error_along_and_across_the_experts_path():
+    from research.diagnose_worlds import path_errors
+
+    t = np.arange(1, 9, dtype=float)
+    heading = np.full(8, np.pi / 2)  # the expert drives along +y
+    gt = np.stack([np.zeros(8), 2 * t, heading], axis=-1)[None]
+    ahead = gt.copy()
+    ahead[..., 1] += 1.0  # 1 m further along the path at every pose
+    side = gt.copy()
+    side[..., 0] -= 0.5  # 0.5 m to the expert's left (-x when driving +y)
+    e = path_errors(ahead, gt)
+    assert e["along"][0] == pytest.approx(1.0) and e["abs_cross"][0] == pytest.approx(0.0, abs=1e-12)
+    e = path_errors(side, gt)
+    assert e["abs_along"][0] == pytest.approx(0.0, abs=1e-12) and e["abs_cross"][0] == pytest.approx(0.5)
+    faster = gt.copy()
+    faster[:, -1, 1] += 0.5  # the last step 0.5 m longer: 1 m/s faster over its 0.5 s
+    assert path_errors(faster, gt)["speed_err"][0] == pytest.approx(1.0)
+
+
+def test_a_multiworld_round_reports_each_worlds_ratio_to_its_own_frozen_planner():
+    from clap.evaluate.subsets import SubsetRow
+    from research.multiworld import ratios
+
+    class Result:
+        def __init__(self, *rows):
+            self.rows = rows
+
+    def job(ade_hard, ade_normal, rb="rb"):
+        return Result(SubsetRow(rb, "hard", ade_hard, 0.0, 10), SubsetRow(rb, "normal", ade_normal, 0.0, 5)), 1.0
+
+    outputs = {(1, "frozen", "rb", 0): job(4.0, 1.0), (1, "m", "rb", 0): job(3.0, 1.2), (1, "m", "rb", 1): job(2.0, 0.8),
+               (2, "frozen", "rb", 0): job(2.0, 1.0), (2, "m", "rb", 0): job(2.0, 2.0), (2, "m", "rb", 1): job(2.0, 2.0)}
+    hard = ratios(outputs, {1: ["rb"], 2: ["rb"]}, "m", [0, 1], ("hard",))
+    assert hard == {1: pytest.approx(2.5 / 4.0), 2: pytest.approx(1.0)}
+    assert ratios(outputs, {1: ["rb"], 2: ["rb"]}, "m", [0, 1], ("normal",))[2] == pytest.approx(2.0)
