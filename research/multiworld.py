@@ -8,6 +8,7 @@ frames just before and after an event. Every job's rows go to OUT.jsonl as well,
 Test frames are never read.
 
 Usage: python -m research.multiworld --root DIR --variants NAME[,NAME...] [--worlds 1,2,3,4] [--seeds 0] [--out F]
+                                     [--also EARLIER.jsonl --compare NAME,...]   (earlier rounds' rows beside these)
 """
 
 from __future__ import annotations
@@ -128,6 +129,28 @@ def print_summary(outputs, roadblocks, names: list[str], seeds: list[int], wall:
             print(f"  {name} {rb}: " + " ".join(cells))
 
 
+@dataclasses.dataclass(frozen=True)
+class SavedJob:
+    """A job's rows as an earlier round saved them (the summary reads ``rows`` only)."""
+
+    rows: tuple
+
+
+def load_rows(path: Path, names: list[str]) -> dict:
+    """{(world, variant, roadblock, seed): (SavedJob, seconds)} of ``names`` from a file ``save_rows`` wrote."""
+    from clap.evaluate.subsets import SubsetRow
+
+    fields = [f.name for f in dataclasses.fields(SubsetRow)]
+    jobs: dict = {}
+    for line in Path(path).read_text().splitlines():
+        r = json.loads(line)
+        if r["variant"] in names:
+            key = (r["world"], r["variant"], r["roadblock"], r["seed"])
+            rows, _ = jobs.get(key, ((), 0.0))
+            jobs[key] = (rows + (SubsetRow(**{f: r[f] for f in fields}),), r["seconds"])
+    return {k: (SavedJob(rows), sec) for k, (rows, sec) in jobs.items()}
+
+
 def save_rows(path: Path, outputs) -> None:
     with open(path, "a") as f:
         for (w, name, rb, s), (result, seconds) in outputs.items():
@@ -144,6 +167,8 @@ def main() -> None:
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None, help="JSON lines of every job's rows (appended)")
+    parser.add_argument("--also", type=Path, default=None, help="an earlier round's --out file")
+    parser.add_argument("--compare", default="", help="variants of --also to show beside this round's")
     args = parser.parse_args()
     worlds = [int(w) for w in args.worlds.split(",")]
     names = [v for v in args.variants.split(",") if v]
@@ -151,7 +176,10 @@ def main() -> None:
     outputs, roadblocks, wall = run_round(args.root, worlds, names, seeds, args.workers)
     if args.out:
         save_rows(args.out, outputs)
-    print_summary(outputs, roadblocks, names, seeds, wall)
+    earlier = [v for v in args.compare.split(",") if v]
+    if args.also and earlier:
+        outputs.update({k: v for k, v in load_rows(args.also, earlier).items() if k[0] in roadblocks})
+    print_summary(outputs, roadblocks, earlier + names, seeds, wall)
 
 
 if __name__ == "__main__":

@@ -196,9 +196,9 @@ def test_the_diagnosis_splits_an_error_along_and_across_the_experts_path():
     assert path_errors(faster, gt)["speed_err"][0] == pytest.approx(1.0)
 
 
-def test_a_multiworld_round_reports_each_worlds_ratio_to_its_own_frozen_planner():
+def test_a_multiworld_round_reports_each_worlds_ratio_to_its_own_frozen_planner(tmp_path):
     from clap.evaluate.subsets import SubsetRow
-    from research.multiworld import ratios
+    from research.multiworld import load_rows, ratios, save_rows
 
     class Result:
         def __init__(self, *rows):
@@ -212,3 +212,11 @@ def test_a_multiworld_round_reports_each_worlds_ratio_to_its_own_frozen_planner(
     hard = ratios(outputs, {1: ["rb"], 2: ["rb"]}, "m", [0, 1], ("hard",))
     assert hard == {1: pytest.approx(2.5 / 4.0), 2: pytest.approx(1.0)}
     assert ratios(outputs, {1: ["rb"], 2: ["rb"]}, "m", [0, 1], ("normal",))[2] == pytest.approx(2.0)
+
+    class Saved(Result):
+        n_train_frames = 7
+
+    save_rows(tmp_path / "round.jsonl", {k: (Saved(*r.rows), sec) for k, (r, sec) in outputs.items()})
+    back = load_rows(tmp_path / "round.jsonl", ["frozen", "m"])  # an earlier round read back, beside a new one
+    assert back.keys() == outputs.keys()
+    assert ratios(back, {1: ["rb"], 2: ["rb"]}, "m", [0, 1], ("hard",)) == hard
