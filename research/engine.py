@@ -25,6 +25,7 @@ from clap.prompting.features import FRONT_COLUMNS, read_feature, register_featur
 from clap.prompting.gate import Gate
 from clap.train.batching import (Config, RoadblockInputs, device_of, frozen_outputs, init_prompt, per_row, run_on,
                                  stacked)
+from clap.train.adapter import train_adapter
 from clap.train.gate import fit_gate
 from clap.train.recipes import MixtureRead, TrainingParts, train_methods
 from clap.train.stage1 import supcon_step, train_stage1
@@ -275,6 +276,8 @@ def train_variants(model: Backbone, inputs: RoadblockInputs, settings_list: list
     """The product's ``train_methods`` with the research parts, plus the gates fitted after stage 2."""
     from clap.train.batching import check_batchable
 
+    if recipe == "low_rank_adapter":
+        return [train_adapter(model, inputs, s, _adapter_extra(model, inputs, s)) for s in settings_list]
     check_batchable(settings_list, RESEARCH_SHARED + ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size",
                                                       "layer", "stage2_p_a", "mixture"))
     first = settings_list[0]
@@ -293,6 +296,22 @@ def train_variants(model: Backbone, inputs: RoadblockInputs, settings_list: list
             pset = dataclasses.replace(pset, gate=fit_research_gate(model, inputs, config, p_a, parts))
         out.append(pset)
     return out
+
+
+def _adapter_extra(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings):
+    """The adapter's research term: with ``extra_loss="normal_consistency"``, ``extra_weight`` times the ADE between
+    the adapted and the frozen trajectories on the batch's normal frames (None: the product's adapter)."""
+    if getattr(settings, "extra_loss", "none") != "normal_consistency":
+        return None
+    with torch.no_grad():
+        ref = frozen_outputs(model, inputs, settings.layer).trajectory
+
+    def term(traj: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        normal = ~inputs.challenging[idx]
+        if not normal.any():
+            return traj.sum() * 0
+        return settings.extra_weight * _ade(traj[normal], ref[idx][normal]).mean()
+    return term
 
 
 def train_variant(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings, recipe: str):

@@ -177,6 +177,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     **{f"lora_r{r}_lr{lr:g}": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "lr": lr,
                                                     "adapter": AdapterSettings(rank=r)})
        for r in (2, 4, 16) for lr in (1e-3, 3e-3, 1e-2)},
+    # issue 15: the adapter keeping the frozen trajectory on its normal training frames
+    **{f"lora_keepn{w:g}": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "extra_loss": "normal_consistency",
+                                                 "extra_weight": w}) for w in (0.3, 1.0, 3.0)},
     # issue 15: prompt lengths between 16 and 100 rows for clap and the soft prompt with the same conditioning
     **{f"{name}_rows{2 * r}": (METHODS[name].recipe, {**dict(METHODS[name].changes), "m": r, "n": r})
        for r in (8, 25) for name in ("clap", "soft_prompt_mixture")},

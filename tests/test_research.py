@@ -220,3 +220,24 @@ def test_a_multiworld_round_reports_each_worlds_ratio_to_its_own_frozen_planner(
     back = load_rows(tmp_path / "round.jsonl", ["frozen", "m"])  # an earlier round read back, beside a new one
     assert back.keys() == outputs.keys()
     assert ratios(back, {1: ["rb"], 2: ["rb"]}, "m", [0, 1], ("hard",)) == hard
+
+
+def test_the_adapter_can_be_held_to_the_frozen_trajectory_on_normal_frames(setup):
+    from research.validation_methods import variant_settings
+
+    model, inputs = setup
+    base = dataclasses.replace(variant_settings("lora"), stage1_epochs=3, stage2_epochs=9, lr=1e-2)
+    plain = train_variant(model, inputs, base, "low_rank_adapter")
+    assert plain.adapter is not None
+    torch.testing.assert_close(plain.adapter.up[0][0],  # the knob off: the product's adapter
+                               train_method(model, inputs, base, "low_rank_adapter").adapter.up[0][0], rtol=0, atol=0)
+    kept = train_variant(model, inputs, dataclasses.replace(base, extra_loss="normal_consistency", extra_weight=10.0),
+                         "low_rank_adapter")
+    emb, normal = inputs.emb, ~inputs.challenging
+    frozen = model.run(emb, [], cache=inputs.cache).trajectory[normal]
+
+    def drift(pset):
+        a = pset.adapter
+        return (model.run(emb, [], cache=model.cache_prefix(emb, adapter=a), adapter=a).trajectory[normal]
+                - frozen).norm(dim=-1).mean()
+    assert drift(kept) < 0.5 * drift(plain)

@@ -9,6 +9,7 @@ computed once per frame.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -40,7 +41,12 @@ def _adapter(down, up, scale: float) -> LowRankAdapter:
     return LowRankAdapter(tuple(tuple(d) for d in down), tuple(tuple(u) for u in up), scale)
 
 
-def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings) -> PromptSet:
+# (the step's trajectories, their frame indices) -> a term added to the step's loss (research/engine.py's knobs)
+ExtraTerm = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings,
+                  extra: ExtraTerm | None = None) -> PromptSet:
     if settings.adapter is None:
         raise SettingsError("the low_rank_adapter recipe needs settings.adapter (its rank and scale)")
     assert len(TARGETS) == len(_shapes(model))
@@ -63,6 +69,8 @@ def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettin
             cache = model.cache_prefix(emb, adapter=adapter)
             traj = model.run(emb, [], layer=settings.layer, cache=cache, adapter=adapter).trajectory
             loss = trajectory_ade(traj, inputs.future[idx])[planned].mean()
+            if extra is not None:
+                loss = loss + extra(traj, idx)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
