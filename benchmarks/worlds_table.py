@@ -1,0 +1,115 @@
+"""The CLAP table over several worlds, the way a user meets the method: `clap demo --seed S` on each world (its own
+planner, its own fine-tuned bound), then one table of the mean over worlds with the spread beside it.
+
+Issue 15's final table reads the report worlds (research/worlds.py: 101, 102, 103), each once, with 3 prompt seeds.
+Per world the ratios are against that world's frozen planner, frame-weighted over the six scenario roadblocks' test
+frames and averaged over prompt seeds; the summary gives their mean, min-max and worst world for the hard frames,
+the normal frames and the normal frames just before and after an event, and the fine-tuned bound of each world's
+planner (every weight trained on the pooled trainval frames, from its diagnostics).
+
+Usage: python -m benchmarks.worlds_table --root DIR [--worlds 101,102,103] [--methods a,b] [--seeds 3]
+       python -m benchmarks.worlds_table --quick   # two tiny worlds, smoke-test budgets: checks it runs
+Each world's work folder is DIR/world-S (world/, catalog/, report/); a rerun reuses the cached jobs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+SUBSETS = {"hard": ("hard",), "normal": ("normal",), "next to an event": ("normal_before", "normal_after")}
+DEFAULT_METHODS = "frozen,clap,soft_prompt_mixture,lora"
+
+
+def world_ratios(evaluation, methods: list[str]) -> dict[str, dict[str, float]]:
+    """method -> subset label -> frame-weighted ADE over frozen's (mean over seeds), from one world's evaluation
+    rows (per-roadblock scope only)."""
+    ev = evaluation[evaluation.scope == evaluation.roadblock_id]
+    out: dict[str, dict[str, float]] = {}
+
+    def ade(method: str, subsets: tuple[str, ...]) -> float:
+        rows = ev[(ev.method == method) & ev.subset.isin(subsets)]
+        per_seed = [(g.ade * g.n_frames).sum() / g.n_frames.sum() for _, g in rows.groupby("seed")]
+        return sum(per_seed) / len(per_seed) if per_seed else float("nan")
+
+    for m in methods:
+        out[m] = {label: ade(m, subsets) / ade("frozen", subsets) for label, subsets in SUBSETS.items()}
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")  # as `clap` does
+    from research.worlds import REPORT_WORLDS
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--root", type=Path)
+    parser.add_argument("--worlds", default=",".join(map(str, REPORT_WORLDS)))
+    parser.add_argument("--methods", default=DEFAULT_METHODS)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="two tiny worlds, 1 seed, smoke-test budgets")
+    args = parser.parse_args(argv)
+    if args.root is None and not args.quick:
+        parser.error("--root is required (or --quick)")
+
+    import numpy as np
+
+    from clap.catalog import Catalog
+    from clap.evaluate.summary import read_evaluation
+    from clap.methods.registry import parse_methods
+    from clap.methods.settings import ClapSettings
+    from clap.planner.pretrain import PlannerSettings
+    from clap.planner.train import TrainSettings
+    from clap.sim.presets import preset
+    from flows.demo import demo_flow
+
+    methods = list(parse_methods(args.methods))
+    if "frozen" not in methods:
+        methods.insert(0, "frozen")
+    worlds = [int(w) for w in args.worlds.split(",")]
+    budgets, preset_name = {}, "demo"
+    if args.quick:
+        args.root = Path(tempfile.mkdtemp(prefix="clap-bench-worlds-"))
+        worlds, args.seeds, preset_name = [1, 2], 1, "tiny"
+        budgets = {"settings": PlannerSettings(pretrain=TrainSettings(epochs=1),
+                                               finetune=TrainSettings(epochs=1, hint_rate=0.0)),
+                   "clap_settings": ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)}
+    per_world, bound, wall = {}, {}, {}
+    for w in worlds:
+        t0 = time.perf_counter()
+        run = demo_flow(str((args.root / f"world-{w}").resolve()), preset(preset_name), w, methods=tuple(methods),
+                        seeds=tuple(range(args.seeds)), show_progress=False, **budgets)
+        wall[w] = time.perf_counter() - t0
+        evaluation = read_evaluation(Catalog(run.catalog), "test", run.planner.backbone_hash)
+        per_world[w] = world_ratios(evaluation, methods)
+        d = run.diagnostics
+        bound[w] = (d["finetune_hard_ade"] / d["hard_ade"]) if d.get("finetune_hard_ade") is not None else np.nan
+        print(f"world {w}: planner {run.planner.backbone_hash}, frozen hard {d['hard_ade']:.3f} m / normal "
+              f"{d['normal_ade']:.3f} m, {wall[w]:.0f} s", flush=True)
+
+    print(f"\n{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; preset "
+          f"{preset_name}, worlds {worlds}, {args.seeds} prompt seeds, test frames; {sum(wall.values()):.0f} s")
+    print("\n| method | " + " | ".join(f"{label}: mean (min-max, worst world)" for label in SUBSETS) + " | "
+          + " | ".join(f"world {w} hard / normal" for w in worlds) + " |")
+    print("|---|" + "---|" * (len(SUBSETS) + len(worlds)))
+    for m in methods[1:]:
+        cells = []
+        for label in SUBSETS:
+            r = {w: per_world[w][m][label] for w in worlds}
+            worst = max(r, key=r.get)
+            cells.append(f"{np.mean(list(r.values())):.3f}x ({min(r.values()):.2f}-{max(r.values()):.2f}, {worst})")
+        cells += [f"{per_world[w][m]['hard']:.2f} / {per_world[w][m]['normal']:.2f}" for w in worlds]
+        print(f"| {m} | " + " | ".join(cells) + " |")
+    print(f"| every weight fine-tuned (pooled trainval) | {np.nanmean(list(bound.values())):.3f}x "
+          f"({min(bound.values()):.2f}-{max(bound.values()):.2f}) | | | "
+          + " | ".join(f"{bound[w]:.2f} / -" for w in worlds) + " |")
+
+
+if __name__ == "__main__":
+    main()
