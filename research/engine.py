@@ -27,7 +27,7 @@ from clap.train.batching import (Config, RoadblockInputs, device_of, frozen_outp
                                  stacked)
 from clap.train.adapter import train_adapter
 from clap.train.gate import fit_gate
-from clap.train.recipes import MixtureRead, TrainingParts, train_methods
+from clap.train.recipes import MixtureRead, TrainingParts, adapter_gate, train_methods
 from clap.train.stage1 import supcon_step, train_stage1
 from clap.train.stage2 import Stage2Config, Stage2State, Stage2Terms, stage2_forward, stage2_terms, term_frames
 from clap.train.supcon import supcon_loss
@@ -277,7 +277,8 @@ def train_variants(model: Backbone, inputs: RoadblockInputs, settings_list: list
     from clap.train.batching import check_batchable
 
     if recipe == "low_rank_adapter":
-        return [train_adapter(model, inputs, s, _adapter_extra(model, inputs, s)) for s in settings_list]
+        return [train_adapter(model, inputs, s, _adapter_extra(model, inputs, s),
+                              *adapter_gate(model, inputs, s, research_parts())) for s in settings_list]
     check_batchable(settings_list, RESEARCH_SHARED + ("m", "n", "stage1_epochs", "stage2_epochs", "batch_size",
                                                       "layer", "stage2_p_a", "mixture"))
     first = settings_list[0]

@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from clap.methods.registry import METHODS
-from clap.methods.settings import AdapterSettings
+from clap.methods.settings import AdapterSettings, GateSettings
 
 LR = {"lr": 1e-2}
 # the presets round 10 fixed, the baseline rounds 11-14 vary (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h
@@ -180,6 +180,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     # issue 15: the adapter keeping the frozen trajectory on its normal training frames
     **{f"lora_keepn{w:g}": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "extra_loss": "normal_consistency",
                                                  "extra_weight": w}) for w in (0.3, 1.0, 3.0)},
+    # issue 15: the adapter behind the soft prompt's per-frame gate (p > 0.9), trained on the frames it accepts
+    "lora_gated": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "gate": GateSettings(threshold=0.9)}),
     # issue 15: prompt lengths between 16 and 100 rows for clap and the soft prompt with the same conditioning
     **{f"{name}_rows{2 * r}": (METHODS[name].recipe, {**dict(METHODS[name].changes), "m": r, "n": r})
        for r in (8, 25) for name in ("clap", "soft_prompt_mixture")},

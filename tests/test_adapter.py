@@ -10,7 +10,8 @@ import torch
 from clap.catalog import Catalog
 from clap.evaluate.predict import predict_frames
 from clap.methods.registry import METHODS
-from clap.methods.settings import AdapterSettings, ClapSettings, MixtureSettings, SettingsError, settings_from_dict
+from clap.methods.settings import (AdapterSettings, ClapSettings, GateSettings, MixtureSettings, SettingsError,
+                                   settings_from_dict)
 from clap.planner.backbone import Capability, CapabilityError, require
 from clap.prompting.adapter import LowRankAdapter
 from clap.prompting.prompt_set import PromptSet, load_prompts, store_prompts
@@ -89,13 +90,13 @@ def test_adapter_settings_and_refusals():
     assert lora.adapter == AdapterSettings(rank=2)
     with pytest.raises(SettingsError, match="adapter.rank must be >= 1"):
         AdapterSettings(rank=0)
-    with pytest.raises(SettingsError, match="no gate and no mixture"):
+    with pytest.raises(SettingsError, match="takes no mixture"):
         ClapSettings(adapter=AdapterSettings(), mixture=MixtureSettings())
     with pytest.raises(SettingsError, match="needs settings.adapter"):
         train_method(model, roadblock(model, n=6)[1], FAST, "low_rank_adapter")
     with pytest.raises(SettingsError, match="applies to the low_rank_adapter recipe"):
         train_method(model, roadblock(model, n=6)[1], METHODS["lora"].settings(FAST), "soft_prompt")
-    with pytest.raises(ValueError, match="holds no prompts"):
+    with pytest.raises(ValueError, match="holds no prompts and no mixture"):
         PromptSet("lora", (torch.zeros(1, 2, 32),), None, adapter=random_adapter(model))
     # a backbone that cannot apply an adapter is refused before any training, naming what it lacks
     assert Capability.WEIGHT_ADAPTER in METHODS["lora"].needs
@@ -103,3 +104,20 @@ def test_adapter_settings_and_refusals():
 
     with pytest.raises(CapabilityError, match="'lora' needs the backbone capability weight_adapter"):
         require("lora", METHODS["lora"].needs, "qwen2_5_vl", QwenVLBackbone.capabilities)
+
+
+def test_a_gated_adapter_trains_on_the_frames_its_gate_accepts_and_leaves_the_others_frozen(tmp_path):
+    model = random_planner(frozen=True)
+    data, inputs = roadblock(model)
+    settings = dataclasses.replace(METHODS["lora"].settings(FAST), lr=1e-2, m=4, n=4, gate=GateSettings(0.5))
+    pset = train_method(model, inputs, settings, "low_rank_adapter")
+    assert pset.gate is not None and pset.adapter is not None
+    assert 0 < pset.losses["stage2_frames"][0] <= len(inputs)
+    cat = Catalog(tmp_path / "cat")
+    back = load_prompts(cat, store_prompts(cat, pset), "lora")
+    assert back.gate is not None and back.adapter is not None
+    pred, frozen = predict_frames(model, data, back, 0), predict_frames(model, data, None, 0)
+    rejected = ~pred.applied
+    assert pred.applied.any() and rejected.any()
+    np.testing.assert_array_equal(pred.trajectory[rejected], frozen.trajectory[rejected])
+    assert np.abs(pred.trajectory[pred.applied] - frozen.trajectory[pred.applied]).max() > 1e-4

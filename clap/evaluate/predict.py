@@ -50,15 +50,19 @@ def predict_frames(model: Backbone, data: PlannerData, pset: PromptSet | None, l
         # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py); an adapter
         # changes them, so its prefix is its own
         adapted = {} if pset is None or pset.adapter is None else {"adapter": pset.adapter}
-        cache = model.cache_prefix(emb, **adapted)
+        gated = pset is not None and pset.gate is not None
+        # the gate reads, and the frames it rejects keep, the frozen planner's own prefix
+        frozen_cache = model.cache_prefix(emb) if gated or not adapted else None
+        cache = model.cache_prefix(emb, **adapted) if adapted else frozen_cache
         if pset is not None and pset.mixture is not None:  # the last prompt, conditioned on each frame
             prompts[-1] = pset.mixture.prompt_rows(prompts[-1], pset.mixture.features(model, emb, cache))
         out = model.run(emb, prompts, layer=layer, cache=cache, **adapted)
         traj = out.trajectory
-        if pset is not None and pset.gate is not None:  # frames the rule rejects keep the frozen output
-            accept = pset.gate.accept(pset.gate.features(model, emb, cache))
+        if gated:  # frames the rule rejects keep the frozen output
+            accept = pset.gate.accept(pset.gate.features(model, emb, frozen_cache))
             if not accept.all():
-                traj = torch.where(accept[:, None, None], traj, model.run(emb, [], layer=layer, cache=cache).trajectory)
+                traj = torch.where(accept[:, None, None], traj,
+                                   model.run(emb, [], layer=layer, cache=frozen_cache).trajectory)
             applied.append(accept.cpu().numpy())
         order.append(idx)
         trajs.append(traj.float().cpu().numpy())

@@ -113,8 +113,8 @@ class ClapSettings:
             value = getattr(self, name)
             if value is not None and not isinstance(value, kind):
                 raise SettingsError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
-        if self.adapter is not None and (self.gate is not None or self.mixture is not None):
-            raise SettingsError("an adapter takes no gate and no mixture: it changes the planner, not its prompt")
+        if self.adapter is not None and self.mixture is not None:
+            raise SettingsError("an adapter takes no mixture: it changes the planner, not its prompt")
 
 
 _NESTED = {"gate": GateSettings, "mixture": MixtureSettings, "adapter": AdapterSettings}

@@ -43,8 +43,8 @@ class PromptSet:
 
     def __post_init__(self) -> None:
         if self.adapter is not None:
-            if self.prompts or self.gate is not None or self.mixture is not None:
-                raise ValueError("a prompt set with an adapter holds no prompts, gate or mixture")
+            if self.prompts or self.mixture is not None:
+                raise ValueError("a prompt set with an adapter holds no prompts and no mixture")
         elif len(self.prompts) not in (1, 2):
             raise ValueError(f"a prompt set holds one prompt or a pair (P_A, P_B), got {len(self.prompts)}")
 

@@ -16,6 +16,7 @@ import torch
 from clap.methods.settings import ClapSettings, SettingsError
 from clap.planner.backbone import Backbone
 from clap.prompting.adapter import TARGETS, LowRankAdapter
+from clap.prompting.gate import Gate
 from clap.prompting.prompt_set import PromptSet
 from clap.train.batching import Config, RoadblockInputs, device_of, joint_batches, trajectory_ade
 
@@ -46,9 +47,15 @@ ExtraTerm = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings,
-                  extra: ExtraTerm | None = None) -> PromptSet:
+                  extra: ExtraTerm | None = None, gate: Gate | None = None,
+                  frames: torch.Tensor | None = None) -> PromptSet:
+    """With a ``gate`` (settings.gate), the adapter trains on the training frames it accepts (``frames``, a bool
+    mask) and the set applies it to the frames the gate accepts at deployment; the others keep the frozen planner."""
     if settings.adapter is None:
         raise SettingsError("the low_rank_adapter recipe needs settings.adapter (its rank and scale)")
+    if (gate is None) != (settings.gate is None) or (gate is None) != (frames is None):
+        raise SettingsError("an adapter with settings.gate trains with its fitted gate and the frames it accepts")
+    order = torch.arange(len(inputs), device=inputs.future.device) if frames is None else frames.nonzero()[:, 0]
     assert len(TARGETS) == len(_shapes(model))
     before = model.weights_hash()
     config = Config.of(settings)
@@ -59,7 +66,8 @@ def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettin
     t0 = time.perf_counter()
     for _ in range(settings.stage1_epochs + settings.stage2_epochs):
         total, count = 0.0, 0
-        for (idx,) in joint_batches(len(inputs), settings.batch_size, [config]):
+        for (pos,) in joint_batches(len(order), settings.batch_size, [config]):
+            idx = order[pos.to(order.device)]
             planned = torch.ones(len(idx), dtype=torch.bool, device=inputs.future.device) if plan_all \
                 else inputs.challenging[idx]
             if not planned.any():
@@ -80,4 +88,5 @@ def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettin
         raise RuntimeError("the frozen planner's weights changed during adapter training")
     trained = LowRankAdapter(tuple(tuple(t.detach() for t in d) for d in down),
                              tuple(tuple(t.detach() for t in u) for u in up), settings.adapter.scale)
-    return PromptSet("low_rank_adapter", (), None, {"plan": losses}, time.perf_counter() - t0, adapter=trained)
+    log = {"plan": losses} if frames is None else {"plan": losses, "stage2_frames": [float(len(order))]}
+    return PromptSet("low_rank_adapter", (), None, log, time.perf_counter() - t0, gate=gate, adapter=trained)

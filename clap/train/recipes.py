@@ -67,6 +67,14 @@ def fit_gate_and_mask(model: Backbone, inputs: RoadblockInputs, config: Config, 
     return gate, mask
 
 
+def adapter_gate(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings,
+                  parts: "TrainingParts") -> tuple[Gate | None, torch.Tensor | None]:
+    """An adapter's gate and the training frames it accepts: the soft prompt's rule (a P_A trained for the gate)."""
+    if settings.gate is None:
+        return None, None
+    return parts.gate(model, inputs, Config.of(settings), None, parts)
+
+
 def shipped_init(rows: int, model: Backbone, inputs: RoadblockInputs, config: Config, role: str) -> torch.nn.Parameter:
     """Rows drawn from N(0, init_scale^2), whatever their role ("p_a": stage 1's P_A; "p_b": stage 2's trained rows,
     the soft prompt's included)."""
@@ -104,7 +112,7 @@ def train_methods(model: Backbone, inputs: RoadblockInputs, settings_list: list[
     if recipe not in RECIPES:
         raise SettingsError(f"unknown recipe {recipe!r}; expected one of {RECIPES}")
     if recipe == "low_rank_adapter":  # no prompt: each configuration's adapter on its own
-        return [train_adapter(model, inputs, s) for s in settings_list]
+        return [train_adapter(model, inputs, s, None, *adapter_gate(model, inputs, s, parts)) for s in settings_list]
     if any(s.adapter is not None for s in settings_list):
         raise SettingsError(f"settings.adapter applies to the low_rank_adapter recipe, not {recipe!r}")
     check_batchable(settings_list)
