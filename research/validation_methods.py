@@ -182,6 +182,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                                                  "extra_weight": w}) for w in (0.3, 1.0, 3.0)},
     # issue 15: the adapter behind the soft prompt's per-frame gate (p > 0.9), trained on the frames it accepts
     "lora_gated": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "gate": GateSettings(threshold=0.9)}),
+    # ... and trained for half the epochs (25 + 50)
+    "lora_e75": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "stage1_epochs": 25, "stage2_epochs": 50}),
     # issue 15: prompt lengths between 16 and 100 rows for clap and the soft prompt with the same conditioning
     **{f"{name}_rows{2 * r}": (METHODS[name].recipe, {**dict(METHODS[name].changes), "m": r, "n": r})
        for r in (8, 25) for name in ("clap", "soft_prompt_mixture")},
