@@ -95,8 +95,10 @@ def test_clap_on_a_roadblock_without_normal_training_frames_is_refused_naming_it
     roadblocks = roadblocks_of(read_partition(catalog, pv))
     settings = ClapSettings(m=3, n=2, stage1_epochs=1, stage2_epochs=1)
     with pytest.raises(ClapError, match=rf"training frames of {rb} \(test protocol\) are \d+ challenging and 0 "
-                                        r"normal; clap contrasts the two to find d\*, so it needs both"):
+                                        r"normal; clap contrasts the two to fit d\*, so it needs both"):
         run_job(catalog, planner, PromptJob(rb, "clap", 0, "test"), settings, pv, None, roadblocks, {})
+    with pytest.raises(ClapError, match=r"soft_prompt_gated contrasts the two to fit its gate, so it needs both"):
+        run_job(catalog, planner, PromptJob(rb, "soft_prompt_gated", 0, "test"), settings, pv, None, roadblocks, {})
     # the soft prompt has no d*: it trains there
     assert run_job(catalog, planner, PromptJob(rb, "soft_prompt", 0, "test"), settings, pv, None, roadblocks,
                    {}).n_train_frames > 0

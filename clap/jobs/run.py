@@ -135,10 +135,12 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
                              validation_version)
         idx = np.arange(len(frames))
         challenging, codes = frames.torch_labels(idx)
-        if recipe == "clap_paper" and (challenging.all() or not challenging.any()):
+        contrasts = [what for what, used in (("d*", recipe == "clap_paper"), ("its gate", settings.gate is not None))
+                     if used]
+        if contrasts and (challenging.all() or not challenging.any()):
             raise ClapError(f"job {job}: the training frames of {job.scope} ({job.protocol} protocol) are "
                             f"{int(challenging.sum())} challenging and {int((~challenging).sum())} normal; "
-                            f"{job.method} contrasts the two to find d*, so it needs both")
+                            f"{job.method} contrasts the two to fit {' and '.join(contrasts)}, so it needs both")
         inputs = prepare(model, model.inputs(frames.data, idx), frames.data.future, challenging, codes)
         t0 = time.perf_counter()
         pset = train(model, inputs, settings, recipe)
