@@ -178,7 +178,12 @@ def main() -> None:
         save_rows(args.out, outputs)
     earlier = [v for v in args.compare.split(",") if v]
     if args.also and earlier:
-        outputs.update({k: v for k, v in load_rows(args.also, earlier).items() if k[0] in roadblocks})
+        loaded = {k: v for k, v in load_rows(args.also, earlier).items() if k[0] in roadblocks}
+        missing = [v for v in earlier if not any(k[1] == v for k in loaded)]
+        if missing:
+            print(f"not in {args.also}: {', '.join(missing)}")
+        earlier = [v for v in earlier if v not in missing]
+        outputs.update(loaded)
     print_summary(outputs, roadblocks, earlier + names, seeds, wall)
 
 
