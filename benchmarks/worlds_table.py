@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")  # as `clap` does
+    from research.multiworld import spread_cell
     from research.worlds import REPORT_WORLDS
 
     parser = argparse.ArgumentParser()
@@ -101,9 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     for m in methods[1:]:
         cells = []
         for label in SUBSETS:
-            r = {w: per_world[w][m][label] for w in worlds}
-            worst = max(r, key=r.get)
-            cells.append(f"{np.mean(list(r.values())):.3f}x ({min(r.values()):.2f}-{max(r.values()):.2f}, {worst})")
+            cells.append(spread_cell({w: per_world[w][m][label] for w in worlds}))
         cells += [f"{per_world[w][m]['hard']:.2f} / {per_world[w][m]['normal']:.2f}" for w in worlds]
         print(f"| {m} | " + " | ".join(cells) + " |")
     print(f"| every weight fine-tuned (pooled trainval) | {np.nanmean(list(bound.values())):.3f}x "

@@ -45,7 +45,7 @@ def _job(args):
     torch.set_num_threads(1)
     from clap.catalog import Catalog
     from clap.evaluate.predict import predict_frames
-    from clap.jobs.run import PromptJob
+    from clap.jobs.run import OneClassError, PromptJob, check_both_classes
     from clap.methods.registry import METHODS
     from clap.methods.settings import ClapSettings
     from clap.partition.frames import load_frames
@@ -56,7 +56,8 @@ def _job(args):
     world, cat_root, planner, rb, name, protocol, pv, vv = args
     catalog = Catalog(cat_root)
     model = load_backbone(catalog, planner)
-    settings = PromptJob(rb, name, 0, protocol).settings(ClapSettings())
+    job = PromptJob(rb, name, 0, protocol)
+    settings = job.settings(ClapSettings())
     frames = {which: load_frames(catalog, model.cameras, pv, [rb], which, protocol, vv) for which in ("train", "eval")}
     pset, seconds = None, 0.0
     if METHODS[name].recipe is not None:
@@ -65,11 +66,10 @@ def _job(args):
         challenging, codes = tr.torch_labels(idx)
         inputs = prepare(model, model.inputs(tr.data, idx), tr.data.future, challenging, codes)
         t0 = time.perf_counter()
-        try:
+        try:  # the product's refusal of a one-class roadblock; the roadblock then stays frozen
+            check_both_classes(job, METHODS[name].recipe, settings, challenging)
             pset = train_method(model, inputs, settings, METHODS[name].recipe)
-        except ValueError as e:  # d* needs normal training frames; without them the roadblock stays frozen
-            if "both challenging and normal" not in str(e):
-                raise
+        except OneClassError as e:
             print(f"  world {world} {rb} {name} {protocol}: not trainable ({e}); frozen there", flush=True)
         seconds = time.perf_counter() - t0
     rows = []

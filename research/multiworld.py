@@ -49,13 +49,11 @@ def run_or_frozen(args):
     none), the roadblock keeps the frozen planner, as a deployment would, and says so."""
     from research.validation_methods import _run
 
-    from clap.errors import ClapError
+    from clap.jobs.run import OneClassError
 
     try:
         return _run(args)
-    except ClapError as e:
-        if "so it needs both" not in str(e):
-            raise
+    except OneClassError as e:
         cat, planner, rb, name, seed, pv, vv, rbs = args
         print(f"  {rb} {name} seed {seed}: not trainable ({e}); frozen there", flush=True)
         return _run((cat, planner, rb, "frozen", 0, pv, vv, rbs))
@@ -99,6 +97,13 @@ def ratios(outputs, roadblocks, name: str, seeds: list[int], subsets: tuple[str,
             / weighted(outputs, w, "frozen", rbs, 0, subsets) for w, rbs in roadblocks.items()}
 
 
+def spread_cell(per_world: dict[int, float]) -> str:
+    """A ratio's mean over worlds, its min-max and the worst world, as one table cell."""
+    worst = max(per_world, key=per_world.get)
+    values = list(per_world.values())
+    return f"{np.mean(values):.3f}x ({min(values):.2f}-{max(values):.2f}, {worst})"
+
+
 def print_summary(outputs, roadblocks, names: list[str], seeds: list[int], wall: float) -> None:
     worlds = list(roadblocks)
     print(f"\n{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores; worlds "
@@ -109,9 +114,7 @@ def print_summary(outputs, roadblocks, names: list[str], seeds: list[int], wall:
     for name in names:
         cells = []
         for _, subsets in SUMMARY:
-            r = ratios(outputs, roadblocks, name, seeds, subsets)
-            worst = max(r, key=r.get)
-            cells.append(f"{np.mean(list(r.values())):.3f}x ({min(r.values()):.2f}-{max(r.values()):.2f}, {worst})")
+            cells.append(spread_cell(ratios(outputs, roadblocks, name, seeds, subsets)))
         hard, norm = (ratios(outputs, roadblocks, name, seeds, s) for s in (("hard",), ("normal",)))
         cells += [f"{hard[w]:.2f} / {norm[w]:.2f}" for w in worlds]
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)

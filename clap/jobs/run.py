@@ -105,6 +105,21 @@ def longest_first(jobs: list[PromptJob], train_frames: dict[str, int]) -> list[P
     return sorted(jobs, key=cost, reverse=True)
 
 
+class OneClassError(ClapError):
+    """A roadblock's training frames are all challenging or all normal, and the method contrasts the two."""
+
+
+def check_both_classes(job: PromptJob, recipe: Recipe, settings: ClapSettings, challenging) -> None:
+    """Refuse, before training, a job whose method fits d* (CLAP's stage 1) or a gate on training frames of one
+    class only, naming the roadblock and the counts."""
+    contrasts = [what for what, used in (("d*", recipe == "clap_paper"), ("its gate", settings.gate is not None))
+                 if used]
+    if contrasts and (challenging.all() or not challenging.any()):
+        raise OneClassError(f"job {job}: the training frames of {job.scope} ({job.protocol} protocol) are "
+                            f"{int(challenging.sum())} challenging and {int((~challenging).sum())} normal; "
+                            f"{job.method} contrasts the two to fit {' and '.join(contrasts)}, so it needs both")
+
+
 def check_methods(planner: PlannerRef, methods: list[str]) -> None:
     """Refuse, before any training, a method that needs something the backbone cannot do."""
     for name in methods:
@@ -135,12 +150,7 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
                              validation_version)
         idx = np.arange(len(frames))
         challenging, codes = frames.torch_labels(idx)
-        contrasts = [what for what, used in (("d*", recipe == "clap_paper"), ("its gate", settings.gate is not None))
-                     if used]
-        if contrasts and (challenging.all() or not challenging.any()):
-            raise ClapError(f"job {job}: the training frames of {job.scope} ({job.protocol} protocol) are "
-                            f"{int(challenging.sum())} challenging and {int((~challenging).sum())} normal; "
-                            f"{job.method} contrasts the two to fit {' and '.join(contrasts)}, so it needs both")
+        check_both_classes(job, recipe, settings, challenging)
         inputs = prepare(model, model.inputs(frames.data, idx), frames.data.future, challenging, codes)
         t0 = time.perf_counter()
         pset = train(model, inputs, settings, recipe)

@@ -15,7 +15,7 @@ import torch
 
 from clap.methods.settings import ClapSettings, SettingsError
 from clap.planner.backbone import Backbone
-from clap.prompting.adapter import TARGETS, LowRankAdapter
+from clap.prompting.adapter import LowRankAdapter
 from clap.prompting.gate import Gate
 from clap.prompting.prompt_set import PromptSet
 from clap.train.batching import Config, RoadblockInputs, device_of, joint_batches, trajectory_ade
@@ -56,7 +56,6 @@ def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettin
     if (gate is None) != (settings.gate is None) or (gate is None) != (frames is None):
         raise SettingsError("an adapter with settings.gate trains with its fitted gate and the frames it accepts")
     order = torch.arange(len(inputs), device=inputs.future.device) if frames is None else frames.nonzero()[:, 0]
-    assert len(TARGETS) == len(_shapes(model))
     before = model.weights_hash()
     config = Config.of(settings)
     down, up = init_adapter(model, settings.adapter.rank, config.generator)
@@ -76,17 +75,16 @@ def train_adapter(model: Backbone, inputs: RoadblockInputs, settings: ClapSettin
             adapter = _adapter(down, up, settings.adapter.scale)
             cache = model.cache_prefix(emb, adapter=adapter)
             traj = model.run(emb, [], layer=settings.layer, cache=cache, adapter=adapter).trajectory
-            loss = trajectory_ade(traj, inputs.future[idx])[planned].mean()
-            if extra is not None:
-                loss = loss + extra(traj, idx)
+            plan = trajectory_ade(traj, inputs.future[idx])[planned].mean()
+            loss = plan if extra is None else plan + extra(traj, idx)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total, count = total + loss.item() * int(planned.sum()), count + int(planned.sum())
+            total, count = total + plan.item() * int(planned.sum()), count + int(planned.sum())  # L_plan's log
         losses.append(total / count if count else 0.0)
     if model.weights_hash() != before:
         raise RuntimeError("the frozen planner's weights changed during adapter training")
-    trained = LowRankAdapter(tuple(tuple(t.detach() for t in d) for d in down),
-                             tuple(tuple(t.detach() for t in u) for u in up), settings.adapter.scale)
+    trained = _adapter([[t.detach() for t in d] for d in down], [[t.detach() for t in u] for u in up],
+                       settings.adapter.scale)
     log = {"plan": losses} if frames is None else {"plan": losses, "stage2_frames": [float(len(order))]}
     return PromptSet("low_rank_adapter", (), None, log, time.perf_counter() - t0, gate=gate, adapter=trained)
