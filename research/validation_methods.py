@@ -180,10 +180,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     # issue 15: the adapter keeping the frozen trajectory on its normal training frames
     **{f"lora_keepn{w:g}": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "extra_loss": "normal_consistency",
                                                  "extra_weight": w}) for w in (0.3, 1.0, 3.0)},
-    # issue 15: the adapter behind the soft prompt's per-frame gate (p > 0.9), trained on the frames it accepts
-    **{f"lora_gated{'' if t == 0.9 else f'_t{t:g}'}": ("low_rank_adapter", {**dict(METHODS["lora"].changes),
-                                                                          "gate": GateSettings(threshold=t)})
-       for t in (0.5, 0.7, 0.9)},
+    # issue 15: the adapter behind the gate at lower thresholds than lora_gated's p > 0.9 (now a product method)
+    **{f"lora_gated_t{t:g}": ("low_rank_adapter", {**dict(METHODS["lora_gated"].changes),
+                                                   "gate": GateSettings(threshold=t)})
+       for t in (0.5, 0.7)},
     # ... and trained for half the epochs (25 + 50)
     "lora_e75": ("low_rank_adapter", {**dict(METHODS["lora"].changes), "stage1_epochs": 25, "stage2_epochs": 50}),
     # issue 15: prompt lengths between 16 and 100 rows for clap and the soft prompt with the same conditioning

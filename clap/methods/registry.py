@@ -116,6 +116,10 @@ CLAP_GATED_CHANGES = MappingProxyType({**{k: v for k, v in CLAP_CHANGES.items() 
 # training frame, batch 8): how much of the fine-tuning bound a prompt leaves (docs/method.md, issue 15)
 LORA_CHANGES = MappingProxyType({"lr": 1e-3, "batch_size": 8, "plan_frames": "all",
                                  "adapter": AdapterSettings(rank=4)})
+# The adapter behind the soft prompt's per-frame gate (p > 0.9), trained on the frames the gate accepts: chosen on
+# the development worlds' validation splits over p > 0.5 and 0.7 because it alone keeps the normal frames next to an
+# event (docs/method.md, issue 15 round 4)
+LORA_GATED_CHANGES = MappingProxyType({**LORA_CHANGES, "gate": GATE})
 
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("frozen", None, default=True),
@@ -134,6 +138,7 @@ METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("clap_random_dir", "clap_paper_random_dir", CLAP_CHANGES, ablates="clap", default=True),
     _method("clap_gated", "clap_paper", CLAP_GATED_CHANGES),
     _method("lora", "low_rank_adapter", LORA_CHANGES),
+    _method("lora_gated", "low_rank_adapter", LORA_GATED_CHANGES),
 )})
 
 # What `clap demo` and `clap prompts train` run unless told otherwise: the project's method, its ablations, the
