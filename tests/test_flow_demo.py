@@ -130,7 +130,7 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
     doc = json.loads(result.output.strip().splitlines()[-1])
     assert set(doc) == {"methods", "gates"} and set(doc["methods"]) == set(EVAL_METHODS)
     # the gated methods, and only those, report the rule's hit rates on the test labels
-    assert set(doc["gates"]) == {"soft_prompt_gated", "clap_gated"}
+    assert set(doc["gates"]) == {"soft_prompt_gated", "clap_gated", "lora_gated"}
     for rates in doc["gates"].values():
         assert 0 <= rates["hard_on"] <= 1 and 0 <= rates["normal_on"] <= 1
     for name, entry in doc["methods"].items():
