@@ -72,7 +72,8 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
     by = pd.DataFrame([{"method": j.method, "scope": j.scope, "seed": j.seed} for j in jobs])
     counts = by.groupby("method").size().to_dict()
     per_roadblock = ("soft_prompt", "soft_prompt_gated", "soft_prompt_mixture", "clap_paper", "clap_paper_no_stage1",
-                     "clap_paper_random_dir", "clap", "clap_no_stage1", "clap_random_dir", "clap_gated", "lora", "lora_gated")
+                     "clap_paper_random_dir", "clap", "clap_no_stage1", "clap_random_dir", "clap_gated", "lora",
+                     "lora_gated")
     assert counts == {"frozen": 2, "notice": 2, "merged": 3, "clap_merged": 3, **{m: 6 for m in per_roadblock}}
     assert set(by[by.method.isin(["merged", "clap_merged"])].scope) == {MERGED}
     assert len(set(jobs)) == len(jobs)

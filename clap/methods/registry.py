@@ -117,8 +117,8 @@ CLAP_GATED_CHANGES = MappingProxyType({**{k: v for k, v in CLAP_CHANGES.items() 
 LORA_CHANGES = MappingProxyType({"lr": 1e-3, "batch_size": 8, "plan_frames": "all",
                                  "adapter": AdapterSettings(rank=4)})
 # The adapter behind the soft prompt's per-frame gate (p > 0.9), trained on the frames the gate accepts: chosen on
-# the development worlds' validation splits over p > 0.5 and 0.7 because it alone keeps the normal frames next to an
-# event (docs/method.md, issue 15 round 4)
+# the development worlds' validation splits over p > 0.5 and 0.7, where it alone kept the normal frames next to an
+# event (1.08x; issue 15 round 4). On the report worlds it did not (1.21x; docs/method.md, "The final table")
 LORA_GATED_CHANGES = MappingProxyType({**LORA_CHANGES, "gate": GATE})
 
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
