@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
+import threading
 from pathlib import Path
 
 from clap import __version__
@@ -21,6 +22,9 @@ FIRST_PARTY = ("clap", "data_catalog", "prompts", "tasks", "flows")
 DATA_SUFFIXES = (".yaml", ".yml", ".md", ".txt")
 # the folder holding the first-party top-level packages (the repository, or site-packages when installed)
 ROOT = Path(__file__).resolve().parents[1]
+# Python 3.11's AST constructor keeps a recursion counter that concurrent parses can corrupt ("AST constructor
+# recursion depth mismatch", cpython#106905); flows compute code versions from several task threads at once
+_PARSE_LOCK = threading.Lock()
 
 
 def _module_file(name: str, root: Path) -> Path | None:
@@ -42,7 +46,10 @@ def _imported_names(path: Path, module: str, root: Path) -> set[str]:
     is_package = path.name == "__init__.py"
     package = module if is_package else module.rpartition(".")[0]
     found: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    source = path.read_text()
+    with _PARSE_LOCK:
+        tree = ast.parse(source, str(path))
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):

@@ -159,6 +159,114 @@ datasets:
       - {name: fine_label, type: string, nullable: true, doc: "{long}__{lat}__{component}__{uncertainty}; null for normal frames"}
       - {name: source, type: string, nullable: false, doc: "oracle, or the labeling run that produced it"}
 
+  label_requests:
+    kind: table
+    description: Each labeling of a route (appended; a route's newest row by recorded_at is its state); the cache that keeps a paid request from being sent twice.
+    producer: tasks.labeling.commit_labels
+    partition_by: [labeler]
+    columns:
+      - {name: route_id, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: labeler, type: string, nullable: false, doc: "claude or kinematic: the partition source its labels become"}
+      - {name: model, type: string, nullable: false, doc: "model id, or the offline rule's version"}
+      - {name: prompt_hash, type: string, nullable: false, doc: "system text and taxonomy (clap.labeling.taxonomy.prompt_hash)"}
+      - {name: request_key, type: string, nullable: false, doc: "frames, telemetry, map, prompt, taxonomy, model and request settings; equal keys are never sent twice"}
+      - {name: outcome, type: string, nullable: false, doc: "labelled; flagged (see label_issues); failed (a transient API failure: sent again next run); triaged (no frame above the route mean + delta: never sent)"}
+      - {name: n_segments, type: int32, nullable: false}
+      - {name: recorded_at, type: string, nullable: false, doc: "UTC, ISO 8601"}
+
+  segments:
+    kind: table
+    description: Route segments with a non-trivial driving decision, as a labeler proposed them (before empirical validation); appended, a route's current segments are those of its current request_key in label_requests.
+    producer: tasks.labeling.commit_labels
+    partition_by: [labeler]
+    columns:
+      - {name: route_id, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: segment_index, type: int32, nullable: false, doc: "0.. in time order within the route"}
+      - {name: start_frame, type: int32, nullable: false, doc: "index into the route's frames, inclusive"}
+      - {name: end_frame, type: int32, nullable: false, doc: "inclusive"}
+      - {name: start_token, type: string, nullable: false}
+      - {name: end_token, type: string, nullable: false}
+      - {name: longitudinal, type: string, nullable: false}
+      - {name: lateral, type: string, nullable: false}
+      - {name: component, type: string, nullable: false}
+      - {name: uncertainty, type: string, nullable: false}
+      - {name: reasoning, type: string, nullable: false}
+      - {name: labeler, type: string, nullable: false}
+      - {name: model, type: string, nullable: false}
+      - {name: prompt_hash, type: string, nullable: false}
+      - {name: request_key, type: string, nullable: false}
+
+  label_issues:
+    kind: table
+    description: Routes a labeler could not label, with the reason; such a route gets no segments (never a silently wrong label). Appended, like segments.
+    producer: tasks.labeling.commit_labels
+    partition_by: [labeler]
+    columns:
+      - {name: route_id, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: labeler, type: string, nullable: false}
+      - {name: model, type: string, nullable: false}
+      - {name: request_key, type: string, nullable: false}
+      - {name: kind, type: string, nullable: false, doc: "invalid_output (invalid twice) or api_error (refused, or failing after every retry)"}
+      - {name: transient, type: bool, nullable: false, doc: "an outage: the next run sends the route again"}
+      - {name: reason, type: string, nullable: false}
+      - {name: recorded_at, type: string, nullable: false}
+
+  label_usage:
+    kind: table
+    description: Token usage and dollars of every labeling response, appended as responses arrive.
+    producer: tasks.labeling.commit_labels
+    partition_by: [labeler]
+    columns:
+      - {name: route_id, type: string, nullable: false}
+      - {name: labeler, type: string, nullable: false}
+      - {name: model, type: string, nullable: false}
+      - {name: request_key, type: string, nullable: false}
+      - {name: attempt, type: int32, nullable: false, doc: "0 the first answer, 1 the re-ask"}
+      - {name: batch, type: bool, nullable: false, doc: "through the Message Batches API (half price)"}
+      - {name: input_tokens, type: int64, nullable: false}
+      - {name: output_tokens, type: int64, nullable: false}
+      - {name: cache_creation_input_tokens, type: int64, nullable: false}
+      - {name: cache_read_input_tokens, type: int64, nullable: false}
+      - {name: dollars, type: float64, nullable: false}
+      - {name: recorded_at, type: string, nullable: false, doc: "UTC, ISO 8601"}
+
+  label_shards:
+    kind: files
+    description: One labeling chunk's outcomes (segments, issues, usage) as JSON, staged before they are committed to the labeling tables.
+    producer: tasks.labeling.label_chunk
+
+  label_batches:
+    kind: table
+    description: Message Batches a batch labeling run submitted and collected, so a run that died between create and poll resumes from its batch ids.
+    producer: tasks.labeling (clap.labeling.store.CatalogBatchStore)
+    partition_by: []
+    columns:
+      - {name: run_key, type: string, nullable: false, doc: "hash of the run's request keys"}
+      - {name: batch_id, type: string, nullable: false}
+      - {name: state, type: string, nullable: false, doc: "submitted, then collected"}
+      - {name: n_requests, type: int64, nullable: false}
+      - {name: recorded_at, type: string, nullable: false}
+
+  partition_decisions:
+    kind: table
+    description: Why each frame a labeler proposed as challenging is or is not challenging in the partition (one row per frame and step that decided).
+    producer: tasks.partition.build_label_partition
+    partition_by: [source]
+    columns:
+      - {name: token, type: string, nullable: false}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: route_id, type: string, nullable: false}
+      - {name: source, type: string, nullable: false}
+      - {name: step, type: string, nullable: false, doc: "validation, coherence or kept"}
+      - {name: reason, type: string, nullable: false}
+
   validation_split:
     kind: table
     description: The trainval pool of each roadblock split once into train and validation (one traversal held out), for every method.
@@ -173,7 +281,7 @@ datasets:
     kind: table
     description: One trained prompt set per scope (roadblock or merged), method, seed and protocol (the deployable artefact and its metadata).
     producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
-    partition_by: [protocol, method]
+    partition_by: [protocol, method, partition_source]
     columns:
       - {name: roadblock_id, type: string, nullable: false, doc: "the roadblock, or __merged__ for one prompt over every roadblock"}
       - {name: method, type: string, nullable: false}
@@ -185,6 +293,7 @@ datasets:
       - {name: readout, type: string, nullable: false, doc: "suffix: mean over the rows after P_B (and what stage 1 read, when not the same)"}
       - {name: backbone_hash, type: string, nullable: false}
       - {name: partition_version, type: int64, nullable: false}
+      - {name: partition_source, type: string, nullable: false, doc: "the partition source the prompts trained on: oracle, kinematic, claude"}
       - {name: settings_hash, type: string, nullable: false}
       - {name: settings_json, type: string, nullable: false}
       - {name: n_train_frames, type: int64, nullable: false}
@@ -201,7 +310,7 @@ datasets:
     kind: table
     description: ADE@4s / FDE@4s per method, roadblock, frame subset and seed on held-out frames (prompts never see them).
     producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
-    partition_by: [split, method]
+    partition_by: [split, method, partition_source, eval_partition_source]
     columns:
       - {name: method, type: string, nullable: false}
       - {name: roadblock_id, type: string, nullable: false}
@@ -214,4 +323,6 @@ datasets:
       - {name: n_frames, type: int64, nullable: false}
       - {name: backbone_hash, type: string, nullable: false}
       - {name: partition_version, type: int64, nullable: false}
+      - {name: partition_source, type: string, nullable: false, doc: "the partition source the prompts trained on"}
+      - {name: eval_partition_source, type: string, nullable: false, doc: "the partition source whose held-out labels define the subsets"}
       - {name: prompts_path, type: string, nullable: true, doc: "null for methods without trained prompts (frozen, notice)"}

@@ -8,6 +8,7 @@ from prefect import flow
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from clap.errors import ClapError
 from clap.jobs.commit import RunCommit
 from clap.methods.registry import ALL_METHODS
 from clap.methods.settings import ClapSettings
@@ -31,13 +32,24 @@ class ClapRun:
 
 # Each job's compute runs in a worker process (tasks/workers.py); two threads keep both workers busy.
 @flow(name="clap", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
-def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str,
+def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofence: str,
               methods: tuple[str, ...] = ALL_METHODS, seeds: tuple[int, ...] = (0,),
               settings: ClapSettings = ClapSettings(), protocol: EvalProtocol = "test",
-              show_progress: bool | None = None) -> ClapRun:
-    partition_version = build_partition(catalog_root, oracle)
-    validation_version = build_validation_split(catalog_root, partition_version)
-    plan = plan_run(catalog_root, planner, partition_version, geofence, methods, seeds, protocol)
+              show_progress: bool | None = None, labels: str = "oracle", eval_labels: str | None = None,
+              label_partition_version: int | None = None) -> ClapRun:
+    """``labels``: the partition source prompts train on (a labeler's, built by the partition flow, whose
+    version is ``label_partition_version``); ``eval_labels``: the source of the held-out labels (default the
+    same). The oracle's partition is (re)built from the world's labels here; a labeler's only by its own flow."""
+    eval_labels = eval_labels or labels
+    versions = [v for v in (build_partition(catalog_root, oracle) if oracle is not None else None,
+                            label_partition_version) if v is not None]
+    if not versions:
+        raise ClapError("no partition to train from: give the world's oracle labels or a labeler's partition")
+    # every source's rows live in one table: its newest version holds every source's newest rows
+    partition_version = max(versions)
+    validation_version = build_validation_split(catalog_root, partition_version, labels)
+    plan = plan_run(catalog_root, planner, partition_version, geofence, methods, seeds, protocol, labels,
+                    eval_labels)
     futures = [train_and_evaluate.submit(catalog_root, planner, job, settings, partition_version,
                                          validation_version, plan.roadblocks, plan.notice) for job in plan.jobs]
     with progress(f"prompt jobs ({protocol} protocol)", len(futures), show_progress) as advance:

@@ -237,6 +237,33 @@ def navsim_sample(out_dir: Path = typer.Option(..., "--out", help="Folder to wri
     out.print(f"wrote {len(sample.log_names)} logs of split {sample.split} under {out_dir}; geofence {sample.geofence}")
 
 
+@navsim_app.command("fit-traces")
+@cli_errors
+def navsim_fit_traces(
+    catalog: str = CatalogOpt,
+    split: str = typer.Option(..., "--split", help="Split whose ingested frames to cluster, e.g. trainval."),
+    out_file: Path = typer.Option(..., "--out", help="JSON file to write the trace-cluster model to."),
+    extent: float = typer.Option(90.0, "--extent", help="Length of a road piece along the road, metres."),
+) -> None:
+    """Fit the trace-cluster roadblock strategy on a split's frames (position and heading) and save the model."""
+    from clap.navsim.trace_cluster import (TraceClusterSettings, adjusted_rand_against, fit_trace_clusters,
+                                           read_trace_frames)
+
+    settings = TraceClusterSettings(extent_m=extent)
+    frames = read_trace_frames(Catalog(catalog), split)
+    model = fit_trace_clusters(frames["x"].to_numpy(), frames["y"].to_numpy(), frames["heading"].to_numpy(), settings)
+    model.save(out_file)
+    out.print(f"{model.n_clusters} trace clusters from {len(frames):,} frames of {split} "
+              f"(extent {extent:g} m): {out_file}")
+    with_roadblock = int(frames["roadblock_id"].notna().sum())
+    if with_roadblock:
+        ari = adjusted_rand_against(model, frames)
+        out.print(f"adjusted Rand index against the ingested roadblock_id: {ari:.3f} "
+                  f"({with_roadblock:,} frames with a roadblock, {frames['roadblock_id'].nunique()} roadblocks)")
+    else:
+        out.print("no frame has a roadblock_id (ingested without a geofence?): no adjusted Rand index")
+
+
 # --------------------------------------------------------------------- world
 world_app = typer.Typer(help="The synthetic NAVSIM-format world.", no_args_is_help=True)
 planner_app = typer.Typer(help="The frozen reference planner.", no_args_is_help=True)
@@ -473,6 +500,24 @@ def _run_settings(path: Path | None, **flags):
     return settings_from_dict({k: v for k, v in flags.items() if v is not None}, settings)
 
 
+PartitionOpt = typer.Option("oracle", "--partition", help="The partition source prompts train on: oracle (the "
+                            "synthetic world's), or a labeler's (`clap partition build --labels SOURCE`).")
+EvalPartitionOpt = typer.Option(None, "--eval-partition", help="The source of the held-out frames' labels "
+                                "(default: the --partition source).")
+
+
+def _label_partition_version(catalog: str, *sources: str | None) -> int | None:
+    """The partition version holding the newest rows of every non-oracle source named."""
+    versions = []
+    for source in {s for s in sources if s and s != "oracle"}:
+        commit = Catalog(catalog).latest_commit_for("partition", {"source": source})
+        if commit is None:
+            raise ClapError(f"the catalog at {catalog} has no partition of source {source!r}; run "
+                            f"`clap label --labeler {source}` and `clap partition build --labels {source}` first")
+        versions.append(commit.version)
+    return max(versions) if versions else None
+
+
 @prompts_app.command("train")
 @cli_errors
 def prompts_train(world: Path = typer.Option(..., "--world", help="World folder (oracle labels, map)."),
@@ -489,7 +534,8 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
                                                                "`stage2_epochs: 200`; every method's changes apply "
                                                                "on top."),
                   stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs"),
-                  stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs")) -> None:
+                  stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs"),
+                  partition: str = PartitionOpt, eval_partition: Optional[str] = EvalPartitionOpt) -> None:
     """One cached job per roadblock x method x seed: train, evaluate on held-out frames, commit both tables."""
     from clap.partition.frames import PROTOCOLS
 
@@ -501,7 +547,9 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
     _quiet_prefect()
     from flows.clap import clap_flow
 
-    run = clap_flow(catalog, ref, oracle, geofence, _methods(methods), _seeds(seeds), settings, protocol)
+    run = clap_flow(catalog, ref, oracle, geofence, _methods(methods), _seeds(seeds), settings, protocol,
+                    labels=partition, eval_labels=eval_partition,
+                    label_partition_version=_label_partition_version(catalog, partition, eval_partition))
     out.print(f"{len(run.job_states)} jobs ({run.trained} trained, {len(run.job_states) - run.trained} cached); "
               f"committed {', '.join(run.commit.written) or 'nothing new'}")
 
@@ -514,7 +562,8 @@ def evaluate(catalog: str = CatalogOpt,
              planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest rows)."),
              backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
              figure_method: str = typer.Option("clap", "--figure-method", help="Method drawn in blue."),
-             as_json: bool = typer.Option(False, "--json", help="Print the mean over seeds per method as JSON.")) -> None:
+             as_json: bool = typer.Option(False, "--json", help="Print the mean over seeds per method as JSON."),
+             partition: str = PartitionOpt, eval_partition: Optional[str] = EvalPartitionOpt) -> None:
     """The evaluation report (Markdown + PNG): Table 1, the ablation, merged vs per-roadblock, figures."""
     from clap.evaluate.summary import gate_rates, method_means, read_evaluation
 
@@ -524,7 +573,7 @@ def evaluate(catalog: str = CatalogOpt,
     if as_json:
         import json
 
-        df = read_evaluation(cat, split, planner)
+        df = read_evaluation(cat, split, planner, partition, eval_partition)
         means = method_means(df)
         print(json.dumps({"methods": {m: {k: v[k] for k in ("hard", "normal", "overall")} for m, v in means.items()},
                           "gates": gate_rates(df)}))
@@ -533,7 +582,8 @@ def evaluate(catalog: str = CatalogOpt,
 
     target = out_dir or Path(catalog).resolve().parent / "report"
     report = write_evaluation_report(cat, target, split, planner, figure_method,
-                                     model_dir=ref.model_dir if ref is not None else None)
+                                     model_dir=ref.model_dir if ref is not None else None, labels=partition,
+                                     eval_labels=eval_partition)
     print_means(report.means, split)
     out.print(f"report: {report.markdown}")
 
@@ -563,8 +613,12 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
          quick: bool = typer.Option(False, "--quick", help="Smoke-test budgets (1 pretraining epoch, 2 + 2 prompt "
                                                           "epochs of 4 + 4 rows): checks the wiring, not the method."),
          backbone: str = BackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
-         front_size: Optional[str] = FrontSizeOpt, side_size: Optional[str] = SideSizeOpt) -> None:
-    """The whole pipeline: world, ingestion, frozen planner, CLAP and every baseline, evaluation report."""
+         front_size: Optional[str] = FrontSizeOpt, side_size: Optional[str] = SideSizeOpt,
+         labeler: str = typer.Option("kinematic", "--labeler", help="Route labeler: kinematic (offline), or "
+                                     "claude (needs ANTHROPIC_API_KEY; the demo never spends money unasked).")) -> None:
+    """The whole pipeline: world, ingestion, frozen planner, labeling and partition, CLAP and every baseline,
+    evaluation report."""
+    from clap.labeling.factory import LabelerSpec
     from clap.sim.presets import preset
 
     chosen, seed_list = _methods(methods), _seeds(seeds)
@@ -590,16 +644,31 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     tuned = "; the world clap's presets were chosen on, so read docs/method.md for other worlds" \
         if (preset_name, seed) == ("demo", 0) else ""
     out.print(f"world: preset {world}{tuned}")
-    run = demo_flow(str(workdir.resolve()), preset(preset_name), seed, methods=chosen, seeds=seed_list, **budgets)
+    spec = LabelerSpec(labeler)
+    run = demo_flow(str(workdir.resolve()), preset(preset_name), seed, methods=chosen, seeds=seed_list,
+                    labeler=spec, **budgets)
     for split, ing in run.ingests.items():
         c = ing.commit
         out.print(f"ingested {split}: {c.n_frames:,} frames, {c.n_samples:,} samples, {c.n_routes:,} routes, "
                   f"{c.n_quarantined:,} quarantined ({ing.cached} of {c.n_logs} logs cached)")
     print_diagnostics(run.diagnostics, run.planner.backbone_hash)
+    lab, plan = run.labeling, run.labeling.plan.plan
+    out.print(f"labeled routes ({spec.kind}): {run.labeling.plan.n_routes:,}; sent {lab.sent:,}, skipped by triage "
+              f"{len(plan.triaged):,}, cached {len(plan.cached):,}, flagged {lab.flagged:,}; ${lab.dollars:.2f}")
+    overall = next((r for r in run.partition["roadblocks"] if r["roadblock_id"] == "overall"), None)
+    if overall is not None and overall["precision"] is not None and overall["recall"] is not None:
+        out.print(f"partition {spec.kind} against the oracle's: precision {overall['precision']:.0%}, recall "
+                  f"{overall['recall']:.0%} of the challenging frames (`clap partition report` for each roadblock; "
+                  "the prompts below train on the oracle's)")
     out.print(f"prompt jobs: {len(run.clap.job_states)} ({run.clap.trained} trained)")
     print_means(run.means, world=world)
     out.print(f"world {run.world}; catalog {run.catalog}")
     out.print(f"report: {run.evaluation}")
+
+
+from flows.cli_labeling import register as _register_labeling  # noqa: E402  (needs the helpers above)
+
+_register_labeling(app, out, cli_errors, CatalogOpt, _planner, _quiet_prefect)
 
 
 def main() -> None:

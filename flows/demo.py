@@ -1,5 +1,5 @@
-"""The main job on the embedded default: world -> ingestion -> frozen planner -> CLAP and every baseline
--> evaluation report."""
+"""The main job on the embedded default: world -> ingestion -> frozen planner -> route labeling -> partition
+-> CLAP and every baseline -> evaluation report."""
 
 from __future__ import annotations
 
@@ -15,11 +15,15 @@ from clap.planner.artifacts import PlannerRef
 from clap.planner.pretrain import PlannerSettings
 from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS
+from clap.labeling.factory import LabelerSpec
 from flows.clap import ClapRun, clap_flow
 from flows.ingest import IngestRun, ingest_flow
+from flows.label import LabelRun, label_flow
+from flows.partition import partition_flow
 from flows.planner import diagnose_flow, predict_flow, pretrain_flow, vlm_planner_flow
 from flows.world import world_flow
 from tasks.evaluate import evaluation_report
+from tasks.partition import partition_report
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,6 +33,8 @@ class DemoRun:
     ingests: dict[str, IngestRun]
     planner: PlannerRef
     diagnostics: dict  # the frozen planner as a target (clap planner diagnose)
+    labeling: LabelRun
+    partition: dict  # the labeler partition against the oracle's (clap partition report --json)
     clap: ClapRun
     evaluation: str  # the report's Markdown file
     means: dict[str, dict[str, float]]  # method -> hard / normal / overall ADE, mean over seeds
@@ -38,9 +44,12 @@ class DemoRun:
 def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: PlannerSettings = PlannerSettings(),
               show_progress: bool | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
               seeds: tuple[int, ...] = (0,), clap_settings: ClapSettings = ClapSettings(),
-              backbone: str = "reference", model_dir: str | None = None, vlm_settings=None) -> DemoRun:
+              backbone: str = "reference", model_dir: str | None = None, vlm_settings=None,
+              labeler: LabelerSpec = LabelerSpec("kinematic")) -> DemoRun:
     """``backbone``: the reference planner, pretrained here; or a frozen VLM (qwen2_5_vl, qwen3_vl) read from
-    ``model_dir``, with its trajectory decoder trained here (``vlm_settings``: clap.planner.qwen_planner's)."""
+    ``model_dir``, with its trajectory decoder trained here (``vlm_settings``: clap.planner.qwen_planner's).
+    ``labeler``: the offline kinematic labeler unless a caller asks for Claude (a demo spends no money unasked);
+    its partition is built and compared with the oracle's, while the prompts train on the oracle's."""
     world = world_flow(preset, seed, str(Path(workdir) / "world"))
     catalog = str(Path(workdir) / "catalog")
     geofence = str(Path(world) / "maps" / "roadblocks.geojson")
@@ -54,10 +63,15 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     else:
         planner = vlm_planner_flow(catalog, backbone, model_dir, vlm_settings)
     predict_flow(catalog, planner, SPLITS)
+    labeling = label_flow(catalog, labeler, planner.backbone_hash, ("trainval", "test"), geofence,
+                          show_progress=show_progress)
+    partition_flow(catalog, labeler.kind, planner.backbone_hash)
     oracle = str(Path(world) / "oracle" / "labels.parquet")
     diagnostics = diagnose_flow(catalog, planner, oracle, geofence, settings)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress)
     figure_method = "clap" if "clap" in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method,
                                    planner.backbone_hash)
-    return DemoRun(world, catalog, ingests, planner, diagnostics, clap, str(evaluation.markdown), evaluation.means)
+    quality = partition_report(catalog, labeler.kind)
+    return DemoRun(world, catalog, ingests, planner, diagnostics, labeling, quality, clap, str(evaluation.markdown),
+                   evaluation.means)

@@ -49,27 +49,34 @@ def build_partition(catalog_root: str, oracle: str) -> int:
 
 
 @task(retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
-def build_validation_split(catalog_root: str, partition_version: int) -> int:
-    return write_validation_split(Catalog(catalog_root), partition_version, _code())
+def build_validation_split(catalog_root: str, partition_version: int, source: str = "oracle") -> int:
+    return write_validation_split(Catalog(catalog_root), partition_version, _code(), source)
 
 
 @task
 def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geofence: str,
-             methods: tuple[str, ...], seeds: tuple[int, ...], protocol: EvalProtocol) -> RunPlan:
+             methods: tuple[str, ...], seeds: tuple[int, ...], protocol: EvalProtocol, labels: str = "oracle",
+             eval_labels: str = "oracle") -> RunPlan:
     cat = Catalog(catalog_root)
     # a method the backbone cannot run is refused here, before any job trains
     check_methods(planner, list(methods))
     roles = cat.read_table("validation_split").to_pandas() if protocol == "validation" else None
-    partition = read_partition(cat, partition_version)
+    partition = read_partition(cat, partition_version, labels)
     roadblocks = roadblocks_of(partition, roles)
+    if eval_labels != labels:
+        # held-out frames are labelled by another source: only roadblocks it labels can be evaluated
+        held = read_partition(cat, partition_version, eval_labels)
+        held = held[held.split == ("test" if protocol == "test" else "trainval")]
+        roadblocks = [rb for rb in roadblocks if rb in set(held.roadblock_id)]
     if not roadblocks:
         need = ("both challenging and normal frames in its train role and a held-out traversal (two trainval "
                 "traversals at least)" if protocol == "validation" else "both challenging and normal trainval frames")
-        raise ClapError(f"no roadblock of partition v{partition_version} can be trained under the {protocol} "
-                        f"protocol: each needs {need}")
+        raise ClapError(f"no roadblock of partition v{partition_version} (source {labels}) can be trained under "
+                        f"the {protocol} protocol: each needs {need}"
+                        + (f", and held-out frames labelled by {eval_labels}" if eval_labels != labels else ""))
     notice = words_for_roadblocks({rb: k for rb, k in scene_words(geofence).items() if rb in roadblocks},
                                   notice_hints())
-    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol),
+    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol, labels, eval_labels),
                          {rb: n for rb, n in training_frame_counts(partition, roles).items() if rb in roadblocks})
     return RunPlan(tuple(roadblocks), notice, tuple(jobs))
 

@@ -35,6 +35,7 @@ LAYERS = (
     ("clap.catalog_spec",),
     ("clap.catalog",),
     ("clap.navsim",),
+    ("clap.labeling",),  # route labeling knows nothing of planners, prompts or training
     ("clap.sim",),
     ("clap.planner",),
     ("clap.partition",),

@@ -77,12 +77,12 @@ def _roadblock_table(table: pd.DataFrame) -> list[str]:
     return lines
 
 
-def _prompt_refs(catalog: Catalog, method: str, protocol: str) -> tuple[dict[str, FileRef], int]:
+def _prompt_refs(catalog: Catalog, method: str, protocol: str, labels: str) -> tuple[dict[str, FileRef], int]:
     """Scope -> prompt file of ``method``'s lowest seed under ``protocol``, and the readout layer it was trained at."""
     if catalog.version("prompts") is None:
         return {}, 0
     rows = catalog.read_table("prompts").to_pandas()
-    rows = rows[(rows.method == method) & (rows.protocol == protocol)]
+    rows = rows[(rows.method == method) & (rows.protocol == protocol) & (rows.partition_source == labels)]
     if rows.empty:
         return {}, 0
     rows = rows[rows.seed == rows.seed.min()]
@@ -109,8 +109,9 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
     model = load_backbone(catalog, ref)
     protocol = "test" if split == "test" else "validation"
     roadblocks = sorted(df.roadblock_id.unique())
-    held = load_frames(catalog, model.cameras, int(df.partition_version.iloc[0]), roadblocks, "eval", protocol)
-    refs, layer = _prompt_refs(catalog, method, protocol)
+    held = load_frames(catalog, model.cameras, int(df.partition_version.iloc[0]), roadblocks, "eval", protocol,
+                       source=str(df.eval_partition_source.iloc[0]))
+    refs, layer = _prompt_refs(catalog, method, protocol, str(df.partition_source.iloc[0]))
     frozen = predict_frames(model, held.data, None, layer)
     paths = [figures.embedding_by_roadblock(frozen.readout, held.data.roadblock_ids, out / "embedding_roadblocks.png",
                                             f"frozen planner: readout h at layer {layer} of {split} frames, PCA")]
@@ -163,10 +164,11 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
 
 
 def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
-                            figure_method: str = "clap", model_dir: str | None = None) -> EvaluationReport:
+                            figure_method: str = "clap", model_dir: str | None = None, labels: str = "oracle",
+                            eval_labels: str | None = None) -> EvaluationReport:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    df = read_evaluation(catalog, split, backbone_hash)
+    df = read_evaluation(catalog, split, backbone_hash, labels, eval_labels)
     means = method_means(df)
     methods = list(means)
     table = per_roadblock(df)
@@ -176,7 +178,9 @@ def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "tes
     if figure_method in methods:
         figs += _figures_from_model(catalog, df, split, figure_method, out, model_dir)
     md = [f"# CLAP evaluation on the {split} frames", "",
-          f"Catalog `{catalog.root}`, planner `{df.backbone_hash.iloc[0]}`, partition v{int(df.partition_version.iloc[0])}, "
+          f"Catalog `{catalog.root}`, planner `{df.backbone_hash.iloc[0]}`, partition v{int(df.partition_version.iloc[0])} "
+          f"(prompts trained on source `{df.partition_source.iloc[0]}`, held-out labels from "
+          f"`{df.eval_partition_source.iloc[0]}`), "
           f"{df.roadblock_id.nunique()} roadblocks; written {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "
           "ADE@4s in metres, frame-weighted over roadblocks, mean over seeds (± the standard deviation over seeds).", "",
           "## Table 1: every method", "", *_table1(means), "",

@@ -10,9 +10,11 @@ from clap.errors import ClapError
 from clap.methods.registry import method_order
 
 
-def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | None = None) -> pd.DataFrame:
+def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | None = None,
+                    labels: str = "oracle", eval_labels: str | None = None) -> pd.DataFrame:
     """The evaluation rows of ``split`` for one planner (default: the planner of the frozen rows, which every
-    run writes; the last one the table scan returns when several planners were evaluated)."""
+    run writes; the last one the table scan returns when several planners were evaluated), of prompts trained on
+    partition source ``labels`` and evaluated on ``eval_labels``' held-out labels (default the same)."""
     if catalog.version("evaluation") is None:
         raise ClapError(f"no evaluation table in the catalog at {catalog.root}; run `clap prompts train` "
                         "(or `clap demo`) first")
@@ -20,6 +22,13 @@ def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | 
     df = df[df.split == split]
     if df.empty:
         raise ClapError(f"the evaluation table at {catalog.root} has no rows for split {split!r}")
+    eval_labels = eval_labels or labels
+    sourced = df[(df.partition_source == labels) & (df.eval_partition_source == eval_labels)]
+    if sourced.empty:
+        have = sorted({f"{a} (held-out labels {b})" for a, b in zip(df.partition_source, df.eval_partition_source)})
+        raise ClapError(f"no evaluation rows of prompts trained on partition {labels!r} with held-out labels "
+                        f"{eval_labels!r} in split {split!r}; the table has: {', '.join(have)}")
+    df = sourced
     if backbone_hash is None:
         frozen = df[df.method == "frozen"]
         backbone_hash = (frozen if not frozen.empty else df).backbone_hash.iloc[-1]

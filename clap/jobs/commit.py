@@ -1,6 +1,7 @@
-"""Commit a run's job results as the ``prompts`` and ``evaluation`` tables, one partition per method.
+"""Commit a run's job results as the ``prompts`` and ``evaluation`` tables, one partition per method and
+partition source.
 
-Each (protocol, method) partition is replaced as a whole by the run's rows for it,
+Each (protocol, method, partition sources) partition is replaced as a whole by the run's rows for it,
 so the tables hold the newest run of every method while history keeps the
 older ones. The commit is idempotent: a partition whose newest commit has the
 same content key is not written again.
@@ -36,7 +37,7 @@ def _prompt_rows(results: list[JobResult], planner: PlannerRef, partition_versio
             "m": settings["m"], "n": settings["n"], "layer": settings["layer"],
             "readout": "suffix",  # every shipped method reads h from the suffix rows after P_B
             "backbone_hash": planner.backbone_hash, "partition_version": partition_version,
-            "settings_hash": settings_hash(r.settings_json), "settings_json": r.settings_json,
+            "partition_source": r.job.labels, "settings_hash": settings_hash(r.settings_json), "settings_json": r.settings_json,
             "n_train_frames": r.n_train_frames, "train_losses_json": r.train_losses_json,
             "train_seconds": r.train_seconds, "path": r.prompts.path,
         })
@@ -51,26 +52,29 @@ def _evaluation_rows(results: list[JobResult], planner: PlannerRef, partition_ve
                 "method": r.job.method, "roadblock_id": row.roadblock_id, "scope": r.job.scope, "subset": row.subset,
                 "seed": r.job.seed, "split": r.job.eval_split, "ade": row.ade, "fde": row.fde,
                 "n_frames": row.n_frames, "backbone_hash": planner.backbone_hash,
-                "partition_version": partition_version, "prompts_path": r.prompts.path if r.prompts else None,
+                "partition_version": partition_version, "partition_source": r.job.labels,
+                "eval_partition_source": r.job.eval_labels, "prompts_path": r.prompts.path if r.prompts else None,
             })
     return pa.Table.from_pylist(rows)
 
 
 def commit_runs(catalog: Catalog, results: list[JobResult], planner: PlannerRef, partition_version: int,
                 code: str) -> RunCommit:
-    groups: dict[tuple[str, str], list[JobResult]] = defaultdict(list)
+    groups: dict[tuple[str, str, str, str], list[JobResult]] = defaultdict(list)
     for r in results:
-        groups[(r.job.protocol, r.job.method)].append(r)
+        groups[(r.job.protocol, r.job.method, r.job.labels, r.job.eval_labels)].append(r)
     versions, written = {}, []
-    for (protocol, method), group in sorted(groups.items()):
+    for (protocol, method, labels, eval_labels), group in sorted(groups.items()):
         group.sort(key=lambda r: (r.job.scope, r.job.seed))
         key = stable_hash(planner.backbone_hash, partition_version, code,
                           [(dataclasses.asdict(r.job), r.prompts.digest if r.prompts else None, r.settings_json,
                             [dataclasses.asdict(x) for x in r.rows]) for r in group], length=32)
         split = group[0].job.eval_split
-        targets = [("evaluation", {"split": split, "method": method}, _evaluation_rows)]
+        targets = [("evaluation", {"split": split, "method": method, "partition_source": labels,
+                                   "eval_partition_source": eval_labels}, _evaluation_rows)]
         if group[0].prompts is not None:
-            targets.insert(0, ("prompts", {"protocol": protocol, "method": method}, _prompt_rows))
+            targets.insert(0, ("prompts", {"protocol": protocol, "method": method, "partition_source": labels},
+                               _prompt_rows))
         for table, partition, build in targets:
             name = f"{table}/{'/'.join(partition.values())}"
             previous = catalog.latest_commit_for(table, partition)

@@ -37,6 +37,8 @@ class PromptJob:
     method: str
     seed: int
     protocol: EvalProtocol
+    labels: str = "oracle"  # the partition source the prompts train on
+    eval_labels: str = "oracle"  # the partition source whose held-out labels define hard and normal frames
 
     @property
     def eval_split(self) -> str:
@@ -58,16 +60,18 @@ class JobResult:
     rows: tuple[SubsetRow, ...]
 
 
-def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], protocol: EvalProtocol) -> list[PromptJob]:
+def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], protocol: EvalProtocol,
+              labels: str = "oracle", eval_labels: str | None = None) -> list[PromptJob]:
+    sources = (labels, eval_labels or labels)
     jobs = []
     for name in methods:
         spec = method(name)
         if not spec.trained:  # deterministic: one seed says it all
-            jobs += [PromptJob(rb, name, 0, protocol) for rb in roadblocks]
+            jobs += [PromptJob(rb, name, 0, protocol, *sources) for rb in roadblocks]
         elif spec.merged:
-            jobs += [PromptJob(MERGED, name, s, protocol) for s in seeds]
+            jobs += [PromptJob(MERGED, name, s, protocol, *sources) for s in seeds]
         else:
-            jobs += [PromptJob(rb, name, s, protocol) for rb in roadblocks for s in seeds]
+            jobs += [PromptJob(rb, name, s, protocol, *sources) for rb in roadblocks for s in seeds]
     return jobs
 
 
@@ -147,7 +151,7 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
     pset, n_train, losses, seconds = None, 0, {}, 0.0
     if recipe is not None:
         frames = load_frames(catalog, model.cameras, partition_version, scope, "train", job.protocol,
-                             validation_version)
+                             validation_version, source=job.labels)
         idx = np.arange(len(frames))
         challenging, codes = frames.torch_labels(idx)
         check_both_classes(job, recipe, settings, challenging)
@@ -156,7 +160,8 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
         pset = train(model, inputs, settings, recipe)
         seconds, n_train, losses = time.perf_counter() - t0, len(frames), pset.losses
         pset = dataclasses.replace(pset, method=job.method, seconds=seconds)
-    held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol, validation_version)
+    held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol, validation_version,
+                       source=job.eval_labels)
     if job.method == "notice" and any(rb not in notice for rb in scope):
         raise ClapError(f"job {job}: the notice method has no hint words for roadblock {job.scope}")
     pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)

@@ -71,7 +71,7 @@ def _tables(f: LogFrames, quarantine: list[QuarantineEntry], navsim_root: Path,
     runs = run_index(f.timestamp_us, settings.max_gap_s)
     has_cams = np.array([not m for m in f.missing_cameras], dtype=bool)
     is_sample = sample_mask(runs, has_cams)
-    roadblock = strategy.assign(poses[:, :2], f.roadblock_ids)
+    roadblock = strategy.assign(poses[:, :2], f.roadblock_ids, heading=poses[:, 2])
     spans = route_spans(runs, roadblock, settings.max_route_frames)
     split = settings.split
 

@@ -6,7 +6,9 @@
   around one obstacle inside a larger road region is the more specific key.
 - ``navsim-route``: no map; the nuPlan scene's ``roadblock_ids`` route is the
   key (ids joined by ``|``), empty routes get none.
-Trace clustering is a later strategy and plugs in through the same Protocol.
+- ``trace-cluster``: no map; the nearest road piece of a model fitted on GPS
+  traces by position and heading (clap/navsim/trace_cluster.py,
+  ``clap navsim fit-traces``). It is the only strategy that reads the heading.
 """
 
 from __future__ import annotations
@@ -23,13 +25,19 @@ from shapely.strtree import STRtree
 
 from clap.errors import ClapError, InputFormatError
 from clap.hashing import file_digest
+from clap.navsim.settings import STRATEGY_FILES
+from clap.navsim.trace_cluster import TraceClusterStrategy
+
+STRATEGIES = tuple(STRATEGY_FILES)  # geofence, navsim-route, trace-cluster
 
 
 class RoadblockStrategy(Protocol):
     name: str
 
-    def assign(self, xy: np.ndarray, route_ids: list[list[str]]) -> list[str | None]:
-        """Roadblock key per frame; xy: (N, 2) global metres; route_ids: each frame's scene route."""
+    def assign(self, xy: np.ndarray, route_ids: list[list[str]], *,
+               heading: np.ndarray | None = None) -> list[str | None]:
+        """Roadblock key per frame; xy: (N, 2) global metres; route_ids: each frame's scene route; heading: (N,)
+        radians, global frame (only trace-cluster needs it, and refuses to assign without it)."""
         ...
 
     def fingerprint(self) -> str:
@@ -41,7 +49,8 @@ class RoadblockStrategy(Protocol):
 class NavsimRouteStrategy:
     name: str = "navsim-route"
 
-    def assign(self, xy: np.ndarray, route_ids: list[list[str]]) -> list[str | None]:
+    def assign(self, xy: np.ndarray, route_ids: list[list[str]], *,
+               heading: np.ndarray | None = None) -> list[str | None]:
         return ["|".join(r) if r else None for r in route_ids]
 
     def fingerprint(self) -> str:
@@ -84,7 +93,8 @@ class GeofenceStrategy:
         self._tree = STRtree(polygons)
         self._digest = file_digest(self.path)
 
-    def assign(self, xy: np.ndarray, route_ids: list[list[str]]) -> list[str | None]:
+    def assign(self, xy: np.ndarray, route_ids: list[list[str]], *,
+               heading: np.ndarray | None = None) -> list[str | None]:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         out: list[str | None] = [None] * len(xy)
         if len(xy) == 0:
@@ -103,6 +113,7 @@ class GeofenceStrategy:
 
 
 def make_strategy(name: str, geofence: str | Path | None = None) -> RoadblockStrategy:
+    """The named strategy; ``geofence`` is its file: the GeoJSON for geofence, the fitted model for trace-cluster."""
     if name == "geofence":
         if geofence is None:
             raise ClapError("the geofence strategy needs a GeoJSON file (--roadblocks FILE)")
@@ -111,4 +122,9 @@ def make_strategy(name: str, geofence: str | Path | None = None) -> RoadblockStr
         if geofence is not None:
             raise ClapError("the navsim-route strategy takes no geofence file; drop --roadblocks or use --strategy geofence")
         return NavsimRouteStrategy()
-    raise ClapError(f"unknown roadblock strategy {name!r}; expected 'geofence' or 'navsim-route'")
+    if name == "trace-cluster":
+        if geofence is None:
+            raise ClapError("the trace-cluster strategy needs a model file (write one with "
+                            "clap navsim fit-traces --out FILE.json) in place of the geofence")
+        return TraceClusterStrategy(geofence)
+    raise ClapError(f"unknown roadblock strategy {name!r}; expected one of {', '.join(map(repr, STRATEGIES))}")

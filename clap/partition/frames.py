@@ -109,16 +109,17 @@ def _phases(frames: pd.DataFrame) -> np.ndarray:
 
 def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, roadblock_ids: list[str],
                 which: Literal["train", "eval"], protocol: EvalProtocol, validation_version: int | None = None,
-                show_progress: bool | None = False) -> LabelledFrames:
+                show_progress: bool | None = False, source: str = "oracle") -> LabelledFrames:
     """A protocol's training frames (``which='train'``) or its held-out frames (``which='eval'``) of
     ``roadblock_ids``, images decoded at ``cameras``.
 
     ``test``: train on every trainval frame, evaluate on test.
     ``validation``: train on the validation split's train role, evaluate on its val role.
+    ``source``: the partition source whose labels the frames carry.
     """
     if protocol not in PROTOCOLS:
         raise ClapError(f"unknown protocol {protocol!r}; expected one of {PROTOCOLS}")
-    part = read_partition(catalog, partition_version)
+    part = read_partition(catalog, partition_version, source)
     part = part[part.roadblock_id.isin(roadblock_ids)]
     split = "test" if (protocol == "test" and which == "eval") else "trainval"
     part = part[part.split == split]

@@ -13,9 +13,10 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as pads
 
-from clap.catalog import Catalog, Lineage
+from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.hashing import file_digest, stable_hash
+from clap.partition.commit import write_once
 from clap.version import code_version
 
 
@@ -49,24 +50,12 @@ def validation_split(partition: pd.DataFrame, samples: pd.DataFrame) -> pa.Table
                      "role": [r[2] for r in rows]})
 
 
-def _write_once(catalog: Catalog, table: str, data: pa.Table, key: str, partition: dict[str, str], code: str,
-                inputs: dict) -> int:
-    previous = catalog.latest_commit_for(table, partition)
-    if previous is not None and previous.lineage.content_key == key:
-        return previous.version
-    lineage = Lineage(producer=f"tasks.clap.{table}", code_version=code, config_hash=key, inputs=inputs,
-                      content_key=key, partition=partition)
-    if partition:
-        return catalog.write_table(table, data, lineage, replace_where=partition)
-    return catalog.write_table(table, data, lineage)
-
-
 def write_oracle_partition(catalog: Catalog, oracle_path: str | Path, code: str) -> int:
     """The oracle's partition as the ``partition`` table's ``oracle`` source; unchanged input writes nothing."""
     # keyed on what shapes the rows (the oracle and this module), not on the caller's wider code version, so
     # an edit elsewhere does not commit an identical partition under a new version
     key = stable_hash(file_digest(oracle_path), code_version("clap.partition.oracle"), length=32)
-    return _write_once(catalog, "partition", partition_from_oracle(oracle_path), key, {"source": "oracle"}, code,
+    return write_once(catalog, "partition", partition_from_oracle(oracle_path), key, {"source": "oracle"}, code,
                        {"oracle": file_digest(oracle_path)})
 
 
@@ -80,5 +69,5 @@ def write_validation_split(catalog: Catalog, partition_version: int, code: str, 
         raise ClapError(f"no trainval samples in the catalog at {catalog.root}; ingest the trainval split first")
     key = stable_hash(catalog.lineage("partition", partition_version).content_key, partition_version, source,
                       ingested.lineage.content_key, code_version("clap.partition.oracle"), length=32)
-    return _write_once(catalog, "validation_split", validation_split(partition, samples), key, {}, code,
+    return write_once(catalog, "validation_split", validation_split(partition, samples), key, {}, code,
                        {"partition": partition_version, "samples": catalog.version("samples")})

@@ -27,13 +27,17 @@ from clap.sim.drive import PlacedRoadblock, Trace, simulate
 from clap.sim.oracle import CHALLENGE_ADE, nominal_deviation, phases
 from clap.sim.presets import WorldPreset
 from clap.sim.render import box_quads, render, rig
-from clap.sim.road import LEFT_EDGE, RIGHT_EDGE, Road
-from clap.sim.scenarios import ROADBLOCK_LENGTH, SCENARIO_TYPES, Box, Dynamics, make_layout
+from clap.sim.road import LANE_WIDTH, LEFT_EDGE, RIGHT_EDGE, Road
+from clap.sim.scenarios import ROADBLOCK_LENGTH, SCENARIO_TYPES, Box, Dynamics, Layout, make_layout
 
 RENDERED = ("CAM_F0", "CAM_L0", "CAM_R0", "CAM_B0")  # the planner's cameras; the other four get a plain image
 SPLITS = ("pretrain", "trainval", "test")
 ASPHALT, LINE, SKY, GRASS = (72, 72, 72), (225, 225, 225), (235, 200, 150), (70, 125, 80)
 T0_US = 1_900_000_000_000_000
+# map context written into the geofence (docs/world.md): every road is the same two-lane surface (clap/sim/road.py:
+# the ego lane and the left lane between RIGHT_EDGE and LEFT_EDGE), and each scene name has one road type
+LANE_COUNT = round((LEFT_EDGE - RIGHT_EDGE) / LANE_WIDTH)
+ROAD_TYPES = {"main": "arterial", "suburb": "residential"}
 
 
 @dataclass(frozen=True)
@@ -291,13 +295,27 @@ class WorldSummary:
     challenging_share: dict[str, float]  # scenario type -> share of pretrain frames that are challenging of it
 
 
+def _is_intersection(layout: Layout) -> bool:
+    """The map's ``intersection`` flag: the layout has a crossing road or a pedestrian crossing.
+
+    Read from what the layouts draw (clap/sim/scenarios.py), not from the kind's name: stop_sign lays a crossing road
+    across the roadblock (its road-surface ``Mark`` with ``paint=False``, d -12..+15 m), and crosswalk paints zebra
+    stripes the ego yields at (``crosswalk_at``). A pedestrian crossing has no crossing road, but it counts as a
+    junction here: traffic crosses the ego's path there. No other layout has either (ordinary, construction,
+    blocked_lane, sharp_curve and slow_bus draw only lane paint, boxes and curves).
+    """
+    return layout.crosswalk_at is not None or any(not m.paint for m in layout.marks)
+
+
 def _geofence(world: dict[str, RoadScene]) -> dict:
     features = []
     for scene in world.values():
         for b in scene.blocks:
             ring = scene.road.corridor(b.start, b.end)
-            features.append({"type": "Feature", "properties": {"roadblock_id": b.roadblock_id, "kind": b.layout.kind,
-                                                               "road": scene.name},
+            properties = {"roadblock_id": b.roadblock_id, "kind": b.layout.kind, "road": scene.name,
+                          "intersection": _is_intersection(b.layout), "lane_count": LANE_COUNT,
+                          "road_type": ROAD_TYPES[scene.name]}
+            features.append({"type": "Feature", "properties": properties,
                              "geometry": {"type": "Polygon", "coordinates": [ring]}})
     return {"type": "FeatureCollection", "features": features}
 

@@ -1,0 +1,132 @@
+"""The labeling tables: a chunk's outcomes staged as one file, committed to ``label_requests``, ``segments``,
+``label_issues`` and ``label_usage``, and read back as each route's current state.
+
+Every table is appended to, never rewritten: a route's state is its newest ``label_requests`` row, and its
+segments and issues are the rows of that row's request key. Appending keeps a chunk's commit small however many
+routes came before it, and keeps every earlier labeling in the table's history.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict
+from datetime import datetime, timezone
+
+import pandas as pd
+import pyarrow as pa
+
+from clap.catalog import Catalog, FileRef, Lineage
+from clap.labeling.base import LabelOutcome
+from clap.labeling.cost import Usage
+from clap.labeling.routes import RouteInput
+from clap.labeling.segments import Segment
+
+CACHED_OUTCOMES = ("labelled", "flagged")  # a route in one of these states with an unchanged key is not sent
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="microseconds")
+
+
+def outcome_state(outcome: LabelOutcome) -> str:
+    if outcome.issue is None:
+        return "labelled"
+    return "failed" if outcome.transient else "flagged"
+
+
+def stage_outcomes(catalog: Catalog, outcomes: Sequence[LabelOutcome]) -> FileRef:
+    """One chunk's outcomes as a content-addressed JSON file: paid answers survive a failed commit."""
+    rows = [{**asdict(o), "segments": [asdict(s) for s in o.segments], "usage": [asdict(u) for u in o.usage]}
+            for o in outcomes]
+    return catalog.put_file("label_shards", json.dumps(rows, sort_keys=True).encode(), "json")
+
+
+def read_staged(catalog: Catalog, ref: FileRef) -> list[LabelOutcome]:
+    out = []
+    for row in json.loads(catalog.read_file(ref)):
+        row["segments"] = tuple(Segment(**s) for s in row["segments"])
+        row["usage"] = tuple(Usage(**u) for u in row["usage"])
+        out.append(LabelOutcome(**row))
+    return out
+
+
+def current_requests(catalog: Catalog, labeler: str) -> pd.DataFrame:
+    """Each route's newest ``label_requests`` row for ``labeler`` (empty when it never labelled)."""
+    if catalog.version("label_requests") is None:
+        return pd.DataFrame(columns=["route_id", "request_key", "outcome", "recorded_at"])
+    df = catalog.read_table("label_requests").to_pandas()
+    df = df[df.labeler == labeler]
+    return df.sort_values("recorded_at").drop_duplicates("route_id", keep="last").reset_index(drop=True)
+
+
+def _current(catalog: Catalog, table: str, labeler: str) -> pd.DataFrame:
+    if catalog.version(table) is None:
+        return pd.DataFrame()
+    df = catalog.read_table(table).to_pandas()
+    df = df[df.labeler == labeler]
+    state = current_requests(catalog, labeler)
+    return df.merge(state[["route_id", "request_key"]], on=["route_id", "request_key"]).reset_index(drop=True)
+
+
+def current_segments(catalog: Catalog, labeler: str) -> pd.DataFrame:
+    """The segments of every route's current labeling (validation reads these)."""
+    df = _current(catalog, "segments", labeler)
+    return df.sort_values(["route_id", "segment_index"]).reset_index(drop=True) if not df.empty else df
+
+
+def current_issues(catalog: Catalog, labeler: str) -> pd.DataFrame:
+    return _current(catalog, "label_issues", labeler)
+
+
+def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Sequence[LabelOutcome],
+                    triaged: Sequence[RouteInput], labeler: str, model: str, prompt_hash: str, code: str,
+                    triage_keys: dict[str, str] | None = None) -> dict[str, int]:
+    """Append one chunk's rows; ``label_requests`` last, so a crash before it leaves the chunk unmarked (and,
+    the answers being staged, its usage is what was paid)."""
+    by_id = {r.route_id: r for r in routes}
+    at = _now()
+    seg_rows, issue_rows, usage_rows, request_rows = [], [], [], []
+    for o in outcomes:
+        if o.issue_kind == "budget":
+            continue  # never sent: no state, the next run sends it
+        route = by_id[o.route_id]
+        for k, s in enumerate(o.segments):
+            seg_rows.append({"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
+                             "segment_index": k, "start_frame": s.start_frame, "end_frame": s.end_frame,
+                             "start_token": route.tokens[s.start_frame], "end_token": route.tokens[s.end_frame],
+                             "longitudinal": s.longitudinal, "lateral": s.lateral, "component": s.component,
+                             "uncertainty": s.uncertainty, "reasoning": s.reasoning, "labeler": labeler,
+                             "model": model, "prompt_hash": prompt_hash, "request_key": o.request_key})
+        if o.issue is not None:
+            issue_rows.append({"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
+                               "labeler": labeler, "model": model, "request_key": o.request_key,
+                               "kind": o.issue_kind or "api_error", "transient": o.transient, "reason": o.issue,
+                               "recorded_at": at})
+        for attempt, u in enumerate(o.usage):
+            usage_rows.append({"route_id": route.route_id, "labeler": labeler, "model": model,
+                               "request_key": o.request_key, "attempt": attempt, "batch": o.batch,
+                               "input_tokens": u.input_tokens, "output_tokens": u.output_tokens,
+                               "cache_creation_input_tokens": u.cache_creation_input_tokens,
+                               "cache_read_input_tokens": u.cache_read_input_tokens,
+                               "dollars": u.dollars(model, o.batch), "recorded_at": at})
+        request_rows.append(_request_row(route, labeler, model, prompt_hash, o.request_key, outcome_state(o),
+                                         len(o.segments), at))
+    for route in triaged:
+        key = (triage_keys or {}).get(route.route_id, "")
+        request_rows.append(_request_row(route, labeler, model, prompt_hash, key, "triaged", 0, at))
+    lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=prompt_hash,
+                      prompt_hashes={"labeling": prompt_hash}, extra={"labeler": labeler, "model": model})
+    versions = {}
+    for table, rows in (("label_usage", usage_rows), ("segments", seg_rows), ("label_issues", issue_rows),
+                        ("label_requests", request_rows)):
+        if rows:
+            versions[table] = catalog.write_table(table, pa.Table.from_pylist(rows), lineage, mode="append")
+    return versions
+
+
+def _request_row(route: RouteInput, labeler: str, model: str, prompt_hash: str, key: str, outcome: str,
+                 n_segments: int, at: str) -> dict:
+    return {"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
+            "labeler": labeler, "model": model, "prompt_hash": prompt_hash, "request_key": key,
+            "outcome": outcome, "n_segments": n_segments, "recorded_at": at}

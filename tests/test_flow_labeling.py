@@ -1,0 +1,247 @@
+"""The partition pipeline under Prefect on the tiny world: labeling (kinematic, and Claude through a fake Messages
+API on a loopback socket), the partition from labels, its report, and prompts trained on it.
+
+The Claude runs go through the real SDK, built by the flow's own tasks from ANTHROPIC_BASE_URL and
+ANTHROPIC_API_KEY, against clap.labeling.fake_server on 127.0.0.1: nothing reaches the network.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from clap.catalog import Catalog
+from clap.labeling.factory import LabelerSpec
+from clap.labeling.fake_api import FakeMessagesAPI, OracleAnswerer
+from clap.labeling.fake_server import serve
+from clap.labeling.routes import read_route_inputs
+from clap.labeling.settings import LabelSettings
+from clap.labeling.taxonomy import TAXONOMY_FILE
+from clap.methods.settings import ClapSettings
+from clap.navsim.map_context import read_map_context
+from clap.navsim.settings import IngestSettings
+from clap.planner.pretrain import PlannerSettings
+from clap.planner.train import TrainSettings
+from clap.sim.presets import preset
+
+pytestmark = [pytest.mark.usefixtures("prefect_harness"), pytest.mark.slow]
+FAST = PlannerSettings(pretrain=TrainSettings(epochs=1), finetune=TrainSettings(epochs=1, hint_rate=0.0))
+SPLITS = ("trainval", "test")
+UPSTREAM = ("frames", "samples", "routes", "planners", "predictions")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """The tiny world, ingested, with a frozen planner's predictions: everything labeling reads."""
+    from flows.ingest import ingest_flow
+    from flows.planner import predict_flow, pretrain_flow
+    from flows.world import world_flow
+
+    root = tmp_path_factory.mktemp("labeling")
+    world = world_flow(preset("tiny"), 0, str(root / "world"))
+    geofence = str(Path(world) / "maps" / "roadblocks.geojson")
+    catalog = str(root / "catalog")
+    for split in ("pretrain", *SPLITS):
+        ingest_flow(world, IngestSettings(split=split, strategy="geofence", geofence=geofence), catalog,
+                    show_progress=False)
+    planner = pretrain_flow(catalog, geofence, FAST)
+    predict_flow(catalog, planner, ("pretrain", *SPLITS))
+    return {"root": root, "world": world, "geofence": geofence, "catalog": catalog, "planner": planner}
+
+
+def _versions(catalog: str, names=UPSTREAM) -> dict:
+    cat = Catalog(catalog)
+    return {n: cat.version(n) for n in names}
+
+
+def _label(world, spec, **kwargs):
+    from flows.label import label_flow
+
+    return label_flow(world["catalog"], spec, world["planner"].backbone_hash, SPLITS, world["geofence"],
+                      show_progress=False, **kwargs)
+
+
+def _partition(world, source):
+    from flows.partition import partition_flow
+
+    return partition_flow(world["catalog"], source, world["planner"].backbone_hash)
+
+
+@pytest.fixture(scope="module")
+def oracle_api(world):
+    """A fake Messages API that answers from the oracle with noise, served on loopback for the whole module."""
+    cat = Catalog(world["catalog"])
+    routes = read_route_inputs(cat, SPLITS, read_map_context(world["geofence"]))
+    labels = pd.read_parquet(Path(world["world"]) / "oracle" / "labels.parquet")
+    api = FakeMessagesAPI(OracleAnswerer.from_oracle(labels, routes, seed=0))
+    with serve(api) as url:
+        yield api, url
+
+
+@pytest.fixture
+def claude_env(oracle_api, monkeypatch):
+    api, url = oracle_api
+    monkeypatch.setenv("ANTHROPIC_BASE_URL", url)
+    monkeypatch.setenv("ANTHROPIC_API_KEY", "test-key")
+    return api
+
+
+def test_kinematic_labels_become_a_partition_with_a_reason_for_every_proposed_frame(world):
+    before = _versions(world["catalog"])
+    run = _label(world, LabelerSpec("kinematic"))
+    plan = run.plan.plan
+    assert run.sent == len(plan.send) > 0 and plan.triaged  # triage skips routes no segment could survive
+    assert run.dollars == 0.0
+    build = _partition(world, "kinematic")
+    cat = Catalog(world["catalog"])
+    part = cat.read_table("partition").to_pandas()
+    kin = part[part.source == "kinematic"]
+    samples = cat.read_table("samples").to_pandas()
+    routed = samples[samples.split.isin(SPLITS) & samples.route_id.notna()]
+    assert set(kin.token) == set(routed.token)  # every routed planner sample of trainval and test, once
+    assert kin.is_challenging.sum() == build.counts["challenging"] > 0
+    assert kin.fine_label[kin.is_challenging].notna().all() and kin.fine_label[~kin.is_challenging].isna().all()
+    segments = cat.read_table("segments").to_pandas()
+    assert set(segments.labeler) == {"kinematic"} and (segments.uncertainty == "high").all()
+    decisions = cat.read_table("partition_decisions").to_pandas()
+    proposed = {t for r in cat.read_table("routes").to_pandas().itertuples() for t in
+                r.tokens for s in segments[segments.route_id == r.route_id].itertuples()
+                if s.start_frame <= list(r.tokens).index(t) <= s.end_frame}
+    assert set(decisions.token) == proposed
+    assert set(decisions.token[decisions.step == "kept"]) == set(kin.token[kin.is_challenging])
+    assert _versions(world["catalog"]) == before  # labeling writes only its own tables
+
+    # nothing changed: nothing is labelled again and the partition is not rebuilt
+    again = _label(world, LabelerSpec("kinematic"))
+    assert again.sent == 0 and len(again.plan.plan.cached) == len(plan.send)
+    assert not _partition(world, "kinematic").rebuilt
+
+
+def test_claude_labels_through_the_sdk_and_a_rerun_sends_no_request(world, claude_env):
+    api = claude_env
+    spec = LabelerSpec("claude", LabelSettings(max_concurrency=2, requests_per_minute=6000))
+    run = _label(world, spec)
+    n = len(run.plan.plan.send)
+    assert run.sent == n > 0 and run.flagged == 0 and len(api.message_requests) == n
+    first = api.message_requests[0]
+    assert first["tool_choice"] == {"type": "tool", "name": "report_segments"}
+    assert first["system"][-1]["cache_control"] == {"type": "ephemeral"}
+    assert first["temperature"] == 0.0  # through extra_body
+    cat = Catalog(world["catalog"])
+    usage = cat.read_table("label_usage").to_pandas()
+    usage = usage[usage.labeler == "claude"]
+    assert len(usage) == n and usage.dollars.sum() == pytest.approx(run.dollars) and run.dollars > 0
+    assert not usage.batch.any()
+
+    again = _label(world, spec)
+    assert again.sent == 0 and len(api.message_requests) == n  # cached: no request at all
+    build = _partition(world, "claude")
+    assert build.rebuilt and build.counts["challenging"] > 0
+    result = CliRunner().invoke(_app(), ["partition", "report", "--catalog", world["catalog"], "--labels", "claude",
+                                         "--world", world["world"], "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["source"] == "claude" and report["reference"] == "oracle"
+    stages = report["stages"]
+    assert list(stages) == ["proposed", "after validation", "after coherence"]
+    # the answerer labels from the oracle, so the steps can only trade recall for precision
+    assert stages["proposed"]["recall"] >= stages["after validation"]["recall"] >= stages["after coherence"]["recall"]
+    assert stages["proposed"]["precision"] > 0.7
+
+
+def test_a_changed_taxonomy_relabels_and_repartitions_and_nothing_upstream_reruns(world, claude_env, tmp_path):
+    api = claude_env
+    spec = LabelerSpec("claude", LabelSettings(max_concurrency=2, requests_per_minute=6000))
+    _label(world, spec)
+    partition_before = _partition(world, "claude").version
+    upstream = _versions(world["catalog"])
+    sent_before = len(api.message_requests)
+    taxonomy = tmp_path / "taxonomy.yaml"
+    text = TAXONOMY_FILE.read_text().replace("  none:", '  animal_crossing: "an animal on the road"\n  none:', 1)
+    assert "animal_crossing" in text
+    taxonomy.write_text(text)
+    changed = LabelerSpec("claude", spec.settings, taxonomy_file=str(taxonomy))
+    run = _label(world, changed)
+    assert run.sent == len(run.plan.plan.send) > 0 and not run.plan.plan.cached
+    assert len(api.message_requests) == sent_before + run.sent
+    assert "animal_crossing" in json.dumps(api.message_requests[-1]["tools"])
+    rebuilt = _partition(world, "claude")
+    assert rebuilt.rebuilt and rebuilt.version > partition_before
+    assert _versions(world["catalog"]) == upstream
+
+
+def test_the_budget_stops_submitting_and_a_rerun_goes_on_where_it_stopped(world, claude_env):
+    api = claude_env
+    spec = LabelerSpec("claude", LabelSettings(max_concurrency=1, requests_per_minute=6000, image_width=320,
+                                               image_height=180))  # another request shape: nothing is cached
+    sent_before = len(api.message_requests)
+    stopped = _label(world, spec, budget_usd=0.03, chunk_routes=4)
+    assert 0 < stopped.sent < len(stopped.plan.plan.send) and stopped.budget_stopped > 0
+    assert stopped.sent + stopped.budget_stopped == len(stopped.plan.plan.send)
+    rest = _label(world, spec)
+    assert rest.sent == stopped.budget_stopped and len(rest.plan.plan.cached) == stopped.sent
+    assert len(api.message_requests) == sent_before + stopped.sent + rest.sent
+
+
+def test_batch_mode_records_its_batches_and_labels_every_route(world, claude_env):
+    api = claude_env
+    spec = LabelerSpec("claude", LabelSettings(mode="batch", batch_poll_s=0.01, image_width=400, image_height=225))
+    creates = len(api.batch_creates)
+    run = _label(world, spec)
+    assert run.sent == len(run.plan.plan.send) > 0 and len(api.batch_creates) > creates
+    cat = Catalog(world["catalog"])
+    batches = cat.read_table("label_batches").to_pandas()
+    assert set(batches.state) == {"submitted", "collected"}
+    assert set(batches.batch_id[batches.state == "submitted"]) == set(batches.batch_id[batches.state == "collected"])
+    usage = cat.read_table("label_usage").to_pandas()
+    assert usage[usage.request_key.isin(set(run.plan.plan.keys.values()))].batch.all()
+
+
+def _app():
+    from flows.cli import app
+
+    return app
+
+
+def test_prompts_train_on_a_labeler_partition_and_evaluate_on_the_oracles_labels(world):
+    from flows.clap import clap_flow
+
+    _label(world, LabelerSpec("kinematic"))
+    version = _partition(world, "kinematic").version
+    oracle = str(Path(world["world"]) / "oracle" / "labels.parquet")
+    run = clap_flow(world["catalog"], world["planner"], oracle, world["geofence"], ("frozen", "clap"), (0,),
+                    ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2), labels="kinematic",
+                    eval_labels="oracle", label_partition_version=version, show_progress=False)
+    assert run.trained > 0
+    cat = Catalog(world["catalog"])
+    ev = cat.read_table("evaluation").to_pandas()
+    mine = ev[ev.partition_source == "kinematic"]
+    assert set(mine.eval_partition_source) == {"oracle"} and set(mine.method) == {"frozen", "clap"}
+    prompts = cat.read_table("prompts").to_pandas()
+    assert set(prompts.partition_source) == {"kinematic"}
+    # hard rows count the oracle's challenging test frames, whatever the prompts trained on
+    part = cat.read_table("partition").to_pandas()
+    test = part[(part.source == "oracle") & (part.split == "test")]
+    hard = mine[(mine.method == "frozen") & (mine.subset == "hard")].set_index("roadblock_id").n_frames
+    assert hard.to_dict() == test[test.is_challenging & test.roadblock_id.isin(hard.index)].groupby(
+        "roadblock_id").size().to_dict()
+    result = CliRunner().invoke(_app(), ["evaluate", "--catalog", world["catalog"], "--partition", "kinematic",
+                                         "--eval-partition", "oracle", "--json"])
+    assert result.exit_code == 0, result.output
+    assert set(json.loads(result.output)["methods"]) == {"frozen", "clap"}
+
+
+def test_the_dry_run_prints_dollars_and_sends_nothing(world, claude_env):
+    api = claude_env
+    sent = len(api.requests)
+    result = CliRunner().invoke(_app(), ["label", "--catalog", world["catalog"], "--labeler", "claude", "--mode",
+                                         "batch", "--image-size", "640x360", "--dry-run", "--map",
+                                         world["geofence"]])
+    assert result.exit_code == 0, result.output
+    assert "dry run: nothing was sent" in result.output and "$" in result.output
+    assert "triage saves" in result.output
+    assert len(api.requests) == sent
