@@ -34,9 +34,16 @@ def demo_dir(tmp_path_factory):
     return workdir, _demo(workdir)
 
 
+def _oracle_partition(catalog: Catalog):
+    """The prompts train on the oracle's rows; the demo's kinematic labeler writes rows of its own beside them."""
+    part = catalog.read_table("partition").to_pandas()
+    return part[part.source == "oracle"]
+
+
 def _state(catalog: Catalog) -> dict:
     return {name: catalog.version(name) for name in ("frames", "samples", "planners", "predictions", "planner_diagnostics",
-                                                     "partition", "validation_split", "prompts", "evaluation")}
+                                                     "partition", "validation_split", "prompts", "evaluation",
+                                                     "segments", "label_requests", "partition_decisions")}
 
 
 def test_the_pipeline_fills_the_catalog(demo_dir):
@@ -59,7 +66,7 @@ def test_the_pipeline_fills_the_catalog(demo_dir):
 def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_only(demo_dir):
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
-    partition = cat.read_table("partition").to_pandas()
+    partition = _oracle_partition(cat)
     roadblocks = sorted(partition.roadblock_id.unique())
     assert len(roadblocks) == 6
     ev = cat.read_table("evaluation").to_pandas()
@@ -148,7 +155,7 @@ def test_prompt_jobs_train_on_trainval_and_never_see_test_frames(demo_dir):
 
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
-    part = cat.read_table("partition").to_pandas().set_index("token")
+    part = _oracle_partition(cat).set_index("token")
     rb = sorted(part.roadblock_id.unique())[0]
     cameras = reference_config(run.planner.config).cameras
     train = load_frames(cat, cameras, run.clap.partition_version, [rb], "train", "test")
@@ -168,7 +175,7 @@ def test_a_gated_job_stores_its_gate_and_reports_what_it_gated(demo_dir):
 
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
-    rb = sorted(cat.read_table("partition").to_pandas().roadblock_id.unique())[0]
+    rb = sorted(_oracle_partition(cat).roadblock_id.unique())[0]
     settings = dataclasses.replace(FAST_CLAP, gate=GateSettings(threshold=0.5))
     result = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), settings,
                      run.clap.partition_version, run.clap.validation_version, [rb], {})

@@ -185,6 +185,9 @@ def test_the_budget_stops_submitting_and_a_rerun_goes_on_where_it_stopped(world,
     rest = _label(world, spec)
     assert rest.sent == stopped.budget_stopped and len(rest.plan.plan.cached) == stopped.sent
     assert len(api.message_requests) == sent_before + stopped.sent + rest.sent
+    usage = Catalog(world["catalog"]).read_table("label_usage").to_pandas()
+    keys = set(stopped.plan.plan.keys.values())
+    assert len(usage[usage.request_key.isin(keys)]) == stopped.sent + rest.sent  # every paid answer, once
 
 
 def test_batch_mode_records_its_batches_and_labels_every_route(world, claude_env):

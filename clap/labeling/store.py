@@ -88,9 +88,16 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
     at = _now()
     seg_rows, issue_rows, usage_rows, request_rows = [], [], [], []
     for o in outcomes:
-        if o.issue_kind == "budget":
-            continue  # never sent: no state, the next run sends it
         route = by_id[o.route_id]
+        for attempt, u in enumerate(o.usage):  # paid, whatever became of the route: a budget stop after an answer too
+            usage_rows.append({"route_id": route.route_id, "labeler": labeler, "model": model,
+                               "request_key": o.request_key, "attempt": attempt, "batch": o.batch,
+                               "input_tokens": u.input_tokens, "output_tokens": u.output_tokens,
+                               "cache_creation_input_tokens": u.cache_creation_input_tokens,
+                               "cache_read_input_tokens": u.cache_read_input_tokens,
+                               "dollars": u.dollars(model, o.batch), "recorded_at": at})
+        if o.issue_kind == "budget":
+            continue  # not (fully) sent: no state, the next run sends it
         for k, s in enumerate(o.segments):
             seg_rows.append({"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
                              "segment_index": k, "start_frame": s.start_frame, "end_frame": s.end_frame,
@@ -103,13 +110,6 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
                                "labeler": labeler, "model": model, "request_key": o.request_key,
                                "kind": o.issue_kind or "api_error", "transient": o.transient, "reason": o.issue,
                                "recorded_at": at})
-        for attempt, u in enumerate(o.usage):
-            usage_rows.append({"route_id": route.route_id, "labeler": labeler, "model": model,
-                               "request_key": o.request_key, "attempt": attempt, "batch": o.batch,
-                               "input_tokens": u.input_tokens, "output_tokens": u.output_tokens,
-                               "cache_creation_input_tokens": u.cache_creation_input_tokens,
-                               "cache_read_input_tokens": u.cache_read_input_tokens,
-                               "dollars": u.dollars(model, o.batch), "recorded_at": at})
         request_rows.append(_request_row(route, labeler, model, prompt_hash, o.request_key, outcome_state(o),
                                          len(o.segments), at))
     for route in triaged:
