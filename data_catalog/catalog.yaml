@@ -172,8 +172,10 @@ datasets:
       - {name: model, type: string, nullable: false, doc: "model id, or the offline rule's version"}
       - {name: prompt_hash, type: string, nullable: false, doc: "system text and taxonomy (clap.labeling.taxonomy.prompt_hash)"}
       - {name: request_key, type: string, nullable: false, doc: "frames, telemetry, map, prompt, taxonomy, model and request settings; equal keys are never sent twice"}
-      - {name: outcome, type: string, nullable: false, doc: "labelled; flagged (see label_issues); failed (a transient API failure: sent again next run); triaged (no frame above the route mean + delta: never sent)"}
+      - {name: outcome, type: string, nullable: false, doc: "labelled; flagged (invalid twice, see label_issues); refused (the API refused it: sent again next run, a refusal costs nothing); failed (a transient API failure: sent again next run); triaged (no frame above the route mean + delta: never sent)"}
       - {name: n_segments, type: int32, nullable: false}
+      - {name: triage_delta, type: float64, nullable: true, doc: "triaged rows: the delta triage used (a partition with a smaller delta could keep what it skipped)"}
+      - {name: backbone_hash, type: string, nullable: true, doc: "triaged rows: the planner whose ADE triage read"}
       - {name: recorded_at, type: string, nullable: false, doc: "UTC, ISO 8601"}
 
   segments:
@@ -251,6 +253,7 @@ datasets:
       - {name: batch_id, type: string, nullable: false}
       - {name: state, type: string, nullable: false, doc: "submitted, then collected"}
       - {name: n_requests, type: int64, nullable: false}
+      - {name: route_ids, type: "list<string>", nullable: true, doc: "submitted rows: the run's routes, so a later run can finish it"}
       - {name: recorded_at, type: string, nullable: false}
 
   partition_decisions:

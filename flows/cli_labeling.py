@@ -105,7 +105,8 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, planner_of, quiet_p
         p = run.plan.plan
         out.print(f"routes: {run.plan.n_routes:,}; sent {run.sent:,}, skipped by triage {len(p.triaged):,}, "
                   f"cached {len(p.cached):,}, flagged {run.flagged:,}, failed (sent again next run) {run.failed:,}; "
-                  f"spent {_money(run.dollars)}")
+                  f"spent {_money(run.dollars)}"
+                  + (f"; {run.resumed:,} answered by batches an earlier run left pending" if run.resumed else ""))
         if run.budget_stopped:
             out.print(f"[yellow]budget reached[/yellow]: {run.budget_stopped:,} of {len(p.send):,} routes to send were "
                       f"not sent (--budget-usd {budget_usd}); rerun with a larger budget to go on")
@@ -135,6 +136,10 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, planner_of, quiet_p
         out.print(f"partition {labels} v{build.version}: {c['frames']:,} frames, {c['proposed']:,} proposed by the "
                   f"labeler, {c['removed_validation']:,} removed by validation, {c['removed_coherence']:,} by "
                   f"coherence: {c['challenging']:,} challenging")
+        if c.get("unlabelled_routes"):
+            out.print(f"[yellow]{c['unlabelled_routes']:,} routes have no labels yet[/yellow] (flagged, refused, "
+                      f"failed or not sent): their frames are left out of the partition; `clap label --labeler "
+                      f"{labels}` sends what can be sent")
 
     @partition_app.command("report")
     @cli_errors

@@ -35,6 +35,16 @@ def _content(catalog: Catalog, table: str, version: int | None) -> str:
     return lineage.content_key if lineage is not None and lineage.content_key else f"{table}@{version}"
 
 
+def _source_content(catalog: Catalog, version: int, source: str) -> str:
+    """The content key of ``source``'s rows as of partition ``version`` (the table holds every source: a job
+    depends only on the sources it reads, not on another source's rewrite)."""
+    for record in catalog.history("partition"):
+        if record.version <= version and record.lineage is not None \
+                and dict(record.lineage.partition) == {"source": source}:
+            return record.lineage.content_key or f"partition@{record.version}"
+    return f"partition@{version}/{source}"
+
+
 @dataclass(frozen=True, slots=True)
 class RunPlan:
     roadblocks: tuple[str, ...]
@@ -86,7 +96,7 @@ def job_key(context, parameters) -> str:
     job: PromptJob = parameters["job"]
     return "clap-job-" + stable_hash(
         dataclasses.asdict(job), parameters["planner"].backbone_hash, dataclasses.asdict(parameters["settings"]),
-        _content(cat, "partition", parameters["partition_version"]),
+        sorted({_source_content(cat, parameters["partition_version"], s) for s in (job.labels, job.eval_labels)}),
         _content(cat, "validation_split", parameters["validation_version"]) if job.protocol == "validation" else None,
         # the frames themselves: a re-ingestion under the same oracle labels must retrain
         [partition_content(cat, "samples", split) for split in ("trainval", "test")],

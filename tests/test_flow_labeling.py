@@ -20,6 +20,7 @@ from clap.labeling.fake_api import FakeMessagesAPI, OracleAnswerer
 from clap.labeling.fake_server import serve
 from clap.labeling.routes import read_route_inputs
 from clap.labeling.settings import LabelSettings
+from clap.labeling.store import current_segments
 from clap.labeling.taxonomy import TAXONOMY_FILE
 from clap.methods.settings import ClapSettings
 from clap.navsim.map_context import read_map_context
@@ -114,6 +115,12 @@ def test_kinematic_labels_become_a_partition_with_a_reason_for_every_proposed_fr
     assert set(decisions.token) == proposed
     assert set(decisions.token[decisions.step == "kept"]) == set(kin.token[kin.is_challenging])
     assert _versions(world["catalog"]) == before  # labeling writes only its own tables
+    for table in ("segments", "label_requests", "partition_decisions"):  # every new table exports
+        out = world["root"] / f"{table}.parquet"
+        result = CliRunner().invoke(_app(), ["catalog", "export", table, "--out", str(out), "--catalog",
+                                             world["catalog"]])
+        assert result.exit_code == 0, result.output
+        assert len(pd.read_parquet(out)) == cat.read_table(table).num_rows > 0
 
     # nothing changed: nothing is labelled again and the partition is not rebuilt
     again = _label(world, LabelerSpec("kinematic"))
@@ -139,6 +146,16 @@ def test_claude_labels_through_the_sdk_and_a_rerun_sends_no_request(world, claud
 
     again = _label(world, spec)
     assert again.sent == 0 and len(api.message_requests) == n  # cached: no request at all
+    # another request shape labels again; going back to the first finds its answers, sends nothing, reads them once
+    segments_before = current_segments(Catalog(world["catalog"]), "claude")
+    other = _label(world, LabelerSpec("claude", LabelSettings(max_concurrency=2, requests_per_minute=6000,
+                                                              image_width=400, image_height=225)))
+    assert other.sent == n
+    back = _label(world, spec)
+    assert back.sent == 0 and len(back.plan.plan.restored) == n and len(api.message_requests) == 2 * n
+    after = current_segments(Catalog(world["catalog"]), "claude")
+    assert after[["route_id", "start_frame", "end_frame"]].equals(segments_before[["route_id", "start_frame",
+                                                                                   "end_frame"]])
     build = _partition(world, "claude")
     assert build.rebuilt and build.counts["challenging"] > 0
     result = CliRunner().invoke(_app(), ["partition", "report", "--catalog", world["catalog"], "--labels", "claude",
@@ -171,7 +188,15 @@ def test_a_changed_taxonomy_relabels_and_repartitions_and_nothing_upstream_rerun
     assert "animal_crossing" in json.dumps(api.message_requests[-1]["tools"])
     rebuilt = _partition(world, "claude")
     assert rebuilt.rebuilt and rebuilt.version > partition_before
-    assert _versions(world["catalog"]) == upstream
+    # and the stages upstream of labeling, run again, find nothing to do: the taxonomy is not in their keys
+    from flows.ingest import ingest_flow
+    from flows.planner import predict_flow
+
+    ingest = ingest_flow(world["world"], IngestSettings(split="trainval", strategy="geofence",
+                                                        geofence=world["geofence"]), world["catalog"],
+                         show_progress=False)
+    predict_flow(world["catalog"], world["planner"], SPLITS)
+    assert ingest.cached == ingest.commit.n_logs and _versions(world["catalog"]) == upstream
 
 
 def test_the_budget_stops_submitting_and_a_rerun_goes_on_where_it_stopped(world, claude_env):
@@ -179,8 +204,11 @@ def test_the_budget_stops_submitting_and_a_rerun_goes_on_where_it_stopped(world,
     spec = LabelerSpec("claude", LabelSettings(max_concurrency=1, requests_per_minute=6000, image_width=320,
                                                image_height=180))  # another request shape: nothing is cached
     sent_before = len(api.message_requests)
-    stopped = _label(world, spec, budget_usd=0.03, chunk_routes=4)
-    assert 0 < stopped.sent < len(stopped.plan.plan.send) and stopped.budget_stopped > 0
+    budget = 0.05
+    stopped = _label(world, spec, budget_usd=budget, chunk_routes=1)  # one route per chunk: the budget carries over
+    per_request = stopped.dollars / stopped.sent
+    assert 2 <= stopped.sent < len(stopped.plan.plan.send) and stopped.budget_stopped > 0
+    assert budget <= stopped.dollars <= budget + per_request  # stops at the first chunk after the budget is spent
     assert stopped.sent + stopped.budget_stopped == len(stopped.plan.plan.send)
     rest = _label(world, spec)
     assert rest.sent == stopped.budget_stopped and len(rest.plan.plan.cached) == stopped.sent
@@ -192,7 +220,7 @@ def test_the_budget_stops_submitting_and_a_rerun_goes_on_where_it_stopped(world,
 
 def test_batch_mode_records_its_batches_and_labels_every_route(world, claude_env):
     api = claude_env
-    spec = LabelerSpec("claude", LabelSettings(mode="batch", batch_poll_s=0.01, image_width=400, image_height=225))
+    spec = LabelerSpec("claude", LabelSettings(mode="batch", batch_poll_s=0.01, image_width=480, image_height=270))
     creates = len(api.batch_creates)
     run = _label(world, spec)
     assert run.sent == len(run.plan.plan.send) > 0 and len(api.batch_creates) > creates

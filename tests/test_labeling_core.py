@@ -161,3 +161,15 @@ def test_the_kinematic_labeler_finds_a_stop_and_leaves_steady_driving_alone(tmp_
     assert found[0].uncertainty == "high"  # it cannot see the scene
     elsewhere = labeler.segments(_route(tmp_path, speed=stop, map_context=MapContext("no", "2", "residential")))
     assert elsewhere[0].longitudinal == "yield_agent"
+
+
+def test_the_kinematic_labeler_calls_a_lane_change_a_nudge_out(tmp_path):
+    labeler = KinematicLabeler(KinematicSettings(), PROMPT)
+    i = np.arange(14, dtype=float)
+    ramp = np.clip((i - 5) / 4, 0, 1)
+    y = 3.5 * (0.5 - 0.5 * np.cos(np.pi * ramp))  # one lane to the left over frames 5-9
+    x = 5.0 * i
+    heading = np.arctan2(np.gradient(y), np.gradient(x))
+    found = labeler.segments(_route(tmp_path, heading=heading, xy=np.stack([x, y], axis=1)))
+    assert len(found) == 1 and found[0].lateral == "nudge_out" and found[0].longitudinal == "keep_speed"
+    assert found[0].start_frame <= 4 <= found[0].end_frame

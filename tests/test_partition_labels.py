@@ -56,6 +56,7 @@ def test_coherence_keeps_the_few_largest_clusters_and_votes_one_fine_label():
     small = _frames([(300, 0), (305, 0)], route="r3")
     clusters, removed = coherent_clusters(big + small, settings)
     assert len(clusters) == 1 and clusters[0].fine_label == "x" and len(clusters[0].tokens) == 5
+    assert {d.token for d in removed} == {f.token for f in small}
     assert all("smaller than the roadblock's 1 largest" in d.reason for d in removed)
 
 

@@ -11,9 +11,10 @@ from clap.labeling.cost import Usage
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import Segment
 
-# invalid_output: the model answered twice and neither answer was a valid label; api_error: the API refused the
-# request (400/401/403/413) or kept failing after its retries; budget: not sent, the budget was spent
-IssueKind = Literal["invalid_output", "api_error", "budget"]
+# invalid_output: the model answered twice and neither answer was a valid label; invalid_input: the route's own
+# files could not be sent (an unreadable image); api_error: the API refused the request (400/403/404/413) or kept
+# failing after its retries; budget: not sent, the budget was spent
+IssueKind = Literal["invalid_output", "invalid_input", "api_error", "budget"]
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import anthropic
 
-from clap.errors import ClapError
+from clap.errors import ClapError, InputFormatError
 from clap.hashing import stable_hash
 from clap.labeling.base import BatchStore, Budget, LabelOutcome, MemoryBatchStore
 from clap.labeling.claude import (budget_outcome, client_from_environment, credentials_rejected, describe_api_error,
@@ -123,9 +123,10 @@ class BatchLabeler:
 
     def label(self, routes: Sequence[RouteInput], budget: Budget,
               on_outcome: Callable[[LabelOutcome], None] | None = None,
-              store: BatchStore | None = None) -> list[LabelOutcome]:
+              store: BatchStore | None = None, run_key: str | None = None) -> list[LabelOutcome]:
         """One outcome per route; ``on_outcome`` is called as each batch's results are read. ``store``: this run's
-        batch store, in place of the constructor's.
+        batch store, in place of the constructor's. ``run_key``: the key of an earlier run to finish (default: the
+        key of these routes), so a run whose routes were partly committed meanwhile still finds its batches.
 
         Raises CredentialsRejected on a 401, and ClapError when a submitted batch cannot be polled or read (its id
         stays in the store: a rerun with the same routes collects it).
@@ -138,7 +139,7 @@ class BatchLabeler:
                 raise ClapError(f"route {route.route_id} is given twice (request key {key}); a batch holds a "
                                 "request once")
             state[key] = _Route(route, key)
-        run_key = run_key_for(state)
+        run_key = run_key or run_key_for(state)
         done: dict[str, LabelOutcome] = {}
 
         def emit(outcome: LabelOutcome) -> None:
@@ -187,7 +188,12 @@ class BatchLabeler:
                 emit(budget_outcome(item.route, item.key, budget, item.usage, reask=item.reask, batch=True))
                 continue
             cid = custom_id_for(item.key, item.reask)
-            params = request_params(item.route, s, self.prompt, item.history)
+            try:
+                params = request_params(item.route, s, self.prompt, item.history)
+            except InputFormatError as exc:  # this route's image: its issue, the others go on
+                emit(LabelOutcome(item.route.route_id, item.key, (), issue=str(exc), issue_kind="invalid_input",
+                                  usage=tuple(item.usage), batch=True))
+                continue
             params["temperature"] = s.temperature  # a batch request's params take it directly
             request = {"custom_id": cid, "params": params}
             size = request_bytes(request)

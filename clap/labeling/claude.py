@@ -26,7 +26,7 @@ from typing import Any
 
 import anthropic
 
-from clap.errors import ClapError
+from clap.errors import ClapError, InputFormatError
 from clap.labeling.base import Budget, LabelOutcome
 from clap.labeling.cost import Usage, prices_for
 from clap.labeling.ratelimit import RateLimiter
@@ -251,7 +251,10 @@ class ClaudeLabeler:
             if budget.exhausted():
                 return budget_outcome(route, key, budget, usage, reask=attempt > 0)
             if params is None:
-                params = request_params(route, s, self.prompt)
+                try:
+                    params = request_params(route, s, self.prompt)
+                except InputFormatError as exc:  # this route's image: its issue, the others go on
+                    return LabelOutcome(route.route_id, key, (), issue=str(exc), issue_kind="invalid_input")
             try:
                 message = self._send(params)
             except anthropic.AuthenticationError:

@@ -18,6 +18,7 @@ import numpy as np
 
 from clap.errors import ClapError
 from clap.hashing import stable_hash
+from clap.version import code_version
 from clap.labeling.base import Budget, LabelOutcome
 from clap.labeling.request import Prompt
 from clap.labeling.routes import RouteInput
@@ -125,8 +126,8 @@ class KinematicLabeler:
     def __init__(self, settings: KinematicSettings, prompt: Prompt) -> None:
         self.settings = settings
         self.prompt = prompt
-        # the rule's version: its settings (the code itself is in every task's code version)
-        self.model = "kinematic-ctrv-" + stable_hash(settings, length=8)
+        # the rule's version: its settings and its code, so an edit of the rule labels every route again
+        self.model = "kinematic-ctrv-" + stable_hash(settings, code_version("clap.labeling.kinematic"), length=8)
 
     def request_key(self, route: RouteInput) -> str:
         # the taxonomy is in the key too: the labels must be its values, and a new taxonomy rebuilds every source

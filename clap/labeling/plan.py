@@ -30,25 +30,34 @@ class LabelPlan:
     cached: tuple[str, ...]  # unchanged since they were labelled or flagged: never sent again
     triaged: tuple[str, ...]  # no frame above the route mean + delta: never sent
     newly_triaged: tuple[str, ...]  # triaged routes whose recorded state is not yet "triaged" with this key
+    # cached routes whose current state is another key's: (route id, outcome, n_segments) of the answer to restore
+    restored: tuple[tuple[str, str, int], ...] = ()
 
 
 def plan_labels(routes: Sequence[RouteInput], labeler: SegmentLabeler, ade: Mapping[str, float], delta: float,
-                state: pd.DataFrame) -> LabelPlan:
+                history: pd.DataFrame) -> LabelPlan:
+    """``history``: every ``label_requests`` row of the labeler, oldest first (store.request_history)."""
     keys = {r.route_id: labeler.request_key(r) for r in routes}
-    known = {row.route_id: (row.request_key, row.outcome) for row in state.itertuples(index=False)}
-    send, cached, triaged, newly = [], [], [], []
+    current = {row.route_id: (row.request_key, row.outcome) for row in history.itertuples(index=False)}
+    # any answer ever given to this exact request counts, not only the newest: a setting changed and changed
+    # back must not pay for the same request twice
+    answered = {(row.route_id, row.request_key): (row.outcome, int(row.n_segments))
+                for row in history.itertuples(index=False) if row.outcome in CACHED_OUTCOMES}
+    send, cached, triaged, newly, restored = [], [], [], [], []
     for r in routes:
         key = keys[r.route_id]
-        previous = known.get(r.route_id)
-        if previous is not None and previous[0] == key and previous[1] in CACHED_OUTCOMES:
+        previous = current.get(r.route_id)
+        if (r.route_id, key) in answered:
             cached.append(r.route_id)
+            if previous is None or previous[0] != key:
+                restored.append((r.route_id, *answered[(r.route_id, key)]))
         elif not worth_sending(r.tokens, ade, delta):
             triaged.append(r.route_id)
             if previous != (key, "triaged"):
                 newly.append(r.route_id)
         else:
             send.append(r.route_id)
-    return LabelPlan(keys, tuple(send), tuple(cached), tuple(triaged), tuple(newly))
+    return LabelPlan(keys, tuple(send), tuple(cached), tuple(triaged), tuple(newly), tuple(restored))
 
 
 def prefix_tokens(prompt: Prompt, settings: LabelSettings) -> int:

@@ -39,7 +39,8 @@ class LabelSettings:
         if self.mode not in ("sync", "batch"):
             raise ClapError(f"mode must be 'sync' or 'batch', not {self.mode!r}")
         if self.max_concurrency < 1 or self.requests_per_minute <= 0:
-            raise ClapError("max_concurrency must be >= 1 and requests_per_minute > 0")
+            raise ClapError(f"max_concurrency must be >= 1 and requests_per_minute > 0, not {self.max_concurrency} "
+                            f"and {self.requests_per_minute}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ClapError(f"jpeg_quality must lie in 1..100, not {self.jpeg_quality}")
 

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 
 import pandas as pd
 import pyarrow as pa
+import pyarrow.dataset as pads
 
 from clap.catalog import Catalog, FileRef, Lineage
 from clap.labeling.base import LabelOutcome
@@ -22,7 +23,9 @@ from clap.labeling.cost import Usage
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import Segment
 
-CACHED_OUTCOMES = ("labelled", "flagged")  # a route in one of these states with an unchanged key is not sent
+# a route labelled or flagged (invalid twice) under an unchanged key is never sent again; a refusal (400/403/404/413:
+# often the account's or the gateway's, not the route's) and a transient failure cost nothing and are sent again
+CACHED_OUTCOMES = ("labelled", "flagged")
 
 
 def _now() -> str:
@@ -32,7 +35,9 @@ def _now() -> str:
 def outcome_state(outcome: LabelOutcome) -> str:
     if outcome.issue is None:
         return "labelled"
-    return "failed" if outcome.transient else "flagged"
+    if outcome.transient:
+        return "failed"
+    return "flagged" if outcome.issue_kind in ("invalid_output", "invalid_input") else "refused"
 
 
 def stage_outcomes(catalog: Catalog, outcomes: Sequence[LabelOutcome]) -> FileRef:
@@ -51,20 +56,24 @@ def read_staged(catalog: Catalog, ref: FileRef) -> list[LabelOutcome]:
     return out
 
 
+def request_history(catalog: Catalog, labeler: str) -> pd.DataFrame:
+    """Every ``label_requests`` row of ``labeler``, oldest first (empty when it never labelled)."""
+    if catalog.version("label_requests") is None:
+        return pd.DataFrame(columns=["route_id", "request_key", "outcome", "n_segments", "triage_delta",
+                                     "backbone_hash", "recorded_at"])
+    df = catalog.read_table("label_requests", filter=pads.field("labeler") == labeler).to_pandas()
+    return df.sort_values("recorded_at", kind="stable").reset_index(drop=True)
+
+
 def current_requests(catalog: Catalog, labeler: str) -> pd.DataFrame:
     """Each route's newest ``label_requests`` row for ``labeler`` (empty when it never labelled)."""
-    if catalog.version("label_requests") is None:
-        return pd.DataFrame(columns=["route_id", "request_key", "outcome", "recorded_at"])
-    df = catalog.read_table("label_requests").to_pandas()
-    df = df[df.labeler == labeler]
-    return df.sort_values("recorded_at").drop_duplicates("route_id", keep="last").reset_index(drop=True)
+    return request_history(catalog, labeler).drop_duplicates("route_id", keep="last").reset_index(drop=True)
 
 
 def _current(catalog: Catalog, table: str, labeler: str) -> pd.DataFrame:
     if catalog.version(table) is None:
         return pd.DataFrame()
-    df = catalog.read_table(table).to_pandas()
-    df = df[df.labeler == labeler]
+    df = catalog.read_table(table, filter=pads.field("labeler") == labeler).to_pandas()
     state = current_requests(catalog, labeler)
     return df.merge(state[["route_id", "request_key"]], on=["route_id", "request_key"]).reset_index(drop=True)
 
@@ -75,15 +84,24 @@ def current_segments(catalog: Catalog, labeler: str) -> pd.DataFrame:
     return df.sort_values(["route_id", "segment_index"]).reset_index(drop=True) if not df.empty else df
 
 
-def current_issues(catalog: Catalog, labeler: str) -> pd.DataFrame:
-    return _current(catalog, "label_issues", labeler)
+@dataclass(frozen=True, slots=True)
+class TriageMark:
+    """Why routes were not sent: the delta and the planner triage judged them with."""
+
+    delta: float
+    backbone_hash: str
 
 
 def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Sequence[LabelOutcome],
                     triaged: Sequence[RouteInput], labeler: str, model: str, prompt_hash: str, code: str,
-                    triage_keys: dict[str, str] | None = None) -> dict[str, int]:
-    """Append one chunk's rows; ``label_requests`` last, so a crash before it leaves the chunk unmarked (and,
-    the answers being staged, its usage is what was paid)."""
+                    keys: dict[str, str] | None = None, triage: TriageMark | None = None,
+                    restored: Sequence[tuple[RouteInput, str, int]] = (), commit_key: str = "") -> dict[str, int]:
+    """Append one chunk's rows; ``label_requests`` last, so a crash before it leaves the chunk's routes unmarked.
+
+    ``restored``: (route, outcome, n_segments) of routes whose unchanged request was answered before a newer one
+    replaced it: their state points back to that answer, nothing is sent. ``commit_key`` (the staged shard's
+    digest) makes each table's append idempotent: a retried commit skips the tables it already wrote.
+    """
     by_id = {r.route_id: r for r in routes}
     at = _now()
     seg_rows, issue_rows, usage_rows, request_rows = [], [], [], []
@@ -113,20 +131,38 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
         request_rows.append(_request_row(route, labeler, model, prompt_hash, o.request_key, outcome_state(o),
                                          len(o.segments), at))
     for route in triaged:
-        key = (triage_keys or {}).get(route.route_id, "")
-        request_rows.append(_request_row(route, labeler, model, prompt_hash, key, "triaged", 0, at))
-    lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=prompt_hash,
-                      prompt_hashes={"labeling": prompt_hash}, extra={"labeler": labeler, "model": model})
+        row = _request_row(route, labeler, model, prompt_hash, (keys or {}).get(route.route_id, ""), "triaged", 0,
+                           at)
+        if triage is not None:
+            row.update(triage_delta=triage.delta, backbone_hash=triage.backbone_hash)
+        request_rows.append(row)
+    for route, outcome, n_segments in restored:
+        request_rows.append(_request_row(route, labeler, model, prompt_hash, (keys or {})[route.route_id], outcome,
+                                         n_segments, at))
     versions = {}
     for table, rows in (("label_usage", usage_rows), ("segments", seg_rows), ("label_issues", issue_rows),
                         ("label_requests", request_rows)):
-        if rows:
-            versions[table] = catalog.write_table(table, pa.Table.from_pylist(rows), lineage, mode="append")
+        if not rows:
+            continue
+        key = f"{table}:{commit_key}" if commit_key else ""
+        if key and _committed(catalog, table, key):
+            continue  # written by an earlier try of this commit
+        lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=prompt_hash,
+                          prompt_hashes={"labeling": prompt_hash}, content_key=key,
+                          extra={"labeler": labeler, "model": model})
+        versions[table] = catalog.write_table(table, pa.Table.from_pylist(rows), lineage, mode="append")
     return versions
+
+
+def _committed(catalog: Catalog, table: str, key: str) -> bool:
+    if catalog.version(table) is None:
+        return False
+    return any(r.lineage is not None and r.lineage.content_key == key for r in catalog.history(table))
 
 
 def _request_row(route: RouteInput, labeler: str, model: str, prompt_hash: str, key: str, outcome: str,
                  n_segments: int, at: str) -> dict:
     return {"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
             "labeler": labeler, "model": model, "prompt_hash": prompt_hash, "request_key": key,
-            "outcome": outcome, "n_segments": n_segments, "recorded_at": at}
+            "outcome": outcome, "n_segments": n_segments, "triage_delta": None, "backbone_hash": None,
+            "recorded_at": at}

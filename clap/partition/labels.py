@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import pandas as pd
 import pyarrow as pa
 
+from clap.errors import ClapError
 from clap.partition.coherence import CandidateFrame, coherent_clusters
 from clap.partition.settings import PartitionSettings
 from clap.partition.validation import FrameDecision, LabeledSegment, validate_route
@@ -48,6 +49,9 @@ def build_label_partition(routes: pd.DataFrame, segments: pd.DataFrame, ade: Map
         confirmed, removed = validate_route(tokens, labeled, ade, settings.delta)
         decisions += [(d, route.roadblock_id, route.split, route.route_id) for d in removed]
         for c in confirmed:
+            if c.token not in xy:
+                raise ClapError(f"route {route.route_id}: frame {c.token} has no map position in the frames table; "
+                                "was the routes table written by another ingestion?")
             x, y = xy[c.token]
             candidates[(route.split, route.roadblock_id)].append(CandidateFrame(c.token, route.route_id, x, y,
                                                                                 c.fine_label))

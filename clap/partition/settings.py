@@ -23,5 +23,6 @@ class PartitionSettings:
         if self.delta < 0:
             raise ClapError(f"--delta must be >= 0 metres, not {self.delta}")
         if self.eps_m <= 0 or self.min_samples < 1 or self.min_cluster_frames < 1 or self.max_clusters < 1:
-            raise ClapError("partition settings: eps_m > 0, min_samples >= 1, min_cluster_frames >= 1 and "
-                            "max_clusters >= 1 are required")
+            raise ClapError(f"partition settings: eps_m > 0, min_samples >= 1, min_cluster_frames >= 1 and "
+                            f"max_clusters >= 1 are required, not {self.eps_m}, {self.min_samples}, "
+                            f"{self.min_cluster_frames} and {self.max_clusters}")
