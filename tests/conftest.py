@@ -33,6 +33,17 @@ def prefect_harness():
 
 
 @pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """The tiny preset's world (seed 3), generated once for every test module that reads it; do not modify."""
+    from clap.sim.presets import preset
+    from clap.sim.world import generate_world
+
+    root = tmp_path_factory.mktemp("tiny-world") / "world"
+    generate_world(preset("tiny"), 3, root, workers=2, show_progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
 def sample_readonly(tmp_path_factory) -> SampleDataset:
     """The demo's NAVSIM sample, written once; tests must not modify it."""
     return write_sample(tmp_path_factory.mktemp("navsim-sample"))

@@ -11,7 +11,7 @@ from clap.errors import ClapError, InputFormatError
 from clap.navsim.map_context import UNKNOWN_CONTEXT, MapContext, map_context_for, read_map_context
 from clap.sim.road import LANE_WIDTH, LEFT_EDGE, RIGHT_EDGE
 from clap.sim.world import LANE_COUNT, _world
-from tests.test_world import TINY, tiny_world  # noqa: F401  (the session's tiny world, generated once)
+from tests.test_world import TINY
 
 SQUARE = {"type": "Polygon", "coordinates": [[[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]]]}
 

@@ -19,7 +19,6 @@ from clap.navsim.settings import IngestSettings
 from clap.navsim.trace_cluster import (TraceClusterModel, TraceClusterSettings, TraceClusterStrategy,
                                        adjusted_rand_against, fit_trace_clusters, read_trace_frames)
 from clap.sim.catalog import ingest_world
-from tests.test_world import tiny_world  # noqa: F401  (the session's tiny world, generated once)
 
 # The tiny world (seed 3) gave ARI 0.968 on trainval and 0.970 on all three splits; the demo worlds of seeds 0-2
 # gave 0.939-0.959 on trainval (docs/ingestion.md). KMeans (5 seeds) and Ward linkage on the same points reached

@@ -23,13 +23,6 @@ from clap.sim.world import SPLITS, _trace, _world, generate_world, oracle_rows, 
 TINY = preset("tiny")
 
 
-@pytest.fixture(scope="session")
-def tiny_world(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("tiny-world") / "world"
-    generate_world(TINY, 3, root, workers=2, show_progress=False)
-    return root
-
-
 def _digests(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}

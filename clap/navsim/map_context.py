@@ -8,11 +8,11 @@ name is unknown everywhere. A property of the wrong type is refused, never guess
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from clap.errors import ClapError, InputFormatError
+from clap.errors import InputFormatError
+from clap.navsim.geojson import read_features
 
 UNKNOWN = "unknown"
 
@@ -63,17 +63,10 @@ def read_map_context(geofence: str | Path | None) -> dict[str, MapContext]:
     if geofence is None:
         return {}
     path = Path(geofence)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ClapError(f"geofence file {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise InputFormatError(f"{path}: not valid JSON ({exc}); expected a GeoJSON FeatureCollection") from None
-    if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection" or not isinstance(doc.get("features"), list):
-        raise InputFormatError(f"{path}: expected a GeoJSON FeatureCollection with a 'features' list")
+    features = read_features(path)
     contexts: dict[str, MapContext] = {}
     first: dict[str, int] = {}
-    for k, feature in enumerate(doc["features"]):
+    for k, feature in enumerate(features):
         if not isinstance(feature, dict):
             raise InputFormatError(f"{path}: feature {k} is a {type(feature).__name__}; expected a GeoJSON Feature")
         props = feature.get("properties") or {}

@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -25,6 +24,7 @@ from shapely.strtree import STRtree
 
 from clap.errors import ClapError, InputFormatError
 from clap.hashing import file_digest
+from clap.navsim.geojson import read_features
 from clap.navsim.settings import STRATEGY_FILES
 from clap.navsim.trace_cluster import TraceClusterStrategy
 
@@ -62,16 +62,9 @@ class GeofenceStrategy:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        try:
-            doc = json.loads(self.path.read_text())
-        except FileNotFoundError:
-            raise ClapError(f"geofence file {self.path} does not exist") from None
-        except json.JSONDecodeError as exc:
-            raise InputFormatError(f"{self.path}: not valid JSON ({exc}); expected a GeoJSON FeatureCollection") from None
-        if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection" or not isinstance(doc.get("features"), list):
-            raise InputFormatError(f"{self.path}: expected a GeoJSON FeatureCollection with a 'features' list")
+        features = read_features(self.path)
         ids, polygons = [], []
-        for k, feature in enumerate(doc["features"]):
+        for k, feature in enumerate(features):
             props = (feature or {}).get("properties") or {}
             rb = props.get("roadblock_id")
             if rb is None or rb == "":
