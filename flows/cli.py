@@ -656,10 +656,11 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     out.print(f"labeled routes ({spec.kind}): {run.labeling.plan.n_routes:,}; sent {lab.sent:,}, skipped by triage "
               f"{len(plan.triaged):,}, cached {len(plan.cached):,}, flagged {lab.flagged:,}; ${lab.dollars:.2f}")
     overall = next((r for r in run.partition["roadblocks"] if r["roadblock_id"] == "overall"), None)
-    if overall is not None and overall["precision"] is not None and overall["recall"] is not None:
-        out.print(f"partition {spec.kind} against the oracle's: precision {overall['precision']:.0%}, recall "
-                  f"{overall['recall']:.0%} of the challenging frames (`clap partition report` for each roadblock; "
-                  "the prompts below train on the oracle's)")
+    if overall is not None:
+        pct = lambda x: "-" if x is None else f"{x:.0%}"  # noqa: E731  (None: no frame to count)
+        out.print(f"partition {spec.kind} against the oracle's: precision {pct(overall['precision'])}, recall "
+                  f"{pct(overall['recall'])} of the challenging frames (`clap partition report` for each "
+                  "roadblock; the prompts below train on the oracle's)")
     out.print(f"prompt jobs: {len(run.clap.job_states)} ({run.clap.trained} trained)")
     print_means(run.means, world=world)
     out.print(f"world {run.world}; catalog {run.catalog}")

@@ -42,7 +42,8 @@ def test_every_command_has_help(path):
 def test_expected_commands_exist():
     names = {" ".join(p) for p in _all_command_paths()}
     assert {"catalog list", "catalog show", "catalog history", "catalog export", "ingest", "demo",
-            "world generate", "planner train", "planner predict", "planner diagnose", "prompts train", "evaluate"} <= names
+            "world generate", "planner train", "planner predict", "planner diagnose", "prompts train", "evaluate",
+            "label", "partition build", "partition report", "navsim fit-traces"} <= names
 
 
 def test_errors_are_one_line_with_a_non_zero_exit(tmp_path):
@@ -113,6 +114,9 @@ def test_demo_runs_the_main_job(tmp_path):
     assert result.exit_code == 0, result.output
     assert "ingested test" in result.output and "roadblock probe" in result.output
     assert "clap_random_dir" in result.output and "report: " in result.output
+    # the partition pipeline ran offline, and its partition was measured against the oracle's
+    assert "labeled routes (kinematic)" in result.output and "$0.00" in result.output
+    assert "partition kinematic against the oracle's: precision" in result.output
     # which world the figures are from, at the start and in the table's title
     assert "world: preset 'tiny' seed 1" in result.output and "chosen on" not in result.output
     assert "of world 'tiny' seed 1" in " ".join(result.output.split())
