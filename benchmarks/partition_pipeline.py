@@ -38,11 +38,16 @@ def hard_normal(evaluation, method: str) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def main(argv: list[str] | None = None) -> None:
+def quiet_prefect_env() -> None:
+    """Prefect settings of a long unattended run, as `clap` sets them; before Prefect is imported."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+
+def main(argv: list[str] | None = None) -> None:
+    quiet_prefect_env()
     parser = argparse.ArgumentParser()
     parser.add_argument("--workdir", type=Path)
     parser.add_argument("--seed", type=int, default=0, help="world seed")
@@ -111,10 +116,18 @@ def main(argv: list[str] | None = None) -> None:
     # 2. the Claude labeler through the SDK against a fake that answers from the oracle with noise
     t1 = time.perf_counter()
     api = FakeMessagesAPI(OracleAnswerer.from_oracle(pd.read_parquet(oracle), routes, seed=args.seed))
+    saved = {k: os.environ.get(k) for k in ("ANTHROPIC_BASE_URL", "ANTHROPIC_API_KEY")}
     with serve(api) as url:
         os.environ["ANTHROPIC_BASE_URL"], os.environ["ANTHROPIC_API_KEY"] = url, "fake-key"
-        label_flow(catalog, LabelerSpec("claude", LabelSettings(requests_per_minute=6000)), planner.backbone_hash,
-                   SPLITS, geofence, show_progress=False)
+        try:
+            label_flow(catalog, LabelerSpec("claude", LabelSettings(requests_per_minute=6000)),
+                       planner.backbone_hash, SPLITS, geofence, show_progress=False)
+        finally:  # the fake's address must not outlive it (a caller's own key, if any, comes back)
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     partition_flow(catalog, "claude", planner.backbone_hash)
     timings["claude-fake labels and partition"] = time.perf_counter() - t1
     quality = {source: partition_report(cat, source).as_json() for source in ("kinematic", "claude")}

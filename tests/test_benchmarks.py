@@ -67,3 +67,13 @@ def test_worlds_table(capsys):
     out = capsys.readouterr().out
     assert "world 1: planner" in out and "world 2: planner" in out
     assert "| clap |" in out and "| lora |" in out and "| every weight fine-tuned" in out
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_partition_pipeline(capsys):
+    from benchmarks.partition_pipeline import main
+
+    main(["--quick", "--methods", "clap"])
+    out = capsys.readouterr().out
+    assert "per 1,000 routes sent" in out and "| kinematic |" in out and "| claude |" in out
+    assert "| clap | kinematic |" in out and "| clap | claude |" in out
