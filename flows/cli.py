@@ -179,20 +179,24 @@ def catalog_export(name: str, out_file: Path = typer.Option(..., "--out", help="
 def ingest(
     navsim_root: Path = typer.Option(..., "--navsim-root", help="Folder holding navsim_logs/ and sensor_blobs/."),
     split: str = typer.Option(..., "--split", help="Split folder name, e.g. trainval, test, mini."),
-    roadblocks: Optional[Path] = typer.Option(None, "--roadblocks", help="GeoJSON geofence; without it the NAVSIM route is the roadblock."),
+    roadblocks: Optional[Path] = typer.Option(None, "--roadblocks", help="The strategy's file: a GeoJSON geofence, "
+                                              "or a trace-cluster model (`clap navsim fit-traces`)."),
+    strategy: Optional[str] = typer.Option(None, "--strategy", help="geofence, navsim-route or trace-cluster "
+                                           "(default: geofence with --roadblocks, else navsim-route)."),
     catalog: str = CatalogOpt,
     trusted_pickle: bool = typer.Option(False, "--trusted-pickle", help="Allow any Python object in log pickles (files you made only)."),
 ) -> None:
     """Ingest one split of NAVSIM logs into frames, samples, routes and quarantine."""
-    run_ingest(navsim_root, split, roadblocks, catalog, trusted_pickle)
+    run_ingest(navsim_root, split, roadblocks, catalog, trusted_pickle, strategy)
 
 
-def run_ingest(navsim_root: Path, split: str, roadblocks: Path | None, catalog: str, trusted_pickle: bool = False):
+def run_ingest(navsim_root: Path, split: str, roadblocks: Path | None, catalog: str, trusted_pickle: bool = False,
+               strategy: str | None = None):
     from clap.navsim.settings import IngestSettings
 
     settings = IngestSettings(
         split=split,
-        strategy="geofence" if roadblocks else "navsim-route",
+        strategy=strategy or ("geofence" if roadblocks else "navsim-route"),
         geofence=str(roadblocks.resolve()) if roadblocks else None,
         trusted_pickle=trusted_pickle,
     )

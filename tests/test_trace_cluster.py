@@ -222,3 +222,19 @@ def test_fit_traces_command(catalog, tmp_path):
     missing = CliRunner().invoke(app, ["navsim", "fit-traces", "--catalog", str(catalog.root), "--split", "nope",
                                        "--out", str(out)])
     assert missing.exit_code == 1 and "no frames of split 'nope'" in missing.output
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_clap_ingest_takes_the_trace_cluster_strategy(tiny_world, model, tmp_path):  # noqa: F811
+    from flows.cli import app
+
+    path = model.save(tmp_path / "traces.json")
+    cat = tmp_path / "cat"
+    result = CliRunner().invoke(app, ["ingest", "--navsim-root", str(tiny_world), "--split", "trainval",
+                                      "--strategy", "trace-cluster", "--roadblocks", str(path), "--catalog", str(cat)])
+    assert result.exit_code == 0, result.output
+    frames = Catalog(cat).read_table("frames", columns=["roadblock_id"]).to_pandas()
+    assert set(frames.roadblock_id.dropna()) <= set(model.ids) and frames.roadblock_id.notna().any()
+    lacking = CliRunner().invoke(app, ["ingest", "--navsim-root", str(tiny_world), "--split", "trainval",
+                                       "--strategy", "trace-cluster", "--catalog", str(cat)])
+    assert lacking.exit_code == 1 and "error:" in lacking.output and "Traceback" not in lacking.output
