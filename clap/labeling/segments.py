@@ -37,9 +37,6 @@ class Segment:
     def fine_label(self) -> str:
         return f"{self.longitudinal}__{self.lateral}__{self.component}__{self.uncertainty}"
 
-    def frames(self) -> range:
-        return range(self.start_frame, self.end_frame + 1)
-
 
 def tool_schema(taxonomy: Taxonomy) -> dict:
     """The JSON schema of the tool's input: ``{"segments": [...]}`` with the taxonomy's values as enums."""
