@@ -256,6 +256,61 @@ datasets:
       - {name: route_ids, type: "list<string>", nullable: true, doc: "submitted rows: the run's routes, so a later run can finish it"}
       - {name: recorded_at, type: string, nullable: false}
 
+  augmented_frames:
+    kind: table
+    description: One row per frame and condition an editor was given, kept or rejected by the geometry gate. Every field of the source frame and sample is inherited; a kept row's camera paths point at the edited images, which mirror the NAVSIM sensor layout under <catalog>/augmented/<edit_root>/.
+    producer: tasks.augment.commit_augmented (clap.augment.store)
+    partition_by: [editor, split, condition]
+    columns:
+      - {name: token, type: string, nullable: false, doc: "the source frame's token"}
+      - {name: log_name, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: scene_token, type: string, nullable: false}
+      - {name: timestamp_us, type: int64, nullable: false}
+      - {name: x, type: float64, nullable: false}
+      - {name: y, type: float64, nullable: false}
+      - {name: heading, type: float64, nullable: false}
+      - {name: vx, type: float64, nullable: false}
+      - {name: vy, type: float64, nullable: false}
+      - {name: ax, type: float64, nullable: false}
+      - {name: ay, type: float64, nullable: false}
+      - {name: driving_command, type: int32, nullable: false}
+      - {name: roadblock_id, type: string, nullable: true}
+      - {name: route_id, type: string, nullable: true}
+      - {name: history, type: "list<list<float64>>", nullable: false, doc: "the sample's (4, 3) history, as in samples"}
+      - {name: future, type: "list<list<float64>>", nullable: false, doc: "the sample's (8, 3) future, as in samples"}
+      - {name: partition_source, type: string, nullable: true, doc: "the partition the label columns come from; null when the frame has no partition row"}
+      - {name: is_challenging, type: bool, nullable: true}
+      - {name: fine_label, type: string, nullable: true}
+      - {name: condition, type: string, nullable: false, doc: "rain or dusk"}
+      - {name: preset_json, type: string, nullable: false, doc: "the condition's parameters and seed, shared by the timestamp's four cameras"}
+      - {name: attempt, type: int32, nullable: false, doc: "0 the first edit; 1.. a retry with another preset after a failed gate"}
+      - {name: editor, type: string, nullable: false, doc: "classical, qwen (or a test's fake)"}
+      - {name: model, type: string, nullable: false, doc: "the weights' digest, or the classical algorithm's version"}
+      - {name: editor_fingerprint, type: string, nullable: false, doc: "settings, model and (for an instruction-following editor) the prompt file's digest"}
+      - {name: prompt_hash, type: string, nullable: true, doc: "prompts/augment.yaml's digest when the editor reads it"}
+      - {name: seed, type: int64, nullable: false, doc: "the augmentation run's seed the presets are drawn from"}
+      - {name: edit_key, type: string, nullable: false, doc: "source pixels, condition, seed, editor fingerprint and gate settings: equal keys are never edited twice"}
+      - {name: status, type: string, nullable: false, doc: "kept (passed the gate) or rejected (failed it on every attempt; never enters a training set)"}
+      - {name: corner_shift_px, type: float64, nullable: true, doc: "the gate's worst camera: largest corner displacement of the fitted similarity, source pixels"}
+      - {name: min_tile_edge_recall, type: float64, nullable: true, doc: "the gate's worst camera and tile: share of source edges found in the edit"}
+      - {name: gate_reason, type: string, nullable: false, doc: "empty when kept; else why the last attempt failed"}
+      - {name: edit_root, type: string, nullable: false, doc: "the folder under <catalog>/augmented/ this editor configuration writes to"}
+      - {name: cam_f0, type: string, nullable: true, doc: "edited CAM_F0 relative to <catalog>/augmented/: <edit_root>/<split>/<log>/CAM_F0/<stem>_<condition>.jpg; for a rejected row the last attempt under <edit_root>/rejected/"}
+      - {name: cam_l0, type: string, nullable: true}
+      - {name: cam_r0, type: string, nullable: true}
+      - {name: cam_b0, type: string, nullable: true}
+      - {name: source_cam_f0, type: string, nullable: false, doc: "the original's data_path, relative to the frame's sensor_root"}
+      - {name: source_cam_l0, type: string, nullable: false}
+      - {name: source_cam_r0, type: string, nullable: false}
+      - {name: source_cam_b0, type: string, nullable: false}
+      - {name: edit_seconds, type: float64, nullable: false, doc: "the editor's time for this timestamp's cameras (all attempts); 0 when cached"}
+
+  augment_shards:
+    kind: files
+    description: One augmentation task's rows (a roadblock x split x condition) as Parquet, staged before the single augmented_frames commit.
+    producer: tasks.augment.augment_roadblock
+
   partition_decisions:
     kind: table
     description: Why each frame a labeler proposed as challenging is or is not challenging in the partition (one row per frame and step that decided).
@@ -328,4 +383,5 @@ datasets:
       - {name: partition_version, type: int64, nullable: false}
       - {name: partition_source, type: string, nullable: false, doc: "the partition source the prompts trained on"}
       - {name: eval_partition_source, type: string, nullable: false, doc: "the partition source whose held-out labels define the subsets"}
+      - {name: view, type: string, nullable: false, doc: "the pixels the held-out frames were seen in: clear, <condition>/edited (an editor's kept edits), <condition>/world (the world's own renders)"}
       - {name: prompts_path, type: string, nullable: true, doc: "null for methods without trained prompts (frozen, notice)"}

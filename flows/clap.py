@@ -36,10 +36,12 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
               methods: tuple[str, ...] = ALL_METHODS, seeds: tuple[int, ...] = (0,),
               settings: ClapSettings = ClapSettings(), protocol: EvalProtocol = "test",
               show_progress: bool | None = None, labels: str = "oracle", eval_labels: str | None = None,
-              label_partition_version: int | None = None) -> ClapRun:
+              label_partition_version: int | None = None,
+              eval_views: tuple[str, ...] = ("clear",)) -> ClapRun:
     """``labels``: the partition source prompts train on (a labeler's, built by the partition flow, whose
     version is ``label_partition_version``); ``eval_labels``: the source of the held-out labels (default the
-    same). The oracle's partition is (re)built from the world's labels here; a labeler's only by its own flow."""
+    same). The oracle's partition is (re)built from the world's labels here; a labeler's only by its own flow.
+    ``eval_views``: the pixels every job is evaluated in (clear, and for Table 3 the shifted views)."""
     eval_labels = eval_labels or labels
     versions = [v for v in (build_partition(catalog_root, oracle) if oracle is not None else None,
                             label_partition_version) if v is not None]
@@ -49,7 +51,7 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
     partition_version = max(versions)
     validation_version = build_validation_split(catalog_root, partition_version, labels)
     plan = plan_run(catalog_root, planner, partition_version, geofence, methods, seeds, protocol, labels,
-                    eval_labels)
+                    eval_labels, eval_views)
     futures = [train_and_evaluate.submit(catalog_root, planner, job, settings, partition_version,
                                          validation_version, plan.roadblocks, plan.notice) for job in plan.jobs]
     with progress(f"prompt jobs ({protocol} protocol)", len(futures), show_progress) as advance:

@@ -280,19 +280,50 @@ app.add_typer(planner_app, name="planner")
 def world_generate(preset_name: str = typer.Option("demo", "--preset", help="tiny, demo or bench."),
                    seed: int = typer.Option(0, "--seed"), out_dir: Path = typer.Option(..., "--out"),
                    width: Optional[int] = typer.Option(None, "--width", help="Image width (default: the preset's)."),
-                   height: Optional[int] = typer.Option(None, "--height")) -> None:
-    """Write a world: navsim_logs/, sensor_blobs/, maps/roadblocks.geojson, oracle/labels.parquet."""
+                   height: Optional[int] = typer.Option(None, "--height"),
+                   weather: str = typer.Option("", "--weather", help="Also render the world's own weather for "
+                                               "trainval and test, comma-separated: rain, dusk.")) -> None:
+    """Write a world: navsim_logs/, sensor_blobs/ (images and lidar), maps/roadblocks.geojson, oracle/labels.parquet,
+    world.json."""
     import time
 
+    from clap.sim.ensure import record_world
     from clap.sim.presets import preset
     from clap.sim.world import generate_world
 
     t0 = time.perf_counter()
-    summary = generate_world(preset(preset_name, width, height), seed, out_dir)
+    chosen = preset(preset_name, width, height)
+    summary = generate_world(chosen, seed, out_dir, weather=_conditions(weather))
+    record_world(summary, chosen)  # the preset and seed that `clap world render-weather` simulates again
     frames = ", ".join(f"{k} {v:,}" for k, v in summary.frames.items())
     out.print(f"world {preset_name} seed {seed} in {time.perf_counter() - t0:.1f} s under {summary.root}: {frames} frames")
     share = ", ".join(f"{k} {v:.1%}" for k, v in summary.challenging_share.items())
     out.print(f"challenging frames in pretrain by scenario: {share}")
+
+
+def _conditions(text: str) -> tuple[str, ...]:
+    return tuple(c.strip() for c in text.split(",") if c.strip())
+
+
+@world_app.command("render-weather")
+@cli_errors
+def world_render_weather(world: Path = typer.Option(..., "--world", help="A folder written by `clap world generate`."),
+                         conditions: str = typer.Option("rain,dusk", "--conditions", help="Comma-separated: rain, "
+                                                        "dusk."),
+                         splits: str = typer.Option("trainval,test", "--splits",
+                                                    help="Comma-separated splits.")) -> None:
+    """Render the world's own rain and dusk beside its images (<CAM>/<token>_<condition>.jpg); a rerun writes only
+    what is missing or stale."""
+    import time
+
+    from clap.sim.weather import render_weather
+
+    t0 = time.perf_counter()
+    summary = render_weather(world, _conditions(conditions), _conditions(splits))
+    frames = ", ".join(f"{k} {v:,}" for k, v in summary.frames.items())
+    current = f"; already current: {', '.join(summary.current)}" if summary.current else ""
+    out.print(f"weather {', '.join(summary.conditions)} under {summary.root}: {summary.written:,} images written in "
+              f"{time.perf_counter() - t0:.1f} s ({frames} frames){current}")
 
 
 def _world_files(world: Path) -> tuple[str, str]:
@@ -539,7 +570,12 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
                                                                "on top."),
                   stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs"),
                   stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs"),
-                  partition: str = PartitionOpt, eval_partition: Optional[str] = EvalPartitionOpt) -> None:
+                  partition: str = PartitionOpt, eval_partition: Optional[str] = EvalPartitionOpt,
+                  eval_views: str = typer.Option("clear", "--eval-views", help="The pixels held-out frames are "
+                                                 "evaluated in, comma-separated: clear, rain/edited, dusk/edited "
+                                                 "(`clap augment`), rain/world, dusk/world (`clap world "
+                                                 "render-weather`). Shifted views go to frozen and the *_aug "
+                                                 "pairs (Table 3).")) -> None:
     """One cached job per roadblock x method x seed: train, evaluate on held-out frames, commit both tables."""
     from clap.partition.frames import PROTOCOLS
 
@@ -553,7 +589,8 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
 
     run = clap_flow(catalog, ref, oracle, geofence, _methods(methods), _seeds(seeds), settings, protocol,
                     labels=partition, eval_labels=eval_partition,
-                    label_partition_version=_label_partition_version(catalog, partition, eval_partition))
+                    label_partition_version=_label_partition_version(catalog, partition, eval_partition),
+                    eval_views=tuple(v.strip() for v in eval_views.split(",") if v.strip()))
     out.print(f"{len(run.job_states)} jobs ({run.trained} trained, {len(run.job_states) - run.trained} cached); "
               f"committed {', '.join(run.commit.written) or 'nothing new'}")
 
@@ -665,6 +702,9 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
         out.print(f"partition {spec.kind} against the oracle's: precision {pct(overall['precision'])}, recall "
                   f"{pct(overall['recall'])} of the challenging frames (`clap partition report` for each "
                   "roadblock; the prompts below train on the oracle's)")
+    a = run.augment.counts
+    out.print(f"augmented (classical editor; rain, dusk): {a.edited + a.cached:,} frame edits ({a.cached:,} cached), "
+              f"{a.rejected:,} rejected by the geometry gate; {a.seconds:.0f} s")
     out.print(f"prompt jobs: {len(run.clap.job_states)} ({run.clap.trained} trained)")
     print_means(run.means, world=world)
     out.print(f"world {run.world}; catalog {run.catalog}")
@@ -674,6 +714,10 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
 from flows.cli_labeling import register as _register_labeling  # noqa: E402  (needs the helpers above)
 
 _register_labeling(app, out, cli_errors, CatalogOpt, _planner, _quiet_prefect)
+
+from flows.cli_augment import register as _register_augment  # noqa: E402
+
+_register_augment(app, out, cli_errors, CatalogOpt, _quiet_prefect)
 
 
 def main() -> None:

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from prefect import flow
 
+from clap.augment.factory import EditorSpec
+from clap.augment.settings import AugmentSettings
 from clap.methods.registry import DEFAULT_METHODS
 from clap.methods.settings import ClapSettings
 from clap.navsim.settings import IngestSettings
@@ -16,13 +18,16 @@ from clap.planner.pretrain import PlannerSettings
 from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS
 from clap.labeling.factory import LabelerSpec
+from flows.augment import AugmentRun, augment_flow
 from flows.clap import ClapRun, clap_flow
 from flows.ingest import IngestRun, ingest_flow
 from flows.label import LabelRun, label_flow
 from flows.partition import partition_flow
 from flows.planner import diagnose_flow, predict_flow, pretrain_flow, vlm_planner_flow
 from flows.world import world_flow
+from tasks.clap import build_partition
 from tasks.evaluate import evaluation_report
+from tasks.world import render_world_weather
 from tasks.partition import partition_report
 
 
@@ -35,9 +40,13 @@ class DemoRun:
     diagnostics: dict  # the frozen planner as a target (clap planner diagnose)
     labeling: LabelRun
     partition: dict  # the labeler partition against the oracle's (clap partition report --json)
+    augment: AugmentRun  # rain and dusk edits of the scenario roadblocks' trainval and test frames
     clap: ClapRun
     evaluation: str  # the report's Markdown file
     means: dict[str, dict[str, float]]  # method -> hard / normal / overall ADE, mean over seeds
+
+
+DEMO_VIEWS = ("clear", "rain/edited", "dusk/edited", "rain/world", "dusk/world")
 
 
 @flow(name="demo", validate_parameters=False)
@@ -51,6 +60,8 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     ``labeler``: the offline kinematic labeler unless a caller asks for Claude (a demo spends no money unasked);
     its partition is built and compared with the oracle's, while the prompts train on the oracle's."""
     world = world_flow(preset, seed, str(Path(workdir) / "world"))
+    # the world's own rain and dusk on the frames prompts are evaluated on: a shift no editor made (Table 3)
+    render_world_weather(world, ("rain", "dusk"), ("test",))
     catalog = str(Path(workdir) / "catalog")
     geofence = str(Path(world) / "maps" / "roadblocks.geojson")
     ingests = {
@@ -68,10 +79,16 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     partition_flow(catalog, labeler.kind, planner.backbone_hash)
     oracle = str(Path(world) / "oracle" / "labels.parquet")
     diagnostics = diagnose_flow(catalog, planner, oracle, geofence, settings)
-    clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress)
+    # the classical editor on the roadblocks the prompts train on; clap_aug trains on the kept trainval edits and
+    # Table 3 evaluates frozen and the augmentation pairs on the edited test frames too
+    build_partition(catalog, oracle)
+    augment = augment_flow(catalog, EditorSpec("classical"), AugmentSettings(), ("trainval", "test"), None, "oracle",
+                           show_progress=show_progress)
+    clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress,
+                     eval_views=DEMO_VIEWS)
     figure_method = "clap" if "clap" in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method,
                                    planner.backbone_hash)
     quality = partition_report(catalog, labeler.kind)
-    return DemoRun(world, catalog, ingests, planner, diagnostics, labeling, quality, clap, str(evaluation.markdown),
-                   evaluation.means)
+    return DemoRun(world, catalog, ingests, planner, diagnostics, labeling, quality, augment, clap,
+                   str(evaluation.markdown), evaluation.means)

@@ -66,7 +66,7 @@ def build_validation_split(catalog_root: str, partition_version: int, source: st
 @task
 def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geofence: str,
              methods: tuple[str, ...], seeds: tuple[int, ...], protocol: EvalProtocol, labels: str = "oracle",
-             eval_labels: str = "oracle") -> RunPlan:
+             eval_labels: str = "oracle", eval_views: tuple[str, ...] = ("clear",)) -> RunPlan:
     cat = Catalog(catalog_root)
     # a method the backbone cannot run is refused here, before any job trains
     check_methods(planner, list(methods))
@@ -86,7 +86,8 @@ def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geo
                         + (f", and held-out frames labelled by {eval_labels}" if eval_labels != labels else ""))
     notice = words_for_roadblocks({rb: k for rb, k in scene_words(geofence).items() if rb in roadblocks},
                                   notice_hints())
-    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol, labels, eval_labels),
+    jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol, labels, eval_labels,
+                                   eval_views),
                          {rb: n for rb, n in training_frame_counts(partition, roles).items() if rb in roadblocks})
     return RunPlan(tuple(roadblocks), notice, tuple(jobs))
 
@@ -102,7 +103,18 @@ def job_key(context, parameters) -> str:
         [partition_content(cat, "samples", split) for split in ("trainval", "test")],
         sorted(parameters["roadblocks"]) if job.scope == MERGED else None,
         parameters["notice"] if job.method == "notice" else None,
-        file_digest(NOTICE_FILE) if job.method == "notice" else None, _code(), cat.instance_id(), length=32)
+        file_digest(NOTICE_FILE) if job.method == "notice" else None,
+        _augmented_content(cat) if _reads_edits(job, parameters["settings"]) else None, _code(), cat.instance_id(),
+        length=32)
+
+
+def _reads_edits(job: PromptJob, settings: ClapSettings) -> bool:
+    return bool(job.settings(settings).train_conditions) or any(v.endswith("/edited") for v in job.eval_views)
+
+
+def _augmented_content(cat: Catalog) -> str | None:
+    record = cat.latest_commit_for("augmented_frames", {})
+    return None if record is None else record.lineage.content_key or str(record.version)
 
 
 @task(task_run_name="{job.method}-{job.scope}-seed{job.seed}", cache_key_fn=job_key, persist_result=True,

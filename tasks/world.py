@@ -29,3 +29,12 @@ def world_cache_key(context, parameters) -> str:
 def generate(preset: WorldPreset, seed: int, out: str) -> str:
     # the folder's own marker makes this idempotent even when Prefect's result store is gone
     return str(ensure_world(preset, seed, out, _code()))
+
+
+# not cached by Prefect: the world folder's weather marker says what is complete for this code, so a rerun writes
+# nothing and an interrupted one finishes only what is missing (clap/sim/weather.py)
+@task(retries=1, retry_delay_seconds=2)
+def render_world_weather(world: str, conditions: tuple[str, ...], splits: tuple[str, ...]) -> int:
+    from clap.sim.weather import render_weather
+
+    return render_weather(world, conditions, splits, show_progress=False).written

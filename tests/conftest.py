@@ -44,6 +44,18 @@ def tiny_world(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_world_128(tmp_path_factory) -> Path:
+    """The tiny preset's world (seed 3) at the demo's camera size, 128x72: where the geometry gate is specified to
+    work (tiny's 64x36 is below it); generated once; do not modify."""
+    from clap.sim.presets import preset
+    from clap.sim.world import generate_world
+
+    root = tmp_path_factory.mktemp("tiny-world-128") / "world"
+    generate_world(preset("tiny", 128, 72), 3, root, workers=2, show_progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
 def sample_readonly(tmp_path_factory) -> SampleDataset:
     """The demo's NAVSIM sample, written once; tests must not modify it."""
     return write_sample(tmp_path_factory.mktemp("navsim-sample"))

@@ -72,11 +72,20 @@ def test_plan_jobs_one_per_roadblock_method_and_seed():
     by = pd.DataFrame([{"method": j.method, "scope": j.scope, "seed": j.seed} for j in jobs])
     counts = by.groupby("method").size().to_dict()
     per_roadblock = ("soft_prompt", "soft_prompt_gated", "soft_prompt_mixture", "clap_paper", "clap_paper_no_stage1",
-                     "clap_paper_random_dir", "clap", "clap_no_stage1", "clap_random_dir", "clap_gated", "lora",
-                     "lora_gated")
+                     "clap_paper_random_dir", "clap", "clap_no_stage1", "clap_random_dir", "clap_gated", "clap_aug",
+                     "soft_prompt_aug", "lora", "lora_gated")
     assert counts == {"frozen": 2, "notice": 2, "merged": 3, "clap_merged": 3, **{m: 6 for m in per_roadblock}}
     assert set(by[by.method.isin(["merged", "clap_merged"])].scope) == {MERGED}
     assert len(set(jobs)) == len(jobs)
+    assert {j.eval_views for j in jobs} == {("clear",)}
+    # shifted views go to the methods Table 3 compares (frozen and the augmentation pairs), clear ones to every job
+    shifted = plan_jobs(["r1"], list(ALL_METHODS), [0], "test", eval_views=("clear", "rain/edited", "dusk/world"))
+    views = {j.method: j.eval_views for j in shifted}
+    assert {m for m, v in views.items() if v != ("clear",)} == {"frozen", "clap", "clap_aug", "soft_prompt",
+                                                               "soft_prompt_aug"}
+    assert views["clap_aug"] == ("clear", "rain/edited", "dusk/world")
+    with pytest.raises(ClapError, match="image view 'fog'"):
+        plan_jobs(["r1"], ["frozen"], [0], "test", eval_views=("fog",))
     with pytest.raises(ClapError, match="unknown method 'clap_magic'"):
         plan_jobs(["r1"], ["clap_magic"], [0], "test")
 

@@ -39,6 +39,7 @@ LAYERS = (
     ("clap.sim",),
     ("clap.planner",),
     ("clap.partition",),
+    ("clap.augment",),  # edits frames and records them; inherits the partition's labels, knows nothing of training
     ("clap.methods", "clap.prompting"),
     ("clap.train", "clap.evaluate"),
     ("clap.jobs",),

@@ -17,8 +17,9 @@ import torch
 from clap.catalog import Catalog, FileRef
 from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
-from clap.evaluate.summary import coverage_warnings, gate_rates, method_means, per_roadblock, read_evaluation, relative
-from clap.methods.registry import ablation_groups, method_order, scope_pairs
+from clap.evaluate.summary import (condition_means, coverage_warnings, gate_rates, method_means, per_roadblock,
+                                   read_evaluation, relative)
+from clap.methods.registry import ablation_groups, augmentation_pairs, method_order, scope_pairs
 from clap.partition.frames import MERGED, load_frames
 from clap.planner.artifacts import latest_planner
 from clap.planner.factory import load_backbone
@@ -48,6 +49,50 @@ def _table1(means: dict) -> list[str]:
             cells += [f"{_fmt(v[k])}{spread}", relative(v[k], ref[k]) if ref else "-"]
         lines.append(f"| {m} | " + " | ".join(cells) + f" | {v['n_seeds']} |")
     return lines
+
+
+def _table3(df: pd.DataFrame) -> list[str]:
+    """Table 3 (the paper's augmentation experiment): hard and normal ADE matched and shifted, for frozen, the
+    augmented methods and their twins; empty when the run evaluated no shifted view."""
+    if set(df.view) == {"clear"}:
+        return []
+    pairs = [p for p in augmentation_pairs() if p[0] in set(df.method)]
+    methods = [m for m in method_order(["frozen", *[x for p in pairs for x in (p[1], p[0])]]) if m in set(df.method)]
+    cols = condition_means(df[df.method.isin(methods)])
+    kinds = [k for k in ("matched", "shifted, edited", "shifted, world") if k in cols]
+    head = " | ".join(f"{sub} {k}" for sub in ("hard", "normal") for k in kinds)
+    lines = ["## Table 3: matched and shifted conditions", "",
+             "ADE@4s on the test frames as recorded (matched) and in rain and at dusk (shifted, pooled over the two "
+             "conditions): as an editor made them (`edited`, the paper's protocol; frames whose edit the gate "
+             "rejected are left out) and as the world renders them itself (`world`, weather no editor made). "
+             "`*_aug` methods trained on the original plus the edited trainval frames.", "",
+             f"| method | {head} | seeds |", "|---|" + "---|" * (2 * len(kinds) + 1)]
+    frozen = {k: cols[k].get("frozen") for k in kinds}
+    for m in methods:
+        cells = []
+        for sub in ("hard", "normal"):
+            for k in kinds:
+                v = cols[k].get(m)
+                ref = frozen[k]
+                rel = f" ({relative(v[sub], ref[sub])})" if v is not None and ref is not None and m != "frozen" else ""
+                cells.append("-" if v is None else f"{_fmt(v[sub])}{rel}")
+        seeds = max((cols[k][m]["n_seeds"] for k in kinds if m in cols[k]), default=0)
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {seeds} |")
+    if "frozen" in cols.get("matched", {}):
+        base = cols["matched"]["frozen"]
+        drops = [f"{k} {relative(cols[k]['frozen']['hard'], base['hard'])} hard, "
+                 f"{relative(cols[k]['frozen']['normal'], base['normal'])} normal"
+                 for k in kinds[1:] if "frozen" in cols[k]]
+        if drops:
+            lines += ["", f"The frozen planner under the shift, against matched: {'; '.join(drops)}."]
+    per_view = [v for v in cols if "/" in v]
+    if per_view:
+        lines += ["", "| method | " + " | ".join(f"hard {v}" for v in per_view) + " |",
+                  "|---|" + "---|" * len(per_view)]
+        for m in methods:
+            lines.append(f"| {m} | " + " | ".join(_fmt(cols[v][m]["hard"]) if m in cols[v] else "-"
+                                                  for v in per_view) + " |")
+    return [*lines, ""]
 
 
 def _subset_means(df: pd.DataFrame, subset: str) -> dict[str, float]:
@@ -207,6 +252,7 @@ def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "tes
                "| method | hard frames on | normal frames on | balanced accuracy |", "|---|---|---|---|",
                *[f"| {m} | {r['hard_on']:.1%} | {r['normal_on']:.1%} | {r['balanced_accuracy']:.3f} |"
                  for m, r in rates.items()], ""]
+    md += _table3(read_evaluation(catalog, split, df.backbone_hash.iloc[0], labels, eval_labels, view=None))
     md += ["## Normal frames before and after the event", "", *_phase_table(df, methods), "",
            "## Per roadblock", "", "![per roadblock](roadblocks.png)", "", *_roadblock_table(table), ""]
     names = {p.name for p in figs}

@@ -17,10 +17,11 @@ class SubsetRow:
     ade: float
     fde: float
     n_frames: int
+    view: str = "clear"  # the pixels the frames were seen in (clap.planner.data.ImageView.label)
 
 
 def subset_rows(roadblock_ids: list[str | None], ade: np.ndarray, fde: np.ndarray, challenging: np.ndarray,
-                phase: np.ndarray, applied: np.ndarray | None = None) -> list[SubsetRow]:
+                phase: np.ndarray, applied: np.ndarray | None = None, view: str = "clear") -> list[SubsetRow]:
     """One row per roadblock and non-empty subset: hard, normal, normal by phase of the drive, and with a
     per-frame rule the hard / normal frames it gave the prompts (their n_frames against hard / normal's is the
     rule's true-positive / false-positive rate)."""
@@ -36,5 +37,5 @@ def subset_rows(roadblock_ids: list[str | None], ade: np.ndarray, fde: np.ndarra
         for subset in SUBSETS:
             m = masks[subset]
             if m.any():
-                rows.append(SubsetRow(rb, subset, float(ade[m].mean()), float(fde[m].mean()), int(m.sum())))
+                rows.append(SubsetRow(rb, subset, float(ade[m].mean()), float(fde[m].mean()), int(m.sum()), view))
     return rows

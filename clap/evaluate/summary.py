@@ -11,10 +11,12 @@ from clap.methods.registry import method_order
 
 
 def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | None = None,
-                    labels: str = "oracle", eval_labels: str | None = None) -> pd.DataFrame:
+                    labels: str = "oracle", eval_labels: str | None = None,
+                    view: str | None = "clear") -> pd.DataFrame:
     """The evaluation rows of ``split`` for one planner (default: the planner of the frozen rows, which every
     run writes; the last one the table scan returns when several planners were evaluated), of prompts trained on
-    partition source ``labels`` and evaluated on ``eval_labels``' held-out labels (default the same)."""
+    partition source ``labels`` and evaluated on ``eval_labels``' held-out labels (default the same), seen in
+    ``view`` (clear, or a shifted view of Table 3; None: every view's rows)."""
     if catalog.version("evaluation") is None:
         raise ClapError(f"no evaluation table in the catalog at {catalog.root}; run `clap prompts train` "
                         "(or `clap demo`) first")
@@ -29,6 +31,11 @@ def read_evaluation(catalog: Catalog, split: str = "test", backbone_hash: str | 
         raise ClapError(f"no evaluation rows of prompts trained on partition {labels!r} with held-out labels "
                         f"{eval_labels!r} in split {split!r}; the table has: {', '.join(have)}")
     df = sourced
+    if view is not None:
+        df = df[df.view == view]
+        if df.empty:
+            raise ClapError(f"no evaluation rows seen in view {view!r} in split {split!r}; the table has views "
+                            f"{', '.join(sorted(set(sourced.view)))}")
     if backbone_hash is None:
         frozen = df[df.method == "frozen"]
         backbone_hash = (frozen if not frozen.empty else df).backbone_hash.iloc[-1]
@@ -115,3 +122,22 @@ def relative(value: float, reference: float) -> str:
     if not np.isfinite(value) or not np.isfinite(reference) or reference == 0:
         return "-"
     return f"{(value / reference - 1) * 100:+.1f}%"
+
+
+# Table 3's columns: the frames as recorded, then each kind of shift pooled over its conditions (frame-weighted)
+SHIFT_KINDS = (("matched", ("clear",)), ("shifted, edited", ("rain/edited", "dusk/edited")),
+               ("shifted, world", ("rain/world", "dusk/world")))
+
+
+def condition_means(df: pd.DataFrame) -> dict[str, dict[str, dict[str, float]]]:
+    """{column: {method: means}} for Table 3, over the views the rows hold (``read_evaluation(view=None)``): the
+    matched (clear) frames, each shift kind pooled over its conditions, and each shifted view alone."""
+    out = {}
+    have = set(df.view)
+    for name, views in SHIFT_KINDS:
+        present = [v for v in views if v in have]
+        if present:
+            out[name] = method_means(df[df.view.isin(present)])
+    for v in sorted(have - {"clear"}):
+        out[v] = method_means(df[df.view == v])
+    return out

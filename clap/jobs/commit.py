@@ -51,7 +51,7 @@ def _evaluation_rows(results: list[JobResult], planner: PlannerRef, partition_ve
             rows.append({
                 "method": r.job.method, "roadblock_id": row.roadblock_id, "scope": r.job.scope, "subset": row.subset,
                 "seed": r.job.seed, "split": r.job.eval_split, "ade": row.ade, "fde": row.fde,
-                "n_frames": row.n_frames, "backbone_hash": planner.backbone_hash,
+                "n_frames": row.n_frames, "view": row.view, "backbone_hash": planner.backbone_hash,
                 "partition_version": partition_version, "partition_source": r.job.labels,
                 "eval_partition_source": r.job.eval_labels, "prompts_path": r.prompts.path if r.prompts else None,
             })

@@ -20,11 +20,13 @@ from clap.errors import ClapError
 from clap.evaluate.predict import predict_frames
 from clap.evaluate.subsets import SubsetRow, subset_rows
 from clap.hashing import stable_hash
-from clap.methods.registry import METHODS, Recipe, method
+from clap.methods.registry import METHODS, Recipe, augmentation_pairs, method
 from clap.methods.settings import ClapSettings
-from clap.partition.frames import MERGED, EvalProtocol, eval_split, load_frames
+from clap.partition.frames import (MERGED, EvalProtocol, LabelledFrames, assert_no_test_frames, concat_frames,
+                                   eval_split, load_frames)
 from clap.planner.artifacts import PlannerRef
 from clap.planner.backbone import Backbone, require
+from clap.planner.data import CLEAR, ImageView
 from clap.planner.factory import capabilities, load_backbone
 from clap.prompting.prompt_set import PromptSet, store_prompts
 from clap.train.batching import RoadblockInputs, prepare
@@ -39,6 +41,8 @@ class PromptJob:
     protocol: EvalProtocol
     labels: str = "oracle"  # the partition source the prompts train on
     eval_labels: str = "oracle"  # the partition source whose held-out labels define hard and normal frames
+    # the pixels the held-out frames are evaluated in: clear, <condition>/edited, <condition>/world (Table 3)
+    eval_views: tuple[str, ...] = ("clear",)
 
     @property
     def eval_split(self) -> str:
@@ -61,11 +65,16 @@ class JobResult:
 
 
 def plan_jobs(roadblocks: list[str], methods: list[str], seeds: list[int], protocol: EvalProtocol,
-              labels: str = "oracle", eval_labels: str | None = None) -> list[PromptJob]:
-    sources = (labels, eval_labels or labels)
+              labels: str = "oracle", eval_labels: str | None = None,
+              eval_views: tuple[str, ...] = ("clear",)) -> list[PromptJob]:
+    """``eval_views``: the clear frames are always evaluated; a shifted view only for the methods Table 3 compares
+    (frozen and the augmentation pairs), so the other methods' jobs cost what they did."""
+    shifted = tuple(dict.fromkeys(v for v in eval_views if ImageView.parse(v).source != "original"))
+    table3 = {"frozen", *(m for pair in augmentation_pairs() for m in pair)}
     jobs = []
     for name in methods:
         spec = method(name)
+        sources = (labels, eval_labels or labels, ("clear", *shifted) if name in table3 else ("clear",))
         if not spec.trained:  # deterministic: one seed says it all
             jobs += [PromptJob(rb, name, 0, protocol, *sources) for rb in roadblocks]
         elif spec.merged:
@@ -150,8 +159,7 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
     scope = roadblocks if job.scope == MERGED else [job.scope]
     pset, n_train, losses, seconds = None, 0, {}, 0.0
     if recipe is not None:
-        frames = load_frames(catalog, model.cameras, partition_version, scope, "train", job.protocol,
-                             validation_version, source=job.labels)
+        frames = training_frames(catalog, model.cameras, job, settings, partition_version, validation_version, scope)
         idx = np.arange(len(frames))
         challenging, codes = frames.torch_labels(idx)
         check_both_classes(job, recipe, settings, challenging)
@@ -160,17 +168,32 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
         pset = train(model, inputs, settings, recipe)
         seconds, n_train, losses = time.perf_counter() - t0, len(frames), pset.losses
         pset = dataclasses.replace(pset, method=job.method, seconds=seconds)
-    held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol, validation_version,
-                       source=job.eval_labels)
     if job.method == "notice" and any(rb not in notice for rb in scope):
         raise ClapError(f"job {job}: the notice method has no hint words for roadblock {job.scope}")
-    pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)
+    rows = []
+    for label in job.eval_views:
+        held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol,
+                           validation_version, source=job.eval_labels, view=ImageView.parse(label))
+        pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)
+        rows += subset_rows(held.data.roadblock_ids, pred.ade, pred.fde, held.challenging, held.phase,
+                            pred.applied, view=label)
     if model.weights_hash() != planner.backbone_hash:
         raise RuntimeError(f"job {job}: the frozen backbone's weights changed")
     ref = store_prompts(catalog, pset) if pset is not None else None
-    rows = subset_rows(held.data.roadblock_ids, pred.ade, pred.fde, held.challenging, held.phase, pred.applied)
     return JobResult(job, ref, json.dumps(dataclasses.asdict(settings), sort_keys=True), n_train,
                      json.dumps(losses), seconds, tuple(rows))
+
+
+def training_frames(catalog: Catalog, cameras, job: PromptJob, settings: ClapSettings, partition_version: int,
+                    validation_version: int | None, scope: list[str]) -> LabelledFrames:
+    """The job's training frames as recorded, plus their kept edits in each of ``settings.train_conditions``; no
+    test frame, edited or not, ever gets through."""
+    views = [CLEAR, *(ImageView(c, "edited") for c in settings.train_conditions)]
+    parts = [load_frames(catalog, cameras, partition_version, scope, "train", job.protocol, validation_version,
+                         source=job.labels, view=view) for view in views]
+    frames = concat_frames(parts)
+    assert_no_test_frames(catalog, frames.data.tokens, f"job {job}")
+    return frames
 
 
 def settings_hash(settings_json: str) -> str:

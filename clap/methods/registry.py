@@ -121,6 +121,7 @@ LORA_CHANGES = MappingProxyType({"lr": 1e-3, "batch_size": 8, "plan_frames": "al
 # event (1.08x; issue 15 round 4). On the report worlds it did not (1.21x; docs/method.md, "The final table")
 LORA_GATED_CHANGES = MappingProxyType({**LORA_CHANGES, "gate": GATE})
 
+AUGMENTED = ("rain", "dusk")
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("frozen", None, default=True),
     _method("notice", None, default=True),
@@ -137,6 +138,10 @@ METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("clap_no_stage1", "clap_paper_no_stage1", CLAP_CHANGES, ablates="clap", default=True),
     _method("clap_random_dir", "clap_paper_random_dir", CLAP_CHANGES, ablates="clap", default=True),
     _method("clap_gated", "clap_paper", CLAP_GATED_CHANGES),
+    # Table 3: clap and the soft prompt on each roadblock's original plus edited (rain, dusk) training frames, the
+    # budget otherwise the same, so a gain under shifted conditions is the data's, not the method's
+    _method("clap_aug", "clap_paper", {**CLAP_CHANGES, "train_conditions": AUGMENTED}, default=True),
+    _method("soft_prompt_aug", "soft_prompt", {"train_conditions": AUGMENTED}),
     _method("lora", "low_rank_adapter", LORA_CHANGES),
     _method("lora_gated", "low_rank_adapter", LORA_GATED_CHANGES),
 )})
@@ -172,6 +177,19 @@ def method_order(names: Iterable[str]) -> list[str]:
     """``names`` in the registry's order, unregistered ones (rows of an older registry) after them."""
     present = set(names)
     return [m for m in METHODS if m in present] + sorted(present - set(METHODS))
+
+
+def augmentation_pairs() -> tuple[tuple[str, str], ...]:
+    """(method trained with edited frames, the same method without them), for Table 3."""
+    out = []
+    for m in METHODS.values():
+        if m.changes.get("train_conditions"):
+            plain = {k: v for k, v in m.changes.items() if k != "train_conditions"}
+            twin = next((o.name for o in METHODS.values() if o.recipe == m.recipe and dict(o.changes) == plain
+                         and not o.merged), None)
+            if twin is not None:
+                out.append((m.name, twin))
+    return tuple(out)
 
 
 def ablation_groups() -> dict[str, tuple[str, ...]]:

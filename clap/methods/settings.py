@@ -93,6 +93,9 @@ class ClapSettings:
     gate: GateSettings | None = None  # None: the prompts on every frame of the roadblock
     mixture: MixtureSettings | None = None  # None: a constant prompt, as the paper has it
     adapter: AdapterSettings | None = None  # the low-rank adapter recipe's update (no prompt rows then)
+    # conditions whose kept edits of the training frames join the originals (clap augment): the same frames and
+    # labels seen in rain or at dusk; never test frames (clap.partition.frames.assert_no_test_frames)
+    train_conditions: tuple[str, ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -113,10 +116,15 @@ class ClapSettings:
             value = getattr(self, name)
             if value is not None and not isinstance(value, kind):
                 raise SettingsError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
+        unknown = [c for c in self.train_conditions if c not in TRAIN_CONDITIONS]
+        if unknown or len(set(self.train_conditions)) != len(self.train_conditions):
+            raise SettingsError(f"train_conditions {list(self.train_conditions)}: expected distinct values of "
+                                f"{TRAIN_CONDITIONS}")
         if self.adapter is not None and self.mixture is not None:
             raise SettingsError("an adapter takes no mixture: it changes the planner, not its prompt")
 
 
+TRAIN_CONDITIONS = ("rain", "dusk")  # clap.augment.presets.CONDITIONS (a layer above this one)
 _NESTED = {"gate": GateSettings, "mixture": MixtureSettings, "adapter": AdapterSettings}
 
 

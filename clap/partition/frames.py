@@ -18,7 +18,7 @@ import torch
 
 from clap.catalog import Catalog
 from clap.errors import ClapError
-from clap.planner.data import CameraSizes, PlannerData, load_split
+from clap.planner.data import CLEAR, CameraSizes, ImageView, PlannerData, load_split
 
 MERGED = "__merged__"  # the scope of one prompt set trained on every roadblock at once
 # How a run holds frames out. "test": train on every trainval frame, evaluate on the test split (the numbers we
@@ -39,6 +39,7 @@ class LabelledFrames:
     challenging: np.ndarray  # (N,) bool
     fine_codes: np.ndarray  # (N,) int64, 0 = normal
     phase: np.ndarray  # (N,) str: challenging, before, after, during, no_event
+    fine_names: tuple[str, ...] = ("normal",)  # code -> fine label
 
     def __len__(self) -> int:
         return len(self.data)
@@ -109,13 +110,15 @@ def _phases(frames: pd.DataFrame) -> np.ndarray:
 
 def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, roadblock_ids: list[str],
                 which: Literal["train", "eval"], protocol: EvalProtocol, validation_version: int | None = None,
-                show_progress: bool | None = False, source: str = "oracle") -> LabelledFrames:
+                show_progress: bool | None = False, source: str = "oracle", view: ImageView = CLEAR) -> LabelledFrames:
     """A protocol's training frames (``which='train'``) or its held-out frames (``which='eval'``) of
     ``roadblock_ids``, images decoded at ``cameras``.
 
     ``test``: train on every trainval frame, evaluate on test.
     ``validation``: train on the validation split's train role, evaluate on its val role.
     ``source``: the partition source whose labels the frames carry.
+    ``view``: the pixels (clear, the world's own weather, an editor's kept edits: frames whose edit the gate
+    rejected are left out).
     """
     if protocol not in PROTOCOLS:
         raise ClapError(f"unknown protocol {protocol!r}; expected one of {PROTOCOLS}")
@@ -133,10 +136,14 @@ def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, 
         role = f", role {'train' if which == 'train' else 'val'} of the validation split" if protocol == "validation" else ""
         raise ClapError(f"no {split} frames{role} for roadblocks {', '.join(roadblock_ids[:3])}"
                         f"{' ...' if len(roadblock_ids) > 3 else ''} in partition v{partition_version}")
-    data = load_split(catalog, split, cameras, roadblocks=set(roadblock_ids), show_progress=show_progress)
+    data = load_split(catalog, split, cameras, roadblocks=set(roadblock_ids), show_progress=show_progress, view=view)
     tokens = set(part.token)
     data = data.subset([i for i, t in enumerate(data.tokens) if t in tokens])
-    if len(data) != len(tokens):
+    if view.source == "edited":
+        if not len(data):
+            raise ClapError(f"no kept {view.label} edits of the {split} frames of roadblocks "
+                            f"{', '.join(roadblock_ids[:3])}; run `clap augment` on them first")
+    elif len(data) != len(tokens):
         missing = len(tokens) - len(data)
         raise ClapError(f"{missing} partition tokens of split {split!r} have no planner sample in the catalog; "
                         "was the partition built for another ingestion?")
@@ -147,4 +154,29 @@ def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, 
     labels = meta.fine_label.where(meta.is_challenging, "normal").fillna("challenging")
     names = ["normal", *sorted(set(labels) - {"normal"})]  # code 0 is "normal"
     codes = labels.map({name: i for i, name in enumerate(names)}).to_numpy(np.int64)
-    return LabelledFrames(data, meta.is_challenging.to_numpy(bool), codes, _phases(meta))
+    return LabelledFrames(data, meta.is_challenging.to_numpy(bool), codes, _phases(meta), tuple(names))
+
+
+def concat_frames(parts: list[LabelledFrames]) -> LabelledFrames:
+    """Several views of training frames as one pool (fine-label codes re-mapped onto one vocabulary)."""
+    if len(parts) == 1:
+        return parts[0]
+    names = ["normal", *sorted({n for p in parts for n in p.fine_names} - {"normal"})]
+    codes = np.concatenate([np.array([names.index(p.fine_names[c]) for c in p.fine_codes], np.int64) for p in parts])
+    d = [p.data for p in parts]
+    data = PlannerData(sum((x.tokens for x in d), []), sum((x.roadblock_ids for x in d), []),
+                       torch.cat([x.front for x in d]), torch.cat([x.side for x in d]),
+                       torch.cat([x.command for x in d]), torch.cat([x.ego for x in d]),
+                       torch.cat([x.history for x in d]), torch.cat([x.future for x in d]))
+    return LabelledFrames(data, np.concatenate([p.challenging for p in parts]), codes,
+                          np.concatenate([p.phase for p in parts]), tuple(names))
+
+
+def assert_no_test_frames(catalog: Catalog, tokens: list[str], what: str) -> None:
+    """Refuse training on any frame the frames table places in the test split, whatever view or table named it:
+    edited test frames are for evaluation only."""
+    test = catalog.read_table("frames", filter=pads.field("split") == "test", columns=["token"]).column(0)
+    leaked = sorted(set(tokens) & set(test.to_pylist()))
+    if leaked:
+        raise ClapError(f"{what}: {len(leaked)} training frames are test frames (e.g. {leaked[0]}); test frames, "
+                        "edited or not, are used only for evaluation")

@@ -9,9 +9,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
+import pandas as pd
 import pyarrow.dataset as pads
 import torch
 
@@ -68,6 +70,70 @@ class PlannerData:
                            self.side[t], self.command[t], self.ego[t], self.history[t], self.future[t])
 
 
+ViewSource = Literal["original", "world", "edited"]
+CAMERA_COLUMNS = ("cam_f0", *SIDE_CAMERAS)  # the cameras the planner reads
+AUGMENTED_ROOT = "augmented"  # edited images mirror sensor_blobs/<split>/... under <catalog>/augmented/<split>/...
+
+
+@dataclass(frozen=True, slots=True)
+class ImageView:
+    """Which pixels of a split the planner sees: the recorded images, the world's own rain / dusk renders (written
+    beside them with a ``_<condition>`` suffix), or an editor's kept edits (the ``augmented_frames`` table)."""
+
+    condition: str = "clear"
+    source: ViewSource = "original"
+    augment_version: int | None = None  # the augmented_frames version an edited view reads (None: the newest)
+
+    def __post_init__(self) -> None:
+        if (self.condition == "clear") != (self.source == "original"):
+            raise ValueError(f"image view {self.condition}/{self.source}: only the original images are clear")
+        if self.source not in ("original", "world", "edited"):
+            raise ValueError(f"unknown image source {self.source!r}; expected original, world or edited")
+
+    @property
+    def label(self) -> str:
+        """``clear``, ``rain/world``, ``dusk/edited``: how tables and reports name the view."""
+        return "clear" if self.source == "original" else f"{self.condition}/{self.source}"
+
+    @classmethod
+    def parse(cls, label: str) -> "ImageView":
+        if label == "clear":
+            return cls()
+        condition, _, source = label.partition("/")
+        if source not in ("world", "edited"):
+            raise ClapError(f"image view {label!r}: expected clear, <condition>/world or <condition>/edited")
+        return cls(condition, source)  # type: ignore[arg-type]
+
+
+CLEAR = ImageView()
+
+
+def suffixed(path: str, condition: str) -> str:
+    """``.../CAM_F0/<stem>.jpg`` -> ``.../CAM_F0/<stem>_<condition>.jpg``: the NAVSIM-style name of a condition."""
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}_{condition}{p.suffix}"))
+
+
+def _camera_paths(catalog: Catalog, split: str, frames: pd.DataFrame, view: ImageView) -> pd.DataFrame:
+    """Per token (the index), the absolute path of each planner camera's image under ``view``; tokens an edited view
+    has no kept edit for are left out."""
+    if view.source == "original":
+        return pd.DataFrame({c: [str(Path(r) / p) for r, p in zip(frames.sensor_root, frames[c])]
+                             for c in CAMERA_COLUMNS}, index=frames.index)
+    if view.source == "world":
+        return pd.DataFrame({c: [str(Path(r) / suffixed(p, view.condition)) for r, p in zip(frames.sensor_root,
+                                                                                              frames[c])]
+                             for c in CAMERA_COLUMNS}, index=frames.index)
+    if catalog.version("augmented_frames") is None:
+        raise ClapError(f"no augmented_frames in the catalog at {catalog.root}; run `clap augment` first")
+    flt = ((pads.field("split") == split) & (pads.field("condition") == view.condition)
+           & (pads.field("status") == "kept"))
+    edits = catalog.read_table("augmented_frames", version=view.augment_version, filter=flt,
+                               columns=["token", *CAMERA_COLUMNS]).to_pandas().set_index("token")
+    base = Path(catalog.root) / AUGMENTED_ROOT
+    return pd.DataFrame({c: [str(base / p) for p in edits[c]] for c in CAMERA_COLUMNS}, index=edits.index)
+
+
 def _load_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
@@ -76,8 +142,9 @@ def _load_image(path: Path, hw: tuple[int, int]) -> np.ndarray:
 
 
 def load_split(catalog: Catalog, split: str, cameras: CameraSizes, roadblocks: set[str] | None = None,
-               show_progress: bool | None = None) -> PlannerData:
-    """Every sample of ``split`` (optionally only those in ``roadblocks``), images decoded and resized."""
+               show_progress: bool | None = None, view: ImageView = CLEAR) -> PlannerData:
+    """Every sample of ``split`` (optionally only those in ``roadblocks``), images decoded and resized, as ``view``
+    shows them (an edited view holds only the samples with a kept edit)."""
     flt = pads.field("split") == split
     samples = catalog.read_table("samples", filter=flt).to_pandas()
     frames = catalog.read_table("frames", filter=flt).to_pandas().set_index("token")
@@ -85,17 +152,22 @@ def load_split(catalog: Catalog, split: str, cameras: CameraSizes, roadblocks: s
         samples = samples[samples.roadblock_id.isin(roadblocks)]
     if samples.empty:
         raise ClapError(f"no samples of split {split!r} in the catalog at {catalog.root}; ingest it first")
+    paths = _camera_paths(catalog, split, frames.loc[frames.index.isin(samples.token)], view)
+    samples = samples[samples.token.isin(paths.index)]
+    if samples.empty:
+        raise ClapError(f"no samples of split {split!r} have {view.label} images in the catalog at {catalog.root}")
     samples = samples.sort_values(["log_name", "timestamp_us"]).reset_index(drop=True)
     f = frames.loc[samples.token]
+    p = paths.loc[samples.token]
     n = len(samples)
     front = np.empty((n, 3, *cameras.front_hw), np.uint8)
     side = np.empty((n, 3, 3, *cameras.side_hw), np.uint8)
-    with progress(f"decode {split} images", n, show_progress) as advance:
-        for i, (root, row) in enumerate(zip(f.sensor_root, f.itertuples())):
-            base = Path(root)
-            front[i] = _load_image(base / row.cam_f0, cameras.front_hw)
+    label = "" if view.source == "original" else f" ({view.label})"
+    with progress(f"decode {split} images{label}", n, show_progress) as advance:
+        for i, row in enumerate(p.itertuples(index=False)):
+            front[i] = _load_image(Path(row.cam_f0), cameras.front_hw)
             for k, cam in enumerate(SIDE_CAMERAS):
-                side[i, k] = _load_image(base / getattr(row, cam), cameras.side_hw)
+                side[i, k] = _load_image(Path(getattr(row, cam)), cameras.side_hw)
             advance()
     with gc_paused():
         history = np.array([[list(r) for r in h] for h in samples.history], dtype=np.float32)

@@ -11,7 +11,7 @@ from clap.errors import ClapError
 from clap.hashing import stable_hash
 from clap.navsim.writer import atomic_write_bytes
 from clap.sim.presets import WorldPreset
-from clap.sim.world import generate_world
+from clap.sim.world import WorldSummary, generate_world
 
 MARKER = "world.json"
 
@@ -35,7 +35,16 @@ def ensure_world(preset: WorldPreset, seed: int, out: str | Path, code: str, sho
             raise ClapError(f"{root} is not empty and holds no generated world; choose another --workdir")
         shutil.rmtree(root)  # a world of another preset, seed or code version: regenerate whole
     summary = generate_world(preset, seed, root, show_progress=show_progress)
-    atomic_write_bytes(marker, json.dumps({"key": key, "preset": dataclasses.asdict(preset), "seed": seed,
+    record_world(summary, preset, key)
+    return root
+
+
+def record_world(summary: WorldSummary, preset: WorldPreset, key: str | None = None) -> Path:
+    """Write the folder's world.json: what it was generated from (clap.sim.weather re-simulates it from the preset
+    and seed) and, from ensure_world, the key that makes it reusable (a world recorded without one is regenerated
+    by ensure_world rather than trusted)."""
+    marker = summary.root / MARKER
+    atomic_write_bytes(marker, json.dumps({"key": key, "preset": dataclasses.asdict(preset), "seed": summary.seed,
                                            "frames": summary.frames,
                                            "pretrain_challenging_share": summary.challenging_share}, indent=1).encode())
-    return root
+    return marker

@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 
 from clap.navsim.writer import LIDAR_TO_EGO, camera_calibration
+from clap.sim import atmosphere
+from clap.sim.atmosphere import Look
 
 NEAR = 0.3  # m: quads are clipped against this plane before projection
 _LIGHT = np.array([0.4, 0.3, 0.87]) / np.linalg.norm([0.4, 0.3, 0.87])
@@ -74,18 +76,32 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
 
 def render(camera: Camera, ego_pose: np.ndarray, ground: tuple[np.ndarray, np.ndarray],
            solids: tuple[np.ndarray, np.ndarray], sky: tuple[int, int, int], grass: tuple[int, int, int],
-           brightness: float = 1.0, paint: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+           brightness: float = 1.0, paint: tuple[np.ndarray, np.ndarray] | None = None, look: Look | None = None,
+           lamps: np.ndarray | None = None, rng: np.random.Generator | None = None) -> np.ndarray:
     """Render one camera image (H, W, 3) uint8 BGR.
 
     ground: (G, 4, 3) flat quads on z = 0 and (G, 3) colours, drawn first, far to near;
     paint: lines and marks on the ground, drawn over it (as a layer, so depth ties never hide them);
     solids: (S, 4, 3) box faces and (S, 3) colours, drawn last, far to near.
+    look: the weather and light (clap.sim.atmosphere; None: the clear day, and ``sky`` is used); it recolours
+    quads by their depth and draws rain over the image, drawn from ``rng``; lamps: (S,) lamp kind of each solid
+    (atmosphere.lamp_faces), lit under a look.
     """
     h, w = camera.height, camera.width
-    img = np.empty((h, w, 3), dtype=np.uint8)
     horizon = int(round(camera.K[1, 2]))  # cameras have no pitch or roll: the horizon is the principal row
-    img[:horizon] = sky
-    img[horizon:] = grass
+    cam_height = float(camera.t[2])
+    if look is None:
+        img = np.empty((h, w, 3), dtype=np.uint8)
+        img[:horizon] = sky
+        img[horizon:] = grass
+    else:
+        if rng is None:
+            raise ValueError("a weather look needs a seeded generator for what it draws over the image")
+        img = np.round(atmosphere.background(h, w, horizon, camera.K[1, 1], camera.K[1, 2], cam_height, grass,
+                                             look)).astype(np.uint8)
+    if lamps is not None and len(lamps) != len(solids[0]):
+        raise ValueError(f"lamps names {len(lamps)} solids, the frame has {len(solids[0])}")
+    glow = np.zeros((h, w, 3), np.float32) if look is not None and lamps is not None and lamps.any() else None
     x, y, yaw = ego_pose
     c, s = np.cos(yaw), np.sin(yaw)
     world_to_ego = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -117,6 +133,16 @@ def render(camera: Camera, ego_pose: np.ndarray, ground: tuple[np.ndarray, np.nd
         cols = np.asarray(colours, dtype=np.float64)
         if shaded:
             cols = cols * _shade(quads)[:, None]
+        glow_list = None
+        if look is not None:
+            depth = np.maximum(z.mean(axis=1), NEAR)  # (P,) each quad's own depth sets its fog and wetness
+            cols = atmosphere.surface_colours(cols, depth, look, ground=not shaded, cam_height=cam_height)
+            if shaded and lamps is not None:
+                lit = lamps > 0
+                emitted = atmosphere.lamp_through_fog(atmosphere.lamp_colours(lamps, look), depth, look)
+                cols = np.where(lit[:, None], emitted, cols)
+                if glow is not None:
+                    glow_list = np.where(lit[:, None], emitted, 0.0).tolist()
         col_list = cols.tolist()
         pts_all = (np.clip(uv, -1e5, 1e5) * 16.0).round().astype(np.int32)  # 4 bits of sub-pixel precision
         for k in idx.tolist():
@@ -132,6 +158,10 @@ def render(camera: Camera, ego_pose: np.ndarray, ground: tuple[np.ndarray, np.nd
             else:
                 pts = pts_all[k]
             cv2.fillPoly(img, [pts], col_list[k], lineType=cv2.LINE_AA, shift=4)
+            if glow_list is not None:  # the same painter's order, so a nearer face hides a lamp's glow too
+                cv2.fillPoly(glow, [pts], glow_list[k], lineType=cv2.LINE_AA, shift=4)
+    if look is not None:
+        img = atmosphere.finish(img, glow, horizon, look, rng)
     if brightness != 1.0:
         img = cv2.convertScaleAbs(img, alpha=brightness)
     return img

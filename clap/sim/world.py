@@ -1,15 +1,18 @@
 """Generate a synthetic world as NAVSIM-format files.
 
-A world directory holds navsim_logs/<split>/*.pkl, sensor_blobs/<split>/...,
-maps/roadblocks.geojson and oracle/labels.parquet. Everything is a function of
-(preset, seed): the same pair writes byte-identical files, whatever the number
-of worker processes, because every log draws from its own seeded generator.
+A world directory holds navsim_logs/<split>/*.pkl, sensor_blobs/<split>/... (camera
+images and merged lidar sweeps; rain and dusk images beside the images when asked,
+clap/sim/atmosphere.py), maps/roadblocks.geojson and oracle/labels.parquet.
+Everything is a function of (preset, seed): the same pair writes byte-identical
+files, whatever the number of worker processes, because every log draws from its
+own seeded generator.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import pickle
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,15 +26,20 @@ from clap.errors import ClapError
 from clap.navsim import CAMERAS
 from clap.navsim.writer import atomic_write_bytes, camera_calibration, make_frame, token_for, write_log
 from clap.progress import progress
+from clap.sim import weather_marker
+from clap.sim.atmosphere import CONDITIONS, lamp_faces, look
 from clap.sim.drive import PlacedRoadblock, Trace, simulate
+from clap.sim.lidar import pcd_bytes, scan
 from clap.sim.oracle import CHALLENGE_ADE, nominal_deviation, phases
 from clap.sim.presets import WorldPreset
-from clap.sim.render import box_quads, render, rig
+from clap.sim.render import Camera, box_quads, render, rig
 from clap.sim.road import LANE_WIDTH, LEFT_EDGE, RIGHT_EDGE, Road
 from clap.sim.scenarios import ROADBLOCK_LENGTH, SCENARIO_TYPES, Box, Dynamics, Layout, make_layout
+from clap.version import code_version
 
 RENDERED = ("CAM_F0", "CAM_L0", "CAM_R0", "CAM_B0")  # the planner's cameras; the other four get a plain image
 SPLITS = ("pretrain", "trainval", "test")
+WEATHER_SPLITS = ("trainval", "test")  # pretraining stays on the clear day; evaluation may shift the weather
 ASPHALT, LINE, SKY, GRASS = (72, 72, 72), (225, 225, 225), (235, 200, 150), (70, 125, 80)
 T0_US = 1_900_000_000_000_000
 # map context written into the geofence (docs/world.md): every road is the same two-lane surface (clap/sim/road.py:
@@ -157,6 +165,11 @@ def plan_logs(preset: WorldPreset, seed: int, world: dict[str, RoadScene]) -> li
 _WORLD_CACHE: dict = {}
 
 
+def weather_code() -> str:
+    """The code version the weather images depend on: everything that draws a frame (this module's closure)."""
+    return code_version("clap.sim.world")
+
+
 def _world(preset: WorldPreset, seed: int) -> dict[str, RoadScene]:
     key = (preset, seed)
     if key not in _WORLD_CACHE:
@@ -165,17 +178,87 @@ def _world(preset: WorldPreset, seed: int) -> dict[str, RoadScene]:
     return _WORLD_CACHE[key]
 
 
-def _movers_quads(scene: RoadScene, movers) -> tuple[np.ndarray, np.ndarray]:
-    quads, colours = [], []
+def _movers_quads(scene: RoadScene, movers, lamps: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Box faces of the frame's moving objects: (M, 4, 3) quads, (M, 3) colours and (M,) lamp kinds; with
+    ``lamps`` the vehicles' front and rear faces are tiled with their lamps (atmosphere.lamp_faces)."""
+    quads, colours, kinds = [], [], []
     for s, d, box in movers:
         x, y = scene.road.point(s, d)
         _, _, h = scene.road.frame_at(s)
         q = box_quads(float(x), float(y), float(h), box.length, box.width, box.height)
-        quads.append(q)
-        colours += [box.colour] * len(q)
+        if lamps and box.name == "vehicle":
+            q, c, k = lamp_faces(q, box.colour)
+        else:
+            c, k = np.array([box.colour] * len(q), np.float64), np.zeros(len(q), np.int8)
+        quads.append(q), colours.append(c), kinds.append(k)
     if not quads:
-        return np.zeros((0, 4, 3)), np.zeros((0, 3))
-    return np.concatenate(quads), np.array(colours, dtype=np.float64)
+        return np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros(0, np.int8)
+    return np.concatenate(quads), np.concatenate(colours), np.concatenate(kinds)
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """What one frame's cameras draw, culled around the ego, in world coordinates; weather never changes it."""
+
+    ground: tuple[np.ndarray, np.ndarray]  # (G, 4, 3) road-surface quads, (G, 3) BGR
+    paint: tuple[np.ndarray, np.ndarray]
+    static: tuple[np.ndarray, np.ndarray]  # box faces of the roadblocks' layouts
+    movers: list  # (s, d, Box) of the frame's pedestrians, bus and traffic
+
+
+def _geometry(scene: RoadScene, s_ego: float, movers) -> FrameGeometry:
+    sel_g = (scene.ground_s > s_ego - 24) & (scene.ground_s < s_ego + 100)
+    sel_p = (scene.paint_s > s_ego - 24) & (scene.paint_s < s_ego + 100)
+    sel_s = (scene.solid_s > s_ego - 40) & (scene.solid_s < s_ego + 130)
+    return FrameGeometry((scene.ground[sel_g], scene.ground_colour[sel_g]),
+                         (scene.paint[sel_p], scene.paint_colour[sel_p]),
+                         (scene.solid[sel_s], scene.solid_colour[sel_s]), movers)
+
+
+def _sweep(scene: RoadScene, pose: np.ndarray, movers) -> bytes:
+    """The frame's lidar file; the sweep culls by distance itself, so it gets the whole road (60 m of arc length
+    is less than 60 m of range in a bend)."""
+    mq, mc, _ = _movers_quads(scene, movers)
+    solids = (np.concatenate([scene.solid, mq]), np.concatenate([scene.solid_colour, mc]))
+    return pcd_bytes(scan(pose, (scene.ground, scene.ground_colour), (scene.paint, scene.paint_colour), solids, GRASS))
+
+
+def weather_path(data_path: str, condition: str) -> str:
+    """``<log>/CAM_F0/<token>.jpg`` -> ``<log>/CAM_F0/<token>_<condition>.jpg``: a condition's image beside the
+    recorded one (the name clap.planner.data's ImageView reads)."""
+    stem, dot, ext = data_path.rpartition(".")
+    return f"{stem}_{condition}{dot}{ext}"
+
+
+def _weather_rng(seed: int, token: str, condition: str, cam: str) -> np.random.Generator:
+    """The rain, lens drops and sensor noise of one image: a function of the world seed, frame, condition, camera."""
+    return np.random.default_rng([seed, 7, CONDITIONS.index(condition), CAMERAS.index(cam),
+                                  int(token[:8], 16), int(token[8:], 16)])
+
+
+def _jpeg(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    assert ok
+    return buf.tobytes()
+
+
+def _camera_images(scene: RoadScene, cams: dict[str, Camera], pose: np.ndarray, geo: FrameGeometry, sky,
+                   brightness: float, condition: str, seed: int, token: str,
+                   wanted: tuple[str, ...] = RENDERED) -> dict[str, bytes]:
+    """JPEG bytes of the rendered cameras in ``wanted`` under ``condition`` ("clear": the recorded day)."""
+    lit = condition != "clear"
+    mq, mc, mk = _movers_quads(scene, geo.movers, lamps=lit)
+    solids = (np.concatenate([geo.static[0], mq]), np.concatenate([geo.static[1], mc]))
+    out = {}
+    for cam in wanted:
+        if not lit:
+            img = render(cams[cam], pose, geo.ground, solids, sky, GRASS, brightness, geo.paint)
+        else:
+            lamps = np.concatenate([np.zeros(len(geo.static[0]), np.int8), mk])
+            img = render(cams[cam], pose, geo.ground, solids, sky, GRASS, brightness, geo.paint,
+                         look=look(condition), lamps=lamps, rng=_weather_rng(seed, token, condition, cam))
+        out[cam] = _jpeg(img)
+    return out
 
 
 def _annotations(scene: RoadScene, pose: np.ndarray, s_ego: float, movers) -> dict:
@@ -235,8 +318,19 @@ def oracle_rows(preset: WorldPreset, seed: int, plan: LogPlan, trace: Trace | No
     return rows
 
 
-def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> list[dict]:
-    """Simulate, render and write one log; return its oracle rows."""
+def check_conditions(conditions) -> tuple[str, ...]:
+    """The weather conditions asked for, each one the world can draw."""
+    conditions = tuple(conditions)
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown:
+        raise ClapError(f"unknown weather condition {unknown[0]!r}; expected some of {', '.join(CONDITIONS)}")
+    return conditions
+
+
+def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str,
+                 conditions: tuple[str, ...] = ()) -> list[dict]:
+    """Simulate, render and write one log (images, lidar sweeps, the pickle), and the images of each weather
+    condition in ``conditions``; return its oracle rows."""
     scene, blocks, dyn, trace = _trace(preset, seed, plan)
     root = Path(out)
     calib = {cam: camera_calibration(cam, preset.width, preset.height) for cam in CAMERAS}
@@ -250,13 +344,7 @@ def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> lis
     frames = []
     for i in range(n):
         s_ego = float(trace.s[i])
-        sel_g = (scene.ground_s > s_ego - 24) & (scene.ground_s < s_ego + 100)
-        sel_p = (scene.paint_s > s_ego - 24) & (scene.paint_s < s_ego + 100)
-        sel_s = (scene.solid_s > s_ego - 40) & (scene.solid_s < s_ego + 130)
-        mq, mc = _movers_quads(scene, trace.movers[i])
-        solids = (np.concatenate([scene.solid[sel_s], mq]), np.concatenate([scene.solid_colour[sel_s], mc]))
-        ground = (scene.ground[sel_g], scene.ground_colour[sel_g])
-        paint = (scene.paint[sel_p], scene.paint_colour[sel_p])
+        geo = _geometry(scene, s_ego, trace.movers[i])
         frame = make_frame(
             token=tokens[i], log_name=plan.log_name, scene_token=token_for(seed, plan.split, plan.index, "scene", i // 40),
             frame_idx=i % 40, timestamp_us=T0_US + plan.index * 10**9 + int(round(trace.t[i] * 1e6)),
@@ -267,17 +355,59 @@ def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str) -> lis
             calibration=calib, anns=_annotations(scene, trace.pose[i], s_ego, trace.movers[i]),
         )
         frames.append(frame)
-        for cam in CAMERAS:
-            target = base / frame["cams"][cam]["data_path"]
-            if cam in RENDERED:
-                img = render(cams[cam], trace.pose[i], ground, solids, sky, GRASS, dyn.brightness, paint)
-                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
-                data = buf.tobytes()
-            else:
-                data = plain
-            atomic_write_bytes(target, data)
+        for condition in ("clear", *conditions):
+            images = _camera_images(scene, cams, trace.pose[i], geo, sky, dyn.brightness, condition, seed, tokens[i])
+            for cam in CAMERAS:
+                path = frame["cams"][cam]["data_path"]
+                target = base / (path if condition == "clear" else weather_path(path, condition))
+                atomic_write_bytes(target, images.get(cam, plain))
+        atomic_write_bytes(base / frame["lidar_path"], _sweep(scene, trace.pose[i], trace.movers[i]))
     write_log(root, plan.split, plan.log_name, frames)
     return oracle_rows(preset, seed, plan, trace)
+
+
+def render_log_weather(preset: WorldPreset, seed: int, plan: LogPlan, out: str, conditions: tuple[str, ...],
+                       overwrite: tuple[str, ...] = ()) -> int:
+    """Render ``conditions`` for one log of an existing world, beside its images; returns the files written.
+
+    The log is simulated again from (preset, seed), so its frames must be the ones the pickle holds: every token
+    and pose is checked, and a world that another seed, preset or world code wrote is refused, never drawn over.
+    An image already on disk is kept (writes are atomic: a file there is whole) unless its condition is in
+    ``overwrite`` (the caller does not know that the current code drew it).
+    """
+    scene, _, dyn, trace = _trace(preset, seed, plan)
+    root = Path(out)
+    pkl = root / "navsim_logs" / plan.split / f"{plan.log_name}.pkl"
+    try:
+        recorded = pickle.loads(pkl.read_bytes())
+    except FileNotFoundError:
+        raise ClapError(f"{pkl} does not exist: the world under {root} is not the {preset.name} world of seed {seed}"
+                        " its world.json names") from None
+    tokens = [token_for(seed, plan.split, plan.index, i) for i in range(len(trace.t))]
+    poses = np.array([f["ego2global_translation"][:2] for f in recorded]).reshape(-1, 2)
+    if [f["token"] for f in recorded] != tokens or not np.allclose(poses, trace.pose[:, :2], atol=1e-6):
+        raise ClapError(f"{pkl}: its frames are not the ones the {preset.name} world of seed {seed} simulates now "
+                        "(another seed, preset or world code wrote it); regenerate the world before rendering weather")
+    cams = {c.name: c for c in rig(CAMERAS, preset.width, preset.height) if c.name in RENDERED}
+    plain = _plain_jpeg(preset.width, preset.height)
+    sky = tuple(int(min(255, c * dyn.brightness)) for c in SKY)
+    base = root / "sensor_blobs" / plan.split
+    written = 0
+    for i, frame in enumerate(recorded):
+        geo = None
+        for condition in conditions:
+            targets = {cam: base / weather_path(frame["cams"][cam]["data_path"], condition) for cam in CAMERAS}
+            todo = [cam for cam in CAMERAS if condition in overwrite or not targets[cam].exists()]
+            if not todo:
+                continue
+            if geo is None:
+                geo = _geometry(scene, float(trace.s[i]), trace.movers[i])
+            images = _camera_images(scene, cams, trace.pose[i], geo, sky, dyn.brightness, condition, seed, tokens[i],
+                                    wanted=tuple(c for c in todo if c in RENDERED))
+            for cam in todo:
+                atomic_write_bytes(targets[cam], images.get(cam, plain))
+                written += 1
+    return written
 
 
 ORACLE_SCHEMA = pa.schema([
@@ -321,25 +451,33 @@ def _geofence(world: dict[str, RoadScene]) -> dict:
 
 
 def generate_world(preset: WorldPreset, seed: int, out: str | Path, workers: int | None = None,
-                   show_progress: bool | None = None) -> WorldSummary:
+                   show_progress: bool | None = None, weather: tuple[str, ...] = ()) -> WorldSummary:
+    """Write the world of (preset, seed) into the empty folder ``out``; ``weather`` conditions (rain, dusk) are
+    rendered too, for the WEATHER_SPLITS, and recorded in the folder's weather marker."""
     root = Path(out).resolve()
     if (root / "navsim_logs").exists() and any((root / "navsim_logs").iterdir()):
         raise ClapError(f"{root} already holds a world; choose an empty folder")
+    weather = check_conditions(weather)
     world = _world(preset, seed)
     plans = plan_logs(preset, seed, world)
+    conditions = [weather if plan.split in WEATHER_SPLITS else () for plan in plans]
     workers = workers or min(2, os.cpu_count() or 1)
     rows: list[dict] = []
     with progress(f"world {preset.name}", len(plans), show_progress) as advance:
         if workers == 1:
-            for plan in plans:
-                rows += generate_log(preset, seed, plan, str(root))
+            for plan, conds in zip(plans, conditions):
+                rows += generate_log(preset, seed, plan, str(root), conds)
                 advance()
         else:
             with ProcessPoolExecutor(workers) as pool:
                 for result in pool.map(generate_log, [preset] * len(plans), [seed] * len(plans), plans,
-                                       [str(root)] * len(plans)):
+                                       [str(root)] * len(plans), conditions):
                     rows += result
                     advance()
+    if weather:
+        key = weather_marker.WeatherKey.of(preset, seed, weather_code())
+        weather_marker.write(root, key, {weather_marker.pair(c, s): weather_marker.DONE
+                                         for c in weather for s in WEATHER_SPLITS})
     atomic_write_bytes(root / "maps" / "roadblocks.geojson", json.dumps(_geofence(world), indent=0).encode())
     table = pa.Table.from_pylist(rows, schema=ORACLE_SCHEMA)
     (root / "oracle").mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,43 @@
+"""Augmentation flow: one task per split x roadblock (each edits every condition), then one commit."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from prefect import flow
+
+from clap.augment.factory import EditorSpec
+from clap.augment.settings import AugmentSettings
+from clap.augment.stage import StageCounts
+from clap.augment.sources import roadblocks_with_labels
+from clap.catalog import Catalog
+from clap.progress import progress
+from tasks.augment import AugmentShard, augment_roadblock, commit_augmented
+
+
+@dataclass(frozen=True, slots=True)
+class AugmentRun:
+    version: int
+    committed: bool  # False: the table already held exactly these rows
+    counts: StageCounts
+    shards: tuple[AugmentShard, ...]
+
+
+@flow(name="augment", validate_parameters=False)
+def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
+                 splits: tuple[str, ...] = ("trainval", "test"), roadblocks: tuple[str, ...] | None = None,
+                 labels: str | None = "oracle", show_progress: bool | None = None) -> AugmentRun:
+    """Edit every sample of ``roadblocks`` (default: those ``labels`` partitions) in ``splits``."""
+    cat = Catalog(catalog_root)
+    partition_version = cat.version("partition") if labels else None
+    work = [(split, rb) for split in splits
+            for rb in (roadblocks if roadblocks is not None else roadblocks_with_labels(cat, labels, split))]
+    shards = []
+    # one after another: the editor uses every core itself (OpenCV's threads, or the GPU)
+    with progress(f"augment ({spec.kind}: {', '.join(settings.conditions)})", len(work), show_progress) as advance:
+        for split, rb in work:
+            shards.append(augment_roadblock(catalog_root, spec, settings, split, rb, labels, partition_version))
+            advance()
+    version, committed = commit_augmented(catalog_root, shards)
+    total = sum((s.counts for s in shards), StageCounts())
+    return AugmentRun(version, committed, total, tuple(shards))
