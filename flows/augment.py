@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from prefect import flow
+from prefect.futures import as_completed
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from clap.augment.factory import EditorSpec
 from clap.augment.settings import AugmentSettings
@@ -23,7 +25,8 @@ class AugmentRun:
     shards: tuple[AugmentShard, ...]
 
 
-@flow(name="augment", validate_parameters=False)
+# two threads keep the two worker processes busy (tasks/workers.py); a GPU editor runs its tasks one at a time
+@flow(name="augment", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
 def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
                  splits: tuple[str, ...] = ("trainval", "test"), roadblocks: tuple[str, ...] | None = None,
                  labels: str | None = "oracle", show_progress: bool | None = None) -> AugmentRun:
@@ -32,12 +35,23 @@ def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
     partition_version = cat.version("partition") if labels else None
     work = [(split, rb) for split in splits
             for rb in (roadblocks if roadblocks is not None else roadblocks_with_labels(cat, labels, split))]
-    shards = []
-    # one after another: the editor uses every core itself (OpenCV's threads, or the GPU)
     with progress(f"augment ({spec.kind}: {', '.join(settings.conditions)})", len(work), show_progress) as advance:
-        for split, rb in work:
-            shards.append(augment_roadblock(catalog_root, spec, settings, split, rb, labels, partition_version))
-            advance()
+        if spec.kind == "classical":
+            futures = [augment_roadblock.submit(catalog_root, spec, settings, split, rb, labels, partition_version)
+                       for split, rb in work]
+            for _ in as_completed(futures):
+                advance()
+            failed = [f for f in futures if not f.state.is_completed()]
+            if failed:
+                raise RuntimeError(f"{len(failed)} of {len(futures)} augmentation tasks failed; nothing committed. "
+                                   f"First failure: {failed[0].state.message}. Rerun: finished roadblocks come from "
+                                   "the cache.")
+            shards = [f.result() for f in futures]
+        else:
+            shards = []
+            for split, rb in work:
+                shards.append(augment_roadblock(catalog_root, spec, settings, split, rb, labels, partition_version))
+                advance()
     version, committed = commit_augmented(catalog_root, shards)
     total = sum((s.counts for s in shards), StageCounts())
     return AugmentRun(version, committed, total, tuple(shards))

@@ -18,6 +18,7 @@ from clap.hashing import file_digest, stable_hash
 from clap.version import code_version
 from tasks.cache import partition_content
 from tasks.policy import retry_on_io_error
+from tasks.workers import run_in_worker
 
 
 def _code() -> str:
@@ -59,6 +60,17 @@ def augment_key(context, parameters) -> str:
       retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
 def augment_roadblock(catalog_root: str, spec: EditorSpec, settings: AugmentSettings, split: str, roadblock_id: str,
                       labels: str | None, partition_version: int | None) -> AugmentShard:
+    args = (catalog_root, spec, settings, split, roadblock_id, labels, partition_version)
+    # the classical editor and the gate are CPU-bound Python around OpenCV: one worker process per core; a GPU
+    # editor stays in this process, so its weights are loaded once
+    if spec.kind == "classical":
+        return run_in_worker(augment_at, *args)
+    return augment_at(*args)
+
+
+def augment_at(catalog_root: str, spec: EditorSpec, settings: AugmentSettings, split: str, roadblock_id: str,
+               labels: str | None, partition_version: int | None) -> AugmentShard:
+    """One roadblock of one split, every condition, from plain picklable arguments (a worker's entry point)."""
     cat = Catalog(catalog_root)
     editor = make_editor(spec)
     sources = edit_sources(cat, split, [roadblock_id], labels, partition_version)

@@ -37,7 +37,7 @@ class GateSettings:
     min_tile_edges: float = 0.5  # a tile counts when its source edges are at least this many tile widths long
     work_long_side: int = 768  # the longer side, pixels, of the working image both checks start from
     streak_width_px: int = 5  # bright lines thinner than this (working pixels) are opened away first
-    log_offset: float = 10.0  # grey levels: the working image is log(1 + grey / offset), where a dusk's gamma and
+    log_offset: float = 4.0  # grey levels: the working image is log(1 + grey / offset), where a dusk's gamma and
     #                           light level scale and shift contrast instead of crushing it; the offset bounds how
     #                           far the darkest levels (and their noise) are stretched
     shading_sigma_px: float = 4.0  # working pixels: shading smoother than this is removed before ORB
@@ -51,7 +51,6 @@ class GateSettings:
     ransac_source_px: float = 0.5  # ... but never tighter than this share of a source pixel: on an upscaled render a
     #                                working pixel is a fraction of a source pixel, finer than features are located
     min_matches: int = 12  # RANSAC inliers needed; fewer and the gate cannot see the geometry
-    min_match_sigma_px: float = 0.3  # working pixels: the least location error assumed of a matched feature
     canny: tuple[float, float] = (20.0, 50.0)  # the source's hysteresis thresholds on the log-grey image
     edit_contrast: float = 0.3  # the edit's thresholds are these times the source's: a fog veil may take more than
     #                             half of a dark edge's contrast and keep the edge, erased or covered content has none
@@ -125,15 +124,14 @@ def feature_image(work: np.ndarray, settings: GateSettings) -> np.ndarray:
 
 
 def fit_similarity(src: np.ndarray, dst: np.ndarray, scale: float, settings: GateSettings
-                   ) -> tuple[np.ndarray | None, int, int, float]:
-    """(2x3 similarity from working source to working edit pixels or None, matches, RANSAC inliers, how well the fit
-    pins the corners down: ``_corner_sigma``, working pixels) of two feature images; ``scale`` is working pixels per
-    source pixel."""
+                   ) -> tuple[np.ndarray | None, int, int]:
+    """(2x3 similarity from working source to working edit pixels or None, matches, RANSAC inliers) of two feature
+    images; ``scale`` is working pixels per source pixel (the RANSAC threshold is partly in source pixels)."""
     orb = cv2.ORB_create(nfeatures=settings.orb_features, fastThreshold=settings.orb_fast_threshold)
     kp_s, des_s = orb.detectAndCompute(src, None)
     kp_d, des_d = orb.detectAndCompute(dst, None)
     if des_s is None or des_d is None or len(kp_s) < 2 or len(kp_d) < 2:
-        return None, 0, 0, float("inf")
+        return None, 0, 0
     # Guided matching: an edit the gate could keep moves nothing by more than a few pixels, so a source feature is
     # only compared with edit features within ``search_frac`` of the diagonal. Flat renders repeat the same corner
     # (lane dashes, box edges) across the image, and without the window the ratio test discards all of them. Motion
@@ -153,45 +151,15 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, scale: float, settings: Gat
             best[m.trainIdx] = m
     good = sorted(best.values(), key=lambda m: m.queryIdx)
     if len(good) < settings.min_matches:
-        return None, len(good), 0, float("inf")
+        return None, len(good), 0
     a = np.float32([kp_s[m.queryIdx].pt for m in good])
     b = np.float32([kp_d[m.trainIdx].pt for m in good])
     threshold = max(settings.ransac_px, settings.ransac_source_px * scale)
     matrix, inliers = cv2.estimateAffinePartial2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=threshold,
                                                   maxIters=2000, confidence=0.995, refineIters=10)
     if matrix is None or inliers is None:
-        return None, len(good), 0, float("inf")
-    mask = inliers.ravel() > 0
-    return matrix, len(good), int(mask.sum()), _corner_sigma(a[mask], b[mask], matrix, src.shape, settings)
-
-
-def _corner_sigma(a: np.ndarray, b: np.ndarray, matrix: np.ndarray, shape: tuple[int, int],
-                  settings: GateSettings) -> float:
-    """Standard deviation (working pixels) of the fitted motion at the worst image corner, from the inliers' spread.
-
-    Least squares of a similarity x' = p x - q y + tx, y' = q x + p y + ty on the inliers a -> b has parameter
-    covariance sigma^2 (J^T J)^-1; carried to a corner it says how well the fit pins that corner down. Inliers along
-    one straight edge (a facade's foot in the dark) slide along it, and then a corner shift of several pixels is the
-    fit's guess, not a measurement. sigma is the inliers' residual, at least ``min_match_sigma_px``.
-    """
-    if len(a) < 3:
-        return float("inf")
-    centre = a.mean(0)
-    x, y = (a - centre).T.astype(np.float64)
-    ones, zeros = np.ones_like(x), np.zeros_like(x)
-    jac = np.concatenate([np.stack([x, -y, ones, zeros], 1), np.stack([y, x, zeros, ones], 1)])  # (2N, 4)
-    residual = b.astype(np.float64) - (a.astype(np.float64) @ matrix[:, :2].T + matrix[:, 2])
-    sigma = max(float(np.sqrt((residual ** 2).mean())), settings.min_match_sigma_px)
-    try:
-        cov = sigma ** 2 * np.linalg.inv(jac.T @ jac)
-    except np.linalg.LinAlgError:
-        return float("inf")
-    h, w = shape
-    worst = 0.0
-    for cx, cy in np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64) - centre:
-        jc = np.array([[cx, -cy, 1.0, 0.0], [cy, cx, 0.0, 1.0]])
-        worst = max(worst, float(np.trace(jc @ cov @ jc.T)))
-    return float(np.sqrt(worst))
+        return None, len(good), 0
+    return matrix, len(good), int(inliers.sum())
 
 
 def corner_shift(matrix: np.ndarray, width: int, height: int, scale: float) -> float:
@@ -268,7 +236,7 @@ def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: Gat
     h, w = source_bgr.shape[:2]
     src, scale = working_image(source_bgr, settings)
     dst, _ = working_image(edited_bgr, settings)
-    matrix, n_matches, n_inliers, spread = fit_similarity(feature_image(src, settings), feature_image(dst, settings), scale,
+    matrix, n_matches, n_inliers = fit_similarity(feature_image(src, settings), feature_image(dst, settings), scale,
                                                   settings)
     shift = corner_shift(matrix, w, h, scale) if matrix is not None else float("inf")
     recalls = tile_recalls(edge_map(edge_image(source_bgr, settings), settings),
