@@ -35,23 +35,25 @@ def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
     partition_version = cat.version("partition") if labels else None
     work = [(split, rb) for split in splits
             for rb in (roadblocks if roadblocks is not None else roadblocks_with_labels(cat, labels, split))]
+    futures = []
     with progress(f"augment ({spec.kind}: {', '.join(settings.conditions)})", len(work), show_progress) as advance:
+        for split, rb in work:
+            futures.append(augment_roadblock.submit(catalog_root, spec, settings, split, rb, labels,
+                                                    partition_version))
+            if spec.kind != "classical":  # a GPU editor: one task at a time, in this process
+                futures[-1].wait()
+                advance()
         if spec.kind == "classical":
-            futures = [augment_roadblock.submit(catalog_root, spec, settings, split, rb, labels, partition_version)
-                       for split, rb in work]
             for _ in as_completed(futures):
                 advance()
-            failed = [f for f in futures if not f.state.is_completed()]
-            if failed:
-                raise RuntimeError(f"{len(failed)} of {len(futures)} augmentation tasks failed; nothing committed. "
-                                   f"First failure: {failed[0].state.message}. Rerun: finished roadblocks come from "
-                                   "the cache.")
-            shards = [f.result() for f in futures]
-        else:
-            shards = []
-            for split, rb in work:
-                shards.append(augment_roadblock(catalog_root, spec, settings, split, rb, labels, partition_version))
-                advance()
+    failed = [f for f in futures if not f.state.is_completed()]
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(futures)} augmentation tasks failed; nothing committed. First "
+                           f"failure: {failed[0].state.message}. Rerun: finished roadblocks come from the cache.")
+    shards = [f.result() for f in futures]
+    # a task answered from Prefect's cache did no work this run: its edits count as cached
+    counts = [StageCounts(cached=s.counts.edited + s.counts.cached) if f.state.name == "Cached" else s.counts
+              for f, s in zip(futures, shards)]
     version, committed = commit_augmented(catalog_root, shards)
-    total = sum((s.counts for s in shards), StageCounts())
+    total = sum(counts, StageCounts())
     return AugmentRun(version, committed, total, tuple(shards))

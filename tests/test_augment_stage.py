@@ -45,8 +45,16 @@ def roadblock(world_catalog) -> str:
     return roadblocks_with_labels(world_catalog, "oracle", "trainval")[0]
 
 
+N_FRAMES = 6  # of the roadblock's drive, spread over it: the mechanics, not the volume, are under test
+
+
+def _sources(cat: Catalog, split: str, roadblocks, labels="oracle"):
+    df = edit_sources(cat, split, roadblocks, labels)
+    return df.iloc[:: max(1, len(df) // N_FRAMES)].head(N_FRAMES).reset_index(drop=True)
+
+
 def _run(cat: Catalog, editor, settings=AugmentSettings(), split="trainval", roadblocks=None, labels="oracle"):
-    rows, counts = augment_frames(cat.root, edit_sources(cat, split, roadblocks, labels), editor, settings,
+    rows, counts = augment_frames(cat.root, _sources(cat, split, roadblocks, labels), editor, settings,
                                   current_rows(cat, editor.name))
     version, written = commit_rows(cat, [stage_rows(cat, rows)], "tests", {})
     return rows, counts, version, written
@@ -76,7 +84,7 @@ def test_every_camera_of_a_timestamp_shares_one_preset_and_names_mirror_navsim(w
     cat = _fresh(world_catalog, tmp_path)
     editor = FakeEditor()
     rows, counts, _, _ = _run(cat, editor, roadblocks=[roadblock])
-    sources = edit_sources(cat, "trainval", [roadblock], "oracle")
+    sources = _sources(cat, "trainval", [roadblock])
     assert counts.edited == 2 * len(sources) and counts.cached == 0
     assert editor.calls == 2 * len(sources) and editor.images == 4 * editor.calls  # one call per timestamp
     by_cond = {c: [p for p in editor.log if p.condition == c] for c in ("rain", "dusk")}
@@ -138,7 +146,7 @@ def test_a_changed_prompt_file_re_edits_only_the_editor_that_reads_it(world_cata
     assert counts.edited == 0
     reader = FakeEditor(prompt_digest="prompt-v2")
     _, counts, _, _ = _run(cat, reader, AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
-    assert reader.calls == counts.edited == len(edit_sources(cat, "trainval", [roadblock], "oracle"))
+    assert reader.calls == counts.edited == len(_sources(cat, "trainval", [roadblock]))
     after = current_rows(cat)
     keys = lambda df, e: set(df[df.editor == e].edit_key)  # noqa: E731
     assert keys(after, "classical") == keys(before, "classical")  # untouched
@@ -166,7 +174,7 @@ def test_the_gate_retries_then_rejects_a_moved_scene_and_it_never_trains(world_c
     # an editor whose retry is honest: kept at attempt 1
     cat2 = _fresh(world_catalog, tmp_path / "second")
     honest = ShiftingEditor(shift_px=8, honest_after=1, name="retrying")
-    sources = edit_sources(cat2, "trainval", [roadblock], "oracle").iloc[:1]
+    sources = _sources(cat2, "trainval", [roadblock]).iloc[:1]
     rows, counts = augment_frames(cat2.root, sources, honest, settings, current_rows(cat2, honest.name))
     assert rows[0]["status"] == "kept" and rows[0]["attempt"] == 1 and counts.retried == 1
 
@@ -178,8 +186,10 @@ def test_edited_trainval_frames_train_and_a_test_frame_never_does(world_catalog,
     pv = cat.version("partition")
     clear = load_frames(cat, CAMERAS, pv, [roadblock], "train", "test")
     rain = load_frames(cat, CAMERAS, pv, [roadblock], "train", "test", view=ImageView("rain", "edited"))
-    assert rain.data.tokens == clear.data.tokens and (rain.challenging == clear.challenging).all()
-    assert not torch_equal(rain.data.front, clear.data.front)  # the edited pixels, not the originals
+    assert 0 < len(rain) <= N_FRAMES and set(rain.data.tokens) <= set(clear.data.tokens)
+    at = [clear.data.tokens.index(t) for t in rain.data.tokens]
+    assert (rain.challenging == clear.challenging[at]).all()  # the labels are the originals'
+    assert not torch_equal(rain.data.front, clear.data.front[at])  # the edited pixels, not the originals
     # test frames evaluate in the edited view, and the guard refuses them for training however they are named
     held = load_frames(cat, CAMERAS, pv, [roadblock], "eval", "test", view=ImageView("rain", "edited"))
     with pytest.raises(ClapError, match="test frames, edited or not, are used only for evaluation"):
@@ -198,7 +208,7 @@ def test_edited_trainval_frames_train_and_a_test_frame_never_does(world_catalog,
     job = job_run.PromptJob(roadblock, "clap_aug", 0, "test")
     settings = dataclasses.replace(method("clap_aug").settings(ClapSettings()), train_conditions=("rain",))
     frames = job_run.training_frames(cat, CAMERAS, job, settings, pv, None, [roadblock])
-    assert test_token not in frames.data.tokens and len(frames) == 2 * len(clear)
+    assert test_token not in frames.data.tokens and len(frames) == len(clear) + len(rain)
     # and should any reader ever hand a test frame to training, the job refuses it before training
     leaky = lambda *a, **k: held  # noqa: E731
     monkeypatch.setattr(job_run, "load_frames", leaky)

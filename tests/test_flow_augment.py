@@ -42,7 +42,10 @@ def test_augment_then_rerun_then_export(catalog, tmp_path):
     assert n > 0 and " 0 cached" in first
     rows = current_rows(catalog)
     assert len(rows) == n and set(rows.condition) == {"rain"} and set(rows.editor) == {"classical"}
-    assert (rows.status == "kept").mean() > 0.9, rows.gate_reason.value_counts()
+    # how often the gate keeps the classical editor's edits is tests/test_augment_classical.py's business; here: both
+    # outcomes are recorded whole
+    assert (rows.status == "kept").any()
+    assert (rows[rows.status == "rejected"].gate_reason != "").all() and (rows[rows.status == "kept"].gate_reason == "").all()
     version = catalog.version("augmented_frames")
     again = _augment(root)
     assert f"{n:,} frame edits, 0 edited" in again and "(unchanged)" in again

@@ -103,8 +103,8 @@ def _band_edges(height: int, bands: int) -> np.ndarray:
 def _apply_row_matrices(image: np.ndarray, edges: np.ndarray, matrices: np.ndarray) -> np.ndarray:
     """Apply one 3x4 colour matrix per band: out[b, g, r] = M @ [b, g, r, 1], saturated to uint8.
 
-    A colour matrix per band is how a vertical profile (the road's darkening, the fog's depth, the sky's tint) costs
-    one pass over the image: cv2.transform is a single SIMD pass per band.
+    A colour matrix per band is how a vertical profile (the wet road's darkening, the fog's depth) costs one pass over
+    the image: cv2.transform is a single SIMD pass per band.
     """
     out = np.empty_like(image)
     for (y0, y1), m in zip(zip(edges[:-1], edges[1:]), matrices):
@@ -315,7 +315,8 @@ def _lamp_glow(small: np.ndarray, size: tuple[int, int], horizon_frac: float, pa
 
 
 def dusk(image: np.ndarray, params, rng: np.random.Generator, settings: ClassicalSettings) -> np.ndarray:
-    """One camera at dusk (BGR uint8 in and out, same size). Dusk draws nothing random: ``rng`` is unused."""
+    """One camera at dusk (BGR uint8 in and out, same size). Dusk draws nothing random, so ``rng`` is unused: the
+    cameras of a timestamp share one sky and one light, and the image seeds change nothing."""
     h, w = image.shape[:2]
     horizon_row = int(round(settings.horizon_frac * h))
     small = cv2.resize(image, _canvas_size(image, settings.overlay_rows), interpolation=cv2.INTER_AREA)
@@ -323,7 +324,11 @@ def dusk(image: np.ndarray, params, rng: np.random.Generator, settings: Classica
     out = cv2.LUT(image, _dusk_lut(params["gamma"], params["light"]))
     # 2. the sky takes the dusk gradient, keyed by the source's brightness so facades keep their own colour
     if horizon_row > 0:
-        key = cv2.resize(_sky_key(small, settings.horizon_frac), (w, h), interpolation=cv2.INTER_LINEAR)[:horizon_row]
+        key = _sky_key(small, settings.horizon_frac)
+        # upsample only the rows above the horizon (plus one, so the last row interpolates to the same value)
+        rows = min(key.shape[0], int(np.ceil(key.shape[0] * horizon_row / h)) + 1)
+        key = cv2.resize(key[:rows], (w, int(round(rows * h / key.shape[0]))), interpolation=cv2.INTER_LINEAR)
+        key = key[:horizon_row]
         sky = _sky_gradient(horizon_row, w, horizon_row, params)
         out[:horizon_row] = cv2.blendLinear(out[:horizon_row], sky, 1.0 - key, key)
     # 3. lamps glow once it is dark

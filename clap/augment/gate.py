@@ -34,7 +34,8 @@ class GateSettings:
     #                                      is 3% of the width, more than a 3% zoom moves a corner (2.2 px)
     min_tile_edge_recall: float = 0.5  # the worst tile's share of source edges the edit keeps
     tiles: tuple[int, int] = (4, 4)  # (columns, rows) of the recall grid
-    min_tile_edges: float = 0.5  # a tile counts when its source edges are at least this many tile widths long
+    min_tile_edges: float = 1.0  # a tile counts when its source edges are at least one tile width long: a shorter
+    #                              run (a sliver of kerb) makes the worst tile's recall a coin toss
     work_long_side: int = 768  # the longer side, pixels, of the working image both checks start from
     streak_width_px: int = 5  # bright lines thinner than this (working pixels) are opened away first
     log_offset: float = 4.0  # grey levels: the working image is log(1 + grey / offset), where a dusk's gamma and
@@ -54,7 +55,9 @@ class GateSettings:
     canny: tuple[float, float] = (20.0, 50.0)  # the source's hysteresis thresholds on the log-grey image
     edit_contrast: float = 0.3  # the edit's thresholds are these times the source's: a fog veil may take more than
     #                             half of a dark edge's contrast and keep the edge, erased or covered content has none
-    edge_radius_px: int = 2  # working pixels an edit edge may sit from the source edge it stands for
+    edge_radius_px: int = 2  # edge-image pixels an edit edge may sit from the source edge it stands for
+    orientation_bins: int = 8  # ... and it must run the same way: gradient orientation in this many bins over 180
+    #                            degrees, the same or a neighbouring bin
 
     def __post_init__(self) -> None:
         if self.max_corner_shift_px <= 0 or self.max_corner_shift_frac <= 0:
@@ -89,27 +92,51 @@ def _log_lut(offset: float) -> np.ndarray:
     return np.round(255.0 * np.log1p(x / offset) / np.log1p(255.0 / offset)).astype(np.uint8)
 
 
-def working_image(bgr: np.ndarray, settings: GateSettings) -> tuple[np.ndarray, float]:
-    """(log-grey working image, working pixels per source pixel): what both checks start from.
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """One image as both checks see it."""
 
-    Resized so its longer side is ``work_long_side`` (tiny renders are upscaled so their corners get ORB's 31-pixel
-    patches; large cameras are downscaled for speed); thin bright lines (rain streaks, a diffusion model's drizzle)
-    are opened away, so they make neither features nor edges; then grey levels go to a log scale.
+    work: np.ndarray  # (h, w) uint8 log-grey at the working size: what ORB's feature image is made from
+    edges: np.ndarray  # (h', w', 3) uint8 log-BGR at the edge size: what the recall check finds edges in
+    scale: float  # working pixels per source pixel
+
+
+def prepare(bgr: np.ndarray, settings: GateSettings) -> Prepared:
+    """The working and edge images of one BGR uint8 (H, W, 3) image.
+
+    Working image: resized so its longer side is ``work_long_side`` (tiny renders are upscaled so their corners get
+    ORB's 31-pixel patches; large cameras are downscaled for speed). Edge image: in colour, because a blue facade on
+    green grass can have the grass's luma and a grey edge that faint comes and goes with any re-grading; at the
+    source's own size when that is smaller than the working size (upscaling adds no edges, and the radius an edit
+    edge may sit off is then in source pixels), else at the working size. In both, thin bright lines (rain streaks,
+    a diffusion model's drizzle) are opened away, so they make neither features nor edges (at a small size there
+    are none to remove: they blur into the picture), and grey levels go to a log scale.
     """
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise ValueError(f"expected a BGR uint8 image (H, W, 3), got {bgr.dtype} {bgr.shape}")
-    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-    h, w = grey.shape
+    h, w = bgr.shape[:2]
     scale = settings.work_long_side / max(h, w)
     size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
-    grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA if scale < 1.0 else cv2.INTER_CUBIC)
-    k = settings.streak_width_px
-    grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    return cv2.LUT(grey, _log_lut(settings.log_offset)), scale
+    lut = _log_lut(settings.log_offset)
+    if scale < 1.0:
+        colour = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
+        grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+    else:
+        colour = bgr
+        grey = cv2.resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_CUBIC)
+    grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, _disc(settings.streak_width_px))
+    k = int(round(settings.streak_width_px * max(colour.shape[:2]) / settings.work_long_side))
+    if k >= 3:
+        colour = cv2.morphologyEx(colour, cv2.MORPH_OPEN, _disc(k))
+    return Prepared(cv2.LUT(grey, lut), cv2.LUT(colour, lut), scale)
+
+
+def _disc(diameter: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
 
 
 def feature_image(work: np.ndarray, settings: GateSettings) -> np.ndarray:
-    """The working image, stretched to full range, less its smooth shading: what ORB sees.
+    """A working image (``Prepared.work``), stretched to full range, less its smooth shading: what ORB sees.
 
     ORB's binary tests compare pixel pairs across a 31-pixel patch; on the flat faces of a render most pairs differ by
     a grey level or two, so any smooth change of light over the patch (a fog veil thickening towards the horizon, a
@@ -169,30 +196,21 @@ def corner_shift(matrix: np.ndarray, width: int, height: int, scale: float) -> f
     return float(np.linalg.norm(moved - corners, axis=1).max() / scale)
 
 
-def edge_image(bgr: np.ndarray, settings: GateSettings) -> np.ndarray:
-    """(h, w, 3) uint8: the colour image the recall check finds edges in, log-scaled per channel.
-
-    In colour, not grey: a blue facade on green grass can have the grass's luma, and a grey edge that faint comes and
-    goes with any re-grading. At the source's own size when it is smaller than the working size (upscaling adds no
-    edges, and the radius an edit edge may sit off is then in source pixels), else at the working size; thin bright
-    lines are opened away as in ``working_image`` (at a small size there are none: they blur into the picture).
-    """
-    h, w = bgr.shape[:2]
-    scale = min(1.0, settings.work_long_side / max(h, w))
-    if scale < 1.0:
-        bgr = cv2.resize(bgr, (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
-                         interpolation=cv2.INTER_AREA)
-    k = int(round(settings.streak_width_px * max(bgr.shape[:2]) / settings.work_long_side))
-    if k >= 3:
-        bgr = cv2.morphologyEx(bgr, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    return cv2.LUT(bgr, _log_lut(settings.log_offset))
-
-
 def edge_map(image: np.ndarray, settings: GateSettings, contrast: float = 1.0) -> np.ndarray:
-    """(h, w) bool Canny edges of an ``edge_image``, lightly blurred; the strongest channel's gradient counts.
+    """(h, w) int8 Canny edges of a ``Prepared.edges`` image, lightly blurred: each edge pixel holds its gradient's
+    orientation bin (0 .. ``orientation_bins`` - 1 over 180 degrees, from the strongest channel), others -1.
     ``contrast`` scales the thresholds."""
+    blurred = cv2.GaussianBlur(image, (0, 0), 1.0)
     lo, hi = settings.canny
-    return cv2.Canny(cv2.GaussianBlur(image, (0, 0), 1.0), lo * contrast, hi * contrast, L2gradient=True) > 0
+    ys, xs = np.nonzero(cv2.Canny(blurred, lo * contrast, hi * contrast, L2gradient=True))
+    gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0)[ys, xs]  # (E, 3)
+    gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1)[ys, xs]
+    strongest = (gx * gx + gy * gy).argmax(1)[:, None]
+    angle = np.arctan2(np.take_along_axis(gy, strongest, 1), np.take_along_axis(gx, strongest, 1))[:, 0] % np.pi
+    bins = settings.orientation_bins
+    out = np.full(image.shape[:2], -1, np.int8)
+    out[ys, xs] = np.round(angle * bins / np.pi).astype(np.int8) % bins
+    return out
 
 
 def _tiles(shape: tuple[int, int], settings: GateSettings) -> list[tuple[slice, slice]]:
@@ -207,21 +225,28 @@ def _tiles(shape: tuple[int, int], settings: GateSettings) -> list[tuple[slice, 
 def source_tile_edges(source_bgr: np.ndarray, settings: GateSettings | None = None) -> np.ndarray:
     """(rows, columns) int: the source edge pixels the recall check counts in each tile."""
     settings = settings or GateSettings()
-    edges = edge_map(edge_image(source_bgr, settings), settings)
-    counts = [int(edges[tile].sum()) for tile in _tiles(edges.shape, settings)]
+    edges = edge_map(prepare(source_bgr, settings).edges, settings)
+    counts = [int((edges[tile] >= 0).sum()) for tile in _tiles(edges.shape, settings)]
     return np.array(counts).reshape(settings.tiles[1], settings.tiles[0])
 
 
 def tile_recalls(source_edges: np.ndarray, edited_edges: np.ndarray, settings: GateSettings) -> list[float]:
-    """Recall of each tile that holds enough source edges, row-major."""
-    # the radius is set at the working size; a smaller edge image (a tiny render's own size) gets it scaled down,
-    # never below one pixel, so the tolerance stays the same share of the picture
-    r = max(1, int(round(settings.edge_radius_px * max(source_edges.shape) / settings.work_long_side)))
-    near = cv2.dilate(edited_edges.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))
-    found = source_edges & (near > 0)
+    """Recall of each tile that holds enough source edges, row-major (both maps from ``edge_map``).
+
+    A source edge pixel is kept when the edit has an edge within ``edge_radius_px`` running the same way (its
+    orientation bin or a neighbouring one): the edges of a pasted object that merely cross the source's structure
+    do not stand in for it.
+    """
+    bins = settings.orientation_bins
+    disc = _disc(2 * settings.edge_radius_px + 1)
+    near = [cv2.dilate((edited_edges == b).astype(np.uint8), disc) > 0 for b in range(bins)]
+    found = np.zeros(source_edges.shape, bool)
+    for b in range(bins):
+        found |= (source_edges == b) & (near[(b - 1) % bins] | near[b] | near[(b + 1) % bins])
+    edges = source_edges >= 0
     recalls = []
     for rows, cols in _tiles(source_edges.shape, settings):
-        total = int(source_edges[rows, cols].sum())
+        total = int(edges[rows, cols].sum())
         if total >= max(3.0, settings.min_tile_edges * (cols.stop - cols.start)):
             recalls.append(int(found[rows, cols].sum()) / total)
     return recalls
@@ -234,13 +259,12 @@ def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: Gat
         raise ValueError(f"the edit is {edited_bgr.shape[1::-1]} but the source is {source_bgr.shape[1::-1]}; an "
                          "editor must return images of the source's size")
     h, w = source_bgr.shape[:2]
-    src, scale = working_image(source_bgr, settings)
-    dst, _ = working_image(edited_bgr, settings)
-    matrix, n_matches, n_inliers = fit_similarity(feature_image(src, settings), feature_image(dst, settings), scale,
-                                                  settings)
-    shift = corner_shift(matrix, w, h, scale) if matrix is not None else float("inf")
-    recalls = tile_recalls(edge_map(edge_image(source_bgr, settings), settings),
-                           edge_map(edge_image(edited_bgr, settings), settings, settings.edit_contrast), settings)
+    src, dst = prepare(source_bgr, settings), prepare(edited_bgr, settings)
+    matrix, n_matches, n_inliers = fit_similarity(feature_image(src.work, settings), feature_image(dst.work, settings),
+                                                  src.scale, settings)
+    shift = corner_shift(matrix, w, h, src.scale) if matrix is not None else float("inf")
+    recalls = tile_recalls(edge_map(src.edges, settings), edge_map(dst.edges, settings, settings.edit_contrast),
+                           settings)
     recall = min(recalls) if recalls else 1.0
     limit = settings.corner_limit(w, h)
     reasons = []

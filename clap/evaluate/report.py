@@ -34,8 +34,8 @@ class EvaluationReport:
     means: dict[str, dict[str, float]]
 
 
-def _fmt(x: float) -> str:
-    return "-" if not np.isfinite(x) else f"{x:.3f}"
+def _fmt(x: float | None) -> str:
+    return "-" if x is None or pd.isna(x) or not np.isfinite(x) else f"{x:.3f}"
 
 
 def _table1(means: dict) -> list[str]:
@@ -92,6 +92,38 @@ def _table3(df: pd.DataFrame) -> list[str]:
         for m in methods:
             lines.append(f"| {m} | " + " | ".join(_fmt(cols[v][m]["hard"]) if m in cols[v] else "-"
                                                   for v in per_view) + " |")
+    return [*lines, ""]
+
+
+def _augmentation_section(catalog: Catalog, out: Path, figs: list) -> list[str]:
+    """The edits themselves: cameras before and after, and what the geometry gate refused (nothing without edits)."""
+    if catalog.version("augmented_frames") is None:
+        return []
+    from clap.augment.store import current_rows
+    from clap.evaluate.augment_figures import edit_grid, rejected_edits
+
+    rows = current_rows(catalog)
+    counts = rows.groupby(["editor", "split", "condition", "status"]).size().unstack("status", fill_value=0)
+    lines = ["## Augmentation", "", "| editor | split | condition | kept | rejected |", "|---|---|---|---|---|"]
+    for (editor, split, cond), r in counts.iterrows():
+        lines.append(f"| {editor} | {split} | {cond} | {int(r.get('kept', 0)):,} | {int(r.get('rejected', 0)):,} |")
+    grid = edit_grid(catalog, out)
+    if grid is not None:
+        figs.append(grid)
+        lines += ["", "Recorded cameras (CAM_F0, L0, R0, B0), then their kept rain and dusk edits, one test frame "
+                  "per roadblock:", "", f"![edits]({grid.name})"]
+    table, fig = rejected_edits(catalog, out)
+    if len(table):
+        lines += ["", f"{len(table):,} edits failed the geometry gate on every attempt and are kept out of every "
+                  "training and evaluation set; the first of them (worst camera's scores):", "",
+                  "| frame | split | roadblock | condition | attempts | corner shift (px) | min tile edge recall | why |",
+                  "|---|---|---|---|---|---|---|---|",
+                  *[f"| {r.token} | {r.split} | {r.roadblock_id} | {r.condition} | {r.attempt + 1} | "
+                    f"{_fmt(r.corner_shift_px)} | {_fmt(r.min_tile_edge_recall)} | {r.gate_reason[:120]} |"
+                    for r in table.head(12).itertuples()]]
+        if fig is not None:
+            figs.append(fig)
+            lines += ["", f"![rejected]({fig.name})"]
     return [*lines, ""]
 
 
@@ -253,6 +285,7 @@ def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "tes
                *[f"| {m} | {r['hard_on']:.1%} | {r['normal_on']:.1%} | {r['balanced_accuracy']:.3f} |"
                  for m, r in rates.items()], ""]
     md += _table3(read_evaluation(catalog, split, df.backbone_hash.iloc[0], labels, eval_labels, view=None))
+    md += _augmentation_section(catalog, out, figs)
     md += ["## Normal frames before and after the event", "", *_phase_table(df, methods), "",
            "## Per roadblock", "", "![per roadblock](roadblocks.png)", "", *_roadblock_table(table), ""]
     names = {p.name for p in figs}

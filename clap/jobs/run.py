@@ -26,7 +26,7 @@ from clap.partition.frames import (MERGED, EvalProtocol, LabelledFrames, assert_
                                    eval_split, load_frames)
 from clap.planner.artifacts import PlannerRef
 from clap.planner.backbone import Backbone, require
-from clap.planner.data import CLEAR, ImageView
+from clap.planner.data import CLEAR, ImageView, NoImagesError
 from clap.planner.factory import capabilities, load_backbone
 from clap.prompting.prompt_set import PromptSet, store_prompts
 from clap.train.batching import RoadblockInputs, prepare
@@ -172,8 +172,13 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
         raise ClapError(f"job {job}: the notice method has no hint words for roadblock {job.scope}")
     rows = []
     for label in job.eval_views:
-        held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol,
-                           validation_version, source=job.eval_labels, view=ImageView.parse(label))
+        try:
+            held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol,
+                               validation_version, source=job.eval_labels, view=ImageView.parse(label))
+        except NoImagesError:
+            if label == "clear":
+                raise
+            continue  # a shifted view without images of this scope: no rows (the report counts frames per view)
         pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)
         rows += subset_rows(held.data.roadblock_ids, pred.ade, pred.fde, held.challenging, held.phase,
                             pred.applied, view=label)
@@ -188,9 +193,14 @@ def training_frames(catalog: Catalog, cameras, job: PromptJob, settings: ClapSet
                     validation_version: int | None, scope: list[str]) -> LabelledFrames:
     """The job's training frames as recorded, plus their kept edits in each of ``settings.train_conditions``; no
     test frame, edited or not, ever gets through."""
-    views = [CLEAR, *(ImageView(c, "edited") for c in settings.train_conditions)]
     parts = [load_frames(catalog, cameras, partition_version, scope, "train", job.protocol, validation_version,
-                         source=job.labels, view=view) for view in views]
+                         source=job.labels)]
+    for condition in settings.train_conditions:
+        try:
+            parts.append(load_frames(catalog, cameras, partition_version, scope, "train", job.protocol,
+                                     validation_version, source=job.labels, view=ImageView(condition, "edited")))
+        except NoImagesError:  # every edit of the scope rejected (or none made): the originals train alone
+            continue
     frames = concat_frames(parts)
     assert_no_test_frames(catalog, frames.data.tokens, f"job {job}")
     return frames

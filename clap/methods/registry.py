@@ -140,7 +140,7 @@ METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("clap_gated", "clap_paper", CLAP_GATED_CHANGES),
     # Table 3: clap and the soft prompt on each roadblock's original plus edited (rain, dusk) training frames, the
     # budget otherwise the same, so a gain under shifted conditions is the data's, not the method's
-    _method("clap_aug", "clap_paper", {**CLAP_CHANGES, "train_conditions": AUGMENTED}, default=True),
+    _method("clap_aug", "clap_paper", {**CLAP_CHANGES, "train_conditions": AUGMENTED}),
     _method("soft_prompt_aug", "soft_prompt", {"train_conditions": AUGMENTED}),
     _method("lora", "low_rank_adapter", LORA_CHANGES),
     _method("lora_gated", "low_rank_adapter", LORA_GATED_CHANGES),

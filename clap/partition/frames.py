@@ -18,7 +18,7 @@ import torch
 
 from clap.catalog import Catalog
 from clap.errors import ClapError
-from clap.planner.data import CLEAR, CameraSizes, ImageView, PlannerData, load_split
+from clap.planner.data import CLEAR, CameraSizes, ImageView, NoImagesError, PlannerData, load_split
 
 MERGED = "__merged__"  # the scope of one prompt set trained on every roadblock at once
 # How a run holds frames out. "test": train on every trainval frame, evaluate on the test split (the numbers we
@@ -141,7 +141,7 @@ def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, 
     data = data.subset([i for i, t in enumerate(data.tokens) if t in tokens])
     if view.source == "edited":
         if not len(data):
-            raise ClapError(f"no kept {view.label} edits of the {split} frames of roadblocks "
+            raise NoImagesError(f"no kept {view.label} edits of the {split} frames of roadblocks "
                             f"{', '.join(roadblock_ids[:3])}; run `clap augment` on them first")
     elif len(data) != len(tokens):
         missing = len(tokens) - len(data)

@@ -70,6 +70,10 @@ class PlannerData:
                            self.side[t], self.command[t], self.ego[t], self.history[t], self.future[t])
 
 
+class NoImagesError(ClapError):
+    """A view holds no image for any of the samples asked for (every edit rejected, or none made)."""
+
+
 ViewSource = Literal["original", "world", "edited"]
 CAMERA_COLUMNS = ("cam_f0", *SIDE_CAMERAS)  # the cameras the planner reads
 AUGMENTED_ROOT = "augmented"  # edited images mirror sensor_blobs/<split>/... under <catalog>/augmented/<split>/...
@@ -155,7 +159,8 @@ def load_split(catalog: Catalog, split: str, cameras: CameraSizes, roadblocks: s
     paths = _camera_paths(catalog, split, frames.loc[frames.index.isin(samples.token)], view)
     samples = samples[samples.token.isin(paths.index)]
     if samples.empty:
-        raise ClapError(f"no samples of split {split!r} have {view.label} images in the catalog at {catalog.root}")
+        raise NoImagesError(f"no samples of split {split!r} have {view.label} images in the catalog at "
+                            f"{catalog.root}")
     samples = samples.sort_values(["log_name", "timestamp_us"]).reset_index(drop=True)
     f = frames.loc[samples.token]
     p = paths.loc[samples.token]
