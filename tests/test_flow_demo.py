@@ -43,7 +43,8 @@ def _oracle_partition(catalog: Catalog):
 def _state(catalog: Catalog) -> dict:
     return {name: catalog.version(name) for name in ("frames", "samples", "planners", "predictions", "planner_diagnostics",
                                                      "partition", "validation_split", "prompts", "evaluation",
-                                                     "segments", "label_requests", "partition_decisions")}
+                                                     "segments", "label_requests", "partition_decisions",
+                                                     "augmented_frames")}
 
 
 def test_the_pipeline_fills_the_catalog(demo_dir):
@@ -101,6 +102,32 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
         assert (report / name).stat().st_size > 0, name
     text = (report / "report.md").read_text()
     assert "Table 2: ablation of the two stages of `clap`" in text and "per-frame rule on the evaluation labels" in text
+
+
+def test_the_demo_augments_and_table_3_compares_the_views(demo_dir):
+    from clap.augment.store import current_rows
+    from flows.demo import DEMO_VIEWS
+
+    workdir, run = demo_dir
+    cat = Catalog(workdir / "catalog")
+    rows = current_rows(cat)
+    partition = _oracle_partition(cat)
+    assert set(rows.editor) == {"classical"} and set(rows.condition) == {"rain", "dusk"}
+    assert set(rows.token) == set(partition[partition.split != "pretrain"].token)  # every partitioned frame, twice
+    assert run.augment.counts.edited == len(rows)
+    ev = cat.read_table("evaluation").to_pandas()
+    views = ev.groupby("method").view.agg(set).to_dict()
+    # the world's own weather always; an edited view wherever the gate kept an edit of a test frame
+    kept = {f"{c}/edited" for c in rows[(rows.split == "test") & (rows.status == "kept")].condition}
+    assert views["frozen"] == {"clear", "rain/world", "dusk/world"} | kept and kept <= set(DEMO_VIEWS)
+    assert views["clap_merged"] == {"clear"}  # shifted views go to the methods Table 3 compares only
+    # clap_aug trains on the originals and their kept trainval edits
+    prompts = cat.read_table("prompts").to_pandas()
+    n = prompts.groupby("method").n_train_frames.sum()
+    assert n["clap_aug"] > n["clap"]
+    text = (workdir / "report" / "report.md").read_text()
+    assert "## Table 3: matched and shifted conditions" in text and "## Augmentation" in text
+    assert (workdir / "report" / "augmentation.jpg").stat().st_size > 0
 
 
 def test_a_rerun_with_nothing_changed_trains_and_commits_nothing(demo_dir):

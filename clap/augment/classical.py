@@ -150,8 +150,10 @@ def _rain_matrices(params, centres: np.ndarray, horizon: float) -> np.ndarray:
     # none at the horizon, full from a third of the way down: a steeper ramp would draw a line across every facade
     # that stands on the horizon
     wet = 1.0 - darkening * _smoothstep(below / 0.35)
-    # a smooth bump, not a tent: a kink in the fog's profile would read as a line across the image
-    depth = 0.45 + 0.55 * np.exp(-(((centres - horizon) / 0.22) ** 2))
+    # how much air a row looks through: most at the horizon, less up the facades, little down to the ground at the
+    # camera's feet; smooth bumps, not a tent, since a kink in the profile would read as a line across the image
+    floor = np.where(centres < horizon, 0.45, 0.1)
+    depth = floor + (1.0 - floor) * np.exp(-(((centres - horizon) / 0.2) ** 2))
     veil = (fog * depth).astype(np.float32)  # (B,)
     m = grade[None] * (wet * (1.0 - veil))[:, None, None]
     m[:, :, 3] += veil[:, None] * FOG_BGR[None, :]

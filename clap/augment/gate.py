@@ -36,16 +36,16 @@ class GateSettings:
     tiles: tuple[int, int] = (4, 4)  # (columns, rows) of the recall grid
     min_tile_edges: float = 1.0  # a tile counts when its source edges are at least one tile width long: a shorter
     #                              run (a sliver of kerb) makes the worst tile's recall a coin toss
-    work_long_side: int = 768  # the longer side, pixels, of the working image both checks start from
+    work_long_side: int = 768  # the working image's longer side is at least this (pixels): see ``prepare``
     streak_width_px: int = 5  # bright lines thinner than this (working pixels) are opened away first
     log_offset: float = 4.0  # grey levels: the working image is log(1 + grey / offset), where a dusk's gamma and
     #                           light level scale and shift contrast instead of crushing it; the offset bounds how
     #                           far the darkest levels (and their noise) are stretched
     shading_sigma_px: float = 4.0  # working pixels: shading smoother than this is removed before ORB
     detail_gain: float = 2.0  # and the detail left is amplified this much around mid-grey
-    orb_features: int = 1500
+    orb_features: int = 1000
     orb_fast_threshold: int = 5  # FAST corner contrast on the detail image
-    search_frac: float = 0.05  # a match is searched within this share of the working diagonal (guided matching)
+    search_frac: float = 0.05  # a match is searched within this share of the working diagonal, across and down
     ratio: float = 0.9  # Lowe's ratio test on the two nearest Hamming neighbours within that window
     ransac_px: float = 1.0  # RANSAC inlier threshold, working pixels: an honest edit moves nothing, so its matches
     #                         sit within a pixel, and a looser threshold lets a biased fit win ...
@@ -104,28 +104,33 @@ class Prepared:
 def prepare(bgr: np.ndarray, settings: GateSettings) -> Prepared:
     """The working and edge images of one BGR uint8 (H, W, 3) image.
 
-    Working image: resized so its longer side is ``work_long_side`` (tiny renders are upscaled so their corners get
-    ORB's 31-pixel patches; large cameras are downscaled for speed). Edge image: in colour, because a blue facade on
-    green grass can have the grass's luma and a grey edge that faint comes and goes with any re-grading; at the
-    source's own size when that is smaller than the working size (upscaling adds no edges, and the radius an edit
-    edge may sit off is then in source pixels), else at the working size. In both, thin bright lines (rain streaks,
-    a diffusion model's drizzle) are opened away, so they make neither features nor edges (at a small size there
-    are none to remove: they blur into the picture), and grey levels go to a log scale.
+    Working image: a render smaller than ``work_long_side`` is upscaled to it, so its corners get ORB's 31-pixel
+    patches; a larger camera is halved (pixel averaging, OpenCV's fast path) while it stays at least that long, so
+    1920x1080 works at 960x540, a working pixel being two source pixels (at 768 pixels wide a 2 px shift read
+    anywhere from 2 to 4 px). Edge image: in colour, because a blue facade on green grass can have the grass's luma and a grey edge
+    that faint comes and goes with any re-grading; at the source's own size when that is smaller than the working
+    size (upscaling adds no edges, and the radius an edit edge may sit off is then in source pixels), else at the
+    working size. In both, thin bright lines (rain streaks, a diffusion model's drizzle) are opened away, so they
+    make neither features nor edges (at a small size there are none to remove: they blur into the picture), and grey
+    levels go to a log scale.
     """
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise ValueError(f"expected a BGR uint8 image (H, W, 3), got {bgr.dtype} {bgr.shape}")
     h, w = bgr.shape[:2]
-    scale = settings.work_long_side / max(h, w)
-    size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
     lut = _log_lut(settings.log_offset)
-    if scale < 1.0:
-        colour = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
+    colour = bgr
+    if max(h, w) >= settings.work_long_side:
+        while max(colour.shape[:2]) >= 2 * settings.work_long_side:
+            colour = cv2.resize(colour, (colour.shape[1] // 2, colour.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        scale = colour.shape[1] / w
         grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
     else:
-        colour = bgr
+        scale = settings.work_long_side / max(h, w)
+        size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
         grey = cv2.resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_CUBIC)
     grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, _disc(settings.streak_width_px))
-    k = int(round(settings.streak_width_px * max(colour.shape[:2]) / settings.work_long_side))
+    k = settings.streak_width_px if colour.shape[:2] == grey.shape else int(round(
+        settings.streak_width_px * max(colour.shape[:2]) / max(grey.shape)))  # the same width in source pixels
     if k >= 3:
         colour = cv2.morphologyEx(colour, cv2.MORPH_OPEN, _disc(k))
     return Prepared(cv2.LUT(grey, lut), cv2.LUT(colour, lut), scale)
@@ -166,8 +171,8 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, scale: float, settings: Gat
     ps = np.float32([k.pt for k in kp_s])  # (S, 2)
     pd = np.float32([k.pt for k in kp_d])  # (D, 2)
     radius = settings.search_frac * float(np.hypot(*src.shape))
-    d2 = (ps * ps).sum(1)[:, None] + (pd * pd).sum(1)[None, :] - 2.0 * ps @ pd.T  # (S, D) squared distances
-    window = (d2 <= radius * radius).astype(np.uint8)
+    window = ((np.abs(ps[:, None, 0] - pd[None, :, 0]) <= radius)
+              & (np.abs(ps[:, None, 1] - pd[None, :, 1]) <= radius)).view(np.uint8)  # (S, D), a square window
     pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(des_s, des_d, k=2, mask=window)
     good = [p[0] for p in pairs if len(p) == 1 or (len(p) == 2 and p[0].distance < settings.ratio * p[1].distance)]
     # one source feature per edit feature (the closest): otherwise a cluster of edit corners (a glint) collects many
