@@ -295,7 +295,8 @@ def _sky_key(small: np.ndarray, horizon_frac: float) -> np.ndarray:
 
 def _lamp_glow(small: np.ndarray, size: tuple[int, int], horizon_frac: float, params) -> np.ndarray | None:
     """(H, W, 3) uint8 glow around small bright or strongly red blobs below the horizon (lamps, tail lights, red
-    signs, cones), or None when there are none. Found on the overlay canvas ``small``; a glow is a soft halo."""
+    signs, cones), or None when there are none; a glow is a soft halo. Found on the source's overlay canvas
+    ``small``: the dusk LUT is monotone, so what is brightest or reddest after darkening already was before."""
     ch, cw = small.shape[:2]
     b, g, r = (small[..., i].astype(np.int16) for i in range(3))
     red = (r > 140) & (r > 2 * g) & (r > 2 * b)

@@ -106,13 +106,13 @@ def prepare(bgr: np.ndarray, settings: GateSettings) -> Prepared:
 
     Working image: a render smaller than ``work_long_side`` is upscaled to it, so its corners get ORB's 31-pixel
     patches; a larger camera is halved (pixel averaging, OpenCV's fast path) while it stays at least that long, so
-    1920x1080 works at 960x540, a working pixel being two source pixels (at 768 pixels wide a 2 px shift read
-    anywhere from 2 to 4 px). Edge image: in colour, because a blue facade on green grass can have the grass's luma and a grey edge
-    that faint comes and goes with any re-grading; at the source's own size when that is smaller than the working
-    size (upscaling adds no edges, and the radius an edit edge may sit off is then in source pixels), else at the
-    working size. In both, thin bright lines (rain streaks, a diffusion model's drizzle) are opened away, so they
-    make neither features nor edges (at a small size there are none to remove: they blur into the picture), and grey
-    levels go to a log scale.
+    1920x1080 works at 960x540, a working pixel being two source pixels (at 768 wide a 2 px shift read anywhere
+    from 2 to 4 px). Edge image: in colour, because a blue facade on green grass can have the grass's luma, and a
+    grey edge that faint comes and goes with any re-grading; at the source's own size when that is smaller than the
+    working size (upscaling adds no edges, and the radius an edit edge may sit off is then in source pixels), else
+    at the working size. In both, thin bright lines (rain streaks, a diffusion model's drizzle) are opened away, so
+    they make neither features nor edges (at a small size there are none to remove: they blur into the picture),
+    and grey levels go to a log scale.
     """
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise ValueError(f"expected a BGR uint8 image (H, W, 3), got {bgr.dtype} {bgr.shape}")
@@ -147,8 +147,8 @@ def feature_image(work: np.ndarray, settings: GateSettings) -> np.ndarray:
     a grey level or two, so any smooth change of light over the patch (a fog veil thickening towards the horizon, a
     sky gradient, a wet road's darkening) flips them and the descriptors stop matching. Subtracting a blur keeps
     corners and fine texture (sensor and JPEG noise included, which a colour edit keeps in place) and removes the
-    shading, so an edit that only re-lights the scene keeps its features. Measured on world renders at 1920x1080:
-    honest rain edits with under 12 inliers fell from about half to 4%.
+    shading, so an edit that only re-lights the scene keeps its features. Measured on 24 world cameras x 6 presets
+    at 1920x1080: classical rain edits left with under 12 inliers fell from 42% to 6%, dusk from 24% to 4%.
     """
     f = cv2.normalize(work, None, 0, 255, cv2.NORM_MINMAX).astype(np.float32)
     detail = f - cv2.GaussianBlur(f, (0, 0), settings.shading_sigma_px)
