@@ -27,27 +27,16 @@ SEED = 3
 def world_frames(width: int, height: int, n_frames: int) -> list[list]:
     """The four rendered cameras (decoded JPEGs, as the world writes them) of ``n_frames`` frames of the demo world,
     spread over its trainval logs."""
-    import cv2
-    import numpy as np
-
-    from clap.navsim.writer import token_for
     from clap.sim.presets import preset
-    from clap.sim.render import rig
-    from clap.sim.world import RENDERED, SKY, _camera_images, _geometry, _trace, _world, plan_logs
+    from clap.sim.world import RENDERED, _world, frame_cameras, plan_logs
 
     world_preset = preset("demo", width, height)
     plans = [p for p in plan_logs(world_preset, SEED, _world(world_preset, SEED)) if p.split == "trainval"]
-    cams = {c.name: c for c in rig(RENDERED, width, height)}
     frames = []
     for k in range(n_frames):
         plan = plans[(k * 7) % len(plans)]
-        scene, _, dyn, trace = _trace(world_preset, SEED, plan)
-        i = (k * 11 + 5) % len(trace.t)
-        sky = tuple(int(min(255, c * dyn.brightness)) for c in SKY)
-        geo = _geometry(scene, float(trace.s[i]), trace.movers[i])
-        jpegs = _camera_images(scene, cams, trace.pose[i], geo, sky, dyn.brightness, "clear", SEED,
-                               token_for(SEED, plan.split, plan.index, i))
-        frames.append([cv2.imdecode(np.frombuffer(jpegs[c], np.uint8), cv2.IMREAD_COLOR) for c in RENDERED])
+        cameras = frame_cameras(world_preset, SEED, plan, (k * 11 + 5) % 40)  # a drive is 50-60 frames
+        frames.append([cameras[c] for c in RENDERED])
     return frames
 
 

@@ -14,10 +14,9 @@ from clap.augment.classical import ClassicalEditor
 from clap.augment.gate import GateScores, GateSettings, check_geometry, source_tile_edges
 from clap.augment.presets import draw_preset
 from clap.errors import ClapError
-from clap.navsim.writer import token_for
 from clap.sim.presets import preset
 from clap.sim.render import rig
-from clap.sim.world import RENDERED, SKY, _camera_images, _geometry, _trace, _world, plan_logs
+from clap.sim.world import RENDERED, _world, frame_cameras, plan_logs
 
 SEED = 3
 FRAME = (74, 15)  # (log, frame) of the demo world: buildings both sides, lane lines, the road ahead and behind
@@ -27,15 +26,7 @@ CAMERAS = ("CAM_F0", "CAM_L0")  # a view along the road and one across it
 def world_cameras(width: int, height: int, log: int, frame: int) -> dict[str, np.ndarray]:
     """The rendered cameras of one frame of the demo world, as the world writes them (JPEG), decoded to BGR."""
     world_preset = preset("demo", width, height)
-    plan = plan_logs(world_preset, SEED, _world(world_preset, SEED))[log]
-    scene, _, dyn, trace = _trace(world_preset, SEED, plan)
-    cams = {c.name: c for c in rig(RENDERED, width, height)}
-    sky = tuple(int(min(255, c * dyn.brightness)) for c in SKY)
-    geo = _geometry(scene, float(trace.s[frame]), trace.movers[frame])
-    jpegs = _camera_images(scene, cams, trace.pose[frame], geo, sky, dyn.brightness, "clear", SEED,
-                           token_for(SEED, plan.split, plan.index, frame))
-    return {c: cv2.imdecode(np.frombuffer(jpegs[c], np.uint8), cv2.IMREAD_COLOR) for c in RENDERED}
-
+    return frame_cameras(world_preset, SEED, plan_logs(world_preset, SEED, _world(world_preset, SEED))[log], frame)
 
 @pytest.fixture(scope="module", params=["128x72", "1920x1080"])
 def images(request) -> list[np.ndarray]:

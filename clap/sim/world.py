@@ -488,3 +488,16 @@ def generate_world(preset: WorldPreset, seed: int, out: str | Path, workers: int
     pre = [r for r in rows if r["split"] == "pretrain"]
     share = {k: sum(r["is_challenging"] and r["scenario"] == k for r in pre) / max(1, len(pre)) for k in SCENARIO_TYPES}
     return WorldSummary(root, preset.name, seed, frames, share)
+
+
+def frame_cameras(preset: WorldPreset, seed: int, plan: LogPlan, frame: int,
+                  condition: str = "clear") -> dict[str, np.ndarray]:
+    """The rendered cameras of one frame of a world, decoded from the JPEGs the world writes (BGR), without writing
+    anything: what editor and gate tests and benchmarks take as real world images."""
+    scene, _, dyn, trace = _trace(preset, seed, plan)
+    cams = {c.name: c for c in rig(RENDERED, preset.width, preset.height)}
+    sky = tuple(int(min(255, c * dyn.brightness)) for c in SKY)
+    geo = _geometry(scene, float(trace.s[frame]), trace.movers[frame])
+    jpegs = _camera_images(scene, cams, trace.pose[frame], geo, sky, dyn.brightness, condition, seed,
+                           token_for(seed, plan.split, plan.index, frame))
+    return {c: cv2.imdecode(np.frombuffer(jpegs[c], np.uint8), cv2.IMREAD_COLOR) for c in RENDERED}
