@@ -183,6 +183,9 @@ def test_the_fingerprint_sees_model_settings_lora_and_instruction_text(pipeline,
               fingerprint(settings=QwenEditSettings(true_cfg_scale=1.0)), fingerprint(lora="lora-digest"),
               fingerprint(instructions=load_instructions(changed))]
     assert len({base, *others}) == 6
+    # the digest recorded beside every edit (augmented_frames.prompt_hash) is the instruction file's
+    assert QwenImageEditor(pipeline, model="m", instructions=load_instructions(changed)).prompt_digest == \
+        load_instructions(changed).digest != load_instructions().digest
 
 
 def test_a_saved_pipeline_loads_with_from_pretrained(pipeline, tmp_path, second_camera_alone, cameras):

@@ -60,6 +60,7 @@ class ClassicalEditor:
     name = "classical"
     model = f"opencv-{ALGORITHM_VERSION}"
     uses_prompts = False
+    prompt_digest = None  # it reads no instruction file
 
     def __init__(self, settings: ClassicalSettings | None = None) -> None:
         self.settings = settings or ClassicalSettings()

@@ -30,6 +30,10 @@ class ImageEditor(Protocol):
     def uses_prompts(self) -> bool:
         """Whether ``prompts/augment.yaml`` steers it (then its hash is part of every cache key of its edits)."""
 
+    @property
+    def prompt_digest(self) -> str | None:
+        """The instruction file's digest when ``uses_prompts`` (recorded beside every edit), else None."""
+
     def fingerprint(self) -> str:
         """Everything besides the preset that decides the output (settings, model, prompt hash when used)."""
 

@@ -221,6 +221,10 @@ class QwenImageEditor:
     name = "qwen"
     uses_prompts = True
 
+    @property
+    def prompt_digest(self) -> str:
+        return self.instructions.digest
+
     def __init__(self, pipeline, *, model: str, settings: QwenEditSettings = QwenEditSettings(),
                  lora: str | None = None, instructions: Instructions | None = None):
         self.pipeline = pipeline

@@ -101,7 +101,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
     base = Path(catalog_root) / AUGMENTED_ROOT
     root = edit_root(editor, settings)
     known = {} if previous.empty else {k: r for k, r in zip(previous.edit_key, previous.itertuples(index=False))}
-    prompt_hash = getattr(editor, "prompt_digest", None) if editor.uses_prompts else None
+    prompt_hash = editor.prompt_digest if editor.uses_prompts else None
     rows: list[dict] = []
     counts = StageCounts()
     for src in sources.itertuples(index=False):
