@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from clap.augment.classical import ClassicalEditor
-from clap.augment.gate import GateScores, GateSettings, check_geometry, source_tile_edges
+from clap.augment.gate import GateScores, GateSettings, check_against, check_geometry, reference, source_tile_edges
 from clap.augment.presets import draw_preset
 from clap.errors import ClapError
 from clap.sim.presets import preset
@@ -176,6 +176,21 @@ def test_a_featureless_edit_fails_for_too_few_matches(images):
         scores = check_geometry(image, np.full_like(image, 128))
         assert not scores.passed
         assert "too few feature matches" in scores.reason
+
+
+def test_one_reference_judges_every_edit_of_its_source_as_a_fresh_check_would(images):
+    """The stage computes a camera's source side once for both conditions and every retry: the scores must be those
+    of a check from scratch, for kept and rejected edits alike."""
+    editor = ClassicalEditor()
+    for image in images:
+        ref = reference(image)
+        edits = [editor.edit([image], draw_preset(c, "frame-0", SEED, attempt), [1])[0]
+                 for c in ("rain", "dusk") for attempt in (0, 1)] + [shifted(image, 6.0), blanked(image)]
+        for edited in edits:
+            assert check_against(ref, edited) == check_geometry(image, edited)
+        assert not check_against(ref, shifted(image, 6.0)).passed
+        with pytest.raises(ValueError, match="source's size"):
+            check_against(ref, image[:-2])
 
 
 def test_bad_input_and_bad_settings_are_refused(images):

@@ -155,25 +155,38 @@ def feature_image(work: np.ndarray, settings: GateSettings) -> np.ndarray:
     return cv2.convertScaleAbs(detail, alpha=settings.detail_gain, beta=128.0)
 
 
-def fit_similarity(src: np.ndarray, dst: np.ndarray, scale: float, settings: GateSettings
-                   ) -> tuple[np.ndarray | None, int, int]:
-    """(2x3 similarity from working source to working edit pixels or None, matches, RANSAC inliers) of two feature
-    images; ``scale`` is working pixels per source pixel (the RANSAC threshold is partly in source pixels)."""
+@dataclass(frozen=True, slots=True)
+class Features:
+    """ORB keypoints of one feature image: positions (N, 2) float32 working pixels and descriptors (N, 32) uint8."""
+
+    points: np.ndarray
+    descriptors: np.ndarray | None
+    diagonal: float  # of the feature image, working pixels
+
+
+def orb_features(image: np.ndarray, settings: GateSettings) -> Features:
+    """The ORB features of a feature image (``feature_image``)."""
     orb = cv2.ORB_create(nfeatures=settings.orb_features, fastThreshold=settings.orb_fast_threshold)
-    kp_s, des_s = orb.detectAndCompute(src, None)
-    kp_d, des_d = orb.detectAndCompute(dst, None)
-    if des_s is None or des_d is None or len(kp_s) < 2 or len(kp_d) < 2:
+    keypoints, descriptors = orb.detectAndCompute(image, None)
+    points = np.float32([k.pt for k in keypoints]).reshape(-1, 2)
+    return Features(points, descriptors, float(np.hypot(*image.shape)))
+
+
+def fit_similarity(src: Features, dst: Features, scale: float, settings: GateSettings
+                   ) -> tuple[np.ndarray | None, int, int]:
+    """(2x3 similarity from working source to working edit pixels or None, matches, RANSAC inliers) of two images'
+    features; ``scale`` is working pixels per source pixel (the RANSAC threshold is partly in source pixels)."""
+    if src.descriptors is None or dst.descriptors is None or len(src.points) < 2 or len(dst.points) < 2:
         return None, 0, 0
     # Guided matching: an edit the gate could keep moves nothing by more than a few pixels, so a source feature is
     # only compared with edit features within ``search_frac`` of the diagonal. Flat renders repeat the same corner
     # (lane dashes, box edges) across the image, and without the window the ratio test discards all of them. Motion
     # beyond the window leaves too few matches, which fails as it should.
-    ps = np.float32([k.pt for k in kp_s])  # (S, 2)
-    pd = np.float32([k.pt for k in kp_d])  # (D, 2)
-    radius = settings.search_frac * float(np.hypot(*src.shape))
+    ps, pd = src.points, dst.points  # (S, 2), (D, 2)
+    radius = settings.search_frac * src.diagonal
     window = ((np.abs(ps[:, None, 0] - pd[None, :, 0]) <= radius)
               & (np.abs(ps[:, None, 1] - pd[None, :, 1]) <= radius)).view(np.uint8)  # (S, D), a square window
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(des_s, des_d, k=2, mask=window)
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(src.descriptors, dst.descriptors, k=2, mask=window)
     good = [p[0] for p in pairs if len(p) == 1 or (len(p) == 2 and p[0].distance < settings.ratio * p[1].distance)]
     # one source feature per edit feature (the closest): otherwise a cluster of edit corners (a glint) collects many
     # source matches, and a similarity of scale zero that maps them all onto it wins the RANSAC vote
@@ -184,8 +197,8 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray, scale: float, settings: Gat
     good = sorted(best.values(), key=lambda m: m.queryIdx)
     if len(good) < settings.min_matches:
         return None, len(good), 0
-    a = np.float32([kp_s[m.queryIdx].pt for m in good])
-    b = np.float32([kp_d[m.trainIdx].pt for m in good])
+    a = ps[[m.queryIdx for m in good]]
+    b = pd[[m.trainIdx for m in good]]
     threshold = max(settings.ransac_px, settings.ransac_source_px * scale)
     matrix, inliers = cv2.estimateAffinePartial2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=threshold,
                                                   maxIters=2000, confidence=0.995, refineIters=10)
@@ -257,19 +270,37 @@ def tile_recalls(source_edges: np.ndarray, edited_edges: np.ndarray, settings: G
     return recalls
 
 
-def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: GateSettings | None = None) -> GateScores:
-    """Whether ``edited_bgr`` keeps the geometry of ``source_bgr`` (both BGR uint8 (H, W, 3), the same size)."""
+@dataclass(frozen=True, slots=True)
+class GateReference:
+    """What the gate needs of a source image, computed once: every condition and retry of that camera is checked
+    against the same features and edges (the source side is half of the gate's work)."""
+
+    shape: tuple[int, ...]  # the source's (H, W, 3)
+    scale: float  # working pixels per source pixel
+    features: Features
+    edges: np.ndarray  # ``edge_map`` of the source's edge image
+
+
+def reference(source_bgr: np.ndarray, settings: GateSettings | None = None) -> GateReference:
+    """The gate's view of one source image (BGR uint8 (H, W, 3)), for ``check_against``."""
     settings = settings or GateSettings()
-    if source_bgr.shape != edited_bgr.shape:
-        raise ValueError(f"the edit is {edited_bgr.shape[1::-1]} but the source is {source_bgr.shape[1::-1]}; an "
+    src = prepare(source_bgr, settings)
+    return GateReference(source_bgr.shape, src.scale, orb_features(feature_image(src.work, settings), settings),
+                         edge_map(src.edges, settings))
+
+
+def check_against(ref: GateReference, edited_bgr: np.ndarray, settings: GateSettings | None = None) -> GateScores:
+    """Whether ``edited_bgr`` keeps the geometry of the source ``ref`` was made from (the same size)."""
+    settings = settings or GateSettings()
+    if ref.shape != edited_bgr.shape:
+        raise ValueError(f"the edit is {edited_bgr.shape[1::-1]} but the source is {ref.shape[1::-1]}; an "
                          "editor must return images of the source's size")
-    h, w = source_bgr.shape[:2]
-    src, dst = prepare(source_bgr, settings), prepare(edited_bgr, settings)
-    matrix, n_matches, n_inliers = fit_similarity(feature_image(src.work, settings), feature_image(dst.work, settings),
-                                                  src.scale, settings)
-    shift = corner_shift(matrix, w, h, src.scale) if matrix is not None else float("inf")
-    recalls = tile_recalls(edge_map(src.edges, settings), edge_map(dst.edges, settings, settings.edit_contrast),
-                           settings)
+    h, w = ref.shape[:2]
+    dst = prepare(edited_bgr, settings)
+    matrix, n_matches, n_inliers = fit_similarity(ref.features, orb_features(feature_image(dst.work, settings),
+                                                                             settings), ref.scale, settings)
+    shift = corner_shift(matrix, w, h, ref.scale) if matrix is not None else float("inf")
+    recalls = tile_recalls(ref.edges, edge_map(dst.edges, settings, settings.edit_contrast), settings)
     recall = min(recalls) if recalls else 1.0
     limit = settings.corner_limit(w, h)
     reasons = []
@@ -283,3 +314,11 @@ def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: Gat
         reasons.append(f"a tile kept {recall:.0%} of its source edges (need {settings.min_tile_edge_recall:.0%}): "
                        "content was added, removed or moved")
     return GateScores(shift, recall, n_matches, n_inliers, not reasons, "; ".join(reasons))
+
+
+def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: GateSettings | None = None) -> GateScores:
+    """Whether ``edited_bgr`` keeps the geometry of ``source_bgr`` (both BGR uint8 (H, W, 3), the same size)."""
+    if source_bgr.shape != edited_bgr.shape:
+        raise ValueError(f"the edit is {edited_bgr.shape[1::-1]} but the source is {source_bgr.shape[1::-1]}; an "
+                         "editor must return images of the source's size")
+    return check_against(reference(source_bgr, settings), edited_bgr, settings)

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from clap.augment.editor import ImageEditor
-from clap.augment.gate import GateScores, check_geometry
+from clap.augment.gate import GateScores, check_against, reference
 from clap.augment.presets import draw_preset
 from clap.augment.settings import EDITED_CAMERAS, AugmentSettings
 from clap.augment.sources import FRAME_FIELDS, LABEL_FIELDS, SAMPLE_FIELDS
@@ -112,7 +112,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
             raise ClapError(f"frame {src.token} of log {src.log_name}: camera file {exc.filename} is missing; "
                             "re-ingest the logs") from None
         digests = [bytes_digest(raw[c]) for c in EDITED_CAMERAS]
-        images = None
+        images = refs = None
         inherited = {f: _plain(getattr(src, f)) for f in INHERITED}
         for condition in settings.conditions:
             key = edit_key(digests, condition, editor, settings)
@@ -123,6 +123,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
                 continue
             if images is None:
                 images = [_decode(raw[c], paths[c]) for c in EDITED_CAMERAS]
+                refs = [reference(i, settings.gate) for i in images]  # once for every condition and retry
             seconds, attempt = 0.0, 0
             for attempt in range(settings.retries + 1):
                 preset = draw_preset(condition, src.token, settings.seed, attempt)
@@ -132,7 +133,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
                 if len(edited) != len(images) or any(e.shape != i.shape for e, i in zip(edited, images)):
                     raise ClapError(f"editor {editor.name} returned {[e.shape for e in edited]} for frame "
                                     f"{src.token}; expected the source sizes {[i.shape for i in images]}")
-                scores = [check_geometry(i, e, settings.gate) for i, e in zip(images, edited)]
+                scores = [check_against(r, e, settings.gate) for r, e in zip(refs, edited)]
                 if all(s.passed for s in scores):
                     break
             kept = all(s.passed for s in scores)
