@@ -1,10 +1,12 @@
 """The augmentation stage against the bare editor on a world's frames (issue 17).
 
-Three ways over the same frames and conditions, measured in one process one after another:
+Four ways over the same frames and conditions, measured in one process one after another:
 1. the editor alone: ``editor.edit`` on images already decoded (what the editor costs);
 2. a plain script: read each camera file, edit, encode and write the JPEGs (what a user would write by hand);
-3. the stage: ``augment_flow`` on an empty table, through Prefect (presets, source digests, the geometry gate,
-   atomic writes, staged shards and one Delta commit); then its rerun, which edits nothing.
+3. the stage's own function, ``augment_frames``, without Prefect (presets, source digests, the geometry gate,
+   retries, atomic writes), with the time inside the editor and inside the gate counted apart;
+4. the stage: ``augment_flow`` on an empty table, through Prefect (staged shards and one Delta commit too); then its
+   rerun, which edits nothing.
 
 Usage: python -m benchmarks.augment_stage --catalog DIR [--roadblocks N] [--editor classical]
 The catalog must hold an ingested world with an oracle partition (a `clap demo` catalog); the stage writes into a
@@ -37,6 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     import cv2
+    import pandas as pd
 
     from clap.augment.factory import EditorSpec, make_editor
     from clap.augment.presets import draw_preset
@@ -85,7 +88,15 @@ def main(argv: list[str] | None = None) -> None:
                 cv2.imwrite(str(target), img, [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality])
     plain = time.perf_counter() - t0
 
-    # 3: the stage, then its rerun
+    # 3: the stage's function alone, writing beside the catalog
+    from clap.augment.stage import augment_frames
+
+    t0 = time.perf_counter()
+    direct = [augment_frames(scratch / "direct", df, editor, settings, pd.DataFrame())[1] for df in sources]
+    in_process = time.perf_counter() - t0
+    gate_s, edit_s = sum(c.gate_seconds for c in direct), sum(c.edit_seconds for c in direct)
+
+    # 4: the stage, then its rerun
     t0 = time.perf_counter()
     run = augment_flow(str(work), spec, settings, splits, tuple(roadblocks), "oracle", show_progress=False)
     stage = time.perf_counter() - t0
@@ -100,6 +111,11 @@ def main(argv: list[str] | None = None) -> None:
         "bare_editor_s": bare, "plain_loop_s": plain, "stage_s": stage, "stage_in_editor_s": run.counts.edit_seconds,
         "rerun_s": again, "rerun_edited": rerun.counts.edited, "rejected": run.counts.rejected,
         "stage_vs_bare_editor": stage / bare, "stage_vs_plain_loop": stage / plain,
+        "in_process_s": in_process, "in_process_editor_s": edit_s, "in_process_gate_s": gate_s,
+        "in_process_vs_bare_editor": in_process / bare,
+        # what the stage adds besides the editor and the gate (reads, digests, rows, atomic writes), over the editor
+        "in_process_less_gate_vs_editor": (in_process - gate_s) / edit_s,
+        "gate_vs_editor": gate_s / edit_s,
         "ms_per_edit": {"bare": 1000 * bare / edits, "plain": 1000 * plain / edits, "stage": 1000 * stage / edits},
     }
     print(json.dumps(result, indent=1))

@@ -91,8 +91,9 @@ def main(argv: list[str] | None = None) -> None:
     seeds = tuple(range(args.seeds))
     t0 = time.perf_counter()
     # the world, its planner, the kinematic labels and partition, and the methods trained on the oracle's partition
+    # (clear frames only: augmentation answers another question, Table 3's)
     run = demo_flow(str(args.workdir.resolve()), preset(preset_name), args.seed, methods=("frozen", *methods),
-                    seeds=seeds, clap_settings=clap_settings, show_progress=False, **budgets)
+                    seeds=seeds, clap_settings=clap_settings, show_progress=False, conditions=(), **budgets)
     catalog, planner = run.catalog, run.planner
     geofence = str(Path(run.world) / "maps" / "roadblocks.geojson")
     oracle = str(Path(run.world) / "oracle" / "labels.parquet")

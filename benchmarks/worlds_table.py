@@ -84,8 +84,9 @@ def main(argv: list[str] | None = None) -> None:
     per_world, bound, wall = {}, {}, {}
     for w in worlds:
         t0 = time.perf_counter()
+        # clear frames only: the table compares worlds; rain and dusk are Table 3's question (augment_table3)
         run = demo_flow(str((args.root / f"world-{w}").resolve()), preset(preset_name), w, methods=tuple(methods),
-                        seeds=tuple(range(args.seeds)), show_progress=False, **budgets)
+                        seeds=tuple(range(args.seeds)), show_progress=False, conditions=(), **budgets)
         wall[w] = time.perf_counter() - t0
         evaluation = read_evaluation(Catalog(run.catalog), "test", run.planner.backbone_hash)
         per_world[w] = world_ratios(evaluation, methods)

@@ -644,6 +644,19 @@ def print_means(means: dict, split: str = "test", world: str | None = None) -> N
 
 
 # ---------------------------------------------------------------------- demo
+def _demo_conditions(text: str) -> tuple[str, ...]:
+    from clap.augment.settings import CONDITIONS
+
+    if text.strip().lower() == "none":
+        return ()
+    chosen = tuple(c.strip() for c in text.split(",") if c.strip())
+    unknown = [c for c in chosen if c not in CONDITIONS]
+    if unknown or not chosen or len(set(chosen)) != len(chosen):
+        raise ClapError(f"--conditions {text!r}: expected some of {', '.join(CONDITIONS)} (each once), "
+                                 "or none")
+    return chosen
+
+
 @app.command("demo")
 @cli_errors
 def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writes DIR/world, DIR/catalog, DIR/report."),
@@ -656,13 +669,16 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
          backbone: str = BackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
          front_size: Optional[str] = FrontSizeOpt, side_size: Optional[str] = SideSizeOpt,
          labeler: str = typer.Option("kinematic", "--labeler", help="Route labeler: kinematic (offline), or "
-                                     "claude (needs ANTHROPIC_API_KEY; the demo never spends money unasked).")) -> None:
-    """The whole pipeline: world, ingestion, frozen planner, labeling and partition, CLAP and every baseline,
-    evaluation report."""
+                                     "claude (needs ANTHROPIC_API_KEY; the demo never spends money unasked)."),
+         conditions: str = typer.Option("rain,dusk", "--conditions", help="Shifts for Table 3: the world's own "
+                                        "weather and the classical editor's (comma-separated; none: neither, and "
+                                        "the prompts are evaluated on clear frames only).")) -> None:
+    """The whole pipeline: world, ingestion, frozen planner, labeling and partition, augmentation, CLAP and every
+    baseline, evaluation report."""
     from clap.labeling.factory import LabelerSpec
     from clap.sim.presets import preset
 
-    chosen, seed_list = _methods(methods), _seeds(seeds)
+    chosen, seed_list, shifts = _methods(methods), _seeds(seeds), _demo_conditions(conditions)
     folder = _check_backbone(backbone, model_dir)
     _vlm_only(folder, front_size=front_size, side_size=side_size)
     budgets = {}
@@ -687,7 +703,7 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     out.print(f"world: preset {world}{tuned}")
     spec = LabelerSpec(labeler)
     run = demo_flow(str(workdir.resolve()), preset(preset_name), seed, methods=chosen, seeds=seed_list,
-                    labeler=spec, **budgets)
+                    labeler=spec, conditions=shifts, **budgets)
     for split, ing in run.ingests.items():
         c = ing.commit
         out.print(f"ingested {split}: {c.n_frames:,} frames, {c.n_samples:,} samples, {c.n_routes:,} routes, "
@@ -702,9 +718,10 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
         out.print(f"partition {spec.kind} against the oracle's: precision {pct(overall['precision'])}, recall "
                   f"{pct(overall['recall'])} of the challenging frames (`clap partition report` for each "
                   "roadblock; the prompts below train on the oracle's)")
-    a = run.augment.counts
-    out.print(f"augmented (classical editor; rain, dusk): {a.edited + a.cached:,} frame edits ({a.cached:,} cached), "
-              f"{a.rejected:,} rejected by the geometry gate; {a.seconds:.0f} s")
+    if run.augment is not None:
+        a = run.augment.counts
+        out.print(f"augmented (classical editor; {', '.join(shifts)}): {a.edited + a.cached:,} frame edits "
+                  f"({a.cached:,} cached), {a.rejected:,} rejected by the geometry gate; {a.seconds:.0f} s")
     out.print(f"prompt jobs: {len(run.clap.job_states)} ({run.clap.trained} trained)")
     print_means(run.means, world=world)
     out.print(f"world {run.world}; catalog {run.catalog}")

@@ -57,14 +57,15 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, quiet_prefect) -> N
         run = augment_flow(catalog, spec, settings, _csv(splits), chosen, labels)
         c = run.counts
         per = f"{c.edit_seconds / c.edited * 1000:.1f} ms" if c.edited else "-"
+        gate = f"{c.gate_seconds / c.edited * 1000:.1f} ms" if c.edited else "-"
         from clap.augment.store import current_rows
 
         rows = current_rows(Catalog(catalog), editor)
         kept, rejected = int((rows.status == "kept").sum()), int((rows.status == "rejected").sum())
         out.print(f"augmented ({editor}; {', '.join(settings.conditions)}; {', '.join(_csv(splits))}): "
                   f"{c.edited + c.cached:,} frame edits, {c.edited:,} edited, {c.cached:,} cached; this run's "
-                  f"edits: {c.rejected:,} rejected by the gate, {c.retried:,} retried; editor {per} per 4-camera "
-                  f"timestamp, stage {c.seconds:.1f} s; augmented_frames v{run.version}"
+                  f"edits: {c.rejected:,} rejected by the gate, {c.retried:,} retried; editor {per} and gate {gate} per "
+                  f"4-camera timestamp, stage {c.seconds:.1f} s; augmented_frames v{run.version}"
                   + ("" if run.committed else " (unchanged)")
                   + f": {kept:,} kept and {rejected:,} rejected edits of the {editor} editor")
 

@@ -40,13 +40,18 @@ class DemoRun:
     diagnostics: dict  # the frozen planner as a target (clap planner diagnose)
     labeling: LabelRun
     partition: dict  # the labeler partition against the oracle's (clap partition report --json)
-    augment: AugmentRun  # rain and dusk edits of the scenario roadblocks' trainval and test frames
+    augment: AugmentRun | None  # edits of the scenario roadblocks' trainval and test frames; None: no condition
     clap: ClapRun
     evaluation: str  # the report's Markdown file
     means: dict[str, dict[str, float]]  # method -> hard / normal / overall ADE, mean over seeds
 
 
-DEMO_VIEWS = ("clear", "rain/edited", "dusk/edited", "rain/world", "dusk/world")
+def demo_views(conditions: tuple[str, ...]) -> tuple[str, ...]:
+    """The views Table 3 reads: clear, then each condition as the editor made it, then as the world rendered it."""
+    return ("clear", *(f"{c}/{kind}" for kind in ("edited", "world") for c in conditions))
+
+
+DEMO_VIEWS = demo_views(("rain", "dusk"))
 
 
 @flow(name="demo", validate_parameters=False)
@@ -54,14 +59,18 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
               show_progress: bool | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
               seeds: tuple[int, ...] = (0,), clap_settings: ClapSettings = ClapSettings(),
               backbone: str = "reference", model_dir: str | None = None, vlm_settings=None,
-              labeler: LabelerSpec = LabelerSpec("kinematic")) -> DemoRun:
+              labeler: LabelerSpec = LabelerSpec("kinematic"),
+              conditions: tuple[str, ...] = ("rain", "dusk")) -> DemoRun:
     """``backbone``: the reference planner, pretrained here; or a frozen VLM (qwen2_5_vl, qwen3_vl) read from
     ``model_dir``, with its trajectory decoder trained here (``vlm_settings``: clap.planner.qwen_planner's).
     ``labeler``: the offline kinematic labeler unless a caller asks for Claude (a demo spends no money unasked);
-    its partition is built and compared with the oracle's, while the prompts train on the oracle's."""
+    its partition is built and compared with the oracle's, while the prompts train on the oracle's.
+    ``conditions``: the shifts of Table 3 (the world's own weather and the classical editor's); none skips both, and
+    the prompts are evaluated on the clear test frames only."""
     world = world_flow(preset, seed, str(Path(workdir) / "world"))
     # the world's own rain and dusk on the frames prompts are evaluated on: a shift no editor made (Table 3)
-    render_world_weather(world, ("rain", "dusk"), ("test",))
+    if conditions:
+        render_world_weather(world, conditions, ("test",))
     catalog = str(Path(workdir) / "catalog")
     geofence = str(Path(world) / "maps" / "roadblocks.geojson")
     ingests = {
@@ -82,10 +91,12 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
     # the classical editor on the roadblocks the prompts train on; clap_aug trains on the kept trainval edits and
     # Table 3 evaluates frozen and the augmentation pairs on the edited test frames too
     build_partition(catalog, oracle)
-    augment = augment_flow(catalog, EditorSpec("classical"), AugmentSettings(), ("trainval", "test"), None, "oracle",
-                           show_progress=show_progress)
+    augment = None
+    if conditions:
+        augment = augment_flow(catalog, EditorSpec("classical"), AugmentSettings(conditions=conditions),
+                               ("trainval", "test"), None, "oracle", show_progress=show_progress)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress,
-                     eval_views=DEMO_VIEWS)
+                     eval_views=demo_views(conditions))
     figure_method = "clap" if "clap" in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method,
                                    planner.backbone_hash)

@@ -110,8 +110,11 @@ def test_ingest_exits_non_zero_only_when_nothing_could_be_ingested(sample, tmp_p
 @pytest.mark.slow
 @pytest.mark.usefixtures("prefect_harness")
 def test_demo_runs_the_main_job(tmp_path):
-    result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick")
+    # rain alone keeps the test short; test_flow_demo runs both conditions
+    result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick",
+                    "--conditions", "rain")
     assert result.exit_code == 0, result.output
+    assert "augmented (classical editor; rain):" in result.output and "dusk" not in result.output
     assert "ingested test" in result.output and "roadblock probe" in result.output
     assert "clap_random_dir" in result.output and "report: " in result.output
     # the partition pipeline ran offline, and its partition was measured against the oracle's
@@ -123,6 +126,13 @@ def test_demo_runs_the_main_job(tmp_path):
     assert (tmp_path / "demo" / "report" / "report.md").exists()
     assert (tmp_path / "demo" / "catalog" / "tables" / "predictions").is_dir()
     assert (tmp_path / "demo" / "world" / "oracle" / "labels.parquet").exists()
+
+
+@pytest.mark.parametrize("conditions", ["snow", "rain,rain", ","])
+def test_demo_refuses_unknown_conditions_before_any_work(tmp_path, conditions):
+    result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--conditions", conditions)
+    assert result.exit_code == 1 and "expected some of rain, dusk" in " ".join(result.output.split())
+    assert not (tmp_path / "demo").exists()
 
 
 def test_world_generate_writes_a_world(tmp_path):

@@ -38,6 +38,7 @@ class StageCounts:
     rejected: int = 0  # failed the gate on every attempt (this run's edits only)
     retried: int = 0  # needed more than one attempt
     edit_seconds: float = 0.0  # inside the editor
+    gate_seconds: float = 0.0  # inside the geometry gate, the sources' side included
     seconds: float = 0.0  # the whole stage, decode, gate and writes included
 
     def __add__(self, other: "StageCounts") -> "StageCounts":
@@ -121,9 +122,12 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
                 rows.append({**{k: _plain(v) for k, v in old._asdict().items()}, **inherited, "edit_seconds": 0.0})
                 counts += StageCounts(cached=1)
                 continue
+            gate_seconds = 0.0
             if images is None:
                 images = [_decode(raw[c], paths[c]) for c in EDITED_CAMERAS]
+                t0 = time.perf_counter()
                 refs = [reference(i, settings.gate) for i in images]  # once for every condition and retry
+                gate_seconds += time.perf_counter() - t0
             seconds, attempt = 0.0, 0
             for attempt in range(settings.retries + 1):
                 preset = draw_preset(condition, src.token, settings.seed, attempt)
@@ -133,7 +137,9 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
                 if len(edited) != len(images) or any(e.shape != i.shape for e, i in zip(edited, images)):
                     raise ClapError(f"editor {editor.name} returned {[e.shape for e in edited]} for frame "
                                     f"{src.token}; expected the source sizes {[i.shape for i in images]}")
+                t0 = time.perf_counter()
                 scores = [check_against(r, e, settings.gate) for r, e in zip(refs, edited)]
+                gate_seconds += time.perf_counter() - t0
                 if all(s.passed for s in scores):
                     break
             kept = all(s.passed for s in scores)
@@ -150,7 +156,8 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
                 "gate_reason": "" if kept else reason, "edit_root": root, **rel,
                 **{f"source_{c}": getattr(src, c) for c in EDITED_CAMERAS}, "edit_seconds": seconds,
             })
-            counts += StageCounts(edited=1, rejected=int(not kept), retried=int(attempt > 0), edit_seconds=seconds)
+            counts += StageCounts(edited=1, rejected=int(not kept), retried=int(attempt > 0), edit_seconds=seconds,
+                                  gate_seconds=gate_seconds)
         if advance is not None:
             advance(1)
     return rows, StageCounts(**{**asdict(counts), "seconds": time.perf_counter() - t_start})
