@@ -92,9 +92,12 @@ def test_a_missing_or_wrong_model_folder_is_one_line(run, tmp_path):
 
 def test_the_demo_runs_on_a_vlm_folder(tmp_path):
     model_dir = write_tiny_vlm("qwen2_5_vl", tmp_path / "model")
+    # no rain or dusk: the shifted views load through the same path for every backbone (test_flow_demo runs them)
     result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--quick", "--methods", "frozen,clap",
-                    "--backbone", "qwen2_5_vl", "--model-dir", model_dir, *SIZES)
+                    "--backbone", "qwen2_5_vl", "--model-dir", model_dir, *SIZES, "--conditions", "none")
     assert result.exit_code == 0, result.output
+    assert "augmented (" not in result.output and not (tmp_path / "demo" / "catalog" / "augmented").exists()
+    assert "## Table 3" not in (tmp_path / "demo" / "report" / "report.md").read_text()
     # the diagnostics run on the VLM too; its weights are never trained, so there is no fine-tuned bound
     assert "roadblock probe" in result.output and "not measured" in result.output
     cat = Catalog(tmp_path / "demo" / "catalog")
