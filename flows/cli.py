@@ -91,6 +91,12 @@ def _quiet_prefect() -> None:
     if not _state["debug"]:
         os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
         os.environ.setdefault("PREFECT_LOGGING_LOGGERS_PREFECT_LEVEL", "WARNING")
+    from flows.prefect_server import use_server
+
+    server = use_server()
+    if server is not None and not server.reused:
+        err.print(f"started a Prefect server for this and later commands: {server.ui} (pid {server.pid}; "
+                  "`clap server stop` ends it)", highlight=False, soft_wrap=True)
 
 
 # ------------------------------------------------------------------ catalog
@@ -735,6 +741,10 @@ _register_labeling(app, out, cli_errors, CatalogOpt, _planner, _quiet_prefect)
 from flows.cli_augment import register as _register_augment  # noqa: E402
 
 _register_augment(app, out, cli_errors, CatalogOpt, _quiet_prefect)
+
+from flows.cli_server import register as _register_server  # noqa: E402
+
+_register_server(app, out, cli_errors)
 
 
 def main() -> None:

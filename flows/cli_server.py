@@ -1,0 +1,43 @@
+"""``clap server``: the Prefect server the commands share (flows/prefect_server.py)."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer, out, cli_errors) -> None:
+    server_app = typer.Typer(help="The Prefect server every clap command shares (started by the first one).",
+                             no_args_is_help=True)
+    app.add_typer(server_app, name="server")
+
+    @server_app.command("status")
+    @cli_errors
+    def status() -> None:
+        """Whether a server is running under this PREFECT_HOME, and where."""
+        from flows.prefect_server import find_server, prefect_home, server_mode
+
+        info = find_server()
+        if info is None:
+            out.print(f"no clap Prefect server under {prefect_home()} (mode {server_mode()}); the next command that "
+                      "runs a flow starts one")
+            return
+        out.print(f"running: {info.ui} (API {info.url}), pid {info.pid}, since {info.started}; log {info.log}")
+
+    @server_app.command("start")
+    @cli_errors
+    def start() -> None:
+        """Start the shared server now (or find the running one)."""
+        from flows.prefect_server import ensure_server
+
+        info = ensure_server()
+        out.print(f"{'already running' if info.reused else 'started'}: {info.ui}, pid {info.pid}; log {info.log}")
+
+    @server_app.command("stop")
+    @cli_errors
+    def stop() -> None:
+        """Stop the shared server; later commands start a new one."""
+        from flows.prefect_server import prefect_home, stop_server
+
+        info = stop_server()
+        out.print(f"stopped the server at {info.ui} (pid {info.pid})" if info is not None
+                  else f"no clap Prefect server was running under {prefect_home()}")

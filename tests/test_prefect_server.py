@@ -1,0 +1,103 @@
+"""One Prefect server shared by every clap command (flows/prefect_server.py): a real ``prefect server start`` on
+loopback, started by the first command, found again by the next, shared by commands started together, stopped by
+``clap server stop``; and the ephemeral path left as it was."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from clap.errors import ClapError
+from flows import prefect_server
+from flows.prefect_server import STATE_FILE, find_server, healthy, server_mode
+
+
+def clap(args, home, timeout=300, **extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "CLAP_PREFECT_SERVER")}
+    env.update(PREFECT_HOME=str(home), **extra)
+    return subprocess.run([sys.executable, "-m", "flows.cli", *map(str, args)], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_the_mode_is_checked(monkeypatch):
+    monkeypatch.setenv("CLAP_PREFECT_SERVER", "shared")
+    with pytest.raises(ClapError, match="expected one of reuse, ephemeral"):
+        server_mode()
+    monkeypatch.delenv("CLAP_PREFECT_SERVER")
+    assert server_mode() == "reuse"
+
+
+def test_no_damaged_or_dead_record_counts_as_a_server(tmp_path):
+    assert find_server(tmp_path) is None
+    (tmp_path / STATE_FILE).write_text("{not json")
+    assert find_server(tmp_path) is None
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / STATE_FILE).write_text(json.dumps({"url": "http://127.0.0.1:9/api", "pid": dead.pid, "log": "x",
+                                                   "started": "2026-01-01T00:00:00+00:00"}))
+    assert find_server(tmp_path) is None
+    assert not healthy("http://127.0.0.1:9/api", timeout_s=0.5)
+
+
+def test_an_api_url_already_set_or_the_ephemeral_mode_is_left_alone(monkeypatch, tmp_path):
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
+    monkeypatch.setattr(prefect_server, "ensure_server", lambda *a: pytest.fail("no server may be started"))
+    monkeypatch.setenv("CLAP_PREFECT_SERVER", "ephemeral")
+    assert prefect_server.use_server() is None and "PREFECT_API_URL" not in os.environ
+    monkeypatch.setenv("CLAP_PREFECT_SERVER", "reuse")
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:4200/api")
+    assert prefect_server.use_server() is None and os.environ["PREFECT_API_URL"] == "http://127.0.0.1:4200/api"
+
+
+@pytest.mark.slow
+def test_commands_share_one_server_that_outlives_them_until_stopped(sample, tmp_path):
+    home = tmp_path / "prefect"
+    try:
+        # two commands started together: one starts the server, the other waits on the lock and finds it
+        starts = [subprocess.Popen([sys.executable, "-m", "flows.cli", "server", "start"], text=True,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                   env={**{k: v for k, v in os.environ.items()
+                                           if k not in ("PREFECT_API_URL", "CLAP_PREFECT_SERVER")},
+                                        "PREFECT_HOME": str(home)}) for _ in range(2)]
+        outputs = sorted(p.communicate(timeout=300)[0] for p in starts)
+        assert all(p.returncode == 0 for p in starts), outputs
+        assert outputs[0].startswith("already running") and outputs[1].startswith("started"), outputs
+        record = json.loads((home / STATE_FILE).read_text())
+        assert f"pid {record['pid']}" in outputs[0] and f"pid {record['pid']}" in outputs[1]
+
+        ingest = ["ingest", "--navsim-root", sample.root, "--split", sample.split, "--roadblocks", sample.geofence,
+                  "--catalog", tmp_path / "cat"]
+        first = clap(ingest, home)
+        assert first.returncode == 0, first.stdout + first.stderr
+        assert "3 logs (0 cached, 3 read)" in first.stdout and "started a Prefect server" not in first.stderr
+        t0 = time.perf_counter()
+        again = clap(ingest, home)
+        took = time.perf_counter() - t0
+        assert again.returncode == 0 and "3 cached" in again.stdout, again.stdout + again.stderr
+        # the runs went to the shared server's database, not to an ephemeral one
+        assert json.loads((home / STATE_FILE).read_text())["pid"] == record["pid"]
+        status = clap(["server", "status"], home)
+        assert status.returncode == 0 and f"pid {record['pid']}" in status.stdout
+        print(f"no-op ingest rerun against the shared server: {took:.1f} s")  # a figure, never an assertion
+    finally:
+        stopped = clap(["server", "stop"], home)
+    assert stopped.returncode == 0 and "stopped the server" in stopped.stdout, stopped.stdout + stopped.stderr
+    assert not (home / STATE_FILE).exists() and find_server(home) is None
+    with pytest.raises(ProcessLookupError):
+        os.kill(record["pid"], 0)
+
+
+@pytest.mark.slow
+def test_a_failing_server_is_one_clear_line(sample, tmp_path):
+    """A server that cannot start (here: its database is unreachable) fails the command with the server's words."""
+    home = tmp_path / "prefect"
+    result = clap(["ingest", "--navsim-root", sample.root, "--split", sample.split, "--catalog", tmp_path / "c"],
+                  home, PREFECT_SERVER_DATABASE_CONNECTION_URL="postgresql+asyncpg://nobody@127.0.0.1:9/none")
+    assert result.returncode == 1
+    assert "the Prefect server exited" in result.stderr or "did not answer" in result.stderr, result.stderr
+    assert "CLAP_PREFECT_SERVER=ephemeral" in result.stderr and len(result.stderr.strip().splitlines()) == 1
