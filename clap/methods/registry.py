@@ -22,7 +22,7 @@ from typing import Literal
 
 from clap.errors import ClapError
 from clap.methods.settings import AdapterSettings, ClapSettings, GateSettings, MixtureSettings, SettingsError
-from clap.planner.backbone import Capability
+from clap.planner.capability import Capability
 
 # The training recipes (clap/train/recipes.py): the paper's two stages, its two ablations, the soft prompt, and a
 # low-rank adapter of the planner's attention in place of any prompt (clap/train/adapter.py)
