@@ -385,3 +385,37 @@ datasets:
       - {name: eval_partition_source, type: string, nullable: false, doc: "the partition source whose held-out labels define the subsets"}
       - {name: view, type: string, nullable: false, doc: "the pixels the held-out frames were seen in: clear, <condition>/edited (an editor's kept edits), <condition>/world (the world's own renders)"}
       - {name: prompts_path, type: string, nullable: true, doc: "null for methods without trained prompts (frozen, notice)"}
+
+  prompt_registry:
+    kind: table
+    description: Every promotion decision and rollback of a roadblock's prompt pair, appended in order; replaying them gives the pair each roadblock and backbone uses now (clap prompts current).
+    producer: tasks.promote (clap.promote.registry.record)
+    partition_by: []
+    columns:
+      - {name: sequence, type: int64, nullable: false, doc: "order of the decisions, over the whole table"}
+      - {name: decided_at, type: string, nullable: false, doc: "UTC, ISO 8601"}
+      - {name: roadblock_id, type: string, nullable: false}
+      - {name: backbone_hash, type: string, nullable: false}
+      - {name: action, type: string, nullable: false, doc: "promote or rollback"}
+      - {name: outcome, type: string, nullable: false, doc: "promoted (the candidate is now current), kept (the current pair stays), rolled_back (back to the pair before)"}
+      - {name: reason, type: string, nullable: false, doc: "the rule's verdict in words, with its numbers"}
+      - {name: candidate_path, type: string, nullable: true, doc: "the pair judged (promote) or put back (rollback): current after the row unless it was kept; null: the frozen planner"}
+      - {name: candidate_method, type: string, nullable: false}
+      - {name: candidate_seed, type: int64, nullable: true}
+      - {name: candidate_layer, type: int64, nullable: true}
+      - {name: incumbent_path, type: string, nullable: true, doc: "the pair current before this decision; null: the frozen planner"}
+      - {name: incumbent_method, type: string, nullable: false}
+      - {name: incumbent_seed, type: int64, nullable: true}
+      - {name: incumbent_layer, type: int64, nullable: true}
+      - {name: protocol, type: string, nullable: true, doc: "the candidate's protocol, whose held-out frames judged it (null for a rollback)"}
+      - {name: split, type: string, nullable: true, doc: "the split of those held-out frames: test, or val (the held-out traversal)"}
+      - {name: partition_version, type: int64, nullable: true}
+      - {name: partition_source, type: string, nullable: true}
+      - {name: candidate_hard_ade, type: float64, nullable: true}
+      - {name: incumbent_hard_ade, type: float64, nullable: true}
+      - {name: candidate_normal_ade, type: float64, nullable: true}
+      - {name: incumbent_normal_ade, type: float64, nullable: true}
+      - {name: n_hard, type: int64, nullable: true}
+      - {name: n_normal, type: int64, nullable: true}
+      - {name: min_gain, type: float64, nullable: true}
+      - {name: normal_tolerance, type: float64, nullable: true}

@@ -213,3 +213,57 @@ def test_a_gated_job_stores_its_gate_and_reports_what_it_gated(demo_dir):
     ungated = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), FAST_CLAP,
                       run.clap.partition_version, run.clap.validation_version, [rb], {})
     assert not {"hard_gated_on", "normal_gated_on"} & {r.subset for r in ungated.rows}
+
+
+def test_promotion_scores_pairs_as_the_evaluation_did_and_rollback_restores_the_frozen_planner(demo_dir, tmp_path):
+    """The real scorer on the demo's trained pairs through `clap prompts promote`: its held-out numbers are the
+    evaluation table's, the rule decides per roadblock, and every command of the registry works on the result."""
+    import shutil
+
+    from flows.cli import app
+
+    workdir, _ = demo_dir
+    catalog = tmp_path / "catalog"
+    shutil.copytree(workdir / "catalog", catalog)  # the module's catalog stays as the other tests expect it
+    invoke = lambda *a: CliRunner().invoke(app, [str(x) for x in a])  # noqa: E731
+    dry = invoke("prompts", "promote", "--catalog", catalog, "--method", "clap", "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    assert "dry run: nothing recorded" in dry.output and Catalog(catalog).version("prompt_registry") is None
+
+    done = invoke("prompts", "promote", "--catalog", catalog, "--method", "clap", "--normal-tolerance", "1.0")
+    assert done.exit_code == 0, done.output
+    assert "prompt_registry v0" in done.output
+    cat = Catalog(catalog)
+    rows = cat.read_table("prompt_registry").to_pandas()
+    ev = cat.read_table("evaluation").to_pandas()
+    ev = ev[(ev.split == "test") & (ev.view == "clear") & (ev.partition_source == "oracle")
+            & (ev.eval_partition_source == "oracle")]
+    assert set(rows.roadblock_id) == set(ev[ev.method == "clap"].roadblock_id)
+    for r in rows.itertuples():
+        for who, method, seed in (("candidate", "clap", 0), ("incumbent", "frozen", 0)):
+            for subset in ("hard", "normal"):
+                want = ev[(ev.method == method) & (ev.seed == seed) & (ev.roadblock_id == r.roadblock_id)
+                          & (ev.subset == subset)]
+                if len(want):
+                    assert getattr(r, f"{who}_{subset}_ade") == pytest.approx(float(want.ade.iloc[0]), rel=1e-5)
+        better = r.candidate_hard_ade < r.incumbent_hard_ade
+        assert r.outcome == ("promoted" if better else "kept"), r.reason
+    promoted = rows[rows.outcome == "promoted"].roadblock_id.tolist()
+    assert promoted, "the tiny demo's clap beat frozen nowhere: the test needs one promotion to roll back"
+
+    current = invoke("prompts", "current", "--catalog", catalog, "--json")
+    assert current.exit_code == 0, current.output
+    shown = {r["roadblock_id"]: r for r in json.loads(current.output)}
+    assert all(shown[rb]["method"] == "clap" for rb in promoted)
+    again = invoke("prompts", "promote", "--catalog", catalog, "--method", "clap", "--normal-tolerance", "1.0",
+                   "--roadblocks", promoted[0])
+    assert again.exit_code == 0 and "nothing to decide" in again.output, again.output
+
+    back = invoke("prompts", "rollback", "--catalog", catalog, "--roadblock", promoted[0])
+    assert back.exit_code == 0 and "to frozen" in back.output, back.output
+    current = json.loads(invoke("prompts", "current", "--catalog", catalog, "--json").output)
+    assert {r["roadblock_id"]: r["method"] for r in current}[promoted[0]] == "frozen"
+    history = invoke("prompts", "history", "--catalog", catalog, "--roadblock", promoted[0])
+    assert history.exit_code == 0 and "rolled_back" in history.output and "promoted" in history.output
+    refused = invoke("prompts", "rollback", "--catalog", catalog, "--roadblock", promoted[0])
+    assert refused.exit_code == 1 and "nothing to roll back" in refused.output

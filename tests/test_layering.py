@@ -43,6 +43,7 @@ LAYERS = (
     ("clap.methods", "clap.prompting"),
     ("clap.train", "clap.evaluate"),
     ("clap.jobs",),
+    ("clap.promote",),  # scores trained pairs on held-out frames and records which one each roadblock uses
 )
 DATA_PACKAGES = ("data_catalog", "prompts")  # declarations and prompt text any layer may read
 
