@@ -16,10 +16,17 @@ def register(app: typer.Typer, out, cli_errors) -> None:
         """Whether a server is running under this PREFECT_HOME, and where."""
         from flows.prefect_server import find_server, prefect_home, server_mode
 
+        import os
+
         info = find_server()
         if info is None:
-            out.print(f"no clap Prefect server under {prefect_home()} (mode {server_mode()}); the next command that "
-                      "runs a flow starts one")
+            if os.environ.get("PREFECT_API_URL"):
+                then = f"commands use PREFECT_API_URL={os.environ['PREFECT_API_URL']}"
+            elif server_mode() == "ephemeral":
+                then = "CLAP_PREFECT_SERVER=ephemeral: each command runs Prefect's own API inside it"
+            else:
+                then = "the next command that runs a flow starts one"
+            out.print(f"no clap Prefect server under {prefect_home()}; {then}")
             return
         out.print(f"running: {info.ui} (API {info.url}), pid {info.pid}, since {info.started}; log {info.log}")
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from clap.errors import ClapError
 
 MODES = ("reuse", "ephemeral")
+_DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
 STATE_FILE = "clap-server.json"
 START_TIMEOUT_S = 180.0  # a first start migrates a fresh SQLite database: 30-35 s measured on the 2-core VM
 
@@ -61,21 +62,36 @@ def server_mode() -> str:
 
 def healthy(url: str, timeout_s: float = 2.0) -> bool:
     """Whether the API at ``url`` answers its health check."""
-    try:
-        with urllib.request.urlopen(f"{url}/health", timeout=timeout_s) as response:
+    try:  # straight to loopback: an http_proxy in the environment must not see it
+        with _DIRECT.open(f"{url}/health", timeout=timeout_s) as response:
             return response.status == 200
     except (urllib.error.URLError, OSError, ValueError):
         return False
 
 
 def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie does not)."""
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, PermissionError):  # gone, or someone else's process: not ours to use
         return False
-    except PermissionError:  # someone else's process: not ours to use
+    stat = Path(f"/proc/{pid}/stat")
+    try:
+        return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return not stat.parent.parent.is_dir()  # no /proc (macOS): signal 0 is all there is
+
+
+def _is_prefect_server(pid: int) -> bool:
+    """Whether ``pid`` is a ``prefect server start`` process: a recorded pid the system reused for something else
+    is neither used nor killed."""
+    if not _alive(pid):
         return False
-    return True
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except FileNotFoundError:
+        return not Path("/proc").is_dir()
+    return b"prefect" in cmdline and b"server" in cmdline and b"start" in cmdline
 
 
 def _read_state(home: Path) -> ServerInfo | None:
@@ -89,12 +105,18 @@ def _read_state(home: Path) -> ServerInfo | None:
         return None  # a damaged state file: treated as no server; the next start rewrites it
 
 
-def find_server(home: Path | None = None) -> ServerInfo | None:
-    """The server a previous command started under ``home``, if it is still alive and healthy."""
+def find_server(home: Path | None = None, patience_s: float = 0.0) -> ServerInfo | None:
+    """The server a previous command started under ``home``, if it is still alive and healthy; a live one that does
+    not answer yet (busy, or still starting) is given ``patience_s`` seconds."""
     home = home or prefect_home()
     info = _read_state(home)
-    if info is None or not _alive(info.pid) or not healthy(info.url):
+    if info is None or not _is_prefect_server(info.pid):
         return None
+    deadline = time.monotonic() + patience_s
+    while not healthy(info.url):
+        if time.monotonic() >= deadline or not _alive(info.pid):
+            return None
+        time.sleep(0.5)
     return ServerInfo(info.url, info.pid, info.log, info.started, reused=True)
 
 
@@ -133,21 +155,25 @@ def start_server(home: Path | None = None, timeout_s: float = START_TIMEOUT_S) -
     log = home / "clap-server.log"
     env = {**os.environ, "PREFECT_HOME": str(home)}
     env.pop("PREFECT_API_URL", None)
-    with open(log, "ab") as out:
+    with open(log, "wb") as out:  # this start's output only: an error quotes its own lines
         proc = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
                                  "--port", str(port), "--analytics-off"],
                                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
     deadline = time.monotonic() + timeout_s
-    while not healthy(url, timeout_s=1.0):
-        if proc.poll() is not None:
-            raise ClapError(f"the Prefect server exited with code {proc.returncode} before answering at {url}: "
-                            f"{_tail(log)} (log {log}); set CLAP_PREFECT_SERVER=ephemeral to run without one")
-        if time.monotonic() > deadline:
-            _terminate(proc.pid)
-            raise ClapError(f"the Prefect server did not answer at {url} within {timeout_s:.0f} s: {_tail(log)} "
-                            f"(log {log}); set CLAP_PREFECT_SERVER=ephemeral to run without one")
-        time.sleep(0.25)
+    try:
+        while not healthy(url, timeout_s=1.0):
+            if proc.poll() is not None:
+                raise ClapError(f"the Prefect server exited with code {proc.returncode} before answering at {url}: "
+                                f"{_tail(log)} (log {log}); set CLAP_PREFECT_SERVER=ephemeral to run without one")
+            if time.monotonic() > deadline:
+                raise ClapError(f"the Prefect server did not answer at {url} within {timeout_s:.0f} s: "
+                                f"{_tail(log)} (log {log}); set CLAP_PREFECT_SERVER=ephemeral to run without one")
+            time.sleep(0.25)
+    except BaseException:
+        # its own session never sees this command's Ctrl-C, and it is not recorded yet: stop it here
+        _terminate(proc.pid)
+        raise
     info = ServerInfo(url, proc.pid, str(log), datetime.now(timezone.utc).isoformat(timespec="seconds"))
     state = home / STATE_FILE
     tmp = state.with_suffix(".tmp")
@@ -160,12 +186,18 @@ def ensure_server(home: Path | None = None) -> ServerInfo:
     """The running server under ``home``, or a new one (under a lock: commands started together share one)."""
     home = home or prefect_home()
     with _locked(home):
-        return find_server(home) or start_server(home)
+        found = find_server(home, patience_s=30.0)
+        if found is not None:
+            return found
+        stale = _read_state(home)
+        if stale is not None and _is_prefect_server(stale.pid):
+            _terminate(stale.pid)  # alive but not answering: two servers must not share one database
+        return start_server(home)
 
 
 def _terminate(pid: int, wait_s: float = 15.0) -> None:
     try:
-        os.killpg(pid, signal.SIGTERM)  # the server and its uvicorn child: it runs as its own process group
+        os.killpg(pid, signal.SIGTERM)  # the server's whole process group: it was started as its own session
     except (ProcessLookupError, PermissionError):
         return
     deadline = time.monotonic() + wait_s
@@ -187,7 +219,7 @@ def stop_server(home: Path | None = None) -> ServerInfo | None:
     home = home or prefect_home()
     with _locked(home):
         info = _read_state(home)
-        running = info is not None and _alive(info.pid)
+        running = info is not None and _is_prefect_server(info.pid)
         if running:
             _terminate(info.pid)
         (home / STATE_FILE).unlink(missing_ok=True)

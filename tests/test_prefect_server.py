@@ -8,13 +8,17 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
+import urllib.request
+from http.server import BaseHTTPRequestHandler, HTTPServer
+from pathlib import Path
 
 import pytest
 
 from clap.errors import ClapError
 from flows import prefect_server
-from flows.prefect_server import STATE_FILE, find_server, healthy, server_mode
+from flows.prefect_server import STATE_FILE, find_server, healthy, server_mode, stop_server
 
 
 def clap(args, home, timeout=300, **extra):
@@ -32,15 +36,54 @@ def test_the_mode_is_checked(monkeypatch):
     assert server_mode() == "reuse"
 
 
-def test_no_damaged_or_dead_record_counts_as_a_server(tmp_path):
-    assert find_server(tmp_path) is None
-    (tmp_path / STATE_FILE).write_text("{not json")
-    assert find_server(tmp_path) is None
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    (tmp_path / STATE_FILE).write_text(json.dumps({"url": "http://127.0.0.1:9/api", "pid": dead.pid, "log": "x",
-                                                   "started": "2026-01-01T00:00:00+00:00"}))
-    assert find_server(tmp_path) is None
+def _record(home, url, pid):
+    (home / STATE_FILE).write_text(json.dumps({"url": url, "pid": pid, "log": "x",
+                                               "started": "2026-01-01T00:00:00+00:00"}))
+
+
+def test_only_a_live_prefect_server_counts_and_only_it_is_stopped(tmp_path):
+    """A real /health answers on loopback throughout, so only the process checks can refuse a record: a damaged
+    file, a dead pid, a zombie, and a live process that is not a Prefect server (a pid the system reused), which
+    must not be killed either."""
+    class Health(BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.end_headers()
+            self.wfile.write(b"true")
+
+        def log_message(self, *args):
+            pass
+
+    httpd = HTTPServer(("127.0.0.1", 0), Health)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{httpd.server_port}/api"
+    try:
+        assert healthy(url) and find_server(tmp_path) is None
+        (tmp_path / STATE_FILE).write_text("{not json")
+        assert find_server(tmp_path) is None
+        dead = subprocess.Popen([sys.executable, "-c", "pass"])
+        dead.wait()
+        _record(tmp_path, url, dead.pid)
+        assert find_server(tmp_path) is None
+        zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+        stat = Path(f"/proc/{zombie.pid}/stat")
+        for _ in range(200):  # exited but not reaped: signal 0 still reaches it
+            if stat.read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                break
+            time.sleep(0.05)
+        assert not prefect_server._alive(zombie.pid)
+        zombie.wait()
+        other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+        try:
+            _record(tmp_path, url, other.pid)
+            assert find_server(tmp_path) is None
+            assert stop_server(tmp_path) is None and other.poll() is None
+        finally:
+            other.kill()
+            other.wait()
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
     assert not healthy("http://127.0.0.1:9/api", timeout_s=0.5)
 
 
@@ -79,8 +122,13 @@ def test_commands_share_one_server_that_outlives_them_until_stopped(sample, tmp_
         again = clap(ingest, home)
         took = time.perf_counter() - t0
         assert again.returncode == 0 and "3 cached" in again.stdout, again.stdout + again.stderr
-        # the runs went to the shared server's database, not to an ephemeral one
+        # the runs went to the shared server's database, not to an ephemeral one: it holds both ingest runs
         assert json.loads((home / STATE_FILE).read_text())["pid"] == record["pid"]
+        request = urllib.request.Request(f"{record['url']}/flow_runs/filter", data=b"{}", method="POST",
+                                         headers={"Content-Type": "application/json"})
+        with urllib.request.build_opener(urllib.request.ProxyHandler({})).open(request, timeout=10) as response:
+            runs = [r for r in json.loads(response.read()) if r["state_type"] == "COMPLETED"]
+        assert len(runs) >= 2, runs
         status = clap(["server", "status"], home)
         assert status.returncode == 0 and f"pid {record['pid']}" in status.stdout
         print(f"no-op ingest rerun against the shared server: {took:.1f} s")  # a figure, never an assertion
@@ -88,8 +136,7 @@ def test_commands_share_one_server_that_outlives_them_until_stopped(sample, tmp_
         stopped = clap(["server", "stop"], home)
     assert stopped.returncode == 0 and "stopped the server" in stopped.stdout, stopped.stdout + stopped.stderr
     assert not (home / STATE_FILE).exists() and find_server(home) is None
-    with pytest.raises(ProcessLookupError):
-        os.kill(record["pid"], 0)
+    assert not prefect_server._alive(record["pid"])  # gone, or a zombie its new parent has yet to reap
 
 
 @pytest.mark.slow
