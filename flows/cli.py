@@ -685,6 +685,13 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     from clap.sim.presets import preset
 
     chosen, seed_list, shifts = _methods(methods), _seeds(seeds), _demo_conditions(conditions)
+    from clap.methods.registry import METHODS
+
+    for m in chosen:  # an augmentation method must not quietly train on fewer edits than its name says
+        missing = [c for c in METHODS[m].changes.get("train_conditions", ()) if c not in shifts]
+        if missing:
+            raise ClapError(f"method {m} trains on {', '.join(missing)} edits, which --conditions "
+                            f"{conditions!r} leaves out; add them, or drop {m}")
     folder = _check_backbone(backbone, model_dir)
     _vlm_only(folder, front_size=front_size, side_size=side_size)
     budgets = {}

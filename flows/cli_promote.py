@@ -90,8 +90,10 @@ def register(prompts_app: typer.Typer, out, cli_errors, CatalogOpt, planner_of, 
         from clap.promote.registry import current_rows
 
         rows = current_rows(Catalog(catalog), backbone_hash)
-        if as_json:
-            print(json.dumps(rows.to_dict(orient="records"), default=str, indent=1))
+        if as_json:  # strict JSON: pandas' NaN (a frozen roadblock's seed, path, score) becomes null
+            records = [{k: (None if isinstance(v, float) and v != v else v) for k, v in r.items()}
+                       for r in rows.astype(object).to_dict(orient="records")]
+            print(json.dumps(records, default=str, indent=1, allow_nan=False))
             return
         if rows.empty:
             out.print("no promotion recorded yet: every roadblock runs the frozen planner")

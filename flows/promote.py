@@ -23,11 +23,11 @@ class PromotionRun:
 def promote_flow(catalog_root: str, planner: PlannerRef, method: str, seed: int = 0, protocol: EvalProtocol = "test",
                  source: str = "oracle", rule: PromotionRule = PromotionRule(),
                  roadblocks: tuple[str, ...] | None = None, dry_run: bool = False) -> PromotionRun:
-    decisions = decide_promotions(catalog_root, planner, method, seed, protocol, source, rule, roadblocks)
-    return PromotionRun(decisions, None if dry_run else record_decisions(catalog_root, decisions))
+    plan = decide_promotions(catalog_root, planner, method, seed, protocol, source, rule, roadblocks)
+    return PromotionRun(plan.decisions, None if dry_run else record_decisions(catalog_root, plan))
 
 
 @flow(name="rollback", validate_parameters=False)
 def rollback_flow(catalog_root: str, backbone_hash: str, roadblock_id: str) -> PromotionRun:
-    decision = decide_rollback(catalog_root, backbone_hash, roadblock_id)
-    return PromotionRun([decision], record_decisions(catalog_root, [decision]))
+    plan = decide_rollback(catalog_root, backbone_hash, roadblock_id)
+    return PromotionRun(plan.decisions, record_decisions(catalog_root, plan))

@@ -35,8 +35,8 @@ def features(model, data, layer: int, batch: int = 64) -> tuple[np.ndarray, np.n
         for start in range(0, len(data), batch):
             idx = np.arange(start, min(start + batch, len(data)))
             o = model.run(model.embed(model.inputs(data, idx)), layer=layer)
-            out_r.append(o.readout.float().numpy())
-            out_v.append(o.visual.float().numpy())
+            out_r.append(o.readout.float().cpu().numpy())
+            out_v.append(o.visual.float().cpu().numpy())
     return np.concatenate(out_r), np.concatenate(out_v)
 
 
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     from clap.methods.settings import ClapSettings
     from clap.partition.frames import load_frames, read_partition, roadblocks_of
     from clap.planner.artifacts import latest_planner
-    from clap.planner.data import ImageView
+    from clap.planner.data import ImageView, NoImagesError
     from clap.planner.factory import load_backbone
     from clap.sim.weather import render_weather
     from flows.clap import clap_flow
@@ -102,7 +102,12 @@ def main(argv: list[str] | None = None) -> None:
     for rb in roadblocks_of(read_partition(cat, pv)):
         per_view = {}
         for label in VIEWS:
-            frames = load_frames(cat, model.cameras, pv, [rb], "eval", "validation", vv, view=ImageView.parse(label))
+            try:
+                frames = load_frames(cat, model.cameras, pv, [rb], "eval", "validation", vv,
+                                     view=ImageView.parse(label))
+            except NoImagesError:  # every edit of this roadblock's held-out frames rejected: no pairs to compare
+                per_view[label] = {}
+                continue
             r, v = features(model, frames.data, layer)
             per_view[label] = {t: (r[i], v[i], bool(frames.challenging[i])) for i, t in enumerate(frames.data.tokens)}
         for condition in ("rain", "dusk"):

@@ -193,6 +193,32 @@ def test_one_reference_judges_every_edit_of_its_source_as_a_fresh_check_would(im
             check_against(ref, image[:-2])
 
 
+# The scores the gate of commit 1f3c8c4 gave (before a source's side was shared by its edits), for CAM_F0 of FRAME:
+# (corner shift px, worst tile recall, matches, inliers). The shared reference must reproduce them exactly; a change
+# of OpenCV may move the floats in their last digits, never the integers.
+GOLDEN = {
+    "128x72": {"rain": (0.04440189601920469, 0.6739130434782609, 549, 484),
+               "dusk": (0.062270271294931956, 0.9130434782608695, 385, 310),
+               "shift": (6.006301361914075, 0.0, 872, 862), "blank": (0.00800880304839956, 0.0, 452, 396)},
+    "1920x1080": {"rain": (0.15375843312642823, 1.0, 447, 307), "dusk": (0.32953006313482797, 0.9931640625, 439, 263),
+                  "shift": (6.383094265856145, 0.0, 669, 514), "blank": (0.019937820802237567, 0.0, 665, 627)},
+}
+
+
+@pytest.mark.parametrize("size", sorted(GOLDEN))
+def test_the_shared_reference_scores_as_the_gate_did_before_it(size):
+    image = world_cameras(*map(int, size.split("x")), *FRAME)["CAM_F0"]
+    editor = ClassicalEditor()
+    edits = {c: editor.edit([image], draw_preset(c, "frame-0", SEED, 0), [1])[0] for c in ("rain", "dusk")}
+    edits.update(shift=shifted(image, 6.0), blank=blanked(image))
+    ref = reference(image)
+    for name, (shift, recall, matches, inliers) in GOLDEN[size].items():
+        got = check_against(ref, edits[name])
+        assert (got.n_matches, got.n_inliers) == (matches, inliers), name
+        assert got.corner_shift_px == pytest.approx(shift, rel=1e-6) and got.min_tile_edge_recall == pytest.approx(
+            recall, rel=1e-6), name
+
+
 def test_bad_input_and_bad_settings_are_refused(images):
     with pytest.raises(ValueError, match="source's size"):
         check_geometry(images[0], images[0][:-2])

@@ -135,6 +135,13 @@ def test_demo_refuses_unknown_conditions_before_any_work(tmp_path, conditions):
     assert not (tmp_path / "demo").exists()
 
 
+def test_demo_refuses_an_augmentation_method_without_its_conditions(tmp_path):
+    result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--methods", "frozen,clap_aug",
+                    "--conditions", "rain")
+    assert result.exit_code == 1 and "method clap_aug trains on dusk edits" in " ".join(result.output.split())
+    assert not (tmp_path / "demo").exists()
+
+
 def test_world_generate_writes_a_world(tmp_path):
     result = invoke("world", "generate", "--preset", "tiny", "--seed", 2, "--out", tmp_path / "w")
     assert result.exit_code == 0, result.output

@@ -244,6 +244,7 @@ def test_promotion_scores_pairs_as_the_evaluation_did_and_rollback_restores_the_
             for subset in ("hard", "normal"):
                 want = ev[(ev.method == method) & (ev.seed == seed) & (ev.roadblock_id == r.roadblock_id)
                           & (ev.subset == subset)]
+                assert len(want) == 1 or subset == "normal", (r.roadblock_id, method, subset)  # every one has hard
                 if len(want):
                     assert getattr(r, f"{who}_{subset}_ade") == pytest.approx(float(want.ade.iloc[0]), rel=1e-5)
         better = r.candidate_hard_ade < r.incumbent_hard_ade
@@ -253,7 +254,9 @@ def test_promotion_scores_pairs_as_the_evaluation_did_and_rollback_restores_the_
 
     current = invoke("prompts", "current", "--catalog", catalog, "--json")
     assert current.exit_code == 0, current.output
-    shown = {r["roadblock_id"]: r for r in json.loads(current.output)}
+    strict = lambda text: json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # noqa: E731
+    shown = {r["roadblock_id"]: r for r in strict(current.output)}
+    assert all(r["seed"] is None and r["path"] is None for r in shown.values() if r["method"] == "frozen")
     assert all(shown[rb]["method"] == "clap" for rb in promoted)
     again = invoke("prompts", "promote", "--catalog", catalog, "--method", "clap", "--normal-tolerance", "1.0",
                    "--roadblocks", promoted[0])
@@ -261,7 +264,7 @@ def test_promotion_scores_pairs_as_the_evaluation_did_and_rollback_restores_the_
 
     back = invoke("prompts", "rollback", "--catalog", catalog, "--roadblock", promoted[0])
     assert back.exit_code == 0 and "to frozen" in back.output, back.output
-    current = json.loads(invoke("prompts", "current", "--catalog", catalog, "--json").output)
+    current = strict(invoke("prompts", "current", "--catalog", catalog, "--json").output)
     assert {r["roadblock_id"]: r["method"] for r in current}[promoted[0]] == "frozen"
     history = invoke("prompts", "history", "--catalog", catalog, "--roadblock", promoted[0])
     assert history.exit_code == 0 and "rolled_back" in history.output and "promoted" in history.output

@@ -61,10 +61,10 @@ class FakeScorer:
         return [self.table[(key(p), roadblock_id)] for p in pairs]
 
 
-def _promote(cat, scorer, **kw):
-    decisions = promotions(cat, BACKBONE, "clap", 0, "test", scorer, **kw)
-    record(cat, decisions, "2026-12-18T00:00:00+00:00", "code")
-    return decisions
+def _promote(cat, scorer, protocol="test", **kw):
+    plan = promotions(cat, BACKBONE, "clap", 0, protocol, scorer, **kw)
+    record(cat, plan.decisions, "2026-12-18T00:00:00+00:00", "code", plan.seen_version)
+    return plan.decisions
 
 
 def test_promotion_records_every_decision_and_changes_only_what_won(tmp_path):
@@ -119,10 +119,11 @@ def test_rollback_walks_back_one_promotion_at_a_time_down_to_the_frozen_planner(
         _promote(cat, FakeScorer(scores), roadblocks=["rb-a"])
     assert current_pairs(cat, BACKBONE)["rb-a"].path.endswith("r2-rb-a-0.safetensors")
     first = rollback(cat, BACKBONE, "rb-a")
-    assert first.reason == "rolled back from clap seed 0 (r2-rb-a-0) to clap seed 0 (r1-rb-a-0)"
-    record(cat, [first], "2026-12-18T01:00:00+00:00", "code")
+    assert first.decisions[0].reason == "rolled back from clap seed 0 (r2-rb-a-0) to clap seed 0 (r1-rb-a-0)"
+    record(cat, first.decisions, "2026-12-18T01:00:00+00:00", "code", first.seen_version)
     assert current_pairs(cat, BACKBONE)["rb-a"].path.endswith("r1-rb-a-0.safetensors")
-    record(cat, [rollback(cat, BACKBONE, "rb-a")], "2026-12-18T02:00:00+00:00", "code")
+    second = rollback(cat, BACKBONE, "rb-a")
+    record(cat, second.decisions, "2026-12-18T02:00:00+00:00", "code", second.seen_version)
     assert current_pairs(cat, BACKBONE)["rb-a"] == Pair()
     with pytest.raises(ClapError, match="nothing to roll back: roadblock rb-a runs the frozen planner"):
         rollback(cat, BACKBONE, "rb-a")
@@ -142,3 +143,48 @@ def test_candidates_that_do_not_exist_are_named(tmp_path):
         promotions(cat, BACKBONE, "clap", 3, "test", FakeScorer({}))
     with pytest.raises(ClapError, match="no prompts for roadblock.*rb-z"):
         promotions(cat, BACKBONE, "clap", 0, "test", FakeScorer({}), roadblocks=["rb-z"])
+
+
+def test_decisions_made_against_a_registry_that_moved_are_refused_and_a_retried_record_writes_once(tmp_path):
+    cat = Catalog(tmp_path / "cat")
+    _prompts(cat, "r1")
+    scores = {(k, rb): Scores(2.0 if k == "r1" else 3.0, 1.0, 5, 5) for k in ("r1", "frozen") for rb in ROADBLOCKS}
+    early = promotions(cat, BACKBONE, "clap", 0, "test", FakeScorer(scores), roadblocks=["rb-a"])
+    late = promotions(cat, BACKBONE, "clap", 0, "test", FakeScorer(scores), roadblocks=["rb-a"])
+    version = record(cat, early.decisions, "2026-12-18T00:00:00+00:00", "code", early.seen_version)
+    # the same decisions again (a retry after a commit whose answer was lost): the commit that holds them
+    assert record(cat, early.decisions, "2026-12-18T00:00:05+00:00", "code", early.seen_version) == version
+    assert len(read_rows(cat)) == 1
+    # another run decided against the registry as it was before: it judged rb-a against frozen, not r1
+    with pytest.raises(ClapError, match="prompt_registry moved from no table to v0 .* nothing recorded"):
+        record(cat, late.decisions + [late.decisions[0]], "2026-12-18T00:01:00+00:00", "code", late.seen_version)
+    assert len(read_rows(cat)) == 1 and current_pairs(cat, BACKBONE)["rb-a"].protocol == "test"
+
+
+def test_the_held_out_traversal_cannot_judge_a_pair_that_trained_on_it(tmp_path):
+    """A pair promoted under the test protocol trained on every trainval frame; scoring it on the validation
+    protocol's held-out traversal would flatter it."""
+    cat = Catalog(tmp_path / "cat")
+    _prompts(cat, "r1")
+    scores = {(k, rb): Scores(2.0 if k == "r1" else 3.0, 1.0, 5, 5) for k in ("r1", "frozen") for rb in ROADBLOCKS}
+    _promote(cat, FakeScorer(scores), roadblocks=["rb-a"])
+    rows = [{"roadblock_id": rb, "method": "clap", "seed": 0, "protocol": "validation", "m": 4, "n": 4, "layer": 2,
+             "readout": "suffix", "backbone_hash": BACKBONE, "partition_version": 1, "partition_source": "oracle",
+             "settings_hash": "s", "settings_json": "{}", "n_train_frames": 10, "train_losses_json": "{}",
+             "train_seconds": 1.0, "path": f"files/prompt_weights/v1-{rb}-0.safetensors"} for rb in ROADBLOCKS]
+    cat.write_table("prompts", pa.Table.from_pylist(rows), Lineage("test", "c", "v1"),
+                    replace_where={"protocol": "validation", "method": "clap", "partition_source": "oracle"})
+    scores.update({("v1", rb): Scores(1.5, 1.0, 5, 5) for rb in ROADBLOCKS})
+    with pytest.raises(ClapError, match="rb-a: the current pair .* trained under the test protocol"):
+        _promote(cat, FakeScorer(scores), protocol="validation")
+    # rb-b runs the frozen planner, which trained on nothing here: the traversal can judge against it
+    assert [d.outcome for d in _promote(cat, FakeScorer(scores), protocol="validation", roadblocks=["rb-b"])] == \
+        ["promoted"]
+
+
+def test_a_current_pair_without_a_usable_score_is_never_replaced():
+    rule = PromotionRule()
+    assert not decide(Scores(1.0, 1.0, 5, 5), Scores(0.0, 1.0, 5, 5), rule).promote
+    assert not decide(Scores(1.0, 1.0, 5, 5), Scores(float("nan"), 1.0, 5, 5), rule).promote
+    assert not decide(Scores(1.0, 1.0, 5, 5), Scores(2.0, 0.0, 5, 5), rule).promote
+    assert decide(Scores(1.0, float("nan"), 5, 0), Scores(2.0, float("nan"), 5, 0), rule).promote

@@ -5,14 +5,23 @@ from __future__ import annotations
 
 import pandas as pd
 
+import dataclasses
+from dataclasses import dataclass
+
 from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.partition.frames import eval_split
-from clap.promote.registry import Decision, Pair, current_pairs, read_rows, stacks
+from clap.promote.registry import TABLE, Decision, Pair, current_pairs, read_rows, stacks
 from clap.promote.rule import PromotionRule, decide
 from clap.promote.score import PairScorer
 
 MERGED = "__merged__"
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    decisions: list[Decision]
+    seen_version: int | None  # the prompt_registry version they were made against (record refuses if it moved)
 
 
 def candidate_pairs(catalog: Catalog, backbone_hash: str, method: str, seed: int, protocol: str,
@@ -37,9 +46,10 @@ def candidate_pairs(catalog: Catalog, backbone_hash: str, method: str, seed: int
 
 def promotions(catalog: Catalog, backbone_hash: str, method: str, seed: int, protocol: str, scorer: PairScorer,
                rule: PromotionRule = PromotionRule(), source: str = "oracle",
-               roadblocks: list[str] | None = None) -> list[Decision]:
+               roadblocks: list[str] | None = None) -> Plan:
     """One decision per roadblock whose candidate is not already current: the candidate and the current pair scored
     on the same held-out frames, then the rule."""
+    seen = catalog.version(TABLE)
     found = candidate_pairs(catalog, backbone_hash, method, seed, protocol, source)
     if roadblocks is not None:
         unknown = sorted(set(roadblocks) - set(found))
@@ -53,26 +63,33 @@ def promotions(catalog: Catalog, backbone_hash: str, method: str, seed: int, pro
         incumbent = current.get(rb, Pair())
         if incumbent.path == candidate.path:
             continue  # promoting what is current decides nothing
+        if protocol == "validation" and incumbent.protocol == "test":
+            # it trained on every trainval frame, the held-out traversal among them: scored there it looks better
+            # than it is, and honest candidates would be kept out
+            raise ClapError(f"roadblock {rb}: the current pair ({incumbent.label()}) trained under the test protocol, "
+                            "on every trainval frame, so the held-out traversal cannot judge it; promote with "
+                            f"--protocol test, or roll {rb} back first")
         cand, inc = scorer(rb, version, [candidate, incumbent])
         verdict = decide(cand, inc, rule)
-        out.append(Decision(rb, backbone_hash, "promote", "promoted" if verdict.promote else "kept", candidate,
-                            incumbent, verdict.reason, protocol, eval_split(protocol), version, source,
-                            cand.hard_ade, inc.hard_ade, cand.normal_ade, inc.normal_ade, cand.n_hard, cand.n_normal,
-                            rule.min_gain, rule.normal_tolerance))
-    return out
+        out.append(Decision(rb, backbone_hash, "promote", "promoted" if verdict.promote else "kept",
+                            dataclasses.replace(candidate, protocol=protocol), incumbent, verdict.reason, protocol,
+                            eval_split(protocol), version, source, cand.hard_ade, inc.hard_ade, cand.normal_ade,
+                            inc.normal_ade, cand.n_hard, cand.n_normal, rule.min_gain, rule.normal_tolerance))
+    return Plan(out, seen)
 
 
-def rollback(catalog: Catalog, backbone_hash: str, roadblock_id: str) -> Decision:
+def rollback(catalog: Catalog, backbone_hash: str, roadblock_id: str) -> Plan:
     """Back to the pair that was current before the last promotion still in effect (the frozen planner when there
     was none)."""
+    seen = catalog.version(TABLE)
     stack = stacks(read_rows(catalog, backbone_hash)).get((roadblock_id, backbone_hash), [])
     if not stack:
         raise ClapError(f"nothing to roll back: roadblock {roadblock_id} runs the frozen planner on backbone "
                         f"{backbone_hash}")
     undone, back_to = stack[-1], (stack[-2] if len(stack) > 1 else Pair())
     # as in every row, the candidate is what is current after the decision and the incumbent what was before
-    return Decision(roadblock_id, backbone_hash, "rollback", "rolled_back", back_to, undone,
-                    f"rolled back from {undone.label()} to {back_to.label()}")
+    return Plan([Decision(roadblock_id, backbone_hash, "rollback", "rolled_back", back_to, undone,
+                          f"rolled back from {undone.label()} to {back_to.label()}")], seen)
 
 
 def history(catalog: Catalog, backbone_hash: str | None = None, roadblock_id: str | None = None) -> pd.DataFrame:

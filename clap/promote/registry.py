@@ -16,6 +16,7 @@ import pandas as pd
 import pyarrow as pa
 
 from clap.catalog import Catalog, Lineage
+from clap.errors import ClapError
 from clap.hashing import stable_hash
 
 TABLE = "prompt_registry"
@@ -30,6 +31,7 @@ class Pair:
     method: str = FROZEN
     seed: int | None = None
     layer: int | None = None
+    protocol: str | None = None  # what it trained under (test: every trainval frame; validation: the train role)
 
     @property
     def frozen(self) -> bool:
@@ -46,7 +48,10 @@ def pair_of(row, prefix: str) -> Pair:
     if path is None or (isinstance(path, float) and math.isnan(path)):
         return Pair()
     seed, layer = getattr(row, f"{prefix}_seed"), getattr(row, f"{prefix}_layer")
-    return Pair(path, getattr(row, f"{prefix}_method"), int(seed), int(layer))
+    # the row's protocol is its candidate's (what a promotion judged); an incumbent's is on the row that promoted it
+    protocol = row.protocol if prefix == "candidate" else None
+    return Pair(path, getattr(row, f"{prefix}_method"), int(seed), int(layer),
+                None if protocol is None or protocol != protocol else str(protocol))
 
 
 def read_rows(catalog: Catalog, backbone_hash: str | None = None) -> pd.DataFrame:
@@ -89,10 +94,11 @@ def current_rows(catalog: Catalog, backbone_hash: str | None = None) -> pd.DataF
         last = (changes if not changes.empty else mine).iloc[-1]
         pair = stack[-1] if stack else Pair()
         out.append({"roadblock_id": rb, "backbone_hash": bb, "current": pair.label(), "method": pair.method,
-                    "seed": pair.seed, "path": pair.path, "since": last.decided_at, "by": last.outcome,
-                    "hard_ade": last.candidate_hard_ade if last.outcome == "promoted" else None,
-                    "decisions": len(mine)})
-    return pd.DataFrame(out)
+                    "seed": pair.seed, "path": pair.path, "protocol": pair.protocol, "since": last.decided_at,
+                    "by": last.outcome,
+                    "hard_ade": float(last.candidate_hard_ade) if last.outcome == "promoted" else None,
+                    "decisions": int(len(mine))})
+    return pd.DataFrame(out, dtype=object)
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,21 +126,43 @@ class Decision:
     normal_tolerance: float | None = None
 
 
-def record(catalog: Catalog, decisions: list[Decision], decided_at: str, code: str) -> int | None:
-    """Append ``decisions`` in one commit; returns the new version (None when there is nothing to record)."""
+def record(catalog: Catalog, decisions: list[Decision], decided_at: str, code: str,
+           seen_version: int | None) -> int | None:
+    """Append ``decisions`` in one commit; returns the new version (None when there is nothing to record).
+
+    ``seen_version`` is the table's version the decisions were made against: if another promotion or rollback
+    committed since, the decisions may judge against a pair that is no longer current, and nothing is written. The
+    same decisions recorded twice (a retry after a commit whose answer was lost) are written once."""
     if not decisions:
         return None
+    rows = [_row(d) for d in decisions]
+    key = stable_hash(rows, seen_version, length=32)
+    now = catalog.version(TABLE)
+    if now is not None:
+        last = catalog.history(TABLE)[0]  # newest first
+        if last.lineage is not None and last.lineage.content_key == key:
+            return last.version
+    if now != seen_version:
+        raise ClapError(f"prompt_registry moved from {_v(seen_version)} to {_v(now)} while these decisions were "
+                        "made (another promotion or rollback); nothing recorded: run it again")
     previous = read_rows(catalog)
     start = int(previous.sequence.max()) + 1 if not previous.empty else 0
-    rows = []
-    for i, d in enumerate(decisions):
-        fields = asdict(d)
-        cand, inc = fields.pop("candidate"), fields.pop("incumbent")
-        rows.append({"sequence": start + i, "decided_at": decided_at, **fields,
-                     **{f"candidate_{k}": v for k, v in cand.items()},
-                     **{f"incumbent_{k}": v for k, v in inc.items()}})
-    key = stable_hash(rows, length=32)
+    for i, row in enumerate(rows):
+        row.update(sequence=start + i, decided_at=decided_at)
     lineage = Lineage(producer="clap.promote.registry.record", code_version=code, config_hash=key,
-                      inputs={TABLE: catalog.version(TABLE), "prompts": catalog.version("prompts")}, content_key=key,
+                      inputs={TABLE: seen_version, "prompts": catalog.version("prompts")}, content_key=key,
                       extra={"decisions": len(rows)})
     return catalog.write_table(TABLE, pa.Table.from_pylist(rows), lineage, mode="append")
+
+
+def _v(version: int | None) -> str:
+    return "no table" if version is None else f"v{version}"
+
+
+def _row(d: Decision) -> dict:
+    fields = asdict(d)
+    cand, inc = fields.pop("candidate"), fields.pop("incumbent")
+    for pair in (cand, inc):
+        pair.pop("protocol")  # the row's own protocol column says what the candidate trained under
+    return {**fields, **{f"candidate_{k}": v for k, v in cand.items()},
+            **{f"incumbent_{k}": v for k, v in inc.items()}}

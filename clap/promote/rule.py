@@ -46,8 +46,13 @@ def decide(candidate: Scores, current: Scores, rule: PromotionRule) -> Verdict:
                         f"and the current pair on {current.n_hard} / {current.n_normal}: not the same frames")
     if candidate.n_hard == 0:
         return Verdict(False, "no held-out hard frames to judge the candidate on")
-    if not (math.isfinite(candidate.hard_ade) and math.isfinite(candidate.normal_ade)):
+    if not math.isfinite(candidate.hard_ade) or (candidate.n_normal and not math.isfinite(candidate.normal_ade)):
         return Verdict(False, "the candidate's held-out ADE is not finite")
+    if not math.isfinite(current.hard_ade) or current.hard_ade <= 0.0:
+        return Verdict(False, f"the current pair's held-out hard ADE is {current.hard_ade}: nothing to improve on")
+    if candidate.n_normal and (not math.isfinite(current.normal_ade) or current.normal_ade <= 0.0):
+        return Verdict(False, f"the current pair's held-out normal ADE is {current.normal_ade}: no tolerance to "
+                              "measure a regression against")
     bar = current.hard_ade * (1.0 - rule.min_gain)
     change = candidate.hard_ade / current.hard_ade - 1.0
     if candidate.hard_ade >= bar:
