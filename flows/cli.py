@@ -753,6 +753,10 @@ from flows.cli_server import register as _register_server  # noqa: E402
 
 _register_server(app, out, cli_errors)
 
+from flows.cli_runs import register as _register_runs  # noqa: E402
+
+_register_runs(app, out, cli_errors, _quiet_prefect)
+
 from flows.cli_promote import register as _register_promote  # noqa: E402
 
 _register_promote(prompts_app, out, cli_errors, CatalogOpt, _planner, _quiet_prefect)
