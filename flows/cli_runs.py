@@ -41,7 +41,9 @@ def run_rows(limit: int = 20, state: str | None = None, include_subflows: bool =
                 children = client.read_flow_runs(flow_run_filter=FlowRunFilter(
                     parent_flow_run_id={"any_": [run.id]}, state={"type": FlowRunFilterStateType(any_=bad)}))
                 failed += sorted(f"subflow {c.name}" for c in children)
-            seconds = run.total_run_time.total_seconds() if run.total_run_time else None
+            seconds = run.total_run_time.total_seconds() if run.total_run_time is not None else None
+            if not seconds and run.start_time and run.end_time:  # the server sums time in Running states only
+                seconds = (run.end_time - run.start_time).total_seconds()
             out.append({"id": str(run.id), "flow": names[run.flow_id], "name": run.name,
                         "state": run.state.name if run.state else "-",
                         "start": run.start_time.isoformat(timespec="seconds") if run.start_time else None,
