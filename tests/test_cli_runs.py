@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 from prefect import flow, task
@@ -36,9 +37,17 @@ def test_runs_lists_states_durations_and_the_failed_tasks():
     with pytest.raises(ConnectionError):
         _probe(True)
     runner = CliRunner()
-    failed = runner.invoke(app, ["runs", "--state", "failed", "--json"])
-    assert failed.exit_code == 0, failed.output
-    rows = [r for r in json.loads(failed.output) if r["flow"] == "runs-probe"]
+    # Prefect 3 records task-run states through its event pipeline, after the flow run's own state: on a busy
+    # server the failed task shows up a moment later, so the test waits for it (a person reading `clap runs` later
+    # never sees the lag)
+    deadline = time.monotonic() + 60
+    while True:
+        failed = runner.invoke(app, ["runs", "--state", "failed", "--json"])
+        assert failed.exit_code == 0, failed.output
+        rows = [r for r in json.loads(failed.output) if r["flow"] == "runs-probe"]
+        if rows and rows[0]["failed"] or time.monotonic() > deadline:
+            break
+        time.sleep(1)
     assert len(rows) == 1 and rows[0]["state"] == "Failed" and rows[0]["failed"] == ["label_routes"]
     assert "the labeling API is down" in rows[0]["message"] and rows[0]["seconds"] >= 0
     every = [r for r in json.loads(runner.invoke(app, ["runs", "--json"]).output) if r["flow"] == "runs-probe"]
