@@ -651,16 +651,16 @@ def print_means(means: dict, split: str = "test", world: str | None = None) -> N
 
 # ---------------------------------------------------------------------- demo
 def _demo_conditions(text: str) -> tuple[str, ...]:
-    from clap.augment.settings import CONDITIONS
+    """``none``, or conditions as `clap augment` takes them (checked by AugmentSettings, the one place that knows)."""
+    from clap.augment.settings import CONDITIONS, AugmentSettings
 
     if text.strip().lower() == "none":
         return ()
-    chosen = tuple(c.strip() for c in text.split(",") if c.strip())
-    unknown = [c for c in chosen if c not in CONDITIONS]
-    if unknown or not chosen or len(set(chosen)) != len(chosen):
-        raise ClapError(f"--conditions {text!r}: expected some of {', '.join(CONDITIONS)} (each once), "
-                                 "or none")
-    return chosen
+    try:
+        return AugmentSettings(conditions=tuple(c.strip() for c in text.split(",") if c.strip())).conditions
+    except ClapError as exc:
+        raise ClapError(f"--conditions {text!r}: expected some of {', '.join(CONDITIONS)} (each once), or none "
+                        f"({exc})") from None
 
 
 @app.command("demo")

@@ -318,7 +318,4 @@ def check_against(ref: GateReference, edited_bgr: np.ndarray, settings: GateSett
 
 def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: GateSettings | None = None) -> GateScores:
     """Whether ``edited_bgr`` keeps the geometry of ``source_bgr`` (both BGR uint8 (H, W, 3), the same size)."""
-    if source_bgr.shape != edited_bgr.shape:
-        raise ValueError(f"the edit is {edited_bgr.shape[1::-1]} but the source is {source_bgr.shape[1::-1]}; an "
-                         "editor must return images of the source's size")
     return check_against(reference(source_bgr, settings), edited_bgr, settings)
