@@ -14,7 +14,7 @@ from clap.augment.stage import StageCounts
 from clap.augment.sources import roadblocks_with_labels
 from clap.catalog import Catalog
 from clap.progress import progress
-from tasks.augment import AugmentShard, augment_roadblock, commit_augmented
+from tasks.augment import AugmentShard, augment_roadblock, commit_augmented, roadblock_inputs
 
 
 @dataclass(frozen=True, slots=True)
@@ -23,6 +23,7 @@ class AugmentRun:
     committed: bool  # False: the table already held exactly these rows
     counts: StageCounts
     shards: tuple[AugmentShard, ...]
+    states: tuple[str, ...] = ()  # each shard's task state (Cached: read from the cache, nothing edited)
 
 
 # two threads keep the two worker processes busy (tasks/workers.py); a GPU editor runs its tasks one at a time
@@ -35,11 +36,13 @@ def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
     partition_version = cat.version("partition") if labels else None
     work = [(split, rb) for split in splits
             for rb in (roadblocks if roadblocks is not None else roadblocks_with_labels(cat, labels, split))]
+    keys = {split: roadblock_inputs(catalog_root, split, tuple(rb for s, rb in work if s == split), labels,
+                                    partition_version) for split in splits}
     futures = []
     with progress(f"augment ({spec.kind}: {', '.join(settings.conditions)})", len(work), show_progress) as advance:
         for split, rb in work:
             futures.append(augment_roadblock.submit(catalog_root, spec, settings, split, rb, labels,
-                                                    partition_version))
+                                                    partition_version, keys[split][rb]))
             if spec.kind != "classical":  # a GPU editor: one task at a time, in this process
                 futures[-1].wait()
                 advance()
@@ -56,4 +59,4 @@ def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
               for f, s in zip(futures, shards)]
     version, committed = commit_augmented(catalog_root, shards)
     total = sum(counts, StageCounts())
-    return AugmentRun(version, committed, total, tuple(shards))
+    return AugmentRun(version, committed, total, tuple(shards), tuple(f.state.name for f in futures))

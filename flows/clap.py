@@ -53,7 +53,8 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
     plan = plan_run(catalog_root, planner, partition_version, geofence, methods, seeds, protocol, labels,
                     eval_labels, eval_views)
     futures = [train_and_evaluate.submit(catalog_root, planner, job, settings, partition_version,
-                                         validation_version, plan.roadblocks, plan.notice) for job in plan.jobs]
+                                         validation_version, plan.roadblocks, plan.notice,
+                                         plan.job_inputs(job, settings)) for job in plan.jobs]
     with progress(f"prompt jobs ({protocol} protocol)", len(futures), show_progress) as advance:
         for _ in as_completed(futures):
             advance()

@@ -762,6 +762,11 @@ from flows.cli_promote import register as _register_promote  # noqa: E402
 _register_promote(prompts_app, out, cli_errors, CatalogOpt, _planner, _quiet_prefect)
 
 
+from flows.cli_refresh import register as _register_refresh  # noqa: E402
+
+_register_refresh(app, out, cli_errors, _quiet_prefect)
+
+
 def main() -> None:
     app()
 

@@ -15,6 +15,7 @@ from clap.augment.stage import StageCounts, augment_frames
 from clap.augment.store import commit_rows, current_rows, stage_rows
 from clap.catalog import Catalog, FileRef
 from clap.hashing import file_digest, stable_hash
+from clap.partition.inputs import roadblock_keys
 from clap.version import code_version
 from tasks.cache import partition_content
 from tasks.policy import retry_on_io_error
@@ -46,9 +47,13 @@ def _editor_inputs(spec: EditorSpec) -> list:
 def augment_key(context, parameters) -> str:
     cat = Catalog(parameters["catalog_root"])
     split = parameters["split"]
+    # the roadblock's own inputs (its logs, its label rows: roadblock_inputs), not the split's: a new log re-edits
+    # the roadblocks it drives through, and every other roadblock's task is read from the cache
+    scope = parameters.get("inputs") or [partition_content(cat, "frames", split),
+                                         partition_content(cat, "samples", split), cat.version("partition"),
+                                         parameters["partition_version"]]
     return "augment-" + stable_hash(
-        partition_content(cat, "frames", split), partition_content(cat, "samples", split),
-        cat.version("partition"), parameters["partition_version"], parameters["labels"], split,
+        scope, parameters["labels"], split,
         parameters["roadblock_id"], dataclasses.asdict(parameters["spec"]), _editor_inputs(parameters["spec"]),
         dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
 
@@ -59,7 +64,8 @@ def augment_key(context, parameters) -> str:
 @task(task_run_name="augment-{split}-{roadblock_id}", cache_key_fn=augment_key, persist_result=True, retries=2,
       retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
 def augment_roadblock(catalog_root: str, spec: EditorSpec, settings: AugmentSettings, split: str, roadblock_id: str,
-                      labels: str | None, partition_version: int | None) -> AugmentShard:
+                      labels: str | None, partition_version: int | None, inputs: str = "") -> AugmentShard:
+    """``inputs``: the roadblock's content key (roadblock_inputs); only the cache key reads it."""
     args = (catalog_root, spec, settings, split, roadblock_id, labels, partition_version)
     # the classical editor and the gate are CPU-bound Python around OpenCV: one worker process per core; a GPU
     # editor stays in this process, so its weights are loaded once
@@ -76,6 +82,13 @@ def augment_at(catalog_root: str, spec: EditorSpec, settings: AugmentSettings, s
     sources = edit_sources(cat, split, [roadblock_id], labels, partition_version)
     rows, counts = augment_frames(catalog_root, sources, editor, settings, current_rows(cat, editor.name))
     return AugmentShard(split, roadblock_id, stage_rows(cat, rows) if rows else None, counts)
+
+
+@task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
+def roadblock_inputs(catalog_root: str, split: str, roadblocks: tuple[str, ...], labels: str | None,
+                     partition_version: int | None) -> dict[str, str]:
+    # not cached: it reads the catalog's current state, which is what the keys are of
+    return roadblock_keys(Catalog(catalog_root), roadblocks, (split,), (labels,) if labels else (), partition_version)
 
 
 @task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)

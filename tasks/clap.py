@@ -16,11 +16,11 @@ from clap.jobs.commit import RunCommit, commit_runs
 from clap.jobs.run import JobResult, PromptJob, check_methods, longest_first, plan_jobs, run_job_at
 from clap.methods.settings import ClapSettings
 from clap.partition.frames import MERGED, EvalProtocol, read_partition, roadblocks_of, training_frame_counts
+from clap.partition.inputs import roadblock_keys
 from clap.partition.oracle import write_oracle_partition, write_validation_split
 from clap.planner.artifacts import PlannerRef
 from clap.planner.data import scene_words
 from clap.version import code_version
-from tasks.cache import partition_content
 from tasks.policy import retry_on_io_error
 from tasks.workers import run_in_worker
 
@@ -30,26 +30,23 @@ def _code() -> str:
     return code_version(__name__)
 
 
-def _content(catalog: Catalog, table: str, version: int | None) -> str:
-    lineage = catalog.lineage(table, version) if version is not None else None
-    return lineage.content_key if lineage is not None and lineage.content_key else f"{table}@{version}"
-
-
-def _source_content(catalog: Catalog, version: int, source: str) -> str:
-    """The content key of ``source``'s rows as of partition ``version`` (the table holds every source: a job
-    depends only on the sources it reads, not on another source's rewrite)."""
-    for record in catalog.history("partition"):
-        if record.version <= version and record.lineage is not None \
-                and dict(record.lineage.partition) == {"source": source}:
-            return record.lineage.content_key or f"partition@{record.version}"
-    return f"partition@{version}/{source}"
-
-
 @dataclass(frozen=True, slots=True)
 class RunPlan:
     roadblocks: tuple[str, ...]
     notice: dict[str, list[str]]  # roadblock -> hint words
     jobs: tuple[PromptJob, ...]
+    # roadblock -> content key of what its jobs read (clap/partition/inputs.py): its logs, its partition rows
+    # and, under the validation protocol, its roles; and of its edits, for the jobs that read them
+    inputs: dict[str, str] = dataclasses.field(default_factory=dict)
+    edit_inputs: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    def job_inputs(self, job: PromptJob, settings: ClapSettings) -> str:
+        """The content key of one job's inputs: its roadblock's, or every roadblock's for the merged scope."""
+        scope = sorted(self.roadblocks) if job.scope == MERGED else [job.scope]
+        keys = [self.inputs[rb] for rb in scope]
+        if _reads_edits(job, settings):
+            keys += [self.edit_inputs[rb] for rb in scope]
+        return stable_hash(keys, length=32)
 
 
 @task(retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
@@ -89,39 +86,35 @@ def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geo
     jobs = longest_first(plan_jobs(roadblocks, list(methods), list(seeds), protocol, labels, eval_labels,
                                    eval_views),
                          {rb: n for rb, n in training_frame_counts(partition, roles).items() if rb in roadblocks})
-    return RunPlan(tuple(roadblocks), notice, tuple(jobs))
+    sources = tuple(sorted({labels, eval_labels}))
+    inputs = roadblock_keys(cat, roadblocks, ("trainval", "test"), sources, partition_version,
+                            ("validation_split",) if protocol == "validation" else ())
+    edits = roadblock_keys(cat, roadblocks, (), (), None, ("augmented_frames",))
+    return RunPlan(tuple(roadblocks), notice, tuple(jobs), inputs, edits)
 
 
 def job_key(context, parameters) -> str:
     cat = Catalog(parameters["catalog_root"])
     job: PromptJob = parameters["job"]
+    # the job's own roadblock's inputs (RunPlan.job_inputs), not the whole catalog's: a new log retrains the
+    # roadblocks it drives through, and every other roadblock's job is read from the cache
     return "clap-job-" + stable_hash(
         dataclasses.asdict(job), parameters["planner"].backbone_hash, dataclasses.asdict(parameters["settings"]),
-        sorted({_source_content(cat, parameters["partition_version"], s) for s in (job.labels, job.eval_labels)}),
-        _content(cat, "validation_split", parameters["validation_version"]) if job.protocol == "validation" else None,
-        # the frames themselves: a re-ingestion under the same oracle labels must retrain
-        [partition_content(cat, "samples", split) for split in ("trainval", "test")],
-        sorted(parameters["roadblocks"]) if job.scope == MERGED else None,
+        parameters.get("inputs"), sorted(parameters["roadblocks"]) if job.scope == MERGED else None,
         parameters["notice"] if job.method == "notice" else None,
-        file_digest(NOTICE_FILE) if job.method == "notice" else None,
-        _augmented_content(cat) if _reads_edits(job, parameters["settings"]) else None, _code(), cat.instance_id(),
-        length=32)
+        file_digest(NOTICE_FILE) if job.method == "notice" else None, _code(), cat.instance_id(), length=32)
 
 
 def _reads_edits(job: PromptJob, settings: ClapSettings) -> bool:
     return bool(job.settings(settings).train_conditions) or any(v.endswith("/edited") for v in job.eval_views)
 
 
-def _augmented_content(cat: Catalog) -> str | None:
-    record = cat.latest_commit_for("augmented_frames", {})
-    return None if record is None else record.lineage.content_key or str(record.version)
-
-
 @task(task_run_name="{job.method}-{job.scope}-seed{job.seed}", cache_key_fn=job_key, persist_result=True,
       retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
 def train_and_evaluate(catalog_root: str, planner: PlannerRef, job: PromptJob, settings: ClapSettings,
                        partition_version: int, validation_version: int | None, roadblocks: tuple[str, ...],
-                       notice: dict[str, list[str]]) -> JobResult:
+                       notice: dict[str, list[str]], inputs: str = "") -> JobResult:
+    """``inputs``: the content key of what the job reads (RunPlan.job_inputs); only its cache key uses it."""
     return run_in_worker(run_job_at, catalog_root, planner, job, settings, partition_version, validation_version,
                          list(roadblocks), notice)
 

@@ -44,6 +44,7 @@ LAYERS = (
     ("clap.train", "clap.evaluate"),
     ("clap.jobs",),
     ("clap.promote",),  # scores trained pairs on held-out frames and records which one each roadblock uses
+    ("clap.refresh",),  # the refresh's config and stage records: it names every stage, so it sits above them all
 )
 DATA_PACKAGES = ("data_catalog", "prompts")  # declarations and prompt text any layer may read
 

@@ -143,7 +143,10 @@ def commit_ingest(
             inputs=inputs,
             content_key=content_key,
             partition=partition,
-            extra={"navsim_root": navsim_root, "strategy": settings.strategy, **counts},
+            # each log's own key: what a roadblock's content key is made of (clap/partition/inputs.py), so a new
+            # log changes the keys of the roadblocks it drives through and no other
+            extra={"navsim_root": navsim_root, "strategy": settings.strategy, **counts,
+                   "log_keys": {s.log_name: combine(d.digest for _, d in s.shards) for s in staged}},
         )
         schema = _shard_schema(catalog.spec.get(table).schema)
         reader = pa.RecordBatchReader.from_batches(schema, _shard_batches(catalog, staged, table, schema))

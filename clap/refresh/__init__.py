@@ -1,0 +1,1 @@
+"""The scheduled refresh: its configuration and the records its stages report."""

@@ -1,0 +1,186 @@
+"""The refresh: one flow over every stage, ingest -> planner -> label -> partition -> augment -> train -> promote ->
+report, each stage a flow that also runs alone (`clap ingest`, `clap label`, ...), configured by one refresh.yaml.
+
+Every stage's work is cached on its inputs (log contents, table content keys, settings, code), so a refresh with
+nothing new recomputes nothing, and a rerun of a failed refresh redoes only what failed and what follows it. A
+stage that fails stops the refresh with one line naming it; each finished stage publishes a summary artifact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+
+from prefect import flow
+
+from clap.augment.factory import EditorSpec
+from clap.augment.settings import AugmentSettings
+from clap.catalog import Catalog
+from clap.errors import ClapError
+from clap.labeling.factory import LabelerSpec
+from clap.methods.settings import settings_from_dict
+from clap.navsim.settings import IngestSettings
+from clap.planner.artifacts import PlannerRef
+from clap.planner.pretrain import PlannerSettings
+from clap.promote.rule import PromotionRule
+from clap.refresh.config import RefreshConfig, parse
+from clap.refresh.summary import StageSummary
+from flows.augment import augment_flow
+from flows.clap import clap_flow
+from flows.ingest import ingest_flow
+from flows.label import label_flow
+from flows.partition import partition_flow
+from flows.planner import predict_flow, pretrain_flow, vlm_planner_flow
+from flows.promote import promote_flow
+from tasks.clap import build_partition
+from tasks.evaluate import evaluation_report
+from tasks.refresh import publish_report_link, publish_stage
+
+
+class StageFailed(ClapError):
+    """A refresh stage raised: the message names the stage and the first line of why."""
+
+
+@dataclass(frozen=True, slots=True)
+class RefreshRun:
+    stages: tuple[StageSummary, ...]
+    backbone_hash: str | None
+    report: str | None  # the report's Markdown file
+    promoted: tuple[str, ...]  # roadblocks whose current pair changed
+    means: dict[str, dict[str, float]]
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if isinstance(exc, ClapError) else f"{type(exc).__name__}: {text}"
+
+
+@contextlib.contextmanager
+def _stage(name: str):
+    t0 = time.monotonic()
+    clock = {"t0": t0}
+    try:
+        yield clock
+    except StageFailed:
+        raise
+    except Exception as exc:
+        raise StageFailed(f"refresh stopped at stage {name}: {_one_line(exc)}") from exc
+
+
+def _versions(catalog: str, *tables: str) -> dict[str, int | None]:
+    cat = Catalog(catalog)
+    return {t: cat.version(t) for t in tables}
+
+
+def _split_version(catalog: str, table: str, split: str) -> int | None:
+    record = Catalog(catalog).latest_commit_for(table, {"split": split})
+    return None if record is None else record.version
+
+
+@flow(name="refresh", validate_parameters=False)
+def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
+    """``config``: a refresh.yaml's values with absolute paths (clap.refresh.config.as_parameters), checked here
+    again, so a deployment's stored parameters are held to the file's rules."""
+    cfg: RefreshConfig = parse(config)
+    catalog, stages, done = cfg.catalog, cfg.stages, []
+
+    def finish(summary: StageSummary) -> None:
+        done.append(summary)
+        publish_stage(summary)
+
+    with _stage("ingest") as clock:
+        runs = [ingest_flow(cfg.sources.navsim_root,
+                            IngestSettings(split=split, strategy=cfg.roadblocks.strategy, geofence=cfg.roadblocks.file,
+                                           trusted_pickle=cfg.sources.trusted_pickle),
+                            catalog, show_progress=show_progress) for split in cfg.sources.splits]
+        finish(StageSummary("ingest", sum(r.commit.n_raw_frames for r in runs), sum(r.commit.n_samples for r in runs),
+                            sum(r.commit.n_quarantined for r in runs), sum(r.commit.n_logs for r in runs),
+                            sum(r.cached for r in runs), time.monotonic() - clock["t0"],
+                            note=f"{len(runs)} splits; {sum(bool(r.commit.written) for r in runs)} committed"))
+    planner: PlannerRef | None = None
+    if "planner" in stages:
+        with _stage("planner") as clock:
+            before = {s: _split_version(catalog, "predictions", s) for s in cfg.sources.splits}
+            planners_before = _versions(catalog, "planners")
+            if cfg.planner.backbone == "reference":
+                planner = pretrain_flow(catalog, cfg.map_file,
+                                        PlannerSettings(pretrain=cfg.planner.pretrain, finetune=cfg.planner.finetune))
+            else:
+                planner = vlm_planner_flow(catalog, cfg.planner.backbone, cfg.planner.model_dir)
+            predict_flow(catalog, planner, cfg.sources.splits)
+            unchanged = sum(_split_version(catalog, "predictions", s) == before[s] for s in cfg.sources.splits)
+            n_samples = sum(r.commit.n_samples for r in runs)
+            finish(StageSummary("planner", n_samples, 2 * n_samples, work=1 + len(cfg.sources.splits),
+                                cached=unchanged + (_versions(catalog, "planners") == planners_before),
+                                seconds=time.monotonic() - clock["t0"], note=f"backbone {planner.backbone_hash}"))
+    labeled = [s for s in cfg.sources.splits if s != "pretrain"]
+    if "label" in stages:
+        with _stage("label") as clock:
+            spec = LabelerSpec(cfg.labeling.labeler, cfg.labeling.settings)
+            lab = label_flow(catalog, spec, planner.backbone_hash, tuple(labeled), cfg.map_file,
+                             cfg.labeling.budget_usd, show_progress=show_progress)
+            plan = lab.plan.plan
+            if lab.failed > cfg.labeling.allowed_failures:
+                raise ClapError(f"{lab.failed} of {lab.sent} routes sent to the {spec.kind} labeler failed after the "
+                                "SDK's retries (an API outage?); their answers are missing, so nothing downstream "
+                                "ran. Rerun this refresh when the API answers (`clap rerun RUN_ID`): answered routes "
+                                "are not sent again")
+            finish(StageSummary("label", lab.plan.n_routes, lab.sent + len(plan.cached) + len(plan.triaged),
+                                lab.flagged, lab.plan.n_routes, len(plan.cached) + len(plan.triaged),
+                                time.monotonic() - clock["t0"], lab.dollars,
+                                f"{spec.kind}: sent {lab.sent}, triaged {len(plan.triaged)}, failed {lab.failed}"))
+    if "partition" in stages:
+        with _stage("partition") as clock:
+            build = partition_flow(catalog, cfg.labeling.labeler, planner.backbone_hash, cfg.partition.settings)
+            if cfg.partition.oracle is not None:
+                build_partition(catalog, cfg.partition.oracle)
+            finish(StageSummary("partition", build.counts.get("frames", 0), build.counts.get("challenging", 0),
+                                build.counts.get("removed_validation", 0) + build.counts.get("removed_coherence", 0),
+                                1, int(not build.rebuilt), time.monotonic() - clock["t0"],
+                                note=f"{cfg.labeling.labeler} v{build.version}; challenging frames out"))
+    if "augment" in stages and cfg.conditions:
+        with _stage("augment") as clock:
+            spec = EditorSpec(cfg.augment.editor, cfg.augment.model_dir, cfg.augment.device)
+            aug = augment_flow(catalog, spec, AugmentSettings(conditions=cfg.conditions), ("trainval", "test"),
+                               None, cfg.partition.train_on, show_progress=show_progress)
+            c = aug.counts
+            finish(StageSummary("augment", c.edited + c.cached, c.edited + c.cached - c.rejected, c.rejected,
+                                len(aug.shards), sum(s == "Cached" for s in aug.states),
+                                time.monotonic() - clock["t0"], note=f"{spec.kind}: {', '.join(cfg.conditions)}"))
+    if "train" in stages:
+        with _stage("train") as clock:
+            label_version = None
+            if cfg.partition.train_on != "oracle":
+                commit = Catalog(catalog).latest_commit_for("partition", {"source": cfg.partition.train_on})
+                label_version = None if commit is None else commit.version
+            run = clap_flow(catalog, planner, cfg.partition.oracle if cfg.partition.train_on == "oracle" else None,
+                            cfg.map_file, cfg.prompts.methods, tuple(range(cfg.prompts.seeds)),
+                            settings_from_dict(cfg.prompts.settings), cfg.prompts.protocol, show_progress,
+                            labels=cfg.partition.train_on, label_partition_version=label_version,
+                            eval_views=("clear", *(f"{c}/edited" for c in cfg.conditions)))
+            jobs = len(run.job_states)
+            finish(StageSummary("train", jobs, jobs, 0, jobs, jobs - run.trained, time.monotonic() - clock["t0"],
+                                note=f"{', '.join(cfg.prompts.methods)} x {cfg.prompts.seeds} seed(s); "
+                                     f"{run.trained} trained"))
+    promoted: tuple[str, ...] = ()
+    if "promote" in stages:
+        with _stage("promote") as clock:
+            p = cfg.promotion
+            result = promote_flow(catalog, planner, p.method, p.seed, cfg.prompts.protocol, cfg.partition.train_on,
+                                  PromotionRule(p.min_gain, p.normal_tolerance))
+            promoted = tuple(d.roadblock_id for d in result.decisions if d.outcome == "promoted")
+            finish(StageSummary("promote", len(result.decisions), len(promoted), len(result.decisions) - len(promoted),
+                                len(result.decisions), 0, time.monotonic() - clock["t0"],
+                                note=f"{p.method}: {len(promoted)} promoted, "
+                                     f"{len(result.decisions) - len(promoted)} kept"))
+    report, means = None, {}
+    if "report" in stages:
+        with _stage("report") as clock:
+            figure = cfg.promotion.method if cfg.promotion.method in cfg.prompts.methods else cfg.prompts.methods[-1]
+            evaluation = evaluation_report(catalog, cfg.report_dir, "test", figure, planner.backbone_hash)
+            report, means = str(evaluation.markdown), evaluation.means
+            finish(StageSummary("report", len(means), len(evaluation.figures) + 1, 0, 1, 0,
+                                time.monotonic() - clock["t0"], note=report))
+            publish_report_link(report)
+    return RefreshRun(tuple(done), planner.backbone_hash if planner else None, report, promoted, means)

@@ -1,0 +1,25 @@
+"""Prefect tasks of the refresh itself: each finished stage's summary and the report's link, as artifacts on the
+run (the UI's Artifacts tab; `prefect artifact ls`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import task
+from prefect.artifacts import create_link_artifact, create_table_artifact
+
+from clap.refresh.summary import StageSummary
+
+
+# Not retried: an artifact is a note on the run; a lost one must not fail the refresh that did the work.
+@task(task_run_name="publish-{summary.stage}")
+def publish_stage(summary: StageSummary) -> None:
+    # keyed by stage, so the UI shows each stage's history across refreshes
+    create_table_artifact([summary.row()], key=f"refresh-{summary.stage}",
+                          description=f"refresh stage {summary.stage}: {summary.note}")
+
+
+@task
+def publish_report_link(markdown: str) -> None:
+    create_link_artifact(Path(markdown).resolve().as_uri(), link_text="evaluation report", key="refresh-report",
+                         description="the refresh's evaluation report (Markdown, with its figures beside it)")

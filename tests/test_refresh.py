@@ -1,0 +1,221 @@
+"""The refresh (flows/refresh.py): its config, checked key by key; one run over every stage on the tiny world; a
+refresh with nothing new and with one new log, counted in task runs; and a labeling outage, failed with the stage
+named, then rerun so that only labeling and what follows it executes."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from clap.catalog import Catalog
+from clap.errors import ClapError
+from clap.navsim.view import link_logs
+from clap.refresh.config import STAGES, as_parameters, load, parse
+from clap.refresh.template import world_config, write_world_config
+
+SPLITS = ("pretrain", "trainval", "test")
+
+
+def _app():
+    from flows.cli import app
+
+    return app
+
+
+def _deep_update(base: dict, changes: dict) -> dict:
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _deep_update(base[key], value)
+        else:
+            base[key] = value
+    return base
+
+
+def write_config(folder: Path, world: Path, changes: dict | None = None, logs: Path | None = None,
+                 name: str = "refresh.yaml") -> Path:
+    """``clap refresh init``'s config for ``world`` (quick budgets), with ``changes`` applied key by key."""
+    out = folder / name
+    values = yaml.safe_load(world_config(world, out, quick=True, logs=logs))
+    out.write_text(yaml.safe_dump(_deep_update(values, changes or {})))
+    return out
+
+
+# ------------------------------------------------------------------ the config, fast
+def test_init_writes_a_config_that_loads_with_paths_beside_it(tiny_world, tmp_path):
+    path = write_world_config(tiny_world, tmp_path / "ops" / "refresh.yaml")
+    cfg = load(path)
+    assert cfg.catalog == str((tmp_path / "ops" / "catalog").resolve())
+    assert cfg.sources.navsim_root == str(tiny_world.resolve()) and cfg.stages == STAGES
+    assert cfg.partition.oracle.endswith("oracle/labels.parquet") and cfg.schedule.cron == "0 3 * * *"
+    assert "../" in path.read_text()  # written relative to the file: the pair moves together
+    assert parse(as_parameters(cfg)) == cfg  # a deployment's stored parameters read back to the same config
+    result = CliRunner().invoke(_app(), ["refresh", "init", "--world", str(tiny_world), "--out", str(path)])
+    assert result.exit_code == 1 and "exists; pass --force" in result.output
+    with pytest.raises(ClapError, match="is not a synthetic world"):
+        world_config(tmp_path, tmp_path / "x.yaml")
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"prompts": {"seeds": "two"}}, "prompts.seeds: expected an integer, got 'two'"),
+    ({"prompts": {"methods": ["clap", "clap_agu"]}}, "prompts.methods: unknown method 'clap_agu'"),
+    ({"promotion": {"methd": "clap"}}, "unknown key 'promotion.methd'; did you mean 'promotion.method'?"),
+    ({"labeling": {"labeler": "gpt"}}, "labeling.labeler: expected one of 'kinematic', 'claude', got 'gpt'"),
+    ({"labeling": {"settings": {"max_retries": "4"}}}, "labeling.settings.max_retries: expected an integer"),
+    ({"until": "evaluate"}, "until: expected one of 'ingest', 'planner'"),
+    ({"augment": {"conditions": ["snow"]}}, "augment.conditions"),
+    ({"augment": {"editor": "none"}}, "prompts.methods: clap_aug trains on rain, dusk edits"),
+    ({"prompts": {"settings": {"mm": 3}}}, "prompts.settings: unknown setting 'mm'; did you mean 'm'?"),
+    ({"sources": {"navsim_root": "nowhere"}}, "sources.navsim_root: .*nowhere is not a folder"),
+    ({"promotion": {"method": "frozen"}}, "promotion.method: expected one of the prompt methods trained"),
+    ({"schedule": {"cron": "every day"}}, "schedule.cron: expected five fields"),
+    ({"partition": {"train_on": "claude"}}, "partition.train_on: expected oracle or the labeler"),
+])
+def test_every_bad_key_is_named(tiny_world, tmp_path, changes, message):
+    path = write_config(tmp_path, tiny_world, changes)
+    with pytest.raises(ClapError, match=message) as info:
+        load(path)
+    assert str(path) in str(info.value)
+
+
+def test_a_missing_file_and_bad_yaml_are_one_line(tmp_path):
+    with pytest.raises(ClapError, match="no such config file"):
+        load(tmp_path / "refresh.yaml")
+    (tmp_path / "refresh.yaml").write_text("catalog: [unclosed\n")
+    with pytest.raises(ClapError, match="not valid YAML"):
+        load(tmp_path / "refresh.yaml")
+    result = CliRunner().invoke(_app(), ["refresh"])
+    assert result.exit_code == 1 and "needs --config FILE" in result.output
+
+
+def test_a_view_links_logs_and_delivers_the_held_back_one_later(tiny_world, tmp_path):
+    view = link_logs(tiny_world, tmp_path / "view", SPLITS, exclude=("2030.01.01.00.00.00_sim-trainval_0005",))
+    logs = sorted(p.stem for p in (view / "navsim_logs" / "trainval").glob("*.pkl"))
+    assert len(logs) == 5 and "2030.01.01.00.00.00_sim-trainval_0005" not in logs
+    assert (view / "sensor_blobs" / "trainval" / logs[0]).is_symlink()
+    link_logs(tiny_world, view, SPLITS)
+    assert len(list((view / "navsim_logs" / "trainval").glob("*.pkl"))) == 6
+
+
+# ------------------------------------------------------------------ the flow, slow
+def _run_id(output: str) -> str:
+    match = re.search(r"^run ([0-9a-f-]{36})$", output, re.M)
+    assert match, output
+    return match.group(1)
+
+
+def _tasks(run_id: str) -> dict[str, dict[str, int]]:
+    """flow -> state -> task runs under ``run_id``."""
+    from flows.run_tasks import flow_run_tasks
+
+    out: dict[str, dict[str, int]] = {}
+    for t in flow_run_tasks(run_id):
+        out.setdefault(t.flow, {}).setdefault(t.state, 0)
+        out[t.flow][t.state] += 1
+    return out
+
+
+def _work(run_id: str, pattern: str) -> dict[str, str]:
+    """Task run name -> state, for the task runs whose name matches ``pattern`` (the work tasks: logs, jobs)."""
+    from flows.run_tasks import flow_run_tasks
+
+    return {t.name: t.state for t in flow_run_tasks(run_id) if re.fullmatch(pattern, t.name)}
+
+
+HELD_BACK = "2030.01.01.00.00.00_sim-trainval_0005"
+
+
+@pytest.fixture(scope="module")
+def staged(tiny_world, tmp_path_factory):
+    """A refresh over the tiny world's logs but one trainval log, from scratch, through `clap refresh`."""
+    root = tmp_path_factory.mktemp("refresh")
+    view = link_logs(tiny_world, root / "logs", SPLITS, exclude=(HELD_BACK,))
+    config = write_config(root, tiny_world, {"prompts": {"methods": ["frozen", "clap"]},
+                                             "augment": {"conditions": ["rain"]}}, logs=view)
+    return root, view, config
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touches(staged, tiny_world):
+    root, view, config = staged
+    runner = CliRunner()
+    first = runner.invoke(_app(), ["refresh", "--config", str(config)])
+    assert first.exit_code == 0, first.output
+    for stage in STAGES:
+        assert re.search(rf"│ {stage} ", first.output), (stage, first.output)
+    cat = Catalog(root / "catalog")
+    assert cat.version("prompt_registry") is not None and (root / "report" / "report.md").is_file()
+    assert not any(s == "Cached" for s in _work(_run_id(first.output), r"ingest-.*|clap-.*|augment-.*").values())
+
+    # nothing new: every log, the planner and every prompt job come from the cache, nothing is committed
+    versions = {t: cat.version(t) for t in ("frames", "samples", "predictions", "prompts", "evaluation",
+                                            "augmented_frames", "prompt_registry")}
+    again = runner.invoke(_app(), ["refresh", "--config", str(config)])
+    assert again.exit_code == 0, again.output
+    noop = _work(_run_id(again.output), r"ingest-.*|pretrain.*|predict-.*|(frozen|clap)-.*|augment-.*")
+    assert noop and set(noop.values()) == {"Cached"}, noop
+    assert {t: cat.version(t) for t in versions} == versions
+
+    # one new trainval log: its roadblocks' edits and prompt jobs run again, every other one is read from the cache
+    samples = cat.read_table("samples").to_pandas()
+    link_logs(tiny_world, view, SPLITS)
+    new = runner.invoke(_app(), ["refresh", "--config", str(config)])
+    assert new.exit_code == 0, new.output
+    run = _run_id(new.output)
+    logs = _work(run, r"ingest-.*")
+    assert logs[f"ingest-{HELD_BACK}"] == "Completed"
+    assert all(s == "Cached" for name, s in logs.items() if name != f"ingest-{HELD_BACK}"), logs
+    after = Catalog(root / "catalog").read_table("samples").to_pandas()
+    touched = set(after[(after.log_name == HELD_BACK) & after.roadblock_id.notna()].roadblock_id)
+    jobs = {n.split("-", 1)[1].rsplit("-seed", 1)[0]: s for n, s in _work(run, r"clap-.*-seed0").items()}
+    trained = {rb for rb, s in jobs.items() if s == "Completed"}
+    kept = {rb for rb, s in jobs.items() if s == "Cached"}
+    assert trained == touched & set(jobs) and trained and kept == set(jobs) - touched and kept, (touched, jobs)
+    edited = {n.rsplit("-", 1)[0] for n, s in _work(run, r"augment-trainval-.*").items() if s == "Completed"}
+    assert edited == {f"augment-trainval-{rb}" for rb in touched}
+    assert len(after) > len(samples)
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_a_labeling_outage_fails_the_refresh_at_its_stage_and_the_rerun_redoes_only_labeling_and_after(
+        tiny_world, tmp_path, monkeypatch):
+    from clap.labeling.fake_api import FakeMessagesAPI, status
+    from clap.labeling.fake_server import serve
+
+    outage = {"on": True}
+    api = FakeMessagesAPI(lambda body: status(529) if outage["on"] else {"segments": []})
+    config = write_config(tmp_path, tiny_world, {
+        "labeling": {"labeler": "claude", "settings": {"max_retries": 0, "requests_per_minute": 6000.0}},
+        "augment": {"editor": "none"}, "prompts": {"methods": ["frozen", "clap"]}, "until": "train"})
+    runner = CliRunner()
+    with serve(api) as url:
+        monkeypatch.setenv("ANTHROPIC_BASE_URL", url)
+        monkeypatch.setenv("ANTHROPIC_API_KEY", "test-key")
+        failed = runner.invoke(_app(), ["refresh", "--config", str(config)])
+        assert failed.exit_code == 1, failed.output
+        reason = " ".join(failed.output.split())
+        assert "refresh stopped at stage label:" in reason and "failed after the SDK's retries" in reason, reason
+        run_id = re.search(r"clap rerun ([0-9a-f-]{36})", reason).group(1)
+        sent = len(api.message_requests)
+        assert sent > 0
+        cat = Catalog(tmp_path / "catalog")
+        assert cat.version("prompts") is None  # nothing downstream of labeling ran
+
+        outage["on"] = False
+        rerun = runner.invoke(_app(), ["rerun", run_id])
+    assert rerun.exit_code == 0, rerun.output
+    tasks = _tasks(_run_id(rerun.output))
+    # the work before labeling is read from the cache: not one log is ingested or planner pretrained again
+    assert set(tasks["ingest"]) <= {"Cached", "Completed"}
+    assert set(_work(_run_id(rerun.output), r"ingest-.*").values()) == {"Cached"}
+    assert tasks["planner-pretrain"] == {"Cached": 1} and tasks["planner-predict"] == {"Cached": 3}
+    # labeling and everything after it executes
+    assert tasks["label"].get("Completed", 0) >= 2 and "Cached" not in tasks["label"]
+    assert tasks["partition"] == {"Completed": 1}
+    assert set(_work(_run_id(rerun.output), r"(frozen|clap)-.*").values()) == {"Completed"}
+    assert len(api.message_requests) > sent and Catalog(tmp_path / "catalog").version("prompts") is not None
+    refused = runner.invoke(_app(), ["rerun", _run_id(rerun.output)])
+    assert refused.exit_code == 1 and "not failed; pass --force" in refused.output
