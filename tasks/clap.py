@@ -15,7 +15,8 @@ from clap.hashing import file_digest, stable_hash
 from clap.jobs.commit import RunCommit, commit_runs
 from clap.jobs.run import JobResult, PromptJob, check_methods, longest_first, plan_jobs, run_job_at
 from clap.methods.settings import ClapSettings
-from clap.partition.frames import MERGED, EvalProtocol, read_partition, roadblocks_of, training_frame_counts
+from clap.partition.frames import (MERGED, EvalProtocol, ingested_only, read_partition, roadblocks_of,
+                                   training_frame_counts)
 from clap.partition.inputs import roadblock_keys
 from clap.partition.oracle import write_oracle_partition, write_validation_split
 from clap.planner.artifacts import PlannerRef
@@ -68,7 +69,7 @@ def plan_run(catalog_root: str, planner: PlannerRef, partition_version: int, geo
     # a method the backbone cannot run is refused here, before any job trains
     check_methods(planner, list(methods))
     roles = cat.read_table("validation_split").to_pandas() if protocol == "validation" else None
-    partition = read_partition(cat, partition_version, labels)
+    partition = ingested_only(cat, read_partition(cat, partition_version, labels))
     roadblocks = roadblocks_of(partition, roles)
     if eval_labels != labels:
         # held-out frames are labelled by another source: only roadblocks it labels can be evaluated

@@ -174,8 +174,9 @@ def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touche
     trained = {rb for rb, s in jobs.items() if s == "Completed"}
     kept = {rb for rb, s in jobs.items() if s == "Cached"}
     assert trained == touched & set(jobs) and trained and kept == set(jobs) - touched and kept, (touched, jobs)
-    edited = {n.rsplit("-", 1)[0] for n, s in _work(run, r"augment-trainval-.*").items() if s == "Completed"}
-    assert edited == {f"augment-trainval-{rb}" for rb in touched}
+    edits = {n.removeprefix("augment-trainval-"): s for n, s in _work(run, r"augment-trainval-.*").items()}
+    assert {rb for rb, s in edits.items() if s == "Completed"} == touched & set(edits), (touched, edits)
+    assert {rb for rb, s in edits.items() if s == "Cached"} == set(edits) - touched, (touched, edits)
     assert len(after) > len(samples)
 
 

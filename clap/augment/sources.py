@@ -12,6 +12,7 @@ import pyarrow.dataset as pads
 from clap.augment.settings import EDITED_CAMERAS
 from clap.catalog import Catalog
 from clap.errors import ClapError
+from clap.partition.frames import ingested_only
 
 FRAME_FIELDS = ("token", "log_name", "split", "scene_token", "timestamp_us", "x", "y", "heading", "vx", "vy", "ax",
                 "ay", "driving_command", "roadblock_id", "sensor_root", *EDITED_CAMERAS)
@@ -56,5 +57,6 @@ def roadblocks_with_labels(catalog: Catalog, source: str, split: str, version: i
         raise ClapError(f"no partition in the catalog at {catalog.root}; build one first or name --roadblocks")
     part = catalog.read_table("partition", version=version,
                               filter=(pads.field("source") == source) & (pads.field("split") == split),
-                              columns=["roadblock_id"]).to_pandas()
-    return sorted(part.roadblock_id.unique())
+                              columns=["token", "roadblock_id"]).to_pandas()
+    # an oracle labels its whole world; the catalog may hold only some of its logs: edit what was ingested
+    return sorted(ingested_only(catalog, part).roadblock_id.unique())

@@ -64,6 +64,13 @@ def read_partition(catalog: Catalog, version: int | None = None, source: str = "
     return part
 
 
+def ingested_only(catalog: Catalog, partition: pd.DataFrame) -> pd.DataFrame:
+    """The partition rows whose frame is an ingested sample. An oracle labels every frame of its world, and a
+    catalog may hold only the logs delivered so far: a roadblock is trained and edited on the frames it has."""
+    tokens = catalog.read_table("samples", columns=["token"]).column("token").to_pylist()
+    return partition[partition.token.isin(set(tokens))]
+
+
 def _training_rows(partition: pd.DataFrame, roles: pd.DataFrame | None) -> pd.DataFrame:
     """The partition's training frames: all of trainval, or (with the validation split's roles) its train role."""
     tv = partition[partition.split == "trainval"]
