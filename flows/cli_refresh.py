@@ -72,17 +72,34 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
     @cli_errors
     def refresh(ctx: typer.Context,
                 config: Optional[Path] = typer.Option(None, "--config", help="A refresh.yaml (`clap refresh init` "
-                                                      "writes one).")) -> None:
+                                                      "writes one)."),
+                runner: Optional[str] = typer.Option(None, "--runner", help="local, or dask (with --address): "
+                                                     "overrides the config's runner.kind."),
+                address: Optional[str] = typer.Option(None, "--address", help="The Dask scheduler, "
+                                                      "tcp://HOST:PORT.")) -> None:
         """Run the refresh once, as its config says."""
         if ctx.invoked_subcommand is not None:
             return
+        import dataclasses
+
         from clap.errors import ClapError
-        from clap.refresh.config import as_parameters, load
+        from clap.refresh.config import as_parameters, check, load
 
         if config is None:
             raise ClapError("clap refresh needs --config FILE (`clap refresh init --world DIR --out FILE` writes one)")
         cfg = load(config)
-        out.print(f"refresh {config}: stages {', '.join(cfg.stages)}; catalog {cfg.catalog}")
+        if runner is not None or address is not None:
+            if runner not in (None, "local", "dask"):
+                raise ClapError(f"--runner {runner!r}: expected local or dask")
+            kind = runner or ("dask" if address else cfg.runner.kind)
+            chosen = dataclasses.replace(cfg.runner, kind=kind, address=address if kind == "dask" else None,
+                                         gpu_stages=cfg.runner.gpu_stages if kind == "dask" else ())
+            try:
+                cfg = check(dataclasses.replace(cfg, runner=chosen))
+            except ClapError as exc:
+                raise ClapError(f"--runner/--address: {exc}") from None
+        where = f"; tasks on the Dask cluster at {cfg.runner.address}" if cfg.runner.kind == "dask" else ""
+        out.print(f"refresh {config}: stages {', '.join(cfg.stages)}; catalog {cfg.catalog}{where}")
         quiet_prefect()
         run_id = _run(out, as_parameters(cfg))
         _print_tasks(out, run_id)

@@ -24,7 +24,7 @@ from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pretrain import PlannerSettings
 from clap.promote.rule import PromotionRule
-from clap.refresh.config import RefreshConfig, parse
+from clap.refresh.config import RefreshConfig, Runner, parse
 from clap.refresh.summary import StageSummary
 from flows.augment import augment_flow
 from flows.clap import clap_flow
@@ -33,6 +33,7 @@ from flows.label import label_flow
 from flows.partition import partition_flow
 from flows.planner import predict_flow, pretrain_flow, vlm_planner_flow
 from flows.promote import promote_flow
+from flows.runners import on_runner, stage_resources
 from tasks.clap import build_partition
 from tasks.evaluate import evaluation_report
 from tasks.refresh import publish_report_link, publish_stage
@@ -57,11 +58,12 @@ def _one_line(exc: BaseException) -> str:
 
 
 @contextlib.contextmanager
-def _stage(name: str):
+def _stage(name: str, runner: Runner):
     t0 = time.monotonic()
     clock = {"t0": t0}
     try:
-        yield clock
+        with stage_resources(runner, name):
+            yield clock
     except StageFailed:
         raise
     except Exception as exc:
@@ -83,14 +85,14 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
     """``config``: a refresh.yaml's values with absolute paths (clap.refresh.config.as_parameters), checked here
     again, so a deployment's stored parameters are held to the file's rules."""
     cfg: RefreshConfig = parse(config)
-    catalog, stages, done = cfg.catalog, cfg.stages, []
+    catalog, stages, runner, done = cfg.catalog, cfg.stages, cfg.runner, []
 
     def finish(summary: StageSummary) -> None:
         done.append(summary)
         publish_stage(summary)
 
-    with _stage("ingest") as clock:
-        runs = [ingest_flow(cfg.sources.navsim_root,
+    with _stage("ingest", runner) as clock:
+        runs = [on_runner(ingest_flow, runner)(cfg.sources.navsim_root,
                             IngestSettings(split=split, strategy=cfg.roadblocks.strategy, geofence=cfg.roadblocks.file,
                                            trusted_pickle=cfg.sources.trusted_pickle),
                             catalog, show_progress=show_progress) for split in cfg.sources.splits]
@@ -100,7 +102,7 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
                             note=f"{len(runs)} splits; {sum(bool(r.commit.written) for r in runs)} committed"))
     planner: PlannerRef | None = None
     if "planner" in stages:
-        with _stage("planner") as clock:
+        with _stage("planner", runner) as clock:
             before = {s: _split_version(catalog, "predictions", s) for s in cfg.sources.splits}
             planners_before = _versions(catalog, "planners")
             if cfg.planner.backbone == "reference":
@@ -116,7 +118,7 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
                                 seconds=time.monotonic() - clock["t0"], note=f"backbone {planner.backbone_hash}"))
     labeled = [s for s in cfg.sources.splits if s != "pretrain"]
     if "label" in stages:
-        with _stage("label") as clock:
+        with _stage("label", runner) as clock:
             spec = LabelerSpec(cfg.labeling.labeler, cfg.labeling.settings)
             lab = label_flow(catalog, spec, planner.backbone_hash, tuple(labeled), cfg.map_file,
                              cfg.labeling.budget_usd, show_progress=show_progress)
@@ -131,7 +133,7 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
                                 time.monotonic() - clock["t0"], lab.dollars,
                                 f"{spec.kind}: sent {lab.sent}, triaged {len(plan.triaged)}, failed {lab.failed}"))
     if "partition" in stages:
-        with _stage("partition") as clock:
+        with _stage("partition", runner) as clock:
             build = partition_flow(catalog, cfg.labeling.labeler, planner.backbone_hash, cfg.partition.settings)
             if cfg.partition.oracle is not None:
                 build_partition(catalog, cfg.partition.oracle)
@@ -140,32 +142,34 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
                                 1, int(not build.rebuilt), time.monotonic() - clock["t0"],
                                 note=f"{cfg.labeling.labeler} v{build.version}; challenging frames out"))
     if "augment" in stages and cfg.conditions:
-        with _stage("augment") as clock:
+        with _stage("augment", runner) as clock:
             spec = EditorSpec(cfg.augment.editor, cfg.augment.model_dir, cfg.augment.device)
-            aug = augment_flow(catalog, spec, AugmentSettings(conditions=cfg.conditions), ("trainval", "test"),
-                               None, cfg.partition.train_on, show_progress=show_progress)
+            aug = on_runner(augment_flow, runner)(catalog, spec, AugmentSettings(conditions=cfg.conditions),
+                                                  ("trainval", "test"), None, cfg.partition.train_on,
+                                                  show_progress=show_progress)
             c = aug.counts
             finish(StageSummary("augment", c.edited + c.cached, c.edited + c.cached - c.rejected, c.rejected,
                                 len(aug.shards), sum(s == "Cached" for s in aug.states),
                                 time.monotonic() - clock["t0"], note=f"{spec.kind}: {', '.join(cfg.conditions)}"))
     if "train" in stages:
-        with _stage("train") as clock:
+        with _stage("train", runner) as clock:
             label_version = None
             if cfg.partition.train_on != "oracle":
                 commit = Catalog(catalog).latest_commit_for("partition", {"source": cfg.partition.train_on})
                 label_version = None if commit is None else commit.version
-            run = clap_flow(catalog, planner, cfg.partition.oracle if cfg.partition.train_on == "oracle" else None,
-                            cfg.map_file, cfg.prompts.methods, tuple(range(cfg.prompts.seeds)),
-                            settings_from_dict(cfg.prompts.settings), cfg.prompts.protocol, show_progress,
-                            labels=cfg.partition.train_on, label_partition_version=label_version,
-                            eval_views=("clear", *(f"{c}/edited" for c in cfg.conditions)))
+            oracle = cfg.partition.oracle if cfg.partition.train_on == "oracle" else None
+            run = on_runner(clap_flow, runner)(
+                catalog, planner, oracle, cfg.map_file, cfg.prompts.methods, tuple(range(cfg.prompts.seeds)),
+                settings_from_dict(cfg.prompts.settings), cfg.prompts.protocol, show_progress,
+                labels=cfg.partition.train_on, label_partition_version=label_version,
+                eval_views=("clear", *(f"{c}/edited" for c in cfg.conditions)))
             jobs = len(run.job_states)
             finish(StageSummary("train", jobs, jobs, 0, jobs, jobs - run.trained, time.monotonic() - clock["t0"],
                                 note=f"{', '.join(cfg.prompts.methods)} x {cfg.prompts.seeds} seed(s); "
                                      f"{run.trained} trained"))
     promoted: tuple[str, ...] = ()
     if "promote" in stages:
-        with _stage("promote") as clock:
+        with _stage("promote", runner) as clock:
             p = cfg.promotion
             result = promote_flow(catalog, planner, p.method, p.seed, cfg.prompts.protocol, cfg.partition.train_on,
                                   PromotionRule(p.min_gain, p.normal_tolerance))
@@ -176,7 +180,7 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
                                      f"{len(result.decisions) - len(promoted)} kept"))
     report, means = None, {}
     if "report" in stages:
-        with _stage("report") as clock:
+        with _stage("report", runner) as clock:
             figure = cfg.promotion.method if cfg.promotion.method in cfg.prompts.methods else cfg.prompts.methods[-1]
             evaluation = evaluation_report(catalog, cfg.report_dir, "test", figure, planner.backbone_hash)
             report, means = str(evaluation.markdown), evaluation.means

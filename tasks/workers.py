@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -37,9 +38,37 @@ def pool() -> ProcessPoolExecutor:
         return _pool
 
 
+def _in_dask_worker() -> bool:
+    if "distributed" not in sys.modules:  # never imported: this is no Dask worker
+        return False
+    from distributed import get_worker
+
+    try:
+        get_worker()
+    except ValueError:
+        return False
+    return True
+
+
+def _inline(fn, *args):
+    """``fn(*args)`` here, with the thread count a pool worker would have: a Dask worker process is already the
+    worker process, and its results must equal a local run's (torch's kernels depend on the thread count)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, min(N_WORKERS, os.cpu_count() or 1))))
+    try:
+        return fn(*args)
+    finally:
+        torch.set_num_threads(before)
+
+
 def run_in_worker(fn, *args):
-    """``fn(*args)`` in a worker process; a pool broken by a dead worker is replaced for the next call."""
+    """``fn(*args)`` in a worker process; a pool broken by a dead worker is replaced for the next call. On a Dask
+    worker (``--runner dask``) it runs in place: the cluster is the pool."""
     global _pool
+    if _in_dask_worker():
+        return _inline(fn, *args)
     current = pool()
     try:
         return current.submit(fn, *args).result()

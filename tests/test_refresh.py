@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pandas.testing
 import pytest
 import yaml
 from typer.testing import CliRunner
@@ -220,3 +221,45 @@ def test_a_labeling_outage_fails_the_refresh_at_its_stage_and_the_rerun_redoes_o
     assert len(api.message_requests) > sent and Catalog(tmp_path / "catalog").version("prompts") is not None
     refused = runner.invoke(_app(), ["rerun", _run_id(rerun.output)])
     assert refused.exit_code == 1 and "not failed; pass --force" in refused.output
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_edits_stay_on_the_gpu_worker(
+        staged, tmp_path):
+    """The same refresh as the local one above (every log delivered by now), on a real scheduler and two worker
+    processes: the tables equal the local catalog's, which got there incrementally; the augment stage's tasks all
+    ran on the worker that declares a GPU."""
+    from distributed import Client, get_task_stream
+    from prefect.settings import PREFECT_API_URL
+
+    from tests.dask_fixtures import local_cluster
+
+    root, view, config = staged
+    values = as_parameters(load(config))  # absolute paths: the copy lives elsewhere
+    values.update(catalog=str(tmp_path / "catalog"), report=str(tmp_path / "report"),
+                  runner={"kind": "dask", "address": "tcp://127.0.0.1:1", "gpu_stages": ["augment"]})
+    remote = tmp_path / "refresh.yaml"
+    remote.write_text(yaml.safe_dump(values))
+    with local_cluster(PREFECT_API_URL.value()) as address, Client(address) as client:
+        with get_task_stream(client) as stream:
+            result = CliRunner().invoke(_app(), ["refresh", "--config", str(remote), "--address", address])
+        assert result.exit_code == 0, result.output
+        workers = {a: w["name"] for a, w in client.scheduler_info()["workers"].items()}
+    ran = [(t["key"], workers.get(t["worker"])) for t in stream.data]
+    edits = [name for key, name in ran if "augment_roadblock" in str(key)]
+    assert edits and set(edits) == {"gpu"}, ran
+    assert {name for key, name in ran if "ingest_log" in str(key)} <= {"cpu", "gpu"}
+    assert any("train_and_evaluate" in str(key) for key, _ in ran) and any("ingest_log" in str(k) for k, _ in ran)
+
+    local, dask = Catalog(root / "catalog"), Catalog(tmp_path / "catalog")
+    for table, keys in (("samples", ["token"]), ("augmented_frames", ["token", "condition", "attempt"]),
+                        ("evaluation", ["method", "roadblock_id", "subset", "seed", "view"])):
+        a = local.read_table(table).to_pandas().sort_values(keys).reset_index(drop=True)
+        b = dask.read_table(table).to_pandas().sort_values(keys).reset_index(drop=True)
+        # where and how long: paths under each catalog, the partition version each got there by, and timings
+        drop = [c for c in a.columns if c in ("partition_version", "prompts_path", "sensor_root")
+                or c.endswith("_seconds")]
+        assert len(a) == len(b) > 0, table
+        pandas.testing.assert_frame_equal(a.drop(columns=drop), b.drop(columns=drop), check_exact=table != "evaluation",
+                                        rtol=1e-9)
+

@@ -92,6 +92,16 @@ class Schedule:
 
 
 @dataclass(frozen=True, slots=True)
+class Runner:
+    kind: Literal["local", "dask"] = "local"  # local: each stage's own threads and worker processes
+    address: str | None = None  # dask: the scheduler, tcp://HOST:PORT (its workers need PREFECT_API_URL)
+    # dask: stages whose tasks need a worker that declares `resource` (dask worker --resources "GPU=1"): the
+    # editor's and a VLM backbone's; every other stage's tasks run on any worker
+    gpu_stages: tuple[str, ...] = ()
+    resource: str = "GPU"
+
+
+@dataclass(frozen=True, slots=True)
 class RefreshConfig:
     catalog: str  # catalog root: a folder, or an object-store URI
     sources: Sources
@@ -104,6 +114,7 @@ class RefreshConfig:
     prompts: Prompts = Prompts()
     promotion: Promotion = Promotion()
     schedule: Schedule = Schedule()
+    runner: Runner = Runner()
     until: Stage = "report"
     name: str = "refresh"  # the deployment's name under `clap serve`
 
@@ -237,6 +248,13 @@ def check(config: RefreshConfig) -> RefreshConfig:
         PromotionRule(config.promotion.min_gain, config.promotion.normal_tolerance)
     except ClapError as exc:
         raise ConfigError(f"promotion: {exc}") from None
+    if config.runner.kind == "dask" and not config.runner.address:
+        raise ConfigError("runner.address: a dask runner needs its scheduler's address (tcp://HOST:PORT)")
+    if config.runner.kind == "local" and (config.runner.address or config.runner.gpu_stages):
+        raise ConfigError("runner: address and gpu_stages are for the dask runner (runner.kind: dask)")
+    for i, stage in enumerate(config.runner.gpu_stages):
+        if stage not in STAGES:
+            raise ConfigError(f"runner.gpu_stages[{i}]: expected one of {', '.join(STAGES)}, got {stage!r}")
     if config.schedule.cron is not None:
         _check_cron(config.schedule.cron)
     config.report_dir  # noqa: B018  (raises for an object-store catalog without a report folder)
