@@ -93,13 +93,23 @@ def _files_present(base: Path, row) -> bool:
     return all(isinstance(getattr(row, c), str) and (base / getattr(row, c)).exists() for c in EDITED_CAMERAS)
 
 
+def local_edit_base(catalog_root: str | Path) -> Path:
+    """The folder edited images live in, <catalog>/augmented/: a local folder, so far. An object-store catalog
+    refuses the stage rather than writing beside a path that only looks like its root."""
+    if "://" in str(catalog_root):
+        raise ClapError(f"augmentation writes its edited images under <catalog>/{AUGMENTED_ROOT}/ on a local file "
+                        f"system, and the catalog at {catalog_root} is on an object store; run augmentation "
+                        "against a local catalog, or leave it out (augment.editor: none)")
+    return Path(catalog_root) / AUGMENTED_ROOT
+
+
 def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: ImageEditor, settings: AugmentSettings,
                    previous: pd.DataFrame, advance: Callable[[int], None] | None = None
                    ) -> tuple[list[dict], StageCounts]:
     """Edit ``sources`` (rows of ``edit_sources``) into every condition of ``settings``; returns the rows for the
     ``augmented_frames`` table and the counts. ``previous``: the table's current rows of this editor (the cache)."""
     t_start = time.perf_counter()
-    base = Path(catalog_root) / AUGMENTED_ROOT
+    base = local_edit_base(catalog_root)
     root = edit_root(editor, settings)
     known = {} if previous.empty else {k: r for k, r in zip(previous.edit_key, previous.itertuples(index=False))}
     prompt_hash = editor.prompt_digest if editor.uses_prompts else None

@@ -219,6 +219,10 @@ def check(config: RefreshConfig) -> RefreshConfig:
             AugmentSettings(conditions=config.augment.conditions)
         except ClapError as exc:
             raise ConfigError(f"augment.conditions: {exc}") from None
+    if config.augment.editor != "none" and _is_uri(config.catalog) and "augment" in stages:
+        raise ConfigError(f"augment.editor: edited images are written under <catalog>/augmented/ on a local file "
+                          f"system, and catalog {config.catalog} is on an object store; set augment.editor: none "
+                          "(and drop the _aug methods), or use a local catalog")
     if config.augment.editor == "qwen":
         if config.augment.model_dir is None:
             raise ConfigError("augment.model_dir: the qwen editor is read from a local diffusers folder")
