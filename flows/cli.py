@@ -506,7 +506,11 @@ prompts_app = typer.Typer(help="Train per-roadblock prompts (CLAP and its baseli
                           no_args_is_help=True)
 app.add_typer(prompts_app, name="prompts")
 MethodsOpt = typer.Option(",".join(DEFAULT_METHODS), "--methods",
-                          help="Comma-separated methods (clap/methods/registry.py lists them all).")
+                          help="Comma-separated methods (clap/methods/registry.py lists them all), or a list: "
+                               "demo, default, all.")
+DemoMethodsOpt = typer.Option("demo", "--methods",
+                              help="Comma-separated methods, or a list: demo (frozen, soft_prompt, clap_paper, clap, "
+                                   "clap_aug), default (the paper table: every baseline and ablation), all.")
 
 
 def _methods(text: str) -> tuple[str, ...]:
@@ -668,7 +672,7 @@ def _demo_conditions(text: str) -> tuple[str, ...]:
 def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writes DIR/world, DIR/catalog, DIR/report."),
          seed: int = typer.Option(0, "--seed", help="World seed."),
          preset_name: str = typer.Option("demo", "--preset", help="World preset (tiny is for quick checks)."),
-         methods: str = MethodsOpt,
+         methods: str = DemoMethodsOpt,
          seeds: int = typer.Option(1, "--seeds", help="Prompt-training seeds per method."),
          quick: bool = typer.Option(False, "--quick", help="Smoke-test budgets (1 pretraining epoch, 2 + 2 prompt "
                                                           "epochs of 4 + 4 rows): checks the wiring, not the method."),

@@ -151,6 +151,11 @@ METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
 # benchmarks/clap_table.py runs every method: the gated ones and the paper's ablations too.
 DEFAULT_METHODS = tuple(name for name, m in METHODS.items() if m.default)
 ALL_METHODS = tuple(METHODS)
+# what answers the paper's question in a newcomer's first run: the frozen planner, the plain soft prompt, CLAP as
+# the paper gives it, CLAP as this project ships it, and CLAP on edited frames (`clap demo`'s default)
+DEMO_METHODS = ("frozen", "soft_prompt", "clap_paper", "clap", "clap_aug")
+# names a --methods list may use for a whole list
+METHOD_LISTS = {"demo": DEMO_METHODS, "default": DEFAULT_METHODS, "all": ALL_METHODS}
 
 
 def method(name: str) -> Method:
@@ -165,6 +170,8 @@ def method(name: str) -> Method:
 
 def parse_methods(text: str | Iterable[str]) -> tuple[str, ...]:
     """Method names from a comma-separated list (or an iterable), each checked against the registry."""
+    if isinstance(text, str) and text.strip() in METHOD_LISTS:
+        return METHOD_LISTS[text.strip()]
     names = [m.strip() for m in (text.split(",") if isinstance(text, str) else text) if m.strip()]
     if not names:
         raise ClapError(f"no method given; expected some of {', '.join(METHODS)}")
