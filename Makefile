@@ -7,25 +7,32 @@ STAMP  := $(VENV)/.clap-installed
 
 .PHONY: demo test test-fast bench clean
 
+TEST_STAMP := $(VENV)/.clap-test-installed
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	# torch first, pinned: this wheel is the CPU build that lies on the machine;
 	# an unpinned torch would pull a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e .
 	touch $(STAMP)
+
+# what only the tests need (pytest, prefect-dask for the Dask cluster, moto's S3 server): not the demo's to wait for
+$(TEST_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(TEST_STAMP)
 
 demo: $(STAMP)
 	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --workdir demo_data
 
 # Every test, the slow ones (flows through Prefect, demo runs) included; CI runs this.
 # pytest exits 5 when it collected nothing: say so, and fail.
-test: $(STAMP)
+test: $(TEST_STAMP)
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
 
 # The edit loop: everything but the tests marked slow (about 1.5 min on 2 cores).
-test-fast: $(STAMP)
+test-fast: $(TEST_STAMP)
 	@$(PY) -m pytest -q -m "not slow"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 

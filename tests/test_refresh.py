@@ -126,51 +126,38 @@ def _work(run_id: str, pattern: str) -> dict[str, str]:
     return {t.name: t.state for t in flow_run_tasks(run_id) if re.fullmatch(pattern, t.name)}
 
 
-HELD_BACK = "2030.01.01.00.00.00_sim-trainval_0005"
-
-
 @pytest.fixture(scope="module")
-def staged(tiny_world, tmp_path_factory):
-    """A refresh over the tiny world's logs but one trainval log, from scratch, through `clap refresh`."""
+def staged(tiny_world, tmp_path_factory, prefect_harness):
+    """benchmarks/refresh_incremental.py on the tiny world: a refresh over every log but one trainval log, again
+    with nothing new, and again once that log is delivered."""
+    from benchmarks.refresh_incremental import measure
+
     root = tmp_path_factory.mktemp("refresh")
-    view = link_logs(tiny_world, root / "logs", SPLITS, exclude=(HELD_BACK,))
-    config = write_config(root, tiny_world, {"prompts": {"methods": ["frozen", "clap"]},
-                                             "augment": {"conditions": ["rain"]}}, logs=view)
-    return root, view, config
+    doc = measure(tiny_world, root, quick=True, methods="frozen,clap", conditions="rain")
+    return root, root / "logs", root / "refresh.yaml", doc
 
 
-@pytest.mark.usefixtures("prefect_harness")
-def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touches(staged, tiny_world):
-    root, view, config = staged
-    runner = CliRunner()
-    first = runner.invoke(_app(), ["refresh", "--config", str(config)])
-    assert first.exit_code == 0, first.output
-    for stage in STAGES:
-        assert re.search(rf"│ {stage} ", first.output), (stage, first.output)
-    cat = Catalog(root / "catalog")
-    assert cat.version("prompt_registry") is not None and (root / "report" / "report.md").is_file()
-    assert not any(s == "Cached" for s in _work(_run_id(first.output), r"ingest-.*|clap-.*|augment-.*").values())
+def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touches(staged):
+    root, view, config, doc = staged
+    runs = doc["runs"]
+    first = runs["from scratch"]
+    assert [s["stage"] for s in first["stages"]] == list(STAGES)
+    assert first["work"].get("Completed", 0) > 0 and "Cached" not in first["work"], first["work"]
+    assert (root / "report" / "report.md").is_file() and first["versions"]["prompt_registry"] is not None
 
-    # nothing new: every log, the planner and every prompt job come from the cache, nothing is committed
-    versions = {t: cat.version(t) for t in ("frames", "samples", "predictions", "prompts", "evaluation",
-                                            "augmented_frames", "prompt_registry")}
-    again = runner.invoke(_app(), ["refresh", "--config", str(config)])
-    assert again.exit_code == 0, again.output
-    noop = _work(_run_id(again.output), r"ingest-.*|pretrain.*|predict-.*|(frozen|clap)-.*|augment-.*")
-    assert noop and set(noop.values()) == {"Cached"}, noop
-    assert {t: cat.version(t) for t in versions} == versions
+    # nothing new: every log, the planner, every edit and prompt job come from the cache, nothing is committed
+    noop = runs["nothing new"]
+    assert set(noop["work"]) == {"Cached"}, noop["work"]
+    assert noop["versions"] == first["versions"]
 
     # one new trainval log: its roadblocks' edits and prompt jobs run again, every other one is read from the cache
-    samples = cat.read_table("samples").to_pandas()
-    link_logs(tiny_world, view, SPLITS)
-    new = runner.invoke(_app(), ["refresh", "--config", str(config)])
-    assert new.exit_code == 0, new.output
-    run = _run_id(new.output)
+    held_back = doc["held_back"]
+    run = runs["one new log"]["run"]
     logs = _work(run, r"ingest-.*")
-    assert logs[f"ingest-{HELD_BACK}"] == "Completed"
-    assert all(s == "Cached" for name, s in logs.items() if name != f"ingest-{HELD_BACK}"), logs
+    assert logs[f"ingest-{held_back}"] == "Completed"
+    assert all(s == "Cached" for name, s in logs.items() if name != f"ingest-{held_back}"), logs
     after = Catalog(root / "catalog").read_table("samples").to_pandas()
-    touched = set(after[(after.log_name == HELD_BACK) & after.roadblock_id.notna()].roadblock_id)
+    touched = set(after[(after.log_name == held_back) & after.roadblock_id.notna()].roadblock_id)
     jobs = {n.split("-", 1)[1].rsplit("-seed", 1)[0]: s for n, s in _work(run, r"clap-.*-seed0").items()}
     trained = {rb for rb, s in jobs.items() if s == "Completed"}
     kept = {rb for rb, s in jobs.items() if s == "Cached"}
@@ -178,7 +165,7 @@ def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touche
     edits = {n.removeprefix("augment-trainval-"): s for n, s in _work(run, r"augment-trainval-.*").items()}
     assert {rb for rb, s in edits.items() if s == "Completed"} == touched & set(edits), (touched, edits)
     assert {rb for rb, s in edits.items() if s == "Cached"} == set(edits) - touched, (touched, edits)
-    assert len(after) > len(samples)
+    assert runs["one new log"]["versions"]["samples"] > noop["versions"]["samples"]
 
 
 @pytest.mark.usefixtures("prefect_harness")
@@ -234,7 +221,7 @@ def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_e
 
     from tests.dask_fixtures import local_cluster
 
-    root, view, config = staged
+    root, view, config, _ = staged
     values = as_parameters(load(config))  # absolute paths: the copy lives elsewhere
     values.update(catalog=str(tmp_path / "catalog"), report=str(tmp_path / "report"),
                   runner={"kind": "dask", "address": "tcp://127.0.0.1:1", "gpu_stages": ["augment"]})
