@@ -144,6 +144,16 @@ def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touche
     assert [s["stage"] for s in first["stages"]] == list(STAGES)
     assert first["work"].get("Completed", 0) > 0 and "Cached" not in first["work"], first["work"]
     assert (root / "report" / "report.md").is_file() and first["versions"]["prompt_registry"] is not None
+    # each stage's summary is a table artifact on the run, and the report a link artifact
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter
+
+    with get_client(sync_client=True) as client:
+        artifacts = client.read_artifacts(artifact_filter=ArtifactFilter(flow_run_id={"any_": [first["run"]]}))
+    by_key = {a.key: a for a in artifacts}
+    assert {f"refresh-{stage}" for stage in STAGES} | {"refresh-report"} <= set(by_key), sorted(by_key)
+    assert by_key["refresh-ingest"].type == "table" and by_key["refresh-report"].type == "link"
+    assert "report.md" in by_key["refresh-report"].data
 
     # nothing new: every log, the planner, every edit and prompt job come from the cache, nothing is committed
     noop = runs["nothing new"]
