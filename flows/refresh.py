@@ -89,7 +89,7 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
 
     def finish(summary: StageSummary) -> None:
         done.append(summary)
-        publish_stage(summary)
+        publish_stage(summary, return_state=True)  # a note on the run: its failure is not the stage's
 
     with _stage("ingest", runner) as clock:
         runs = [on_runner(ingest_flow, runner)(cfg.sources.navsim_root,
@@ -186,5 +186,5 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
             report, means = str(evaluation.markdown), evaluation.means
             finish(StageSummary("report", len(means), len(evaluation.figures) + 1, 0, 1, 0,
                                 time.monotonic() - clock["t0"], note=report))
-            publish_report_link(report)
+            publish_report_link(report, return_state=True)
     return RefreshRun(tuple(done), planner.backbone_hash if planner else None, report, promoted, means)

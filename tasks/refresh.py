@@ -11,7 +11,8 @@ from prefect.artifacts import create_link_artifact, create_table_artifact
 from clap.refresh.summary import StageSummary
 
 
-# Not retried: an artifact is a note on the run; a lost one must not fail the refresh that did the work.
+# Not retried: an artifact is a note on the run; the flow takes its state, so a lost one does not fail the refresh
+# that did the work.
 @task(task_run_name="publish-{summary.stage}")
 def publish_stage(summary: StageSummary) -> None:
     # keyed by stage, so the UI shows each stage's history across refreshes
@@ -21,5 +22,5 @@ def publish_stage(summary: StageSummary) -> None:
 
 @task
 def publish_report_link(markdown: str) -> None:
-    create_link_artifact(Path(markdown).resolve().as_uri(), link_text="evaluation report", key="refresh-report",
+    create_link_artifact(Path(markdown).resolve().as_uri(), link_text="evaluation report", key="refresh-report-link",
                          description="the refresh's evaluation report (Markdown, with its figures beside it)")

@@ -78,3 +78,12 @@ def run_in_worker(fn, *args):
                 _pool = None
         current.shutdown(wait=False, cancel_futures=True)
         raise
+
+
+def shutdown_pool() -> None:
+    """Stop the worker processes (the next call spawns new ones, which see the environment of that moment)."""
+    global _pool
+    with _lock:
+        current, _pool = _pool, None
+    if current is not None:
+        current.shutdown(wait=True, cancel_futures=True)

@@ -110,9 +110,13 @@ def test_ingest_exits_non_zero_only_when_nothing_could_be_ingested(sample, tmp_p
 @pytest.mark.slow
 @pytest.mark.usefixtures("prefect_harness")
 def test_demo_runs_the_main_job(tmp_path):
-    # rain alone keeps the test short; test_flow_demo runs both conditions
+    # the demo's own methods include clap_aug, which trains on both conditions: rain alone is refused up front
+    refused = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--conditions", "rain")
+    assert refused.exit_code == 1 and "clap_aug trains on dusk edits" in refused.output
+    assert not (tmp_path / "demo").exists()
+    # rain alone keeps the test short (test_flow_demo runs both conditions); the paper table's methods
     result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick",
-                    "--conditions", "rain")
+                    "--conditions", "rain", "--methods", "default")
     assert result.exit_code == 0, result.output
     assert "augmented (classical editor; rain):" in result.output and "dusk" not in result.output
     assert "ingested test" in result.output and "roadblock probe" in result.output

@@ -151,9 +151,10 @@ def test_a_refresh_runs_every_stage_then_recomputes_only_what_one_new_log_touche
     with get_client(sync_client=True) as client:
         artifacts = client.read_artifacts(artifact_filter=ArtifactFilter(flow_run_id={"any_": [first["run"]]}))
     by_key = {a.key: a for a in artifacts}
-    assert {f"refresh-{stage}" for stage in STAGES} | {"refresh-report"} <= set(by_key), sorted(by_key)
-    assert by_key["refresh-ingest"].type == "table" and by_key["refresh-report"].type == "link"
-    assert "report.md" in by_key["refresh-report"].data
+    assert {f"refresh-{stage}" for stage in STAGES} | {"refresh-report-link"} <= set(by_key), sorted(by_key)
+    # Prefect stores a link artifact as Markdown: [text](link)
+    assert by_key["refresh-ingest"].type == "table" and by_key["refresh-report-link"].type == "markdown"
+    assert "report.md" in by_key["refresh-report-link"].data
 
     # nothing new: every log, the planner, every edit and prompt job come from the cache, nothing is committed
     noop = runs["nothing new"]

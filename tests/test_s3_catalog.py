@@ -27,8 +27,14 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def s3():
+    from tasks.workers import shutdown_pool
+
+    # prompt jobs run in worker processes spawned once per process: ones spawned before the AWS variables were set
+    # would look for the real S3, and ones spawned here would keep a dead endpoint after the module
+    shutdown_pool()
     with moto_s3() as env:
         yield env
+    shutdown_pool()
 
 
 def _app():
