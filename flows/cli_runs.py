@@ -21,9 +21,12 @@ def run_rows(limit: int = 20, state: str | None = None, include_subflows: bool =
     from prefect.client.schemas.sorting import FlowRunSort
 
     bad = ["FAILED", "CRASHED"]
+    # a served schedule's upcoming runs have no start time and would head the list: shown when asked for by state
+    wanted = (FlowRunFilterStateType(not_any_=["SCHEDULED"]) if state is None
+              else FlowRunFilterStateType(any_=[state.upper()]))
     flt = FlowRunFilter(
         parent_task_run_id=None if include_subflows else FlowRunFilterParentTaskRunId(is_null_=True),
-        state=None if state is None else {"type": FlowRunFilterStateType(any_=[state.upper()])})
+        state={"type": wanted})
     out = []
     with get_client(sync_client=True) as client:
         runs = client.read_flow_runs(flow_run_filter=flt, sort=FlowRunSort.START_TIME_DESC, limit=limit)

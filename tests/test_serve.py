@@ -3,6 +3,7 @@ triggered through the deployment completes, in a process the runner started."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -72,6 +73,19 @@ def test_serve_registers_the_schedule_and_a_triggered_run_completes(tiny_world, 
 
                 state = _wait(finished, 300, "the triggered refresh run", serve)
         assert state.is_completed(), state
+        # `clap runs` shows the run that ran, not the schedule's upcoming ones (`--state scheduled` lists those;
+        # the server's scheduler makes them within its loop)
+        def clap_runs(*extra):
+            done = subprocess.run([*cli, "runs", "--json", *extra], env=_env(home), capture_output=True, text=True,
+                                  timeout=120)
+            assert done.returncode == 0, done.stdout + done.stderr
+            return json.loads(done.stdout)
+
+        upcoming = _wait(lambda: clap_runs("--state", "scheduled"), 120, "the schedule's upcoming runs")
+        assert {r["state"] for r in upcoming} == {"Scheduled"}
+        listed = clap_runs()
+        assert [r["state"] for r in listed if r["id"] == str(run.id)] == ["Completed"], listed
+        assert "Scheduled" not in {r["state"] for r in listed}
         cat = Catalog(tmp_path / "catalog")
         assert {cat.version(t) is not None for t in ("frames", "samples", "routes")} == {True}
     finally:
