@@ -130,6 +130,10 @@ def load_frames(catalog: Catalog, cameras: CameraSizes, partition_version: int, 
     if protocol not in PROTOCOLS:
         raise ClapError(f"unknown protocol {protocol!r}; expected one of {PROTOCOLS}")
     part = read_partition(catalog, partition_version, source)
+    if source == "oracle":
+        # the oracle labels its whole world; the catalog may hold only the logs delivered so far. A labeler's
+        # partition is built from this catalog, so a token of it without a sample is a real mismatch (below)
+        part = ingested_only(catalog, part)
     part = part[part.roadblock_id.isin(roadblock_ids)]
     split = "test" if (protocol == "test" and which == "eval") else "trainval"
     part = part[part.split == split]
