@@ -36,7 +36,8 @@ def _split_logs(catalog: Catalog, split: str) -> tuple[dict[str, str] | None, st
     return record.lineage.extra.get("log_keys"), record.lineage.content_key or f"samples@{record.version}"
 
 
-def roadblock_keys(catalog: Catalog, roadblocks: list[str] | tuple[str, ...], splits: tuple[str, ...] = ("trainval", "test"),
+def roadblock_keys(catalog: Catalog, roadblocks: list[str] | tuple[str, ...],
+                   splits: tuple[str, ...] = ("trainval", "test"),
                    sources: tuple[str, ...] = (), partition_version: int | None = None,
                    tables: tuple[str, ...] = ()) -> dict[str, str]:
     """One content key per roadblock over its samples' logs in ``splits``, its rows of each partition ``source``
