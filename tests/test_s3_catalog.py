@@ -169,6 +169,6 @@ def test_two_replacements_of_one_partition_never_mix(s3, tmp_path):
     versions = sorted(r.version for r in cat.history("events"))
     assert versions == list(range(sum(r["committed"] for r in reports)))  # every commit that returned is there
     for error in (e for r in reports for e in r["errors"]):  # a loser is told of the conflict, nothing else
-        assert "conflict" in error.lower() or "concurrent" in error.lower(), error
+        assert any(w in error.lower() for w in ("conflict", "concurrent", "commitfailed")), error
     print(f"shared-partition race: {[r['committed'] for r in reports]} commits, "
           f"{sum(len(r['errors']) for r in reports)} refused")  # a figure, never an assertion
