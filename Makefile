@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.clap-installed
 
-.PHONY: demo test test-fast bench clean
+.PHONY: demo paper test test-fast bench clean
 
 TEST_STAMP := $(VENV)/.clap-test-installed
 
@@ -13,17 +13,26 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	# torch first, pinned: this wheel is the CPU build that lies on the machine;
 	# an unpinned torch would pull a multi-GB CUDA build.
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e .
+	# --no-compile: a module is byte-compiled when it is first imported, not all of transformers' and sympy's at install
+	$(PY) -m pip install --quiet --no-compile torch==2.13.0
+	$(PY) -m pip install --quiet --no-compile -e .
 	touch $(STAMP)
 
 # what only the tests need (pytest, prefect-dask for the Dask cluster, moto's S3 server): not the demo's to wait for
 $(TEST_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet --no-compile -e '.[test]'
 	touch $(TEST_STAMP)
 
+# A newcomer's first run, minutes on two cores: the intro world (three long-tail roadblocks) and 20 + 40 prompt
+# epochs in place of the paper's 50 + 100; every stage and the methods that answer the paper's question
 demo: $(STAMP)
-	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --workdir demo_data
+	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset intro --stage1-epochs 20 --stage2-epochs 40 \
+		--workdir demo_data
+
+# The paper's table: the demo world (six long-tail roadblocks), the paper's budgets, every baseline and ablation
+# (hours on two cores; docs/benchmarks.md)
+paper: $(STAMP)
+	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset demo --methods all --workdir paper_data
 
 # Every test, the slow ones (flows through Prefect, demo runs) included; CI runs this.
 # pytest exits 5 when it collected nothing: say so, and fail.
@@ -42,4 +51,4 @@ bench: $(STAMP)
 # the Prefect server the demo's commands shared (flows/prefect_server.py) is stopped before its home goes
 clean:
 	-@[ -x $(VENV)/bin/clap ] && PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap server stop
-	rm -rf demo_data .prefect .pytest_cache
+	rm -rf demo_data paper_data .prefect .pytest_cache

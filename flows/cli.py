@@ -674,6 +674,10 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
          preset_name: str = typer.Option("demo", "--preset", help="World preset (tiny is for quick checks)."),
          methods: str = DemoMethodsOpt,
          seeds: int = typer.Option(1, "--seeds", help="Prompt-training seeds per method."),
+         stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs", help="CLAP's stage-1 epochs "
+                                                     "(default the paper's 50; `make demo` runs 20)."),
+         stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs", help="Stage-2 epochs (default "
+                                                     "the paper's 100; `make demo` runs 40)."),
          quick: bool = typer.Option(False, "--quick", help="Smoke-test budgets (1 pretraining epoch, 2 + 2 prompt "
                                                           "epochs of 4 + 4 rows): checks the wiring, not the method."),
          backbone: str = BackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
@@ -710,6 +714,13 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
         budgets.update(settings=PlannerSettings(pretrain=TrainSettings(epochs=1),
                                                 finetune=TrainSettings(epochs=1, hint_rate=0.0)),
                        clap_settings=ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2))
+    if stage1_epochs is not None or stage2_epochs is not None:
+        import dataclasses
+
+        from clap.methods.settings import ClapSettings
+
+        given = {k: v for k, v in (("stage1_epochs", stage1_epochs), ("stage2_epochs", stage2_epochs)) if v is not None}
+        budgets["clap_settings"] = dataclasses.replace(budgets.get("clap_settings", ClapSettings()), **given)
     _quiet_prefect()
     from flows.demo import demo_flow
 

@@ -19,8 +19,17 @@ class WorldPreset:
     test_traversals: int
     width: int = 128
     height: int = 72
+    # which long-tail types the main road has, in SCENARIO_TYPES' order (None: all of them)
+    scenario_types: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.scenario_types is not None:
+            from clap.sim.scenarios import SCENARIO_TYPES
+
+            unknown = [t for t in self.scenario_types if t not in SCENARIO_TYPES]
+            if unknown or not self.scenario_types or len(set(self.scenario_types)) != len(self.scenario_types):
+                raise ClapError(f"scenario_types {self.scenario_types!r}: expected distinct names out of "
+                                f"{', '.join(SCENARIO_TYPES)}")
         if self.width < 32 or self.height < 18:
             raise ClapError(f"image size {self.width}x{self.height} is too small; use at least 32x18")
 
@@ -28,6 +37,10 @@ class WorldPreset:
 PRESETS = {
     "tiny": WorldPreset("tiny", 1, 4, 4, 1, (2, 3), 1, 1, width=64, height=36),
     "demo": WorldPreset("demo", 1, 24, 60, 2, (3, 6), 3, 5),
+    # a newcomer's first run (`make demo`): three of the six long-tail types, a smaller suburb and two test
+    # traversals, so that the whole pipeline and the paper's question fit in minutes on two cores
+    "intro": WorldPreset("intro", 1, 12, 30, 2, (3, 6), 3, 2,
+                         scenario_types=("construction", "stop_sign", "blocked_lane")),
     "bench": WorldPreset("bench", 7, 60, 240, 2, (3, 6), 3, 5),
 }
 

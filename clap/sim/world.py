@@ -126,7 +126,7 @@ def build_world(preset: WorldPreset, seed: int) -> dict[str, RoadScene]:
     """The main road (scenario roadblocks, each between ordinary ones) and the suburb road."""
     kinds = ["ordinary"]
     for _ in range(preset.scenario_roadblocks_per_type):
-        for kind in SCENARIO_TYPES:
+        for kind in preset.scenario_types or SCENARIO_TYPES:
             kinds += [kind, "ordinary"]
     roads = {}
     for name, road_kinds, origin in (("main", kinds, (0.0, 0.0, 0.3)),
