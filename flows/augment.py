@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from prefect import flow
-from prefect.futures import as_completed
+from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from clap.augment.factory import EditorSpec
@@ -49,6 +49,8 @@ def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
         if spec.kind == "classical":
             for _ in as_completed(futures):
                 advance()
+    # as_completed may yield a Dask future whose state the API has not caught up with: wait() reads each final state
+    wait(futures)
     failed = [f for f in futures if not f.state.is_completed()]
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(futures)} augmentation tasks failed; nothing committed. First "

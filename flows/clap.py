@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from prefect import flow
-from prefect.futures import as_completed
+from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from clap.errors import ClapError
@@ -58,6 +58,7 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
     with progress(f"prompt jobs ({protocol} protocol)", len(futures), show_progress) as advance:
         for _ in as_completed(futures):
             advance()
+    wait(futures)  # the final states (a Dask future's may lag behind as_completed)
     failed = [(j, f) for j, f in zip(plan.jobs, futures) if not f.state.is_completed()]
     if failed:
         names = ", ".join(f"{j.method}/{j.scope}/seed{j.seed}" for j, _ in failed[:5])

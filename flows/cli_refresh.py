@@ -73,10 +73,11 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
     def refresh(ctx: typer.Context,
                 config: Optional[Path] = typer.Option(None, "--config", help="A refresh.yaml (`clap refresh init` "
                                                       "writes one)."),
-                runner: Optional[str] = typer.Option(None, "--runner", help="local, or dask (with --address): "
+                runner: Optional[str] = typer.Option(None, "--runner", help="local, dask or ray (with --address): "
                                                      "overrides the config's runner.kind."),
-                address: Optional[str] = typer.Option(None, "--address", help="The Dask scheduler, "
-                                                      "tcp://HOST:PORT.")) -> None:
+                address: Optional[str] = typer.Option(None, "--address", help="The cluster: a Dask scheduler, "
+                                                      "tcp://HOST:PORT; a Ray cluster, auto or ray://HOST:10001."
+                                                      )) -> None:
         """Run the refresh once, as its config says."""
         if ctx.invoked_subcommand is not None:
             return
@@ -89,16 +90,22 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
             raise ClapError("clap refresh needs --config FILE (`clap refresh init --world DIR --out FILE` writes one)")
         cfg = load(config)
         if runner is not None or address is not None:
-            if runner not in (None, "local", "dask"):
-                raise ClapError(f"--runner {runner!r}: expected local or dask")
-            kind = runner or ("dask" if address else cfg.runner.kind)
-            chosen = dataclasses.replace(cfg.runner, kind=kind, address=address if kind == "dask" else None,
-                                         gpu_stages=cfg.runner.gpu_stages if kind == "dask" else ())
+            if runner not in (None, "local", "dask", "ray"):
+                raise ClapError(f"--runner {runner!r}: expected local, dask or ray")
+            # an address alone keeps the config's cluster kind, or means Dask's
+            kind = runner or ((cfg.runner.kind if cfg.runner.kind != "local" else "dask") if address
+                              else cfg.runner.kind)
+            cluster = kind != "local"
+            chosen = dataclasses.replace(cfg.runner, kind=kind,
+                                         address=(address or (cfg.runner.address if kind == cfg.runner.kind else None))
+                                         if cluster else None,
+                                         gpu_stages=cfg.runner.gpu_stages if cluster else ())
             try:
                 cfg = check(dataclasses.replace(cfg, runner=chosen))
             except ClapError as exc:
                 raise ClapError(f"--runner/--address: {exc}") from None
-        where = f"; tasks on the Dask cluster at {cfg.runner.address}" if cfg.runner.kind == "dask" else ""
+        name = {"dask": "Dask", "ray": "Ray"}.get(cfg.runner.kind)
+        where = f"; tasks on the {name} cluster at {cfg.runner.address}" if name else ""
         out.print(f"refresh {config}: stages {', '.join(cfg.stages)}; catalog {cfg.catalog}{where}")
         quiet_prefect()
         run_id = _run(out, as_parameters(cfg))
@@ -163,9 +170,13 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
     @app.command("serve")
     @cli_errors
     def serve(config: Path = typer.Option(..., "--config", help="A refresh.yaml with a schedule.cron."),
-              limit: Optional[int] = typer.Option(None, "--limit", help="Runs at once (default: Prefect's).")) -> None:
+              limit: Optional[int] = typer.Option(None, "--limit", help="Runs at once (default: Prefect's)."),
+              pool: Optional[str] = typer.Option(None, "--pool", help="Create the deployment on this work pool "
+                                                 "instead (`prefect work-pool create NAME --type process`) and "
+                                                 "return: its workers run it (`prefect worker start --pool NAME`).")
+              ) -> None:
         """Serve the refresh on its cron schedule through Prefect (until Ctrl-C); runs can also be triggered
-        (`prefect deployment run refresh/NAME`)."""
+        (`prefect deployment run refresh/NAME`). With --pool, a work pool's workers run it instead."""
         from clap.refresh.config import as_parameters, load
 
         cfg = load(config)
@@ -177,6 +188,18 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
 
         schedules = [Cron(cfg.schedule.cron, timezone=cfg.schedule.timezone)] if cfg.schedule.cron else []
         when = f"on `{cfg.schedule.cron}` ({cfg.schedule.timezone})" if cfg.schedule.cron else "unscheduled"
+        if pool is not None:
+            # by module path, as served: a worker imports the installed package (`pip install -e .` of this
+            # repository on its machine), never the file, whose folder holds a flows/clap.py that would shadow clap
+            deployment = refresh_flow.to_deployment(name=cfg.name, schedules=schedules,
+                                                    parameters={"config": as_parameters(cfg)},
+                                                    tags=["clap", "refresh"],
+                                                    description=f"the refresh of {config.resolve()}",
+                                                    entrypoint_type=EntrypointType.MODULE_PATH, work_pool_name=pool)
+            deployment_id = deployment.apply(work_pool_name=pool)
+            out.print(f"deployed refresh/{cfg.name} to work pool {pool} {when} (deployment {deployment_id}); "
+                      f"stages {', '.join(cfg.stages)}; `prefect worker start --pool {pool}` runs it")
+            return
         out.print(f"serving refresh/{cfg.name} {when}; stages {', '.join(cfg.stages)}; Ctrl-C stops")
         # the module path, not a file path: the runner's child process imports the installed package from anywhere
         refresh_flow.serve(name=cfg.name, schedules=schedules, parameters={"config": as_parameters(cfg)},

@@ -50,9 +50,18 @@ def _in_dask_worker() -> bool:
     return True
 
 
+def _in_ray_worker() -> bool:
+    if "ray" not in sys.modules:
+        return False
+    import ray
+
+    # a driver (the refresh's own process) is SCRIPT_MODE; a task's process on a node is WORKER_MODE
+    return ray.is_initialized() and ray.get_runtime_context().worker.mode == ray.WORKER_MODE
+
+
 def _inline(fn, *args):
-    """``fn(*args)`` here, with the thread count a pool worker would have: a Dask worker process is already the
-    worker process, and its results must equal a local run's (torch's kernels depend on the thread count)."""
+    """``fn(*args)`` here, with the thread count a pool worker would have: a Dask or Ray worker process is already
+    the worker process, and its results must equal a local run's (torch's kernels depend on the thread count)."""
     import torch
 
     before = torch.get_num_threads()
@@ -65,9 +74,9 @@ def _inline(fn, *args):
 
 def run_in_worker(fn, *args):
     """``fn(*args)`` in a worker process; a pool broken by a dead worker is replaced for the next call. On a Dask
-    worker (``--runner dask``) it runs in place: the cluster is the pool."""
+    worker (``--runner dask``) or a Ray worker (``--runner ray``) it runs in place: the cluster is the pool."""
     global _pool
-    if _in_dask_worker():
+    if _in_dask_worker() or _in_ray_worker():
         return _inline(fn, *args)
     current = pool()
     try:

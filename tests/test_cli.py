@@ -116,8 +116,16 @@ def test_demo_runs_the_main_job(tmp_path):
     assert not (tmp_path / "demo").exists()
     # rain alone keeps the test short (test_flow_demo runs both conditions); the paper table's methods
     result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick",
-                    "--conditions", "rain", "--methods", "default")
+                    "--conditions", "rain", "--methods", "default", "--stage2-epochs", 3)
     assert result.exit_code == 0, result.output
+    # the budget given on the command line is the one every job trained with (the quick one's other fields kept)
+    import json
+
+    from clap.catalog import Catalog
+
+    trained = [json.loads(j) for j in Catalog(tmp_path / "demo" / "catalog").read_table("prompts").to_pandas()
+               .settings_json]
+    assert trained and {(t["stage1_epochs"], t["stage2_epochs"], t["m"]) for t in trained} == {(2, 3, 4)}
     assert "augmented (classical editor; rain):" in result.output and "dusk" not in result.output
     assert "ingested test" in result.output and "roadblock probe" in result.output
     assert "clap_random_dir" in result.output and "report: " in result.output

@@ -69,7 +69,7 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
     cat = Catalog(workdir / "catalog")
     partition = _oracle_partition(cat)
     roadblocks = sorted(partition.roadblock_id.unique())
-    assert len(roadblocks) == 6
+    assert len(roadblocks) == len(preset("tiny").scenario_types)
     ev = cat.read_table("evaluation").to_pandas()
     assert set(ev.method) == set(EVAL_METHODS) and set(ev.split) == {"test"}
     assert {"hard", "normal"} <= set(ev.subset)

@@ -11,7 +11,7 @@ from clap.errors import ClapError, InputFormatError
 from clap.navsim.map_context import UNKNOWN_CONTEXT, MapContext, map_context_for, read_map_context
 from clap.sim.road import LANE_WIDTH, LEFT_EDGE, RIGHT_EDGE
 from clap.sim.world import LANE_COUNT, _world
-from tests.test_world import TINY
+from clap.sim.presets import preset
 
 SQUARE = {"type": "Polygon", "coordinates": [[[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]]]}
 
@@ -37,7 +37,7 @@ def test_the_world_map_gives_every_roadblock_its_context(tiny_world):  # noqa: F
 
 def test_intersection_follows_what_the_layouts_draw():
     """stop_sign lays a crossing road (a road-surface mark), crosswalk a pedestrian crossing; no other kind has one."""
-    for scene in _world(TINY, 3).values():
+    for scene in _world(preset("demo"), 0).values():  # every type: tiny has three
         for block in scene.blocks:
             layout = block.layout
             crossing_road = any(not m.paint for m in layout.marks)

@@ -74,6 +74,9 @@ def test_init_writes_a_config_that_loads_with_paths_beside_it(tiny_world, tmp_pa
     ({"promotion": {"method": "frozen"}}, "promotion.method: expected one of the prompt methods trained"),
     ({"schedule": {"cron": "every day"}}, "schedule.cron: expected five fields"),
     ({"partition": {"train_on": "claude"}}, "partition.train_on: expected oracle or the labeler"),
+    ({"runner": {"kind": "spark"}}, "runner.kind: expected one of 'local', 'dask', 'ray', got 'spark'"),
+    ({"runner": {"kind": "ray"}}, r"runner.address: a ray runner needs its cluster's address \(auto, or ray://"),
+    ({"runner": {"kind": "local", "gpu_stages": ["augment"]}}, "gpu_stages are for a cluster"),
 ])
 def test_every_bad_key_is_named(tiny_world, tmp_path, changes, message):
     path = write_config(tmp_path, tiny_world, changes)
@@ -93,12 +96,14 @@ def test_a_missing_file_and_bad_yaml_are_one_line(tmp_path):
 
 
 def test_a_view_links_logs_and_delivers_the_held_back_one_later(tiny_world, tmp_path):
-    view = link_logs(tiny_world, tmp_path / "view", SPLITS, exclude=("2030.01.01.00.00.00_sim-trainval_0005",))
+    every = sorted(p.stem for p in (tiny_world / "navsim_logs" / "trainval").glob("*.pkl"))
+    held_back = every[-1]
+    view = link_logs(tiny_world, tmp_path / "view", SPLITS, exclude=(held_back,))
     logs = sorted(p.stem for p in (view / "navsim_logs" / "trainval").glob("*.pkl"))
-    assert len(logs) == 5 and "2030.01.01.00.00.00_sim-trainval_0005" not in logs
+    assert logs == every[:-1]
     assert (view / "sensor_blobs" / "trainval" / logs[0]).is_symlink()
     link_logs(tiny_world, view, SPLITS)
-    assert len(list((view / "navsim_logs" / "trainval").glob("*.pkl"))) == 6
+    assert sorted(p.stem for p in (view / "navsim_logs" / "trainval").glob("*.pkl")) == every
 
 
 # ------------------------------------------------------------------ the flow, slow

@@ -217,8 +217,12 @@ def test_fit_traces_command(catalog, tmp_path):
     result = CliRunner().invoke(app, ["navsim", "fit-traces", "--catalog", str(catalog.root), "--split", "trainval",
                                       "--out", str(out)])
     assert result.exit_code == 0, result.output
-    assert "13 trace clusters from" in result.output and "adjusted Rand index" in result.output
-    assert TraceClusterModel.load(out).n_clusters == 13
+    from clap.sim.presets import preset
+
+    # one cluster per roadblock the trainval logs drive: the main road's long-tail ones and the ordinary ones between
+    main = 2 * len(preset("tiny").scenario_types) + 1
+    assert f"{main} trace clusters from" in result.output and "adjusted Rand index" in result.output
+    assert TraceClusterModel.load(out).n_clusters == main
     missing = CliRunner().invoke(app, ["navsim", "fit-traces", "--catalog", str(catalog.root), "--split", "nope",
                                        "--out", str(out)])
     assert missing.exit_code == 1 and "no frames of split 'nope'" in missing.output

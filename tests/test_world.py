@@ -35,8 +35,7 @@ def test_layout_of_a_world_folder(tiny_world):
     assert (tiny_world / "maps" / "roadblocks.geojson").exists()
     oracle = pd.read_parquet(tiny_world / "oracle" / "labels.parquet")
     assert list(oracle.columns)[:7] == ["token", "split", "roadblock_id", "scenario", "phase", "is_challenging", "fine_label"]
-    assert set(oracle.scenario) >= {"ordinary", "construction", "stop_sign", "blocked_lane", "crosswalk",
-                                    "sharp_curve", "slow_bus"}
+    assert set(oracle.scenario) == {"ordinary", *TINY.scenario_types}
     fine = oracle[oracle.is_challenging & (oracle.scenario != "ordinary")].fine_label
     assert fine.notna().all() and all(len(f.split("__")) == 4 for f in fine)
 
@@ -144,6 +143,13 @@ def test_detours_move_left_around_the_blocked_lane():
     assert beside.any() and np.all(trace.d[beside] > 3.0)
 
 
+def test_the_demo_world_lays_every_long_tail_type_once():
+    from clap.sim.scenarios import SCENARIO_TYPES
+
+    kinds = [b.layout.kind for b in _world(preset("demo"), 0)["main"].blocks]
+    assert [k for k in kinds if k != "ordinary"] == list(SCENARIO_TYPES)
+
+
 def test_pretraining_keeps_each_scenario_in_the_long_tail():
     demo = preset("demo")
     world = _world(demo, 0)
@@ -151,3 +157,21 @@ def test_pretraining_keeps_each_scenario_in_the_long_tail():
     for kind in ("construction", "stop_sign", "blocked_lane", "crosswalk", "sharp_curve", "slow_bus"):
         share = np.mean([r["is_challenging"] and r["scenario"] == kind for r in rows])
         assert 0 < share <= 0.02, (kind, share)
+
+
+def test_the_intro_preset_lays_three_long_tail_types_and_refuses_an_unknown_one():
+    from clap.errors import ClapError
+    from clap.sim.presets import WorldPreset
+
+    intro = preset("intro")
+    world = _world(intro, 0)
+    kinds = [b.layout.kind for b in world["main"].blocks]
+    # each long-tail roadblock between ordinary ones, in the preset's order
+    assert kinds == ["ordinary", "construction", "ordinary", "stop_sign", "ordinary", "blocked_lane", "ordinary"]
+    assert len(world["suburb"].blocks) == intro.suburb_roadblocks
+    plans = plan_logs(intro, 0, world)
+    assert sum(p.split == "test" for p in plans) == 3 * intro.test_traversals
+    with pytest.raises(ClapError, match="scenario_types .*roundabout.*expected distinct names"):
+        WorldPreset("x", 1, 2, 2, 1, (2, 3), 1, 1, scenario_types=("construction", "roundabout"))
+    with pytest.raises(ClapError, match="expected distinct names"):
+        WorldPreset("x", 1, 2, 2, 1, (2, 3), 1, 1, scenario_types=("construction", "construction"))

@@ -93,10 +93,13 @@ class Schedule:
 
 @dataclass(frozen=True, slots=True)
 class Runner:
-    kind: Literal["local", "dask"] = "local"  # local: each stage's own threads and worker processes
-    address: str | None = None  # dask: the scheduler, tcp://HOST:PORT (its workers need PREFECT_API_URL)
-    # dask: stages whose tasks need a worker that declares `resource` (dask worker --resources "GPU=1"): the
-    # editor's and a VLM backbone's; every other stage's tasks run on any worker
+    kind: Literal["local", "dask", "ray"] = "local"  # local: each stage's own threads and worker processes
+    # dask: the scheduler, tcp://HOST:PORT (its workers need PREFECT_API_URL); ray: the cluster as ray.init takes
+    # it (auto: the one `ray start --head` runs on this machine; ray://HOST:10001 a remote one's client server)
+    address: str | None = None
+    # stages whose tasks need a worker that declares `resource` (dask worker --resources "GPU=1"; a Ray node's
+    # GPUs, or its custom resource of that name): the editor's and a VLM backbone's; every other stage's tasks run
+    # on any worker
     gpu_stages: tuple[str, ...] = ()
     resource: str = "GPU"
 
@@ -252,10 +255,11 @@ def check(config: RefreshConfig) -> RefreshConfig:
         PromotionRule(config.promotion.min_gain, config.promotion.normal_tolerance)
     except ClapError as exc:
         raise ConfigError(f"promotion: {exc}") from None
-    if config.runner.kind == "dask" and not config.runner.address:
-        raise ConfigError("runner.address: a dask runner needs its scheduler's address (tcp://HOST:PORT)")
+    if config.runner.kind in ("dask", "ray") and not config.runner.address:
+        raise ConfigError(f"runner.address: a {config.runner.kind} runner needs its cluster's address "
+                          f"({'tcp://HOST:PORT' if config.runner.kind == 'dask' else 'auto, or ray://HOST:10001'})")
     if config.runner.kind == "local" and (config.runner.address or config.runner.gpu_stages):
-        raise ConfigError("runner: address and gpu_stages are for the dask runner (runner.kind: dask)")
+        raise ConfigError("runner: address and gpu_stages are for a cluster (runner.kind: dask or ray)")
     for i, stage in enumerate(config.runner.gpu_stages):
         if stage not in STAGES:
             raise ConfigError(f"runner.gpu_stages[{i}]: expected one of {', '.join(STAGES)}, got {stage!r}")

@@ -35,7 +35,9 @@ class WorldPreset:
 
 
 PRESETS = {
-    "tiny": WorldPreset("tiny", 1, 4, 4, 1, (2, 3), 1, 1, width=64, height=36),
+    # the tests' world: three long-tail types, as in intro, so that a whole pipeline runs in seconds
+    "tiny": WorldPreset("tiny", 1, 4, 4, 1, (2, 3), 1, 1, width=64, height=36,
+                        scenario_types=("construction", "stop_sign", "blocked_lane")),
     "demo": WorldPreset("demo", 1, 24, 60, 2, (3, 6), 3, 5),
     # a newcomer's first run (`make demo`): three of the six long-tail types, a smaller suburb and two test
     # traversals, so that the whole pipeline and the paper's question fit in minutes on two cores
