@@ -45,7 +45,8 @@ def test_world_planner(capsys, tmp_path):
 def test_ingest(capsys):
     from benchmarks.ingest import main
 
-    main(["--quick"])
+    # the phases it checks: each flow phase starts a Prefect server of its own in a subprocess (seconds)
+    main(["--quick", "--phases", "raw,library,flow_rerun"])
     out = capsys.readouterr().out
     assert "| flow_rerun |" in out and "| library |" in out
 
