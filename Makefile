@@ -32,7 +32,7 @@ demo: $(STAMP)
 # The paper's table: the demo world (six long-tail roadblocks), the paper's budgets, every baseline and ablation
 # (hours on two cores; docs/benchmarks.md)
 paper: $(STAMP)
-	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset demo --methods all --workdir paper_data
+	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset demo --methods all --seeds 3 --workdir paper_data
 
 # Every test, the slow ones (flows through Prefect, demo runs) included; CI runs this.
 # pytest exits 5 when it collected nothing: say so, and fail.
