@@ -30,7 +30,7 @@ demo: $(STAMP)
 		--workdir demo_data
 
 # The paper's table: the demo world (six long-tail roadblocks), the paper's budgets, every baseline and ablation
-# (hours on two cores; docs/benchmarks.md)
+# (hours on two cores; not timed here)
 paper: $(STAMP)
 	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset demo --methods all --seeds 3 --workdir paper_data
 

@@ -283,7 +283,7 @@ app.add_typer(planner_app, name="planner")
 
 @world_app.command("generate")
 @cli_errors
-def world_generate(preset_name: str = typer.Option("demo", "--preset", help="tiny, demo or bench."),
+def world_generate(preset_name: str = typer.Option("demo", "--preset", help="tiny, intro, demo or bench."),
                    seed: int = typer.Option(0, "--seed"), out_dir: Path = typer.Option(..., "--out"),
                    width: Optional[int] = typer.Option(None, "--width", help="Image width (default: the preset's)."),
                    height: Optional[int] = typer.Option(None, "--height"),
@@ -510,7 +510,8 @@ MethodsOpt = typer.Option(",".join(DEFAULT_METHODS), "--methods",
                                "demo, default, all.")
 DemoMethodsOpt = typer.Option("demo", "--methods",
                               help="Comma-separated methods, or a list: demo (frozen, soft_prompt, clap_paper, clap, "
-                                   "clap_aug), default (the paper table: every baseline and ablation), all.")
+                                   "clap_aug), default (clap, its ablations and the main baselines), all (every "
+                                   "registered baseline and ablation: `make paper`).")
 
 
 def _methods(text: str) -> tuple[str, ...]:
@@ -674,8 +675,9 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
          preset_name: str = typer.Option("demo", "--preset", help="World preset (tiny is for quick checks)."),
          methods: str = DemoMethodsOpt,
          seeds: int = typer.Option(1, "--seeds", help="Prompt-training seeds per method."),
-         stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs", help="CLAP's stage-1 epochs "
-                                                     "(default the paper's 50; `make demo` runs 20)."),
+         stage1_epochs: Optional[int] = typer.Option(None, "--stage1-epochs", help="Stage-1 epochs of the "
+                                                     "budget every method shares (default the paper's 50; `make demo` "
+                                                     "runs 20)."),
          stage2_epochs: Optional[int] = typer.Option(None, "--stage2-epochs", help="Stage-2 epochs (default "
                                                      "the paper's 100; `make demo` runs 40)."),
          quick: bool = typer.Option(False, "--quick", help="Smoke-test budgets (1 pretraining epoch, 2 + 2 prompt "

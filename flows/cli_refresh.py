@@ -177,6 +177,7 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
               ) -> None:
         """Serve the refresh on its cron schedule through Prefect (until Ctrl-C); runs can also be triggered
         (`prefect deployment run refresh/NAME`). With --pool, a work pool's workers run it instead."""
+        from clap.errors import ClapError
         from clap.refresh.config import as_parameters, load
 
         cfg = load(config)
@@ -188,6 +189,9 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
 
         schedules = [Cron(cfg.schedule.cron, timezone=cfg.schedule.timezone)] if cfg.schedule.cron else []
         when = f"on `{cfg.schedule.cron}` ({cfg.schedule.timezone})" if cfg.schedule.cron else "unscheduled"
+        if pool is not None and limit is not None:
+            raise ClapError("--limit is for the serving process; a work pool's runs at once are its own setting "
+                            "(`prefect work-pool set-concurrency-limit`)")
         if pool is not None:
             # by module path, as served: a worker imports the installed package (`pip install -e .` of this
             # repository on its machine), never the file, whose folder holds a flows/clap.py that would shadow clap

@@ -131,3 +131,14 @@ def test_map_context_checks_its_values():
         MapContext("yes", "0", "arterial")
     with pytest.raises(ValueError, match="road_type"):
         MapContext("yes", "2", "")
+
+
+def test_the_demo_maps_stop_sign_and_crosswalk_as_intersections(tmp_path):
+    """The map file the world writes (tiny has no crosswalk: the demo world has every type)."""
+    from clap.sim.world import _geofence
+
+    path = tmp_path / "roadblocks.geojson"
+    path.write_text(json.dumps(_geofence(_world(preset("demo"), 0))))
+    contexts = read_map_context(path)
+    yes = {rb.split("-", 2)[2] for rb, c in contexts.items() if c.intersection == "yes"}
+    assert yes == {"stop_sign", "crosswalk"}

@@ -85,6 +85,18 @@ def test_every_bad_key_is_named(tiny_world, tmp_path, changes, message):
     assert str(path) in str(info.value)
 
 
+def test_the_runner_flags_are_checked_before_any_work(tiny_world, tmp_path):
+    config = write_config(tmp_path, tiny_world)
+    cases = [(["--runner", "ray"], "--runner/--address: runner.address: a ray runner needs its cluster's address"),
+             (["--runner", "spark"], "--runner 'spark': expected local, dask or ray")]
+    for flags, message in cases:
+        result = CliRunner().invoke(_app(), ["refresh", "--config", str(config), *flags])
+        assert result.exit_code == 1 and message in " ".join(result.output.split()), result.output
+    assert not (tmp_path / "catalog").exists()
+    served = CliRunner().invoke(_app(), ["serve", "--config", str(config), "--pool", "p", "--limit", "2"])
+    assert served.exit_code == 1 and "--limit is for the serving process" in " ".join(served.output.split())
+
+
 def test_a_missing_file_and_bad_yaml_are_one_line(tmp_path):
     with pytest.raises(ClapError, match="no such config file"):
         load(tmp_path / "refresh.yaml")

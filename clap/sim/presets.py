@@ -19,7 +19,7 @@ class WorldPreset:
     test_traversals: int
     width: int = 128
     height: int = 72
-    # which long-tail types the main road has, in SCENARIO_TYPES' order (None: all of them)
+    # which long-tail types the main road has, laid out in the order given (None: all of them, in SCENARIO_TYPES')
     scenario_types: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
