@@ -92,14 +92,17 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
         if runner is not None or address is not None:
             if runner not in (None, "local", "dask", "ray"):
                 raise ClapError(f"--runner {runner!r}: expected local, dask or ray")
-            # an address alone keeps the config's cluster kind, or means Dask's
-            kind = runner or ((cfg.runner.kind if cfg.runner.kind != "local" else "dask") if address
-                              else cfg.runner.kind)
-            cluster = kind != "local"
-            chosen = dataclasses.replace(cfg.runner, kind=kind,
-                                         address=(address or (cfg.runner.address if kind == cfg.runner.kind else None))
-                                         if cluster else None,
-                                         gpu_stages=cfg.runner.gpu_stages if cluster else ())
+            if runner is not None:
+                kind = runner
+            else:  # an address alone keeps the config's cluster kind, or means Dask's
+                kind = cfg.runner.kind if cfg.runner.kind != "local" else "dask"
+            # the config's address holds for its own kind of cluster only; its GPU stages for either
+            same = kind == cfg.runner.kind
+            if kind == "local":
+                chosen = dataclasses.replace(cfg.runner, kind=kind, address=None, gpu_stages=())
+            else:
+                chosen = dataclasses.replace(cfg.runner, kind=kind,
+                                             address=address or (cfg.runner.address if same else None))
             try:
                 cfg = check(dataclasses.replace(cfg, runner=chosen))
             except ClapError as exc:
@@ -180,6 +183,9 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
         from clap.errors import ClapError
         from clap.refresh.config import as_parameters, load
 
+        if pool is not None and limit is not None:
+            raise ClapError("--limit is for the serving process; a work pool's runs at once are its own setting "
+                            "(`prefect work-pool set-concurrency-limit`)")
         cfg = load(config)
         quiet_prefect()
         from prefect.flows import EntrypointType
@@ -189,9 +195,6 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
 
         schedules = [Cron(cfg.schedule.cron, timezone=cfg.schedule.timezone)] if cfg.schedule.cron else []
         when = f"on `{cfg.schedule.cron}` ({cfg.schedule.timezone})" if cfg.schedule.cron else "unscheduled"
-        if pool is not None and limit is not None:
-            raise ClapError("--limit is for the serving process; a work pool's runs at once are its own setting "
-                            "(`prefect work-pool set-concurrency-limit`)")
         if pool is not None:
             # by module path, as served: a worker imports the installed package (`pip install -e .` of this
             # repository on its machine), never the file, whose folder holds a flows/clap.py that would shadow clap

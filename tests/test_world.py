@@ -168,6 +168,9 @@ def test_the_intro_preset_lays_three_long_tail_types_and_refuses_an_unknown_one(
     kinds = [b.layout.kind for b in world["main"].blocks]
     # each long-tail roadblock between ordinary ones, in the preset's order
     assert kinds == ["ordinary", "construction", "ordinary", "stop_sign", "ordinary", "blocked_lane", "ordinary"]
+    # a layout is drawn from the seed and its place on the road: these are the demo world's first seven
+    demo = _world(preset("demo"), 0)["main"].blocks[:len(kinds)]
+    assert [repr(b.layout) for b in world["main"].blocks] == [repr(b.layout) for b in demo]
     assert len(world["suburb"].blocks) == intro.suburb_roadblocks
     plans = plan_logs(intro, 0, world)
     assert sum(p.split == "test" for p in plans) == 3 * intro.test_traversals

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from clap.errors import ClapError
+from clap.sim.scenarios import SCENARIO_TYPES
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,8 +25,6 @@ class WorldPreset:
 
     def __post_init__(self) -> None:
         if self.scenario_types is not None:
-            from clap.sim.scenarios import SCENARIO_TYPES
-
             unknown = [t for t in self.scenario_types if t not in SCENARIO_TYPES]
             if unknown or not self.scenario_types or len(set(self.scenario_types)) != len(self.scenario_types):
                 raise ClapError(f"scenario_types {self.scenario_types!r}: expected distinct names out of "
@@ -34,15 +33,16 @@ class WorldPreset:
             raise ClapError(f"image size {self.width}x{self.height} is too small; use at least 32x18")
 
 
+# the first three of the table (docs/world.md), not chosen by any result
+FIRST_THREE_TYPES = SCENARIO_TYPES[:3]
+
 PRESETS = {
     # the tests' world: three long-tail types, as in intro, so that a whole pipeline runs in seconds
-    "tiny": WorldPreset("tiny", 1, 4, 4, 1, (2, 3), 1, 1, width=64, height=36,
-                        scenario_types=("construction", "stop_sign", "blocked_lane")),
+    "tiny": WorldPreset("tiny", 1, 4, 4, 1, (2, 3), 1, 1, width=64, height=36, scenario_types=FIRST_THREE_TYPES),
     "demo": WorldPreset("demo", 1, 24, 60, 2, (3, 6), 3, 5),
     # a newcomer's first run (`make demo`): three of the six long-tail types, a smaller suburb and two test
     # traversals, so that the whole pipeline and the paper's question fit in minutes on two cores
-    "intro": WorldPreset("intro", 1, 12, 30, 2, (3, 6), 3, 2,
-                         scenario_types=("construction", "stop_sign", "blocked_lane")),
+    "intro": WorldPreset("intro", 1, 12, 30, 2, (3, 6), 3, 2, scenario_types=FIRST_THREE_TYPES),
     "bench": WorldPreset("bench", 7, 60, 240, 2, (3, 6), 3, 5),
 }
 
