@@ -35,6 +35,7 @@ from deltalake import CommitProperties, DeltaTable, WriterProperties, write_delt
 import data_catalog
 from clap.catalog_spec import CatalogSpec, DatasetSpec
 from clap.errors import CatalogError
+from clap.faults import commit_point
 from clap.hashing import bytes_digest
 
 DEFAULT_ROOT = "./data"
@@ -196,6 +197,8 @@ class Catalog:
         try:
             self._write_delta(name, spec, reader, mode, predicate, target_file_size, max_row_group_rows, lineage,
                               commit_id)
+            # committed, and the caller does not know it yet: a rerun must find the commit by its content key
+            commit_point(f"table:{name}:committed")
         except Exception:
             # A refusal raised while streaming reaches us wrapped in a DeltaError;
             # the caller should see the refusal itself. Nothing was committed.
@@ -261,6 +264,8 @@ class Catalog:
                 except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
                     problems.append(CatalogError(f"dataset {spec.name!r}: cannot cast to the declared types: {exc}"))
                     raise problems[-1] from None
+            # delta-rs holds every row and may have written data files; no log entry names them yet
+            commit_point(f"table:{spec.name}:streamed")
 
         return pa.RecordBatchReader.from_batches(target, cast_batches())
 
@@ -449,9 +454,11 @@ class Catalog:
             tmp = f"{parent}/.{digest}.{uuid.uuid4().hex}.tmp"
             with self._fs.open_output_stream(tmp) as stream:
                 stream.write(data)
+            commit_point(f"files:{dataset}:written")  # whole under a temporary name, not yet at its address
             # Rename is atomic on a local filesystem; on object stores the final
             # name only ever holds these exact bytes, so a racing copy is harmless.
             self._fs.move(tmp, final)
+            commit_point(f"files:{dataset}:renamed")
         return FileRef(dataset=dataset, path=rel, digest=digest, size=len(data))
 
     def read_file(self, ref: FileRef) -> bytes:

@@ -156,7 +156,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
             folder = root if kept else f"{root}/rejected"
             rel = {c: f"{folder}/{src.split}/{suffixed(getattr(src, c), condition)}" for c in EDITED_CAMERAS}
             for c, img in zip(EDITED_CAMERAS, edited):
-                atomic_write_bytes(base / rel[c], _encode(img, settings.jpeg_quality))
+                atomic_write_bytes(base / rel[c], _encode(img, settings.jpeg_quality), point="augment:edit")
             shift, recall, reason = _worst(scores)
             rows.append({
                 **inherited, "condition": condition, "preset_json": preset.to_json(), "attempt": attempt,

@@ -18,6 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from clap.faults import commit_point
 from clap.navsim import CAMERAS
 
 # Mounting yaw of each camera (rad, ego frame, counter-clockwise from forward),
@@ -141,12 +142,18 @@ def make_frame(
     }
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes, point: str | None = None) -> None:
+    """Write ``data`` under a temporary name, then rename it to ``path``; ``point`` names the write as a commit point
+    (clap.faults) just before and just after the rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
         tmp.write_bytes(data)
+        if point:
+            commit_point(f"{point}:written")
         os.replace(tmp, path)
+        if point:
+            commit_point(f"{point}:renamed")
     finally:
         if tmp.exists():
             tmp.unlink()
