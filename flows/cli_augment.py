@@ -76,10 +76,13 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, quiet_prefect) -> N
                split: str = typer.Option("trainval", "--split", help="The split to export."),
                out_dir: Path = typer.Option(..., "--out", help="An empty folder: navsim_logs/, sensor_blobs/ and "
                                             "the manifest are written there."),
-               editor: str = typer.Option("classical", "--editor", help="Whose edits.")) -> None:
+               editor: str = typer.Option("classical", "--editor", help="Whose edits: classical or qwen.")) -> None:
         """Write a NAVSIM-layout folder in which the kept edits stand in for the original images."""
         from clap.augment.export import export_augmented
+        from clap.augment.factory import EDITOR_KINDS
 
+        if editor not in EDITOR_KINDS:
+            raise ClapError(f"--editor {editor!r}: expected one of {', '.join(EDITOR_KINDS)}")
         s = export_augmented(Catalog(catalog), condition, split, out_dir, editor)
         out.print(f"exported {s.logs} logs, {s.frames:,} frames under {s.out}: {s.edited:,} edited, "
                   f"{s.rejected:,} rejected (originals kept), {s.not_edited:,} not edited; manifest "

@@ -166,6 +166,10 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
         if state not in ("FAILED", "CRASHED", "CANCELLED") and not force:
             raise ClapError(f"run {run_id} is {flow_run.state.name if flow_run.state else state}, not failed; "
                             "pass --force to run it again anyway")
+        from clap.refresh.config import parse
+        from clap.refresh.trust import refuse_trusted_pickle
+
+        refuse_trusted_pickle(parse(flow_run.parameters["config"]), f"`clap rerun {run_id}`")
         out.print(f"rerunning {flow_run.name} ({run_id}, {flow_run.state.name if flow_run.state else state})")
         new_id = _run(out, flow_run.parameters["config"], f"{flow_run.name}-rerun", (f"rerun-of-{run_id}",))
         _print_tasks(out, new_id)
@@ -187,6 +191,9 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
             raise ClapError("--limit is for the serving process; a work pool's runs at once are its own setting "
                             "(`prefect work-pool set-concurrency-limit`)")
         cfg = load(config)
+        from clap.refresh.trust import refuse_trusted_pickle
+
+        refuse_trusted_pickle(cfg, f"{config}, which `clap serve` would run as a deployment")
         quiet_prefect()
         from prefect.flows import EntrypointType
         from prefect.schedules import Cron

@@ -14,7 +14,7 @@ def register(app: typer.Typer, out, cli_errors) -> None:
     @cli_errors
     def status() -> None:
         """Whether a server is running under this PREFECT_HOME, and where."""
-        from flows.prefect_server import find_server, prefect_home, server_mode
+        from flows.prefect_server import AUTH_FILE, find_server, prefect_home, server_mode
 
         import os
 
@@ -28,16 +28,19 @@ def register(app: typer.Typer, out, cli_errors) -> None:
                 then = "the next command that runs a flow starts one"
             out.print(f"no clap Prefect server under {prefect_home()}; {then}")
             return
-        out.print(f"running: {info.ui} (API {info.url}), pid {info.pid}, since {info.started}; log {info.log}")
+        out.print(f"running: {info.ui} (API {info.url}), pid {info.pid}, since {info.started}; log {info.log}; "
+                  f"the UI asks for the auth string in {prefect_home() / AUTH_FILE}")
 
     @server_app.command("start")
     @cli_errors
     def start() -> None:
-        """Start the shared server now (or find the running one)."""
-        from flows.prefect_server import ensure_server
+        """Start the shared server now (or find the running one). It refuses API requests without the auth string it
+        keeps in $PREFECT_HOME/clap-server.auth (0600), which every clap command sends."""
+        from flows.prefect_server import AUTH_FILE, ensure_server, prefect_home
 
         info = ensure_server()
-        out.print(f"{'already running' if info.reused else 'started'}: {info.ui}, pid {info.pid}; log {info.log}")
+        out.print(f"{'already running' if info.reused else 'started'}: {info.ui}, pid {info.pid}; log {info.log}; "
+                  f"auth string in {prefect_home() / AUTH_FILE} (the UI asks for it)")
 
     @server_app.command("stop")
     @cli_errors

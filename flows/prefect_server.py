@@ -6,6 +6,12 @@ time there (20-35 s on the 2-core VM, issue 18). The server's address and proces
 ``$PREFECT_HOME/clap-server.json``; a command reuses the server when that process is alive and answers ``/health``,
 and starts one otherwise, under a file lock, so two commands started together share one server.
 
+The server refuses every API request without its auth string (Prefect's ``PREFECT_SERVER_API_AUTH_STRING``; only
+``/health`` answers anyone): each start draws a new random one and keeps it in ``$PREFECT_HOME/clap-server.auth``,
+readable by its owner alone (0600), and every command that uses the server sends it (``PREFECT_API_AUTH_STRING``).
+It is never printed, logged or recorded in the state file. Any local user could otherwise reach the loopback port
+and start a run of a served deployment with parameters of their own.
+
 ``CLAP_PREFECT_SERVER`` chooses: ``reuse`` (the default) or ``ephemeral`` (Prefect's own per-process API, nothing
 left running). A ``PREFECT_API_URL`` already set (a ``prefect server start`` of your own, Prefect Cloud, the test
 harness) is always used as it is.
@@ -13,11 +19,14 @@ harness) is always used as it is.
 
 from __future__ import annotations
 
+import base64
 import fcntl
 import json
 import os
+import secrets
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -33,6 +42,7 @@ from clap.errors import ClapError
 MODES = ("reuse", "ephemeral")
 _DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
 STATE_FILE = "clap-server.json"
+AUTH_FILE = "clap-server.auth"  # the API's auth string, 0600: only its owner's commands can use the server
 START_TIMEOUT_S = 180.0  # a first start migrates a fresh SQLite database: 30-35 s measured on the 2-core VM
 
 
@@ -67,6 +77,67 @@ def healthy(url: str, timeout_s: float = 2.0) -> bool:
             return response.status == 200
     except (urllib.error.URLError, OSError, ValueError):
         return False
+
+
+def read_auth(home: Path | None = None) -> str | None:
+    """The auth string of the server under ``home``; None when there is none. A file other users could read or
+    write is refused: the string it holds is no longer a secret, and a new start draws a fresh one."""
+    path = (home or prefect_home()) / AUTH_FILE
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        return None
+    except OSError as exc:  # a symbolic link (O_NOFOLLOW) or unreadable: not a file this code wrote
+        raise ClapError(f"{path}: cannot read the Prefect server's auth string ({exc.strerror}); "
+                        "`clap server stop` and start it again") from None
+    with os.fdopen(fd, "r") as handle:
+        info = os.fstat(handle.fileno())
+        if info.st_uid != os.getuid() or info.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise ClapError(f"{path} is mode {stat.S_IMODE(info.st_mode):o} (owner uid {info.st_uid}); expected "
+                            "0600 and yours: the auth string is no longer a secret; `clap server stop` and start "
+                            "it again, which draws a new one")
+        return handle.read().strip() or None
+
+
+def _write_auth(home: Path) -> str:
+    """A new random auth string in ``home/AUTH_FILE``, created 0600 (never wider, even for a moment)."""
+    secret = f"clap:{secrets.token_urlsafe(32)}"  # user:password, the form Prefect's UI asks for
+    path = home / AUTH_FILE
+    tmp = path.with_name(f".{AUTH_FILE}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    with os.fdopen(fd, "w") as handle:
+        handle.write(secret)
+    os.replace(tmp, path)
+    return secret
+
+
+def _guarded(url: str, secret: str | None, timeout_s: float = 2.0) -> bool | None:
+    """Whether the API at ``url`` refuses a request without ``secret`` and answers one with it; None when it does
+    not answer in time (busy). A server started without authentication (by an older clap), or with another string,
+    fails this and is replaced rather than used."""
+    if not secret:
+        return False
+
+    def status(headers: dict) -> int | None:
+        request = urllib.request.Request(f"{url}/admin/version", headers=headers)
+        try:
+            with _DIRECT.open(request, timeout=timeout_s) as response:
+                return response.status
+        except urllib.error.HTTPError as exc:
+            return exc.code
+        except (urllib.error.URLError, OSError, ValueError):
+            return None
+
+    without, with_secret = status({}), status(auth_header(secret))
+    if without is None or with_secret is None:
+        return None
+    return without == 401 and with_secret == 200
+
+
+def auth_header(secret: str) -> dict[str, str]:
+    """The header Prefect's client sends for an auth string (HTTP basic: the string, base64-encoded)."""
+    return {"Authorization": "Basic " + base64.b64encode(secret.encode()).decode()}
 
 
 def _alive(pid: int) -> bool:
@@ -113,10 +184,13 @@ def find_server(home: Path | None = None, patience_s: float = 0.0) -> ServerInfo
     if info is None or not _is_prefect_server(info.pid):
         return None
     deadline = time.monotonic() + patience_s
-    while not healthy(info.url):
+    secret = read_auth(home)
+    while not healthy(info.url) or (guarded := _guarded(info.url, secret)) is None:
         if time.monotonic() >= deadline or not _alive(info.pid):
             return None
         time.sleep(0.5)
+    if not guarded:
+        return None
     return ServerInfo(info.url, info.pid, info.log, info.started, reused=True)
 
 
@@ -153,7 +227,8 @@ def start_server(home: Path | None = None, timeout_s: float = START_TIMEOUT_S) -
     port = _free_port()
     url = f"http://127.0.0.1:{port}/api"
     log = home / "clap-server.log"
-    env = {**os.environ, "PREFECT_HOME": str(home)}
+    # through the environment, never the command line (which every local user can read in ps)
+    env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_API_AUTH_STRING": _write_auth(home)}
     env.pop("PREFECT_API_URL", None)
     with open(log, "wb") as out:  # this start's output only: an error quotes its own lines
         proc = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
@@ -170,6 +245,14 @@ def start_server(home: Path | None = None, timeout_s: float = START_TIMEOUT_S) -
                 raise ClapError(f"the Prefect server did not answer at {url} within {timeout_s:.0f} s: "
                                 f"{_tail(log)} (log {log}); set CLAP_PREFECT_SERVER=ephemeral to run without one")
             time.sleep(0.25)
+        guarded = _guarded(url, read_auth(home), timeout_s=10.0)
+        if guarded is None:
+            raise ClapError(f"the Prefect server at {url} answered /health but not its API within 10 s: "
+                            f"{_tail(log)} (log {log}); set CLAP_PREFECT_SERVER=ephemeral to run without one")
+        if not guarded:
+            raise ClapError(f"the Prefect server at {url} answered an API request without its auth string "
+                            "(PREFECT_SERVER_API_AUTH_STRING had no effect); it was stopped rather than left open to "
+                            "every local user")
     except BaseException:
         # its own session never sees this command's Ctrl-C, and it is not recorded yet: stop it here
         _terminate(proc.pid)
@@ -191,7 +274,9 @@ def ensure_server(home: Path | None = None) -> ServerInfo:
             return found
         stale = _read_state(home)
         if stale is not None and _is_prefect_server(stale.pid):
-            _terminate(stale.pid)  # alive but not answering: two servers must not share one database
+            # alive but not answering, or answering without asking for the auth string: two servers must not
+            # share one database
+            _terminate(stale.pid)
         return start_server(home)
 
 
@@ -223,14 +308,21 @@ def stop_server(home: Path | None = None) -> ServerInfo | None:
         if running:
             _terminate(info.pid)
         (home / STATE_FILE).unlink(missing_ok=True)
+        (home / AUTH_FILE).unlink(missing_ok=True)  # no secret outlives its server
         return info if running else None
 
 
 def use_server() -> ServerInfo | None:
-    """Point this process's Prefect at the shared server (set before Prefect is imported). None when Prefect is left
-    as it is: an API URL already set, or the ephemeral mode."""
+    """Point this process's Prefect at the shared server, with its auth string (set before Prefect is imported;
+    worker processes inherit both). None when Prefect is left as it is: an API URL already set, or the ephemeral
+    mode."""
     if os.environ.get("PREFECT_API_URL") or server_mode() == "ephemeral":
         return None
     info = ensure_server()
+    secret = read_auth()
+    if secret is None:  # removed between the check and now: a `clap server stop` ran meanwhile
+        raise ClapError(f"the Prefect server's auth string {prefect_home() / AUTH_FILE} is gone; run the command "
+                        "again")
+    os.environ["PREFECT_API_AUTH_STRING"] = secret
     os.environ["PREFECT_API_URL"] = info.url
     return info

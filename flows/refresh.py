@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 
 from prefect import flow
+from prefect.runtime import deployment as run_deployment
 
 from clap.augment.factory import EditorSpec
 from clap.augment.settings import AugmentSettings
@@ -26,6 +27,7 @@ from clap.planner.pretrain import PlannerSettings
 from clap.promote.rule import PromotionRule
 from clap.refresh.config import RefreshConfig, Runner, parse
 from clap.refresh.summary import StageSummary
+from clap.refresh.trust import refuse_trusted_pickle
 from flows.augment import augment_flow
 from flows.clap import clap_flow
 from flows.ingest import ingest_flow
@@ -85,6 +87,9 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
     """``config``: a refresh.yaml's values with absolute paths (clap.refresh.config.as_parameters), checked here
     again, so a deployment's stored parameters are held to the file's rules."""
     cfg: RefreshConfig = parse(config)
+    deployment = run_deployment.id  # set when a schedule or the API started this run, not `clap refresh`
+    if deployment:
+        refuse_trusted_pickle(cfg, f"a run of deployment {deployment}")
     catalog, stages, runner, done = cfg.catalog, cfg.stages, cfg.runner, []
 
     def finish(summary: StageSummary) -> None:

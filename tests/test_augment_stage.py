@@ -15,7 +15,6 @@ import pytest
 
 from clap.augment.classical import ClassicalEditor
 from clap.augment.export import MANIFEST, export_augmented
-from clap.augment.fake import FakeEditor, ShiftingEditor
 from clap.augment.presets import draw_preset
 from clap.augment.settings import EDITED_CAMERAS, AugmentSettings
 from clap.augment.sources import edit_sources, roadblocks_with_labels
@@ -28,6 +27,7 @@ from clap.partition.oracle import write_oracle_partition
 from clap.planner.data import AUGMENTED_ROOT, CameraSizes, ImageView, load_split
 from clap.sim.catalog import ingest_world
 from tests.conftest import tiny_world_128  # noqa: F401  (the session fixture)
+from tests.fake_editor import FakeEditor, ShiftingEditor
 
 CAMERAS = CameraSizes((64, 128), (32, 64))
 

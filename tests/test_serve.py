@@ -41,7 +41,9 @@ def test_serve_registers_the_schedule_and_a_triggered_run_completes(tiny_world, 
     from prefect.deployments import run_deployment
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    from flows.prefect_server import find_server
+    from prefect.settings import PREFECT_API_AUTH_STRING
+
+    from flows.prefect_server import find_server, read_auth
 
     home = tmp_path / "prefect"
     config = write_config(tmp_path, tiny_world, {"until": "ingest", "name": "nightly",
@@ -53,7 +55,8 @@ def test_serve_registers_the_schedule_and_a_triggered_run_completes(tiny_world, 
     serve = subprocess.Popen([*cli, "serve", "--config", str(config)], env=_env(home), text=True,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        with temporary_settings({PREFECT_API_URL: server.url}):
+        # the server refuses clients without its auth string: this test's client sends it as every clap command does
+        with temporary_settings({PREFECT_API_URL: server.url, PREFECT_API_AUTH_STRING: read_auth(home)}):
             with get_client(sync_client=True) as client:
                 def deployment():
                     try:
@@ -66,13 +69,21 @@ def test_serve_registers_the_schedule_and_a_triggered_run_completes(tiny_world, 
                 assert schedule.schedule.cron == "30 2 * * *" and schedule.schedule.timezone == "Europe/Berlin"
                 assert found.parameters["config"]["until"] == "ingest"
                 run = run_deployment("refresh/nightly", timeout=0)
+                # a run of the same deployment whose parameters, set through the API for it alone, trust pickles:
+                # refused inside the served run, before any stage
+                config = found.parameters["config"]
+                trusting = run_deployment("refresh/nightly", timeout=0, parameters={"config": {
+                    **config, "sources": {**config["sources"], "trusted_pickle": True}}})
 
-                def finished():
-                    state = client.read_flow_run(run.id).state
+                def finished(flow_run):
+                    state = client.read_flow_run(flow_run.id).state
                     return state if state is not None and state.is_final() else None
 
-                state = _wait(finished, 300, "the triggered refresh run", serve)
+                state = _wait(lambda: finished(run), 300, "the triggered refresh run", serve)
+                refused = _wait(lambda: finished(trusting), 300, "the run that trusts pickles", serve)
         assert state.is_completed(), state
+        assert refused.is_failed() and "trusted_pickle: true is refused in a run of deployment" in refused.message, \
+            refused
         # `clap runs` shows the run that ran, not the schedule's upcoming ones (`--state scheduled` lists those;
         # the server's scheduler makes them within its loop)
         def clap_runs(*extra):

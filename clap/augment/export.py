@@ -24,6 +24,7 @@ from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.navsim.reader import load_log_pickle
 from clap.navsim.writer import atomic_write_bytes
+from clap.paths import under_root
 from clap.planner.data import AUGMENTED_ROOT
 from clap.progress import progress
 
@@ -57,6 +58,50 @@ def _place(src: Path, dst: Path) -> None:
             tmp.unlink()
 
 
+def _log_plan(log, split: str, out: Path, base: Path, by_token: pd.DataFrame
+              ) -> tuple[Path, list[tuple[Path, Path]], list[dict]]:
+    """One log's pickle, the (source, target) of every sensor file it exports, and its frames' manifest entries.
+
+    Every path that comes from data (the frames row's pickle, the pickle's camera and lidar paths, the edit row's
+    file) is checked to stay under its root before anything is written: a row or a log that names
+    ``../../elsewhere`` or an absolute path is refused, never followed."""
+    sensor_root = Path(log.sensor_root)
+    navsim_root = sensor_root.parent.parent  # <root>/sensor_blobs/<split>
+    pickle_path = under_root(navsim_root, log.source, f"log {log.log_name} (frames row), its pickle")
+    if not pickle_path.is_file():
+        raise ClapError(f"log {log.log_name}: its pickle {pickle_path} is gone; the source data set moved")
+    target_sensors = under_root(out / "sensor_blobs", split, "--split")
+    files, entries = [], []
+    for frame in load_log_pickle(pickle_path):
+        token = frame["token"]
+        where = f"log {log.log_name} ({pickle_path}), frame {token}"
+        edit = by_token.loc[token] if token in by_token.index else None
+        kept = edit is not None and edit.status == "kept"
+        for cam, info in frame["cams"].items():
+            key = cam.lower()
+            target = under_root(target_sensors, info["data_path"], f"{where}, {cam} data_path")
+            if kept and key in CAMERA_KEYS:
+                src = under_root(base, edit[key], f"augmented_frames row of frame {token}, {key}")
+            else:
+                src = under_root(sensor_root, info["data_path"], f"{where}, {cam} data_path")
+            if src.exists():
+                files.append((src, target))
+        lidar = frame.get("lidar_path")
+        if lidar:
+            src = under_root(sensor_root, lidar, f"{where}, lidar_path")
+            if src.exists():
+                files.append((src, under_root(target_sensors, lidar, f"{where}, lidar_path")))
+        status = "edited" if kept else "rejected" if edit is not None else "not_edited"
+        entry = {"token": token, "log_name": log.log_name, "status": status}
+        if edit is not None:
+            entry.update(preset=json.loads(edit.preset_json), attempt=int(edit.attempt),
+                         corner_shift_px=_num(edit.corner_shift_px),
+                         min_tile_edge_recall=_num(edit.min_tile_edge_recall), gate_reason=edit.gate_reason)
+        entries.append(entry)
+    files.append((pickle_path, under_root(out / "navsim_logs", f"{split}/{pickle_path.name}", "--split")))
+    return pickle_path, files, entries
+
+
 def export_augmented(catalog: Catalog, condition: str, split: str, out: str | Path, editor: str = "classical",
                      show_progress: bool | None = None) -> ExportSummary:
     out = Path(out).resolve()
@@ -69,49 +114,27 @@ def export_augmented(catalog: Catalog, condition: str, split: str, out: str | Pa
                         f"`clap augment --conditions {condition} --splits {split}` first")
     frames = catalog.read_table("frames", filter=pads.field("split") == split,
                                 columns=["token", "log_name", "source", "sensor_root"]).to_pandas()
-    logs = frames[frames.log_name.isin(set(rows.log_name))].drop_duplicates("log_name")
+    logs = list(frames[frames.log_name.isin(set(rows.log_name))].drop_duplicates("log_name").itertuples(index=False))
     by_token = rows.set_index("token")
     base = Path(catalog.root) / AUGMENTED_ROOT
+    for log in logs:  # every path checked before the first file is placed: a refused export writes nothing
+        _log_plan(log, split, out, base, by_token)
     manifest, counts = [], {"edited": 0, "rejected": 0, "not_edited": 0}
-    n_frames = 0
     with progress(f"export {condition} {split}", len(logs), show_progress) as advance:
-        for log in logs.itertuples(index=False):
-            sensor_root = Path(log.sensor_root)
-            navsim_root = sensor_root.parent.parent  # <root>/sensor_blobs/<split>
-            pickle_path = navsim_root / log.source
-            if not pickle_path.is_file():
-                raise ClapError(f"log {log.log_name}: its pickle {pickle_path} is gone; the source data set moved")
-            target_sensors = out / "sensor_blobs" / split
-            for frame in load_log_pickle(pickle_path):
-                n_frames += 1
-                token = frame["token"]
-                edit = by_token.loc[token] if token in by_token.index else None
-                kept = edit is not None and edit.status == "kept"
-                for cam, info in frame["cams"].items():
-                    rel = info["data_path"]
-                    key = cam.lower()
-                    src = base / edit[key] if kept and key in CAMERA_KEYS else sensor_root / rel
-                    if src.exists():
-                        _place(src, target_sensors / rel)
-                lidar = frame.get("lidar_path")
-                if lidar and (sensor_root / lidar).exists():
-                    _place(sensor_root / lidar, target_sensors / lidar)
-                status = "edited" if kept else "rejected" if edit is not None else "not_edited"
-                counts[status] += 1
-                entry = {"token": token, "log_name": log.log_name, "status": status}
-                if edit is not None:
-                    entry.update(preset=json.loads(edit.preset_json), attempt=int(edit.attempt),
-                                 corner_shift_px=_num(edit.corner_shift_px),
-                                 min_tile_edge_recall=_num(edit.min_tile_edge_recall), gate_reason=edit.gate_reason)
-                manifest.append(entry)
-            _place(pickle_path, out / "navsim_logs" / split / pickle_path.name)
+        for log in logs:
+            _, files, entries = _log_plan(log, split, out, base, by_token)
+            for src, target in files:  # the pickle last: a log is listed once its sensor files are in place
+                _place(src, target)
+            for entry in entries:
+                counts[entry["status"]] += 1
+            manifest += entries
             advance()
     editors = rows[["editor", "model", "editor_fingerprint", "prompt_hash", "edit_root"]].drop_duplicates()
     doc = {"condition": condition, "split": split, "catalog": str(catalog.root),
            "augmented_frames_version": catalog.version("augmented_frames"),
            "editor": json.loads(editors.to_json(orient="records")), "counts": counts, "frames": manifest}
     atomic_write_bytes(out / MANIFEST, json.dumps(doc, indent=1).encode())
-    return ExportSummary(out, len(logs), n_frames, counts["edited"], counts["rejected"], counts["not_edited"])
+    return ExportSummary(out, len(logs), len(manifest), counts["edited"], counts["rejected"], counts["not_edited"])
 
 
 def _num(x) -> float | None:

@@ -13,8 +13,8 @@ from typing import Literal
 from clap.augment.editor import ImageEditor
 from clap.errors import ClapError
 
-EditorKind = Literal["classical", "qwen", "fake"]
-EDITOR_KINDS: tuple[EditorKind, ...] = ("classical", "qwen", "fake")
+EditorKind = Literal["classical", "qwen"]
+EDITOR_KINDS: tuple[EditorKind, ...] = ("classical", "qwen")  # the tests' fakes are handed to the stage directly
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,10 +50,6 @@ def _build(spec: EditorSpec) -> ImageEditor:
         from clap.augment.classical import ClassicalEditor
 
         return ClassicalEditor()
-    if spec.kind == "fake":
-        from clap.augment.fake import FakeEditor
-
-        return FakeEditor()
     from clap.augment.instructions import AUGMENT_FILE, load_instructions
     from clap.augment.qwen import QwenImageEditor
 

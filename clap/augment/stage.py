@@ -25,6 +25,7 @@ from clap.augment.sources import FRAME_FIELDS, LABEL_FIELDS, SAMPLE_FIELDS
 from clap.errors import ClapError
 from clap.hashing import bytes_digest, stable_hash
 from clap.navsim.writer import atomic_write_bytes
+from clap.paths import under_root
 from clap.planner.data import AUGMENTED_ROOT, suffixed
 
 INHERITED = tuple(dict.fromkeys(f for f in (*FRAME_FIELDS, *SAMPLE_FIELDS, *LABEL_FIELDS)
@@ -116,7 +117,8 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
     rows: list[dict] = []
     counts = StageCounts()
     for src in sources.itertuples(index=False):
-        paths = {c: Path(src.sensor_root) / getattr(src, c) for c in EDITED_CAMERAS}
+        paths = {c: under_root(src.sensor_root, getattr(src, c), f"frame {src.token} of log {src.log_name}, {c}")
+                 for c in EDITED_CAMERAS}
         try:
             raw = {c: p.read_bytes() for c, p in paths.items()}
         except FileNotFoundError as exc:
@@ -155,6 +157,10 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
             kept = all(s.passed for s in scores)
             folder = root if kept else f"{root}/rejected"
             rel = {c: f"{folder}/{src.split}/{suffixed(getattr(src, c), condition)}" for c in EDITED_CAMERAS}
+            # the row's split and camera path name the file: checked here, whatever ingestion let through
+            for c in EDITED_CAMERAS:
+                under_root(base / folder, rel[c].removeprefix(f"{folder}/"), f"frame {src.token} of log "
+                           f"{src.log_name}, {c} edit")
             for c, img in zip(EDITED_CAMERAS, edited):
                 atomic_write_bytes(base / rel[c], _encode(img, settings.jpeg_quality), point="augment:edit")
             shift, recall, reason = _worst(scores)

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from clap.errors import ClapError
+from clap.errors import ClapError, InputFormatError
 from clap.navsim import CAMERAS
+from clap.navsim.reader import load_log_pickle
 from clap.progress import progress
 from clap.sim import weather_marker
 from clap.sim.atmosphere import CONDITIONS
@@ -62,7 +62,10 @@ def _complete(root: Path, split: str, condition: str, logs: list[str]) -> tuple[
         pkl = root / "navsim_logs" / split / f"{log}.pkl"
         if not pkl.exists():
             raise ClapError(f"{pkl} does not exist: the world under {root} is not the one its {WORLD_MARKER} names")
-        recorded = pickle.loads(pkl.read_bytes())
+        try:  # a user's folder: its pickle may hold only containers and numpy arrays, as ingestion reads it
+            recorded = load_log_pickle(pkl)
+        except InputFormatError as exc:
+            raise InputFormatError(f"{pkl}: {exc}") from None
         frames += len(recorded)
         if complete:
             complete = all((base / weather_path(f["cams"][cam]["data_path"], condition)).exists()

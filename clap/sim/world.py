@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,9 +21,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from clap.errors import ClapError
+from clap.errors import ClapError, InputFormatError
 from clap.navsim import CAMERAS
+from clap.navsim.reader import load_log_pickle
 from clap.navsim.writer import atomic_write_bytes, camera_calibration, make_frame, token_for, write_log
+from clap.paths import under_root
 from clap.progress import progress
 from clap.sim import weather_marker
 from clap.sim.atmosphere import CONDITIONS, lamp_faces, look
@@ -378,11 +379,13 @@ def render_log_weather(preset: WorldPreset, seed: int, plan: LogPlan, out: str, 
     scene, _, dyn, trace = _trace(preset, seed, plan)
     root = Path(out)
     pkl = root / "navsim_logs" / plan.split / f"{plan.log_name}.pkl"
-    try:
-        recorded = pickle.loads(pkl.read_bytes())
+    try:  # a user's folder: its pickle may hold only containers and numpy arrays, as ingestion reads it
+        recorded = load_log_pickle(pkl)
     except FileNotFoundError:
         raise ClapError(f"{pkl} does not exist: the world under {root} is not the {preset.name} world of seed {seed}"
                         " its world.json names") from None
+    except InputFormatError as exc:
+        raise InputFormatError(f"{pkl}: {exc}") from None
     tokens = [token_for(seed, plan.split, plan.index, i) for i in range(len(trace.t))]
     poses = np.array([f["ego2global_translation"][:2] for f in recorded]).reshape(-1, 2)
     if [f["token"] for f in recorded] != tokens or not np.allclose(poses, trace.pose[:, :2], atol=1e-6):
@@ -396,7 +399,9 @@ def render_log_weather(preset: WorldPreset, seed: int, plan: LogPlan, out: str, 
     for i, frame in enumerate(recorded):
         geo = None
         for condition in conditions:
-            targets = {cam: base / weather_path(frame["cams"][cam]["data_path"], condition) for cam in CAMERAS}
+            # the pickle's paths name the files: checked before writing (its tokens and poses say nothing of them)
+            targets = {cam: under_root(base, weather_path(frame["cams"][cam]["data_path"], condition),
+                                       f"{pkl}, frame {frame['token']}, {cam} data_path") for cam in CAMERAS}
             todo = [cam for cam in CAMERAS if condition in overwrite or not targets[cam].exists()]
             if not todo:
                 continue

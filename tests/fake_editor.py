@@ -1,4 +1,8 @@
-"""Editors for tests: an honest appearance change that counts its calls, and a dishonest one that moves the scene."""
+"""Editors for tests: an honest appearance change that counts its calls, and a dishonest one that moves the scene.
+
+They live with the tests, not in clap/: no command, config or spec can name them. A test hands one to
+``clap.augment.stage.augment_frames`` directly.
+"""
 
 from __future__ import annotations
 
