@@ -222,6 +222,14 @@ def test_qwen_augment_through_the_flow(catalog, model_dir, tmp_path):
     for r in rows2.itertuples(index=False):
         _gate_agrees(catalog, r)
 
+    # new weights saved into the same folder, in the same process: the editor is built again from them (a long-lived
+    # worker must not go on editing with the weights it loaded first)
+    shutil.rmtree(other)
+    tiny_edit_pipeline(tmp_path / "tokenizer", seed=2).save_pretrained(other)
+    replaced = _augment(root, other)
+    assert _counts(replaced) == (FRAMES, FRAMES, 0), replaced
+    assert _check_rows(catalog, current_rows(catalog, "qwen"), other) not in (edit_root, new_root)
+
     # another instruction file (no command-line option names one: through the flow with the spec's file)
     from flows.augment import augment_flow
 

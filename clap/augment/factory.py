@@ -35,14 +35,29 @@ class EditorSpec:
 
 
 _lock = threading.Lock()
-_built: dict[EditorSpec, ImageEditor] = {}
+# spec -> (what on disk it was built from, the editor): one editor per spec, replaced when its files change
+_built: dict[EditorSpec, tuple[tuple[str, ...], ImageEditor]] = {}
+
+
+def _on_disk(spec: EditorSpec) -> tuple[str, ...]:
+    """What decides a built editor besides its spec's text: new weights saved into the same folder, or an edited
+    instruction file, must build it again (a worker process outlives many runs)."""
+    if spec.kind != "qwen":
+        return ()
+    from clap.augment.instructions import AUGMENT_FILE
+    from clap.augment.qwen import model_digest
+    from clap.hashing import file_digest
+
+    return (model_digest(spec.model_dir), file_digest(spec.instructions or AUGMENT_FILE))
 
 
 def make_editor(spec: EditorSpec) -> ImageEditor:
+    stamp = _on_disk(spec)
     with _lock:
-        if spec not in _built:
-            _built[spec] = _build(spec)
-        return _built[spec]
+        held = _built.get(spec)
+        if held is None or held[0] != stamp:
+            _built[spec] = (stamp, _build(spec))  # the old editor (and its weights) is let go
+        return _built[spec][1]
 
 
 def _build(spec: EditorSpec) -> ImageEditor:
