@@ -289,3 +289,41 @@ def test_a_deployment_run_refuses_trusted_pickles_before_any_stage(tmp_path, mon
                                         r"run the refresh by hand \(`clap refresh --config FILE`\)"):
         refresh_flow.fn(params)
     assert Catalog(tmp_path / "catalog").version("frames") is None
+
+
+def test_clap_rerun_refuses_stored_parameters_that_trust_pickles(tmp_path, monkeypatch):
+    """A failed run's parameters come back from the Prefect API: a run someone created there with trusted pickles
+    is not rerun in this process, where no deployment would show."""
+    import types
+    import uuid
+
+    import prefect.client.orchestration as orchestration
+
+    from clap.refresh.config import as_parameters, load
+    from flows.cli import app
+
+    run_id = uuid.uuid4()
+    stored = types.SimpleNamespace(id=run_id, flow_id=uuid.uuid4(), name="nightly-1", tags=[],
+                                   parameters={"config": as_parameters(load(_trusting_config(tmp_path)))},
+                                   state=types.SimpleNamespace(type=types.SimpleNamespace(value="FAILED"),
+                                                               name="Failed"))
+
+    class Client:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def read_flow_run(self, flow_run_id):
+            assert flow_run_id == run_id
+            return stored
+
+        def read_flow(self, flow_id):
+            return types.SimpleNamespace(name="refresh")
+
+    monkeypatch.setattr(orchestration, "get_client", lambda **kw: Client())
+    result = CliRunner().invoke(app, ["rerun", str(run_id)])
+    assert result.exit_code == 1, result.output
+    assert f"trusted_pickle: true is refused in `clap rerun {run_id}`" in result.output, result.output
+    assert "rerunning" not in result.output
