@@ -236,6 +236,7 @@ datasets:
       - {name: cache_creation_input_tokens, type: int64, nullable: false}
       - {name: cache_read_input_tokens, type: int64, nullable: false}
       - {name: dollars, type: float64, nullable: false}
+      - {name: budget_key, type: string, nullable: true, doc: "the budget that paid for it: refresh:<run id> for a refresh and every rerun of it (its first run's id); null for a `clap label` run, whose --budget-usd is its own"}
       - {name: recorded_at, type: string, nullable: false, doc: "UTC, ISO 8601"}
 
   label_shards:
@@ -243,18 +244,26 @@ datasets:
     description: One labeling chunk's outcomes (segments, issues, usage) as JSON, staged before they are committed to the labeling tables.
     producer: tasks.labeling.label_chunk
 
+  label_journal:
+    kind: files
+    description: "Each answer of a sync labeling run as it arrives, one JSON file per answer at <answer id>.json under the labeler's folder (not content-addressed: a journal, discarded once the answer is committed); a run that dies before its chunk's commit leaves them for the next run to commit."
+    producer: tasks.labeling.label_chunk (clap.labeling.journal)
+
   label_batches:
     kind: table
-    description: Message Batches a batch labeling run submitted and collected, so a run that died between create and poll resumes from its batch ids.
-    producer: tasks.labeling (clap.labeling.store.CatalogBatchStore)
+    description: Message Batches a batch labeling run meant to create, created and collected, so a run that died anywhere between create and commit resumes from its batch ids, or finds through the API the batch whose id it never recorded.
+    producer: tasks.labeling (clap.labeling.batch_store.CatalogBatchStore)
     partition_by: []
     columns:
       - {name: run_key, type: string, nullable: false, doc: "hash of the run's request keys"}
-      - {name: batch_id, type: string, nullable: false}
-      - {name: state, type: string, nullable: false, doc: "submitted, then collected"}
+      - {name: batch_id, type: string, nullable: true, doc: "submitted and collected rows"}
+      - {name: state, type: string, nullable: false, doc: "intent (recorded before the create is sent), then submitted (the create returned this batch id, or a rerun adopted the batch it made) or void (it made no batch); collected once the batch's answers are committed"}
+      - {name: intent_id, type: string, nullable: true, doc: "intent rows, and the submitted or void row that resolves one"}
       - {name: n_requests, type: int64, nullable: false}
-      - {name: route_ids, type: "list<string>", nullable: true, doc: "submitted rows: the run's routes, so a later run can finish it"}
-      - {name: recorded_at, type: string, nullable: false}
+      - {name: custom_ids, type: "list<string>", nullable: true, doc: "intent rows: the batch's requests"}
+      - {name: route_ids, type: "list<string>", nullable: true, doc: "intent and submitted rows: the run's routes, so a later run can finish it"}
+      - {name: budget_key, type: string, nullable: true, doc: "the budget its answers are charged to (label_usage.budget_key)"}
+      - {name: recorded_at, type: string, nullable: false, doc: "UTC, ISO 8601; an intent's is its time"}
 
   augmented_frames:
     kind: table

@@ -76,7 +76,9 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, planner_of, quiet_p
               image_size: str = typer.Option("800x450", "--image-size", help="Front-camera size sent, WxH."),
               structured: str = typer.Option("tool", "--structured", help="tool (strict tool, forced choice) or "
                                              "output_config (JSON-schema output)."),
-              budget_usd: Optional[float] = typer.Option(None, "--budget-usd", help="Stop submitting when spent."),
+              budget_usd: Optional[float] = typer.Option(None, "--budget-usd", help="Dollars this run may spend: "
+                                                         "batch mode reserves each request's estimate before it "
+                                                         "submits it; sync mode stops sending once it is spent."),
               dry_run: bool = typer.Option(False, "--dry-run", help="Print requests, tokens and dollars; send "
                                            "nothing."),
               map_file: Optional[Path] = typer.Option(None, "--map", help="Geofence GeoJSON whose properties "
@@ -87,6 +89,8 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, planner_of, quiet_p
               rpm: Optional[float] = typer.Option(None, "--rpm", help="Requests per minute (sync).")) -> None:
         """Label every route of trainval and test with decision segments (cached, triaged, budgeted)."""
         spec = _label_spec(labeler, mode, model, image_size, structured, concurrency, rpm)
+        if budget_usd is not None and budget_usd < 0:
+            raise ClapError(f"--budget-usd {budget_usd}: expected a number of dollars >= 0")
         ref = planner_of(catalog, planner, None, None)
         map_arg = str(map_file) if map_file is not None else None
         if map_file is not None and not map_file.is_file():
@@ -106,7 +110,8 @@ def register(app: typer.Typer, out, cli_errors, catalog_opt, planner_of, quiet_p
         out.print(f"routes: {run.plan.n_routes:,}; sent {run.sent:,}, skipped by triage {len(p.triaged):,}, "
                   f"cached {len(p.cached):,}, flagged {run.flagged:,}, failed (sent again next run) {run.failed:,}; "
                   f"spent {_money(run.dollars)}"
-                  + (f"; {run.resumed:,} answered by batches an earlier run left pending" if run.resumed else ""))
+                  + (f"; {run.resumed:,} answered by batches an earlier run left pending" if run.resumed else "")
+                  + (f"; {run.recovered:,} answers an earlier run journaled committed now" if run.recovered else ""))
         if run.budget_stopped:
             out.print(f"[yellow]budget reached[/yellow]: {run.budget_stopped:,} of {len(p.send):,} routes to send were "
                       f"not sent (--budget-usd {budget_usd}); rerun with a larger budget to go on")

@@ -171,7 +171,11 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
 
         refuse_trusted_pickle(parse(flow_run.parameters["config"]), f"`clap rerun {run_id}`")
         out.print(f"rerunning {flow_run.name} ({run_id}, {flow_run.state.name if flow_run.state else state})")
-        new_id = _run(out, flow_run.parameters["config"], f"{flow_run.name}-rerun", (f"rerun-of-{run_id}",))
+        from flows.label import BUDGET_TAG, first_run_id
+
+        # every rerun spends the first run's labeling budget: the tag names that run, however many reruns deep
+        new_id = _run(out, flow_run.parameters["config"], f"{flow_run.name}-rerun",
+                      (f"rerun-of-{run_id}", BUDGET_TAG + first_run_id(run_id, flow_run.tags or ())))
         _print_tasks(out, new_id)
 
     @app.command("serve")

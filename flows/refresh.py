@@ -31,7 +31,7 @@ from clap.refresh.trust import refuse_trusted_pickle
 from flows.augment import augment_flow
 from flows.clap import clap_flow
 from flows.ingest import ingest_flow
-from flows.label import label_flow
+from flows.label import label_flow, refresh_budget_key
 from flows.partition import partition_flow
 from flows.planner import predict_flow, pretrain_flow, vlm_planner_flow
 from flows.promote import promote_flow
@@ -125,8 +125,9 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
     if "label" in stages:
         with _stage("label", runner) as clock:
             spec = LabelerSpec(cfg.labeling.labeler, cfg.labeling.settings)
+            # the budget is the first run's and its reruns' together: `clap rerun` tags a rerun with that run's id
             lab = label_flow(catalog, spec, planner.backbone_hash, tuple(labeled), cfg.map_file,
-                             cfg.labeling.budget_usd, show_progress=show_progress)
+                             cfg.labeling.budget_usd, show_progress=show_progress, budget_key=refresh_budget_key())
             plan = lab.plan.plan
             if lab.failed > cfg.labeling.allowed_failures:
                 raise ClapError(f"{lab.failed} of {lab.sent} routes sent to the {spec.kind} labeler failed after the "

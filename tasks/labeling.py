@@ -1,5 +1,6 @@
-"""Prefect tasks of route labeling: plan (cache and triage), one task per route chunk that sends and stages the
-answers, one commit per chunk, the batch-API run, and finishing batch runs an earlier run left pending."""
+"""Prefect tasks of route labeling: plan (cache and triage), one task per route chunk that sends, journals and
+stages the answers, one commit per chunk, the batch-API run, finishing batch runs an earlier run left pending, and
+committing the answers an earlier sync run journaled but never committed."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ from clap.catalog import Catalog, FileRef
 from clap.errors import ClapError
 from clap.labeling.base import Budget, LabelOutcome
 from clap.labeling.factory import LabelerSpec, load_prompt, make_labeler
+from clap.labeling.journal import AnswerJournal, Recovered, commit_journal, journaling
 from clap.labeling.plan import CostEstimate, LabelPlan, estimate_cost, plan_labels
 from clap.labeling.routes import RouteInput, read_route_inputs
-from clap.labeling.store import TriageMark, commit_outcomes, read_staged, request_history, stage_outcomes
+from clap.labeling.store import (TriageMark, commit_outcomes, read_staged, request_history, spent_under,
+                                 stage_outcomes)
 from clap.labeling.triage import frozen_ade
 from clap.navsim.map_context import read_map_context
 from clap.version import code_version
@@ -114,17 +117,22 @@ def _close(labeler) -> None:
 
 
 # No Prefect retries and no result cache: a chunk's requests are paid for, the SDK already retried what is
-# transient, and the label_requests table (committed after every chunk) is what keeps a rerun from paying twice.
+# transient, and the label_requests table (committed after every chunk) is what keeps a rerun from paying twice;
+# between two commits the journal does (clap/labeling/journal.py).
 # A failure part-way (a 401) still stages every answer that came back, for the flow to commit before it stops.
 @task(task_run_name="label-{spec.kind}-chunk{index}")
 def label_chunk(catalog_root: str, spec: LabelerSpec, route_ids: tuple[str, ...], splits: tuple[str, ...],
-                map_file: str | None, budget_left_usd: float | None, index: int) -> ChunkResult:
+                map_file: str | None, budget_left_usd: float | None, index: int,
+                budget_key: str | None = None) -> ChunkResult:
     cat = Catalog(catalog_root)
     routes = _routes(cat, splits, map_file, set(route_ids))
     labeler = make_labeler(spec)
     finished: list[LabelOutcome] = []
     try:
-        labeler.label(routes, Budget(budget_left_usd), on_outcome=finished.append)
+        # a paying labeler's every answer is durable before its worker sends anything else
+        keep = finished.append if spec.kind != "claude" else journaling(
+            AnswerJournal(cat, spec.kind), labeler.model, labeler.prompt.hash, budget_key, finished.append)
+        labeler.label(routes, Budget(budget_left_usd), on_outcome=keep)
     except ClapError as exc:
         return _summarise(cat, finished, labeler.model, error=str(exc))
     finally:
@@ -134,14 +142,17 @@ def label_chunk(catalog_root: str, spec: LabelerSpec, route_ids: tuple[str, ...]
 
 @task(task_run_name="label-{spec.kind}-batch")
 def label_batch(catalog_root: str, spec: LabelerSpec, route_ids: tuple[str, ...], splits: tuple[str, ...],
-                map_file: str | None, budget_usd: float | None, run_key: str | None = None) -> ChunkResult:
-    """A Message Batches run over ``route_ids``; ``run_key``: finish that earlier run (its batches are pending)."""
+                map_file: str | None, budget_usd: float | None, run_key: str | None = None,
+                budget_key: str | None = None) -> ChunkResult:
+    """A Message Batches run over ``route_ids``; ``run_key``: finish that earlier run (its batches are pending).
+    ``budget_key``: the budget its batches are recorded under (their answers' label_usage.budget_key)."""
     from clap.labeling.batch_store import CatalogBatchStore
 
     cat = Catalog(catalog_root)
     routes = _routes(cat, splits, map_file, set(route_ids))
     labeler = make_labeler(spec)
-    store = CatalogBatchStore(cat, route_ids)
+    labeler.output_tokens = _measured_output_tokens(cat, spec.kind)  # what each reservation assumes
+    store = CatalogBatchStore(cat, route_ids, budget_key)
     finished: list[LabelOutcome] = []
     try:
         labeler.label(routes, Budget(budget_usd), on_outcome=finished.append, store=store, run_key=run_key)
@@ -153,10 +164,25 @@ def label_batch(catalog_root: str, spec: LabelerSpec, route_ids: tuple[str, ...]
 
 
 @task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
-def pending_batch_runs(catalog_root: str) -> list[tuple[str, list[str], list[str]]]:
+def pending_batch_runs(catalog_root: str) -> list:
+    """clap.labeling.batch_store.PendingRun of every batch run an earlier run left unfinished, oldest first."""
     from clap.labeling.batch_store import CatalogBatchStore
 
     return CatalogBatchStore(Catalog(catalog_root)).pending_runs()
+
+
+@task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
+def budget_spent(catalog_root: str, budget_key: str) -> float:
+    return spent_under(Catalog(catalog_root), budget_key)
+
+
+# Retried on I/O errors: a retry skips, table by table, the answers an earlier try wrote.
+@task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
+def recover_answers(catalog_root: str, spec: LabelerSpec, splits: tuple[str, ...],
+                    map_file: str | None) -> Recovered:
+    """Commit what an earlier sync run journaled and never committed, then discard the entries."""
+    cat = Catalog(catalog_root)
+    return commit_journal(cat, spec.kind, lambda ids: _routes(cat, splits, map_file, ids), _code())
 
 
 @task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
@@ -171,7 +197,7 @@ def mark_batches_collected(catalog_root: str, batches_read: tuple[tuple[str, str
 @task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
 def commit_labels(catalog_root: str, spec: LabelerSpec, result: ChunkResult | None, splits: tuple[str, ...],
                   map_file: str | None, plan: LabelingPlan, triaged: tuple[str, ...] = (),
-                  restored: tuple[tuple[str, str, int], ...] = ()) -> dict[str, int]:
+                  restored: tuple[tuple[str, str, int], ...] = (), budget_key: str | None = None) -> dict[str, int]:
     cat = Catalog(catalog_root)
     outcomes = read_staged(cat, result.staged) if result is not None and result.staged is not None else []
     ids = {o.route_id for o in outcomes} | set(triaged) | {r for r, _, _ in restored}
@@ -180,6 +206,11 @@ def commit_labels(catalog_root: str, spec: LabelerSpec, result: ChunkResult | No
     # a retried commit of answers skips what it wrote; a state-only commit (triage, restored) appends rows a retry
     # may append again, which say the same thing
     commit_key = result.staged.digest if result is not None and result.staged is not None else ""
-    return commit_outcomes(cat, routes, outcomes, [by_id[i] for i in triaged], spec.kind, plan.model,
-                           plan.prompt_hash, _code(), keys=plan.plan.keys, triage=plan.triage,
-                           restored=[(by_id[r], outcome, n) for r, outcome, n in restored], commit_key=commit_key)
+    versions = commit_outcomes(cat, routes, outcomes, [by_id[i] for i in triaged], spec.kind, plan.model,
+                               plan.prompt_hash, _code(), keys=plan.plan.keys, triage=plan.triage,
+                               restored=[(by_id[r], outcome, n) for r, outcome, n in restored],
+                               commit_key=commit_key, budget_key=budget_key)
+    journaled = [o.answer_id for o in outcomes if o.answer_id]
+    if journaled:  # committed: the journal's copies are no longer needed
+        AnswerJournal(cat, spec.kind).discard(journaled)
+    return versions

@@ -1,5 +1,6 @@
 """The partition pipeline under Prefect on the tiny world: labeling (kinematic, and Claude through a fake Messages
-API on a loopback socket), the partition from labels, its report, and prompts trained on it.
+API on a loopback socket), the partition from labels, its report, and prompts trained on it; what labeling may
+spend, in a batch run and across a refresh's reruns; and `clap label` killed with SIGKILL and run again.
 
 The Claude runs go through the real SDK, built by the flow's own tasks from ANTHROPIC_BASE_URL and
 ANTHROPIC_API_KEY, against clap.labeling.fake_server on 127.0.0.1: nothing reaches the network.
@@ -8,10 +9,17 @@ ANTHROPIC_API_KEY, against clap.labeling.fake_server on 127.0.0.1: nothing reach
 from __future__ import annotations
 
 import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from collections import Counter
 from pathlib import Path
 
 import pandas as pd
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from clap.catalog import Catalog
@@ -226,8 +234,10 @@ def test_batch_mode_records_its_batches_and_labels_every_route(world, claude_env
     assert run.sent == len(run.plan.plan.send) > 0 and len(api.batch_creates) > creates
     cat = Catalog(world["catalog"])
     batches = cat.read_table("label_batches").to_pandas()
-    assert set(batches.state) == {"submitted", "collected"}
+    assert set(batches.state) == {"intent", "submitted", "collected"}
     assert set(batches.batch_id[batches.state == "submitted"]) == set(batches.batch_id[batches.state == "collected"])
+    # each batch's intent was recorded before its create, and its id resolves it
+    assert set(batches.intent_id[batches.state == "intent"]) == set(batches.intent_id[batches.state == "submitted"])
     usage = cat.read_table("label_usage").to_pandas()
     assert usage[usage.request_key.isin(set(run.plan.plan.keys.values()))].batch.all()
 
@@ -276,3 +286,197 @@ def test_the_dry_run_prints_dollars_and_sends_nothing(world, claude_env):
     assert "dry run: nothing was sent" in result.output and "$" in result.output
     assert "triage saves" in result.output
     assert len(api.requests) == sent
+
+
+# -- what labeling may spend --------------------------------------------------------------------------------------
+
+def _usage_as_estimated(world, spec, output_tokens: int):
+    """An answer_fn answering no segment, whose usage is the dry run's estimate of the route's input (the prefix
+    written once, then read) with ``output_tokens``."""
+    from clap.labeling.factory import load_prompt
+    from clap.labeling.fake_api import answer, route_id_of
+    from clap.labeling.plan import estimate_request
+
+    routes = {r.route_id: r for r in read_route_inputs(Catalog(world["catalog"]), SPLITS,
+                                                      read_map_context(world["geofence"]))}
+    prompt, written = load_prompt(spec), []
+
+    def answer_fn(body):
+        e = estimate_request(routes[route_id_of(body)[0]], prompt, spec.settings)
+        write = not written
+        written.append(True)
+        return answer([], usage={"input_tokens": e.route_tokens, "output_tokens": output_tokens,
+                                 "cache_creation_input_tokens": e.prefix_tokens if write else 0,
+                                 "cache_read_input_tokens": 0 if write else e.prefix_tokens})
+
+    return answer_fn
+
+
+def test_a_batch_run_spends_within_its_budget_and_label_usage_holds_the_real_spend(world, monkeypatch):
+    spec = LabelerSpec("claude", LabelSettings(mode="batch", batch_poll_s=0.01, image_width=352, image_height=198))
+    # answers shorter than any estimate: the spend is below the reservations, and it is what is recorded
+    api = FakeMessagesAPI(_usage_as_estimated(world, spec, output_tokens=60))
+    with serve(api) as url:
+        monkeypatch.setenv("ANTHROPIC_BASE_URL", url)
+        monkeypatch.setenv("ANTHROPIC_API_KEY", "test-key")
+        from tasks.labeling import plan_labeling
+
+        estimate = plan_labeling.fn(world["catalog"], spec, SPLITS, world["planner"].backbone_hash,
+                                    world["geofence"]).to_send.dollars
+        budget = 0.4 * estimate
+        run = _label(world, spec, budget_usd=budget)
+    n = len(run.plan.plan.send)
+    assert 0 < run.sent < n and run.sent + run.budget_stopped == n
+    assert sum(len(b["requests"]) for b in api.batch_creates) == run.sent  # what the budget stopped never left
+    cat = Catalog(world["catalog"])
+    usage = cat.read_table("label_usage").to_pandas()
+    mine = usage[usage.request_key.isin(set(run.plan.plan.keys.values()))]
+    assert len(mine) == run.sent and mine.dollars.sum() == pytest.approx(run.dollars) and run.dollars <= budget
+    assert mine.output_tokens.eq(60).all() and mine.budget_key.isna().all()
+    batches = cat.read_table("label_batches").to_pandas()
+    [batch_id] = api.batches
+    rows = batches[batches.batch_id == batch_id]
+    assert sorted(rows.state) == ["collected", "submitted"]
+    [intent_id] = rows.intent_id[rows.state == "submitted"]
+    [intent] = batches[(batches.intent_id == intent_id) & (batches.state == "intent")].itertuples()
+    assert list(intent.custom_ids) == [r["custom_id"] for r in api.batch_creates[0]["requests"]]
+
+
+def _refresh_config(world, path: Path, changes: dict) -> Path:
+    """A refresh over the module's world and catalog at the planner the fixture trained (its settings are the
+    quick ones, so ingestion and the planner are read from the cache), stopping after labeling."""
+    from clap.refresh.template import world_config
+
+    values = yaml.safe_load(world_config(world["world"], path, quick=True))
+    values.update(catalog=world["catalog"], report=str(path.parent / "report"), until="label", **changes)
+    path.write_text(yaml.safe_dump(values))
+    return path
+
+
+def test_a_refresh_that_spent_its_labeling_budget_and_failed_sends_nothing_when_rerun(world, tmp_path, monkeypatch):
+    from clap.labeling.fake_api import status
+    from flows.label import BUDGET_TAG
+
+    def outage_first(body):  # the first request meets an outage, the others are answered
+        return status(529) if len(api.message_requests) == 1 else {"segments": []}
+
+    api = FakeMessagesAPI(outage_first)
+    # $0.05: two answers at the fake's usage ($0.031 with the prefix written, then $0.024) spend it
+    config = _refresh_config(world, tmp_path / "refresh.yaml", {"labeling": {
+        "labeler": "claude", "budget_usd": 0.05, "allowed_failures": 0,
+        "settings": {"max_retries": 0, "max_concurrency": 1, "requests_per_minute": 6000.0,
+                     "image_width": 288, "image_height": 162}}})
+    runner = CliRunner()
+    with serve(api) as url:
+        monkeypatch.setenv("ANTHROPIC_BASE_URL", url)
+        monkeypatch.setenv("ANTHROPIC_API_KEY", "test-key")
+        failed = runner.invoke(_app(), ["refresh", "--config", str(config)])
+        reason = " ".join(failed.output.split())
+        assert failed.exit_code == 1 and "refresh stopped at stage label:" in reason, reason
+        run_id = re.search(r"clap rerun ([0-9a-f-]{36})", reason).group(1)
+        sent = len(api.message_requests)
+        assert sent == 3  # the outage's one, then two answers: the budget stopped the rest
+        rerun = runner.invoke(_app(), ["rerun", run_id])
+        assert rerun.exit_code == 0, rerun.output
+    assert len(api.message_requests) == sent  # the budget was the first run's, and it is spent
+    usage = Catalog(world["catalog"]).read_table("label_usage").to_pandas()
+    paid = usage[usage.budget_key == f"refresh:{run_id}"]
+    assert len(paid) == 2 and paid.dollars.sum() >= 0.05
+    from prefect.client.orchestration import get_client
+
+    rerun_id = re.search(r"^run ([0-9a-f-]{36})$", rerun.output, re.M).group(1)
+    with get_client(sync_client=True) as client:
+        assert f"{BUDGET_TAG}{run_id}" in client.read_flow_run(rerun_id).tags
+
+
+def test_a_rerun_of_a_rerun_spends_the_first_runs_budget():
+    from flows.label import BUDGET_TAG, first_run_id
+
+    assert first_run_id("a", ["clap", "refresh"]) == "a"
+    assert first_run_id("b", ["rerun-of-a", BUDGET_TAG + "a"]) == "a"  # the tag a rerun of b would carry on
+
+
+# -- killed with SIGKILL, run again ---------------------------------------------------------------------------------
+
+def _clap(args: list[str], env: dict[str, str], timeout: int = 600) -> subprocess.CompletedProcess:
+    """`clap ARGS` in its own process group (a fault plan kills the group), on the test harness's Prefect API,
+    which lives outside the group and so outlives the kill (and spares the command starting an API of its own)."""
+    from prefect.settings import PREFECT_API_URL
+
+    return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), **env}, timeout=timeout,
+                          start_new_session=True)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _label_args(world, *options: str) -> list[str]:
+    return ["label", "--catalog", world["catalog"], "--labeler", "claude", "--map", world["geofence"], *options]
+
+
+def _killed(result: subprocess.CompletedProcess, faults: Path, point: str) -> None:
+    assert result.returncode == -signal.SIGKILL, result.stdout[-3000:] + result.stderr[-3000:]
+    assert (faults / "killed").read_text().split("\t")[0] == point
+
+
+def test_a_batch_run_killed_right_after_create_is_adopted_by_the_rerun_and_paid_once(world, oracle_api, tmp_path,
+                                                                                      monkeypatch):
+    from clap.labeling.batch import parse_custom_id
+    from clap.labeling.store import request_history
+    from flows.cli_labeling import _label_spec
+
+    api = FakeMessagesAPI(oracle_api[0].answer_fn, in_progress_polls=0)  # the command polls every 30 s
+    faults = tmp_path / "faults"
+    faults.mkdir()
+    with serve(api) as url:
+        env = {"ANTHROPIC_BASE_URL": url, "ANTHROPIC_API_KEY": "test-key"}
+        plan = {"dir": str(faults), "kill": "label:batch:created", "at": 1}
+        killed = _clap(_label_args(world, "--mode", "batch", "--image-size", "416x234"),
+                       {**env, "CLAP_FAULTS": json.dumps(plan)})
+        _killed(killed, faults, "label:batch:created")
+        [create] = api.batch_creates
+        assert api.polls == 0  # killed before its id was recorded, let alone polled
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        rerun = _label(world, _label_spec("claude", "batch", None, "416x234", "tool", None, None))
+    assert len(api.batch_creates) == 1 and len(api.batches) == 1 and api.batch_lists >= 1
+    keys = {parse_custom_id(r["custom_id"])[0] for r in create["requests"]}
+    assert rerun.resumed == len(keys) and rerun.sent == 0  # answered by the batch it found, none sent anew
+    cat = Catalog(world["catalog"])
+    requests = request_history(cat, "claude")
+    mine = requests[requests.request_key.isin(keys)]
+    assert len(mine) == len(keys) and mine.route_id.is_unique and set(mine.outcome) == {"labelled"}
+    usage = cat.read_table("label_usage").to_pandas()
+    assert len(usage[usage.request_key.isin(keys)]) == len(keys)  # each answer paid and recorded once
+    batches = cat.read_table("label_batches").to_pandas()
+    [batch_id] = api.batches
+    assert sorted(batches.state[batches.batch_id == batch_id]) == ["collected", "submitted"]  # adopted
+
+
+def test_a_sync_run_killed_after_an_answer_resends_nothing_it_was_answered(world, oracle_api, tmp_path, monkeypatch):
+    from clap.labeling.fake_api import route_id_of
+    from flows.cli_labeling import _label_spec
+
+    api = FakeMessagesAPI(oracle_api[0].answer_fn)
+    faults = tmp_path / "faults"
+    faults.mkdir()
+    point = "files:label_journal:renamed"
+    with serve(api) as url:
+        env = {"ANTHROPIC_BASE_URL": url, "ANTHROPIC_API_KEY": "test-key"}
+        killed = _clap(_label_args(world, "--mode", "sync", "--concurrency", "1", "--rpm", "6000", "--image-size",
+                                   "448x252"), {**env, "CLAP_FAULTS": json.dumps({"dir": str(faults), "kill": point,
+                                                                                 "at": 2})})
+        _killed(killed, faults, point)
+        assert len(api.message_requests) == 2  # one worker: nothing was in flight when the second answer was kept
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        spec = _label_spec("claude", "sync", None, "448x252", "tool", 1, 6000.0)
+        rerun = _label(world, spec)
+    assert rerun.recovered == 2 and rerun.sent == len(rerun.plan.plan.send) > 0
+    sent = Counter(route_id_of(body)[0] for body in api.message_requests)
+    assert len(sent) == 2 + rerun.sent and set(sent.values()) == {1}  # every route asked once, over both runs
+    usage = Catalog(world["catalog"]).read_table("label_usage").to_pandas()
+    mine = usage[usage.request_key.isin({rerun.plan.plan.keys[r] for r in sent})]
+    assert len(mine) == len(sent) and mine.request_key.is_unique  # and each paid answer recorded once
+    assert _label(world, spec).sent == 0

@@ -363,7 +363,7 @@ def test_batch_round_trip_with_an_overloaded_request_resubmitted(api, prompt, ro
     assert [len(b["requests"]) for b in api.batch_creates] == [3, 1]
     assert [r["custom_id"] for r in api.batch_creates[0]["requests"]] == cids
     assert api.batch_creates[1]["requests"][0]["custom_id"] == cids[1]
-    first = api.batches["msgbatch_fake000001"]
+    first = api.batches[f"{api.batch_id_prefix}000001"]
     assert [line["custom_id"] for line in first.results] != cids  # served out of order
     params = api.batch_creates[0]["requests"][0]["params"]
     assert params["temperature"] == 0.0 and params["tool_choice"]["name"] == "report_segments"
@@ -432,7 +432,7 @@ def test_batch_resumes_after_a_crash_between_create_and_poll(api, prompt, routes
         first.label(routes, Budget(None))
     run_key = first.run_key(routes)
     assert run_key == run_key_for(reversed([request_key(r, first.settings, prompt) for r in routes]))
-    assert store.pending(run_key) == ["msgbatch_fake000001"] and len(api.batch_creates) == 1
+    assert store.pending(run_key) == list(api.batches) and len(api.batch_creates) == 1
 
     second, slept = batch_labeler(api, prompt, store)
     outcomes = second.label(list(reversed(routes)), Budget(None))

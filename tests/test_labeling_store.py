@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from clap.catalog import Catalog
 from clap.labeling.base import LabelOutcome
@@ -65,3 +66,47 @@ def test_a_refusal_is_not_cached_and_invalid_output_is(tmp_path):
     assert state == {"a": "refused", "b": "flagged"}
     issues = cat.read_table("label_issues").to_pandas().set_index("route_id")
     assert issues.loc["b", "kind"] == "invalid_output" and not issues.loc["a", "transient"]
+
+
+def test_a_journaled_answer_is_committed_once_whichever_commit_a_kill_stopped(tmp_path, monkeypatch):
+    from clap.labeling.journal import AnswerJournal, JournalEntry
+    from clap.labeling.store import spent_under
+
+    cat = Catalog(tmp_path / "catalog")
+    a, b = _route(tmp_path, "a"), _route(tmp_path, "b")
+    model = "claude-sonnet-4-6"
+    outcomes = [LabelOutcome("a", "ka", (SEG,), usage=(PAID,), answer_id="1" * 32),
+                LabelOutcome("b", "kb", (), usage=(PAID,), answer_id="2" * 32)]
+    journal = AnswerJournal(cat, "claude")
+    for o in outcomes:
+        journal.write(JournalEntry(o, model, "p", "refresh:r1"))
+    (tmp_path / "catalog" / "files" / "label_journal" / "claude" / ".3.tmp").write_text("{")  # a write a kill cut
+    assert [e.outcome for e in journal.entries()] == outcomes
+
+    real = Catalog.write_table
+
+    def killed_after_usage(self, name, *args, **kwargs):
+        if name != "label_usage":
+            raise OSError("killed")
+        return real(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(Catalog, "write_table", killed_after_usage)
+    with pytest.raises(OSError):  # the chunk's commit wrote label_usage, then died
+        commit_outcomes(cat, [a, b], outcomes, [], "claude", model, "p", "code", commit_key="shard1",
+                        budget_key="refresh:r1")
+    monkeypatch.undo()
+    # the next run commits what the journal holds (under another commit key): label_usage is not written again
+    commit_outcomes(cat, [a, b], [e.outcome for e in journal.entries()], [], "claude", model, "p", "code",
+                    budget_key="refresh:r1")
+    # nor by the chunk's own commit, retried
+    assert commit_outcomes(cat, [a, b], outcomes, [], "claude", model, "p", "code", commit_key="shard1",
+                           budget_key="refresh:r1") == {}
+    usage = cat.read_table("label_usage").to_pandas()
+    assert sorted(usage.route_id) == ["a", "b"] and set(usage.budget_key) == {"refresh:r1"}
+    assert spent_under(cat, "refresh:r1") == pytest.approx(2 * PAID.dollars(model, batch=False))
+    assert spent_under(cat, "refresh:r2") == 0.0
+    assert sorted(current_requests(cat, "claude").route_id) == ["a", "b"]
+    assert cat.read_table("segments").num_rows == 1
+    journal.discard(["1" * 32, "2" * 32])
+    journal.discard(["1" * 32])  # a discard a kill interrupted, done again
+    assert journal.entries() == []

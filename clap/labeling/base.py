@@ -5,8 +5,10 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Literal, Protocol
 
+from clap.errors import ClapError
 from clap.labeling.cost import Usage
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import Segment
@@ -28,6 +30,9 @@ class LabelOutcome:
     transient: bool = False
     usage: tuple[Usage, ...] = ()  # one per response (a re-ask adds one)
     batch: bool = False  # answered through the Message Batches API (half price)
+    # the answer's entry in the sync journal (clap.labeling.journal), "" when it was not journaled: each table's
+    # commit records the ids it wrote, so an answer recovered after a kill is committed once
+    answer_id: str = ""
 
     @property
     def labelled(self) -> bool:
@@ -35,20 +40,51 @@ class LabelOutcome:
 
 
 class Budget:
-    """Dollars a run may spend; shared by concurrent senders, checked before each request is submitted."""
+    """Dollars a run may spend; shared by concurrent senders. Two ways to spend it:
+
+    - sync: ``exhausted()`` before each request, ``charge()`` its real cost when it is answered. Requests already
+      in flight when the limit is crossed still cost: the overshoot is below ``max_concurrency`` times the largest
+      request's cost.
+    - batch: ``reserve()`` a request's estimated cost before it joins a batch (refused when the reservations and
+      the spend would pass the limit), then ``settle()`` the reservation on the real cost when its result arrives,
+      or ``release()`` it when the request was not billed. A batch's requests are all in flight at once, so only
+      reservations keep it under the limit.
+    """
 
     def __init__(self, limit_usd: float | None) -> None:
+        if limit_usd is not None and limit_usd < 0:
+            raise ClapError(f"a budget must be >= 0 dollars, not {limit_usd}")
         self.limit = limit_usd
         self.spent = 0.0
+        self.reserved = 0.0
         self._lock = threading.Lock()
 
     def exhausted(self) -> bool:
         with self._lock:
-            return self.limit is not None and self.spent >= self.limit
+            return self.limit is not None and self.spent + self.reserved >= self.limit
 
     def charge(self, dollars: float) -> None:
         with self._lock:
             self.spent += dollars
+
+    def reserve(self, dollars: float) -> bool:
+        """Hold ``dollars`` for a request about to be submitted; False (nothing held) when it would pass the limit."""
+        with self._lock:
+            if self.limit is not None and self.spent + self.reserved + dollars > self.limit:
+                return False
+            self.reserved += dollars
+            return True
+
+    def settle(self, reserved: float, dollars: float) -> None:
+        """A reserved request was answered: its reservation becomes its real cost."""
+        with self._lock:
+            self.reserved = max(0.0, self.reserved - reserved)
+            self.spent += dollars
+
+    def release(self, reserved: float) -> None:
+        """A reserved request was not billed (not submitted, errored, expired, canceled)."""
+        with self._lock:
+            self.reserved = max(0.0, self.reserved - reserved)
 
 
 class SegmentLabeler(Protocol):
@@ -65,14 +101,49 @@ class SegmentLabeler(Protocol):
         ...
 
 
+@dataclass(frozen=True, slots=True)
+class BatchIntent:
+    """A batch about to be created, recorded before ``batches.create`` is sent: a run killed after the API made the
+    batch and before its id was recorded finds it again through ``batches.list`` instead of paying twice."""
+
+    intent_id: str
+    custom_ids: tuple[str, ...]  # the requests it holds, in order
+    at: datetime  # UTC, when it was recorded: the batch's created_at comes after it, give or take clock skew
+
+    def __post_init__(self) -> None:
+        if self.at.tzinfo is None:
+            raise ClapError(f"batch intent {self.intent_id}: its time {self.at} has no time zone; expected UTC")
+        if not self.custom_ids:
+            raise ClapError(f"batch intent {self.intent_id} holds no request")
+
+
 class BatchStore(Protocol):
-    """Where a batch run keeps the ids of the batches it submitted, so a crash between create and poll resumes."""
+    """Where a batch run keeps what it submitted, so a crash anywhere between create and commit resumes.
+
+    The order of one create: ``intend`` (durable), ``batches.create``, ``submitted`` with the id it returned; a
+    create the API answered with an error is ``void``. ``collected`` follows once the batch's results are read.
+    """
 
     def pending(self, run_key: str) -> list[str]:
         """Batch ids submitted under ``run_key`` whose results have not been collected."""
         ...
 
-    def submitted(self, run_key: str, batch_id: str, custom_ids: Sequence[str]) -> None:
+    def intend(self, run_key: str, intent: BatchIntent) -> None:
+        ...
+
+    def open_intents(self, run_key: str) -> list[BatchIntent]:
+        """Intents of ``run_key`` with neither a batch id nor a void mark: their create may have made a batch."""
+        ...
+
+    def known_batches(self) -> set[str]:
+        """Every batch id recorded under any run key (an adopted batch must be no other run's)."""
+        ...
+
+    def submitted(self, run_key: str, batch_id: str, custom_ids: Sequence[str], intent_id: str | None = None) -> None:
+        ...
+
+    def void(self, run_key: str, intent_id: str) -> None:
+        """The intent made no batch (the API refused the create, or no batch of it was found)."""
         ...
 
     def collected(self, run_key: str, batch_id: str) -> None:
@@ -84,13 +155,29 @@ class MemoryBatchStore:
 
     def __init__(self) -> None:
         self.batches: dict[str, dict[str, tuple[str, ...]]] = {}
+        self.intents: dict[str, dict[str, BatchIntent]] = {}
+        self.resolved: set[str] = set()  # intent ids with a batch id or a void mark
         self.done: set[str] = set()
 
     def pending(self, run_key: str) -> list[str]:
         return [b for b in self.batches.get(run_key, {}) if b not in self.done]
 
-    def submitted(self, run_key: str, batch_id: str, custom_ids: Sequence[str]) -> None:
+    def intend(self, run_key: str, intent: BatchIntent) -> None:
+        self.intents.setdefault(run_key, {})[intent.intent_id] = intent
+
+    def open_intents(self, run_key: str) -> list[BatchIntent]:
+        return [i for k, i in self.intents.get(run_key, {}).items() if k not in self.resolved]
+
+    def known_batches(self) -> set[str]:
+        return {b for batches in self.batches.values() for b in batches}
+
+    def submitted(self, run_key: str, batch_id: str, custom_ids: Sequence[str], intent_id: str | None = None) -> None:
         self.batches.setdefault(run_key, {})[batch_id] = tuple(custom_ids)
+        if intent_id is not None:
+            self.resolved.add(intent_id)
+
+    def void(self, run_key: str, intent_id: str) -> None:
+        self.resolved.add(intent_id)
 
     def collected(self, run_key: str, batch_id: str) -> None:
         self.done.add(batch_id)

@@ -3,19 +3,26 @@ answered within 24 hours.
 
 One run, as a recipe:
 
-1. the run key: a hash of the routes' request keys; the store's batches still pending under it are collected first
-   (a run that crashed between create and poll resumes instead of paying twice);
-2. every route not answered by them becomes one batch request, ``custom_id`` derived from its request key; requests
-   are packed into batches under ``batch_max_bytes`` (their JSON as the SDK sends it) and ``batch_max_requests``;
-3. each batch id is recorded in the store as soon as it is created, before any poll;
+1. the run key: a hash of the routes' request keys; what an earlier run left under it is finished first: an intent
+   whose batch id was never recorded is looked for through ``batches.list`` (created after the intent, with as many
+   requests, and once it ends, exactly the intent's custom_ids) and adopted, or marked void when there is none;
+   then the batches still pending are collected (a run that crashed between create and poll resumes instead of
+   paying twice);
+2. every route not answered by them becomes one batch request, ``custom_id`` derived from its request key; each
+   request reserves its estimated cost (the dry run's estimate) from the budget before it joins a batch, and the
+   first request the budget cannot cover stops the submitting; requests are packed into batches under
+   ``batch_max_bytes`` (their JSON as the SDK sends it) and ``batch_max_requests``;
+3. each batch's intent (run key, custom_ids, time) is recorded before ``batches.create`` is sent, and its id as
+   soon as the create returns, before any poll;
 4. batches are polled every ``batch_poll_s`` until ``processing_status == "ended"``, then their results (in any
-   order) are joined on ``custom_id`` and validated like the sync path's answers;
+   order) are joined on ``custom_id``, each settling its reservation on the real usage, and validated like the
+   sync path's answers;
 5. what needs another round goes into the next batches: an invalid answer is re-asked once with its conversation,
    a transiently errored, expired or canceled request is resubmitted, at most ``max_resubmits`` times per route;
    non-transient errors become ``api_error`` issues. Steps 2-5 repeat until no request is left.
 
-The budget is checked before each request joins a batch, but a batch is priced only when its results arrive: a
-round can spend past the limit by up to its own cost.
+The spend stays under the budget as far as the estimate holds: a round that costs more than it reserved can pass
+the limit by the difference, and the next round reserves against the real spend.
 """
 
 from __future__ import annotations
@@ -24,17 +31,21 @@ import json
 import logging
 import re
 import time
+import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta, timezone
 
 import anthropic
 
 from clap.errors import ClapError, InputFormatError
 from clap.hashing import stable_hash
-from clap.labeling.base import BatchStore, Budget, LabelOutcome, MemoryBatchStore
+from clap.faults import commit_point
+from clap.labeling.base import BatchIntent, BatchStore, Budget, LabelOutcome, MemoryBatchStore
 from clap.labeling.claude import (budget_outcome, client_from_environment, credentials_rejected, describe_api_error,
                                   reask_turns, response_usage, validate_message)
 from clap.labeling.cost import Usage, prices_for
+from clap.labeling.plan import estimate_dollars
 from clap.labeling.request import Prompt, request_key, request_params
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import LabelValidationError
@@ -47,6 +58,13 @@ CUSTOM_ID_RE = re.compile(r"^[a-zA-Z0-9_-]{1,64}$")
 # the error types of an errored batch result that say nothing about the request: resubmitted in the next batch
 TRANSIENT_ERROR_TYPES = frozenset({"overloaded_error", "api_error", "rate_limit_error", "timeout_error"})
 _REQUESTS_ENVELOPE = len(b'{"requests":[]}')
+# how far a batch's created_at (the API's clock) may precede its intent's time (this machine's) and still be its
+# batch: the clocks' skew, generously
+INTENT_CLOCK_SKEW = timedelta(minutes=10)
+# answers to a create that say the API made no batch and that another try may get past (a timeout before the
+# request was read, a conflict, a rate limit, unavailable, overloaded); a 500, 502 or 504 may come after the batch
+# was made, like a dropped connection, so those are never retried in place
+CREATE_REFUSED_RETRYABLE = frozenset({408, 409, 429, 503, 529})
 
 
 def custom_id_for(key: str, reask: bool = False) -> str:
@@ -85,6 +103,7 @@ class _Route:
     usage: list[Usage] = field(default_factory=list)
     resubmits: int = 0
     first_error: str | None = None  # the validation error the re-ask answers
+    reserved: float = 0.0  # dollars held from the budget for the request in flight
 
     @property
     def reask(self) -> bool:
@@ -97,13 +116,15 @@ class BatchLabeler:
     ``client``: as ClaudeLabeler's. ``store``: where batch ids wait for collection (default: in memory, which
     resumes nothing across processes). ``sleep``: between polls (tests inject one). ``max_resubmits``: how many
     times one route's request is resubmitted after a transient error, an expiry or a cancellation.
+    ``output_tokens``: the answer length a reservation assumes (default: the settings' ``expected_output_tokens``;
+    the flow passes the measured mean once ``label_usage`` has one).
     """
 
     name = "claude"
 
     def __init__(self, settings: LabelSettings, prompt: Prompt, client: anthropic.Anthropic | None = None,
                  store: BatchStore | None = None, sleep: Callable[[float], None] = time.sleep,
-                 max_resubmits: int = 2) -> None:
+                 max_resubmits: int = 2, output_tokens: float | None = None) -> None:
         prices_for(settings.model)
         if max_resubmits < 0:
             raise ClapError(f"max_resubmits must be >= 0, not {max_resubmits}")
@@ -114,6 +135,8 @@ class BatchLabeler:
         self.store: BatchStore = store if store is not None else MemoryBatchStore()
         self.sleep = sleep
         self.max_resubmits = max_resubmits
+        self.output_tokens = output_tokens
+        self._reserved_any = False  # a run's first reservation is priced with the prompt cache's write
 
     def request_key(self, route: RouteInput) -> str:
         return request_key(route, self.settings, self.prompt)
@@ -141,6 +164,7 @@ class BatchLabeler:
             state[key] = _Route(route, key)
         run_key = run_key or run_key_for(state)
         done: dict[str, LabelOutcome] = {}
+        self._reserved_any = False
 
         def emit(outcome: LabelOutcome) -> None:
             done[outcome.request_key] = outcome
@@ -148,6 +172,8 @@ class BatchLabeler:
                 on_outcome(outcome)
 
         queue: dict[str, _Route] = {}
+        for intent in store.open_intents(run_key):
+            self._resolve_intent(store, run_key, intent)
         pending = store.pending(run_key)
         if pending:
             log.info("collecting %d batch(es) a previous run submitted under run key %s", len(pending), run_key)
@@ -163,7 +189,82 @@ class BatchLabeler:
             queue = self._collect(store, run_key, submitted, in_flight, budget, emit, done, expect_all=True)
         return [done[k] for k in state if k in done]
 
+    # -- an intent without a batch id ------------------------------------------------------------------------------
+
+    def _resolve_intent(self, store: BatchStore, run_key: str, intent: BatchIntent) -> None:
+        batch_id = self._find_batch(intent, store.known_batches())
+        if batch_id is None:
+            log.info("intent %s made no batch: its %d request(s) are submitted again", intent.intent_id,
+                     len(intent.custom_ids))
+            store.void(run_key, intent.intent_id)
+        else:
+            log.info("adopting batch %s, which intent %s created before its id was recorded", batch_id,
+                     intent.intent_id)
+            store.submitted(run_key, batch_id, intent.custom_ids, intent_id=intent.intent_id)
+
+    def _find_batch(self, intent: BatchIntent, known: set[str]) -> str | None:
+        """The batch ``intent``'s create made, or None. Candidates are the batches created since the intent (less
+        the clocks' skew) with as many requests and no store's record; the one whose results hold exactly the
+        intent's custom_ids is it (a candidate still in progress is waited for: its results tell)."""
+        since = intent.at - INTENT_CLOCK_SKEW
+        candidates: list[str] = []
+        try:
+            for batch in self.client.messages.batches.list(limit=100):  # newest first, every page
+                if batch.created_at < since:
+                    break
+                c = batch.request_counts
+                total = c.processing + c.succeeded + c.errored + c.canceled + c.expired
+                if batch.id not in known and total == len(intent.custom_ids):
+                    candidates.append(batch.id)
+        except anthropic.APIError as exc:
+            if isinstance(exc, anthropic.AuthenticationError):
+                raise credentials_rejected(exc) from None
+            reason, _ = describe_api_error(exc, self.client.max_retries)
+            raise ClapError(f"batch intent {intent.intent_id}: the batches could not be listed to find the one it "
+                            f"may have created ({reason}); a rerun looks again") from None
+        wanted = set(intent.custom_ids)
+        while candidates:
+            waiting = []
+            for batch_id in candidates:
+                try:
+                    batch = self.client.messages.batches.retrieve(batch_id)
+                except anthropic.NotFoundError:
+                    continue
+                except anthropic.APIError as exc:
+                    raise self._poll_error(batch_id, exc) from None
+                if batch.processing_status != "ended":
+                    waiting.append(batch_id)
+                elif self._result_ids(batch_id) == wanted:
+                    return batch_id
+            candidates = waiting
+            if candidates:
+                self.sleep(self.settings.batch_poll_s)
+        return None
+
+    def _result_ids(self, batch_id: str) -> set[str]:
+        try:
+            results = self.client.messages.batches.results(batch_id)
+            try:
+                return {line.custom_id for line in results}
+            finally:
+                results.close()
+        except anthropic.APIError as exc:
+            raise self._poll_error(batch_id, exc) from None
+
     # -- submit ----------------------------------------------------------------------------------------------------
+
+    def _reserve(self, item: _Route, budget: Budget) -> bool:
+        cost = estimate_dollars(item.route, self.prompt, self.settings, self.output_tokens, item.history,
+                                first=not self._reserved_any)
+        if not budget.reserve(cost):
+            return False
+        self._reserved_any = True
+        item.reserved = cost
+        return True
+
+    def _unreserve(self, item: _Route, budget: Budget) -> None:
+        budget.release(item.reserved)
+        item.reserved = 0.0
 
     def _submit(self, store: BatchStore, run_key: str, items: list[_Route], budget: Budget,
                 emit: Callable[[LabelOutcome], None]) -> tuple[list[str], dict[str, _Route]]:
@@ -173,24 +274,27 @@ class BatchLabeler:
         in_flight: dict[str, _Route] = {}
         chunk: list[tuple[str, _Route, dict]] = []
         chunk_bytes = _REQUESTS_ENVELOPE
+        stopped = False  # the budget refused a reservation: nothing after it is submitted
 
         def flush() -> None:
             nonlocal chunk, chunk_bytes
             if chunk:
-                batch_id = self._create(store, run_key, chunk, emit)
+                batch_id = self._create(store, run_key, chunk, budget, emit)
                 if batch_id is not None:
                     batch_ids.append(batch_id)
                     in_flight.update({cid: item for cid, item, _ in chunk})
             chunk, chunk_bytes = [], _REQUESTS_ENVELOPE
 
         for item in items:
-            if budget.exhausted():
+            stopped = stopped or not self._reserve(item, budget)
+            if stopped:
                 emit(budget_outcome(item.route, item.key, budget, item.usage, reask=item.reask, batch=True))
                 continue
             cid = custom_id_for(item.key, item.reask)
             try:
                 params = request_params(item.route, s, self.prompt, item.history)
             except InputFormatError as exc:  # this route's image: its issue, the others go on
+                self._unreserve(item, budget)
                 emit(LabelOutcome(item.route.route_id, item.key, (), issue=str(exc), issue_kind="invalid_input",
                                   usage=tuple(item.usage), batch=True))
                 continue
@@ -198,6 +302,7 @@ class BatchLabeler:
             request = {"custom_id": cid, "params": params}
             size = request_bytes(request)
             if size + _REQUESTS_ENVELOPE > s.batch_max_bytes:
+                self._unreserve(item, budget)
                 emit(LabelOutcome(item.route.route_id, item.key, (), issue=f"the request is {size} bytes, more than "
                                   f"batch_max_bytes ({s.batch_max_bytes}) allows one batch", issue_kind="api_error",
                                   usage=tuple(item.usage), batch=True))
@@ -209,22 +314,48 @@ class BatchLabeler:
         flush()
         return batch_ids, in_flight
 
-    def _create(self, store: BatchStore, run_key: str, chunk: list[tuple[str, _Route, dict]],
+    def _create(self, store: BatchStore, run_key: str, chunk: list[tuple[str, _Route, dict]], budget: Budget,
                 emit: Callable[[LabelOutcome], None]) -> str | None:
+        cids = tuple(cid for cid, _, _ in chunk)
+        intent = BatchIntent(uuid.uuid4().hex, cids, datetime.now(timezone.utc))
+        # durable before the create is sent: from here on a kill leaves a trace a rerun follows to the batch
+        store.intend(run_key, intent)
         try:
-            batch = self.client.messages.batches.create(requests=[request for _, _, request in chunk])
-        except anthropic.AuthenticationError as exc:
-            raise credentials_rejected(exc) from None
+            batch = self._create_once([request for _, _, request in chunk])
         except anthropic.APIError as exc:
+            if _made_no_batch(exc):
+                store.void(run_key, intent.intent_id)
+            # else (no answer, or one that may follow the batch's making) the batch may exist: the intent stays
+            # open and the next run looks for it before it sends these routes again
+            for _, item, _ in chunk:
+                self._unreserve(item, budget)
+            if isinstance(exc, anthropic.AuthenticationError):
+                raise credentials_rejected(exc) from None
             reason, transient = describe_api_error(exc, self.client.max_retries)
             for _, item, _ in chunk:
                 emit(LabelOutcome(item.route.route_id, item.key, (), issue=f"batch not created: {reason}",
                                   issue_kind="api_error", transient=transient, usage=tuple(item.usage), batch=True))
             return None
+        # the batch exists and is paid for, and only this process knows its id yet
+        commit_point("label:batch:created")
         # recorded before the first poll: from here on a crash resumes this batch instead of paying for it again
-        store.submitted(run_key, batch.id, [cid for cid, _, _ in chunk])
+        store.submitted(run_key, batch.id, cids, intent_id=intent.intent_id)
         log.info("submitted batch %s with %d request(s)", batch.id, len(chunk))
         return batch.id
+
+    def _create_once(self, requests: list[dict]) -> anthropic.types.messages.MessageBatch:
+        """``batches.create`` without the SDK's retries, which would send the create again after a timeout and so
+        could make (and bill) the batch twice: only an answer that says no batch was made is tried again, up to
+        the client's ``max_retries`` times, after the wait the API asks for."""
+        once = self.client.with_options(max_retries=0)
+        for attempt in range(self.client.max_retries + 1):
+            try:
+                return once.messages.batches.create(requests=requests)
+            except anthropic.APIStatusError as exc:
+                if exc.status_code not in CREATE_REFUSED_RETRYABLE or attempt == self.client.max_retries:
+                    raise
+                self.sleep(_retry_wait(exc, attempt))
+        raise AssertionError("unreachable: the last attempt returns or raises")
 
     # -- collect ---------------------------------------------------------------------------------------------------
 
@@ -251,6 +382,8 @@ class BatchLabeler:
                     still.append(batch_id)
                     continue
                 self._read(batch_id, in_flight, budget, emit, done, again, answered)
+                # its answers are read, not yet committed: the batch stays pending, a rerun reads it again
+                commit_point("label:batch:read")
                 store.collected(run_key, batch_id)
             waiting = still
             if waiting:
@@ -258,6 +391,7 @@ class BatchLabeler:
         if expect_all:
             for cid, item in in_flight.items():
                 if cid not in answered and item.key not in done and item.key not in again:
+                    self._unreserve(item, budget)  # no result, no bill
                     self._resubmit(item, "the batch ended without a result for it", emit, again)
         return again
 
@@ -297,7 +431,8 @@ class BatchLabeler:
             message = result.message  # type: ignore[attr-defined]
             used = response_usage(message)
             item.usage.append(used)
-            budget.charge(used.dollars(self.model, batch=True))
+            budget.settle(item.reserved, used.dollars(self.model, batch=True))  # the real cost replaces the estimate
+            item.reserved = 0.0
             try:
                 segments = validate_message(message, route, self.prompt.taxonomy, self.settings.structured)
             except LabelValidationError as exc:
@@ -312,6 +447,7 @@ class BatchLabeler:
                 return
             emit(LabelOutcome(route.route_id, key, segments, usage=tuple(item.usage), batch=True))
         elif kind == "errored":
+            self._unreserve(item, budget)  # an errored request is not billed
             error = result.error.error  # type: ignore[attr-defined]
             reason = f"{error.type}: {error.message}"
             if error.type in TRANSIENT_ERROR_TYPES:
@@ -319,7 +455,8 @@ class BatchLabeler:
             else:
                 emit(LabelOutcome(route.route_id, key, (), issue=f"batch request errored: {reason}",
                                   issue_kind="api_error", usage=tuple(item.usage), batch=True))
-        else:  # expired (not processed within 24 h) or canceled
+        else:  # expired (not processed within 24 h) or canceled: not billed
+            self._unreserve(item, budget)
             self._resubmit(item, f"the batch request {kind}", emit, again)
 
     def _resubmit(self, item: _Route, reason: str, emit: Callable[[LabelOutcome], None],
@@ -331,3 +468,19 @@ class BatchLabeler:
             return
         item.resubmits += 1
         again[item.key] = item
+
+
+def _made_no_batch(exc: anthropic.APIError) -> bool:
+    """Whether a failed create's error says the API made no batch: any 4xx, or unavailable / overloaded."""
+    return isinstance(exc, anthropic.APIStatusError) and (exc.status_code < 500 or exc.status_code in (503, 529))
+
+
+def _retry_wait(exc: anthropic.APIStatusError, attempt: int) -> float:
+    """Seconds before the next create: the server's retry-after-ms or retry-after, else 0.5 s doubling to 8 s."""
+    headers = exc.response.headers
+    for name, scale in (("retry-after-ms", 1e-3), ("retry-after", 1.0)):
+        try:
+            return max(0.0, min(float(headers.get(name)) * scale, 60.0))
+        except (TypeError, ValueError):
+            continue
+    return min(0.5 * 2 ** attempt, 8.0)

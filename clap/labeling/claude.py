@@ -4,7 +4,9 @@ The SDK owns the transport policy: it retries 408/409/429/5xx (529 overloaded in
 ``max_retries`` times with exponential backoff, honouring Retry-After, and never retries 400/401/403/404/413. What
 is left here is the labeling policy:
 
-1. before each request (a re-ask included) the budget is checked and the client-side rate limit waited for;
+1. before each request (a re-ask included) the budget is checked and the client-side rate limit waited for; the
+   requests in flight when the spend crosses the limit are paid all the same, so a run passes its budget by less
+   than ``max_concurrency`` times its largest request's cost;
 2. the answer is validated (``parse_segments``); an invalid one -- a rejected segment list, no tool call, an answer
    cut at ``max_tokens``, a refusal -- is re-asked once, with the rejected turn and the validation error in the
    conversation; a second invalid answer is an ``invalid_output`` issue, never a partial label;
@@ -93,6 +95,11 @@ def answer_of(message: anthropic.types.Message, structured: str) -> object:
     except json.JSONDecodeError as exc:
         raise LabelValidationError(f"the answer is not valid JSON ({exc.msg} at character {exc.pos}); answer with "
                                    "the JSON object of the route's segments only") from None
+    except (ValueError, RecursionError) as exc:  # a number of thousands of digits; nesting past the parser's depth
+        what = "nests deeper than a JSON parser reads" if isinstance(exc, RecursionError) else \
+            "holds a number too long to read"
+        raise LabelValidationError(f"the answer {what}; answer with the JSON object of the route's segments "
+                                   "only") from None
 
 
 def validate_message(message: anthropic.types.Message, route: RouteInput, taxonomy: Taxonomy,
@@ -156,11 +163,18 @@ def credentials_rejected(exc: anthropic.AuthenticationError, finished: int | Non
                                f"{exc.api_message or exc.message}); check ANTHROPIC_API_KEY{done}")
 
 
+def _usd(x: float) -> str:
+    return f"${x:,.2f}" if x >= 1 else f"${x:.4f}"
+
+
 def budget_outcome(route: RouteInput, key: str, budget: Budget, usage: Sequence[Usage] = (),
                    reask: bool = False, batch: bool = False) -> LabelOutcome:
     what = "the re-ask was not sent" if reask else "not sent"
-    return LabelOutcome(route.route_id, key, (), issue=f"{what}: the budget of ${budget.limit:.2f} is spent "
-                        f"(${budget.spent:.2f})", issue_kind="budget", transient=True, usage=tuple(usage), batch=batch)
+    held = f", {_usd(budget.reserved)} reserved for requests in flight" if budget.reserved else ""
+    limit = _usd(budget.limit) if budget.limit is not None else "none"
+    return LabelOutcome(route.route_id, key, (), issue=f"{what}: the budget of {limit} is spent "
+                        f"({_usd(budget.spent)} spent{held})", issue_kind="budget", transient=True,
+                        usage=tuple(usage), batch=batch)
 
 
 class _Aborted(Exception):
@@ -192,7 +206,11 @@ class ClaudeLabeler:
 
     def label(self, routes: Sequence[RouteInput], budget: Budget,
               on_outcome: Callable[[LabelOutcome], None] | None = None) -> list[LabelOutcome]:
-        """One outcome per route, in completion order; ``on_outcome`` is called from this thread as each arrives.
+        """One outcome per route, in completion order.
+
+        ``on_outcome`` is called as each outcome is known, from the worker thread that got it, one call at a time,
+        and before that worker sends anything else: an ``on_outcome`` that makes the answer durable bounds what a
+        kill loses to the requests in flight (at most ``max_concurrency``). An exception it raises stops the run.
 
         Raises CredentialsRejected after the requests in flight are done when the API answers 401 (the outcomes
         already delivered through ``on_outcome`` stand); any other exception (an unreadable image) stops the run.
@@ -202,9 +220,18 @@ class ClaudeLabeler:
         rejected: anthropic.AuthenticationError | None = None
         if not routes:
             return outcomes
+        deliver_lock = threading.Lock()
+
+        def one(route: RouteInput) -> LabelOutcome:
+            outcome = self._label_one(route, budget, abort)
+            if on_outcome is not None:
+                with deliver_lock:
+                    on_outcome(outcome)
+            return outcome
+
         workers = min(self.settings.max_concurrency, len(routes))
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="clap-claude") as pool:
-            futures = [pool.submit(self._label_one, route, budget, abort) for route in routes]
+            futures = [pool.submit(one, route) for route in routes]
             for future in as_completed(futures):
                 try:
                     outcome = future.result()
@@ -222,8 +249,6 @@ class ClaudeLabeler:
                         f.cancel()
                     raise
                 outcomes.append(outcome)
-                if on_outcome is not None:
-                    on_outcome(outcome)
         if rejected is not None:
             raise credentials_rejected(rejected, finished=len(outcomes))
         return outcomes

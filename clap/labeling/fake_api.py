@@ -7,8 +7,12 @@ all run for real, and nothing leaves the process. The fake serves
 - ``POST /v1/messages``: the next scripted reply (``api.script([...])``), else ``answer_fn(request_json)``;
 - ``POST /v1/messages/batches``, ``GET /v1/messages/batches/{id}`` (``in_progress`` for ``in_progress_polls`` polls,
   then ``ended`` with a ``results_url``) and that URL's JSONL results, never in submission order;
+- ``GET /v1/messages/batches``: the batches, most recently created first, in pages as the API pages them
+  (``limit`` 1-1000, default 20; ``after_id`` for the page after an id, ``before_id`` for the page before it;
+  ``has_more``, ``first_id``, ``last_id``), each with its ``created_at`` from the fake's ``now``;
 
-and records every request it got (``api.requests``, bodies parsed) so tests count and inspect them.
+and records every request it got (``api.requests``, bodies parsed) so tests count and inspect them. Batch ids are
+unique across fakes, as the API's are across an account (``api.batch_id_prefix`` then a count).
 
 Error replies carry ``retry-after-ms`` (1 ms by default): the SDK waits what the server asks, so retries in tests
 take milliseconds without patching the SDK.
@@ -21,8 +25,10 @@ import json
 import random
 import re
 import threading
+import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta, timezone
 from typing import Any
 
 import anthropic
@@ -133,8 +139,21 @@ class FakeBatch:
     id: str
     custom_ids: tuple[str, ...]
     results: list[dict]  # JSONL lines, in the order they are served
+    created_at: datetime
     polls: int = 0
-    ended: bool = False
+    ended_at: datetime | None = None
+
+    @property
+    def ended(self) -> bool:
+        return self.ended_at is not None
+
+
+def _rfc3339(t: datetime) -> str:
+    return t.astimezone(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def _utc_now() -> datetime:
+    return datetime.now(timezone.utc)
 
 
 def _empty_answer(request_json: Mapping[str, Any]) -> object:
@@ -147,18 +166,20 @@ class FakeMessagesAPI:
     ``answer_fn(request_json)`` answers what is not scripted (and every batch request): a tool input, or a
     ``Reply``. ``in_progress_polls``: how many retrieves of a batch see ``in_progress`` before it ends. ``usage``:
     the token counts of every answer (the first answer also writes ``prefix_tokens`` to the prompt cache, later ones
-    read them). ``clock``: stamps each recorded request.
+    read them). ``clock``: stamps each recorded request. ``now``: the API's wall clock (UTC), for a batch's
+    ``created_at`` and ``ended_at``.
     """
 
     def __init__(self, answer_fn: Callable[[Mapping[str, Any]], object] | None = None, *, in_progress_polls: int = 1,
                  seed: int = 0, input_tokens: int = 6200, output_tokens: int = 320, prefix_tokens: int = 2100,
-                 clock: Callable[[], float] | None = None) -> None:
+                 clock: Callable[[], float] | None = None, now: Callable[[], datetime] = _utc_now) -> None:
         self.answer_fn = answer_fn or _empty_answer
         # where the fake lives: the transport's pretend host, or the loopback address fake_server.serve gives it
         self.base_url = FAKE_BASE_URL
         self.in_progress_polls = in_progress_polls
         self.input_tokens, self.output_tokens, self.prefix_tokens = input_tokens, output_tokens, prefix_tokens
         self.clock = clock
+        self.now = now
         self.requests: list[Recorded] = []
         self.batches: dict[str, FakeBatch] = {}
         self.foreign: list[str] = []  # URLs of requests to any host but the fake's
@@ -167,6 +188,9 @@ class FakeMessagesAPI:
         self._create_queue: list[Reply] = []
         self._batch_once: dict[str, list[str]] = {}
         self._rng = random.Random(seed)
+        # the API's batch ids are unique across an account: two fakes (two tests' servers) writing to one catalog
+        # must not hand out the same id, which a store would take for a batch it already knows
+        self.batch_id_prefix = f"msgbatch_fake{uuid.uuid4().hex[:12]}_"
         self._lock = threading.Lock()
         self._n = 0
         self._cache_written = False
@@ -202,7 +226,14 @@ class FakeMessagesAPI:
 
     @property
     def polls(self) -> int:
-        return sum(1 for r in self.requests if r.method == "GET" and not r.path.endswith("/results"))
+        """Retrieves of one batch (not its results, not the list)."""
+        return sum(1 for r in self.requests if r.method == "GET" and r.path.startswith("/v1/messages/batches/")
+                   and not r.path.endswith("/results"))
+
+    @property
+    def batch_lists(self) -> int:
+        """Requests of the batch list (one per page)."""
+        return sum(1 for r in self.requests if r.method == "GET" and r.path == "/v1/messages/batches")
 
     # -- the transport handler
 
@@ -228,6 +259,8 @@ class FakeMessagesAPI:
             return self._respond(reply, body)
         if method == "POST" and path == "/v1/messages/batches":
             return self._respond(reply, body) if reply is not None else self._create_batch(body)
+        if method == "GET" and path == "/v1/messages/batches":
+            return self._list_batches(request.url.params)
         m = re.fullmatch(r"/v1/messages/batches/([A-Za-z0-9_]+)(/results)?", path)
         if method == "GET" and m:
             return self._batch_results(m.group(1)) if m.group(2) else self._retrieve(m.group(1))
@@ -325,7 +358,8 @@ class FakeMessagesAPI:
             self._rng.shuffle(order)
             if len(order) > 1 and order == sorted(order):
                 order = order[1:] + order[:1]  # never in submission order: a join must not rely on it
-            batch = FakeBatch(f"msgbatch_fake{len(self.batches) + 1:06d}", tuple(cids), [lines[i] for i in order])
+            batch = FakeBatch(f"{self.batch_id_prefix}{len(self.batches) + 1:06d}", tuple(cids),
+                              [lines[i] for i in order], self.now())
             self.batches[batch.id] = batch
         return httpx2.Response(200, json=self._batch_json(batch))
 
@@ -335,8 +369,38 @@ class FakeMessagesAPI:
             return self._error(404, "not_found_error", f"fake: no batch {batch_id}", retry_after_s=None)
         with self._lock:
             batch.polls += 1
-            batch.ended = batch.ended or batch.polls > self.in_progress_polls
+            if batch.ended_at is None and batch.polls > self.in_progress_polls:
+                batch.ended_at = self.now()
         return httpx2.Response(200, json=self._batch_json(batch))
+
+    def _list_batches(self, params: Mapping[str, str]) -> httpx2.Response:
+        try:
+            limit = int(params.get("limit", 20))
+        except ValueError:
+            limit = 0
+        if not 1 <= limit <= 1000:
+            return self._error(400, "invalid_request_error", f"fake: limit must be 1-1000, not {params.get('limit')}",
+                               retry_after_s=None)
+        with self._lock:
+            newest_first = list(reversed(self.batches.values()))  # created in order: the last one is the newest
+        ids = [b.id for b in newest_first]
+        after, before = params.get("after_id"), params.get("before_id")
+        for cursor in (after, before):
+            if cursor is not None and cursor not in ids:
+                return self._error(400, "invalid_request_error", f"fake: no batch {cursor} to page from",
+                                   retry_after_s=None)
+        if after is not None:
+            start = ids.index(after) + 1
+            page, more = newest_first[start:start + limit], start + limit < len(ids)
+        elif before is not None:
+            end = ids.index(before)
+            start = max(0, end - limit)
+            page, more = newest_first[start:end], start > 0
+        else:
+            page, more = newest_first[:limit], limit < len(ids)
+        return httpx2.Response(200, json={"data": [self._batch_json(b) for b in page], "has_more": more,
+                                          "first_id": page[0].id if page else None,
+                                          "last_id": page[-1].id if page else None})
 
     def _batch_results(self, batch_id: str) -> httpx2.Response:
         batch = self.batches.get(batch_id)
@@ -354,8 +418,8 @@ class FakeMessagesAPI:
                 counts[line["result"]["type"]] += 1
         return {"id": batch.id, "type": "message_batch",
                 "processing_status": "ended" if batch.ended else "in_progress", "request_counts": counts,
-                "created_at": "2026-01-01T00:00:00Z", "expires_at": "2026-01-02T00:00:00Z",
-                "ended_at": "2026-01-01T00:10:00Z" if batch.ended else None, "archived_at": None,
+                "created_at": _rfc3339(batch.created_at), "expires_at": _rfc3339(batch.created_at + timedelta(days=1)),
+                "ended_at": _rfc3339(batch.ended_at) if batch.ended_at else None, "archived_at": None,
                 "cancel_initiated_at": None,
                 "results_url": f"{self.base_url}/v1/messages/batches/{batch.id}/results" if batch.ended else None}
 

@@ -75,6 +75,18 @@ def estimate_request(route: RouteInput, prompt: Prompt, settings: LabelSettings,
                            round(output_tokens if output_tokens is not None else settings.expected_output_tokens))
 
 
+def estimate_dollars(route: RouteInput, prompt: Prompt, settings: LabelSettings, output_tokens: float | None = None,
+                     history: Sequence[dict] = (), first: bool = False) -> float:
+    """One request's dollars as the dry run prices it (in the settings' mode, the prefix cached when it is long
+    enough to be, written by the ``first`` request); ``history``: a re-ask's turns, priced as their text. A batch
+    run reserves this from its budget before the request joins a batch."""
+    e = estimate_request(route, prompt, settings, output_tokens)
+    if history:
+        e = RequestEstimate(e.prefix_tokens, e.route_tokens + text_tokens(json.dumps(list(history))), e.output_tokens)
+    return e.dollars(settings.model, settings.mode == "batch", cached=e.prefix_tokens >= MIN_CACHEABLE_TOKENS,
+                     first=first)
+
+
 @dataclass(frozen=True, slots=True)
 class CostEstimate:
     requests: int

@@ -29,7 +29,8 @@ class LabelSettings:
     batch_max_bytes: int = 200 * 1024 * 1024  # under the Message Batches limit of 256 MB per batch
     batch_max_requests: int = 100_000
     triage_delta: float = 0.5  # metres: the validation step's delta, so triage never drops a route it would keep
-    expected_output_tokens: int = 350  # dry-run estimate until label_usage holds measured answers
+    # the dry run's estimate and a batch request's reservation, until label_usage holds measured answers
+    expected_output_tokens: int = 350
 
     def __post_init__(self) -> None:
         if self.image_width < 16 or self.image_height < 16:

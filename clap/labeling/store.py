@@ -15,6 +15,7 @@ from datetime import datetime, timezone
 
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.dataset as pads
 
 from clap.catalog import Catalog, FileRef, Lineage
@@ -40,20 +41,35 @@ def outcome_state(outcome: LabelOutcome) -> str:
     return "flagged" if outcome.issue_kind in ("invalid_output", "invalid_input") else "refused"
 
 
+def outcome_to_json(outcome: LabelOutcome) -> dict:
+    return {**asdict(outcome), "segments": [asdict(s) for s in outcome.segments],
+            "usage": [asdict(u) for u in outcome.usage]}
+
+
+def outcome_from_json(row: dict) -> LabelOutcome:
+    row = dict(row)
+    row["segments"] = tuple(Segment(**s) for s in row["segments"])
+    row["usage"] = tuple(Usage(**u) for u in row["usage"])
+    return LabelOutcome(**row)
+
+
 def stage_outcomes(catalog: Catalog, outcomes: Sequence[LabelOutcome]) -> FileRef:
     """One chunk's outcomes as a content-addressed JSON file: paid answers survive a failed commit."""
-    rows = [{**asdict(o), "segments": [asdict(s) for s in o.segments], "usage": [asdict(u) for u in o.usage]}
-            for o in outcomes]
+    rows = [outcome_to_json(o) for o in outcomes]
     return catalog.put_file("label_shards", json.dumps(rows, sort_keys=True).encode(), "json")
 
 
 def read_staged(catalog: Catalog, ref: FileRef) -> list[LabelOutcome]:
-    out = []
-    for row in json.loads(catalog.read_file(ref)):
-        row["segments"] = tuple(Segment(**s) for s in row["segments"])
-        row["usage"] = tuple(Usage(**u) for u in row["usage"])
-        out.append(LabelOutcome(**row))
-    return out
+    return [outcome_from_json(row) for row in json.loads(catalog.read_file(ref))]
+
+
+def spent_under(catalog: Catalog, budget_key: str) -> float:
+    """Dollars of every answer committed under ``budget_key`` (label_usage), whichever run committed it."""
+    if catalog.version("label_usage") is None:
+        return 0.0
+    usage = catalog.read_table("label_usage", columns=["budget_key", "dollars"],
+                               filter=pads.field("budget_key") == budget_key)
+    return float(pc.sum(usage.column("dollars")).as_py() or 0.0)
 
 
 def request_history(catalog: Catalog, labeler: str) -> pd.DataFrame:
@@ -95,69 +111,90 @@ class TriageMark:
 def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Sequence[LabelOutcome],
                     triaged: Sequence[RouteInput], labeler: str, model: str, prompt_hash: str, code: str,
                     keys: dict[str, str] | None = None, triage: TriageMark | None = None,
-                    restored: Sequence[tuple[RouteInput, str, int]] = (), commit_key: str = "") -> dict[str, int]:
+                    restored: Sequence[tuple[RouteInput, str, int]] = (), commit_key: str = "",
+                    budget_key: str | None = None) -> dict[str, int]:
     """Append one chunk's rows; ``label_requests`` last, so a crash before it leaves the chunk's routes unmarked.
 
     ``restored``: (route, outcome, n_segments) of routes whose unchanged request was answered before a newer one
     replaced it: their state points back to that answer, nothing is sent. ``commit_key`` (the staged shard's
-    digest) makes each table's append idempotent: a retried commit skips the tables it already wrote.
+    digest) makes each table's append idempotent: a retried commit skips the tables it already wrote. An outcome
+    with an ``answer_id`` (a journaled answer) is written to a table only if no commit of that table lists its id,
+    so an answer is committed once whichever commit, complete or killed half-way, wrote it first.
+    ``budget_key``: the budget its usage rows are charged to.
     """
     by_id = {r.route_id: r for r in routes}
     at = _now()
+    # (answer id, row) per table: the id is "" for rows of no journaled answer
     seg_rows, issue_rows, usage_rows, request_rows = [], [], [], []
     for o in outcomes:
         route = by_id[o.route_id]
+        aid = o.answer_id
         for attempt, u in enumerate(o.usage):  # paid, whatever became of the route: a budget stop after an answer too
-            usage_rows.append({"route_id": route.route_id, "labeler": labeler, "model": model,
-                               "request_key": o.request_key, "attempt": attempt, "batch": o.batch,
-                               "input_tokens": u.input_tokens, "output_tokens": u.output_tokens,
-                               "cache_creation_input_tokens": u.cache_creation_input_tokens,
-                               "cache_read_input_tokens": u.cache_read_input_tokens,
-                               "dollars": u.dollars(model, o.batch), "recorded_at": at})
+            usage_rows.append((aid, {"route_id": route.route_id, "labeler": labeler, "model": model,
+                                     "request_key": o.request_key, "attempt": attempt, "batch": o.batch,
+                                     "input_tokens": u.input_tokens, "output_tokens": u.output_tokens,
+                                     "cache_creation_input_tokens": u.cache_creation_input_tokens,
+                                     "cache_read_input_tokens": u.cache_read_input_tokens,
+                                     "dollars": u.dollars(model, o.batch), "budget_key": budget_key,
+                                     "recorded_at": at}))
         if o.issue_kind == "budget":
             continue  # not (fully) sent: no state, the next run sends it
         for k, s in enumerate(o.segments):
-            seg_rows.append({"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
-                             "segment_index": k, "start_frame": s.start_frame, "end_frame": s.end_frame,
-                             "start_token": route.tokens[s.start_frame], "end_token": route.tokens[s.end_frame],
-                             "longitudinal": s.longitudinal, "lateral": s.lateral, "component": s.component,
-                             "uncertainty": s.uncertainty, "reasoning": s.reasoning, "labeler": labeler,
-                             "model": model, "prompt_hash": prompt_hash, "request_key": o.request_key})
+            seg_rows.append((aid, {"route_id": route.route_id, "roadblock_id": route.roadblock_id,
+                                   "split": route.split, "segment_index": k, "start_frame": s.start_frame,
+                                   "end_frame": s.end_frame, "start_token": route.tokens[s.start_frame],
+                                   "end_token": route.tokens[s.end_frame], "longitudinal": s.longitudinal,
+                                   "lateral": s.lateral, "component": s.component, "uncertainty": s.uncertainty,
+                                   "reasoning": s.reasoning, "labeler": labeler, "model": model,
+                                   "prompt_hash": prompt_hash, "request_key": o.request_key}))
         if o.issue is not None:
-            issue_rows.append({"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
-                               "labeler": labeler, "model": model, "request_key": o.request_key,
-                               "kind": o.issue_kind or "api_error", "transient": o.transient, "reason": o.issue,
-                               "recorded_at": at})
-        request_rows.append(_request_row(route, labeler, model, prompt_hash, o.request_key, outcome_state(o),
-                                         len(o.segments), at))
+            issue_rows.append((aid, {"route_id": route.route_id, "roadblock_id": route.roadblock_id,
+                                     "split": route.split, "labeler": labeler, "model": model,
+                                     "request_key": o.request_key, "kind": o.issue_kind or "api_error",
+                                     "transient": o.transient, "reason": o.issue, "recorded_at": at}))
+        request_rows.append((aid, _request_row(route, labeler, model, prompt_hash, o.request_key, outcome_state(o),
+                                               len(o.segments), at)))
     for route in triaged:
         row = _request_row(route, labeler, model, prompt_hash, (keys or {}).get(route.route_id, ""), "triaged", 0,
                            at)
         if triage is not None:
             row.update(triage_delta=triage.delta, backbone_hash=triage.backbone_hash)
-        request_rows.append(row)
+        request_rows.append(("", row))
     for route, outcome, n_segments in restored:
-        request_rows.append(_request_row(route, labeler, model, prompt_hash, (keys or {})[route.route_id], outcome,
-                                         n_segments, at))
+        request_rows.append(("", _request_row(route, labeler, model, prompt_hash, (keys or {})[route.route_id],
+                                              outcome, n_segments, at)))
+    journaled = any(o.answer_id for o in outcomes)
     versions = {}
-    for table, rows in (("label_usage", usage_rows), ("segments", seg_rows), ("label_issues", issue_rows),
-                        ("label_requests", request_rows)):
-        if not rows:
+    for table, tagged in (("label_usage", usage_rows), ("segments", seg_rows), ("label_issues", issue_rows),
+                          ("label_requests", request_rows)):
+        if not tagged:
             continue
         key = f"{table}:{commit_key}" if commit_key else ""
-        if key and _committed(catalog, table, key):
+        keys_done, answers_done = _written(catalog, table) if key or journaled else (set(), set())
+        if key and key in keys_done:
             continue  # written by an earlier try of this commit
+        tagged = [(aid, row) for aid, row in tagged if not aid or aid not in answers_done]
+        if not tagged:
+            continue  # every answer was written by an earlier commit that a kill stopped before the journal's discard
+        answers = sorted({aid for aid, _ in tagged if aid})
         lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=prompt_hash,
                           prompt_hashes={"labeling": prompt_hash}, content_key=key,
-                          extra={"labeler": labeler, "model": model})
-        versions[table] = catalog.write_table(table, pa.Table.from_pylist(rows), lineage, mode="append")
+                          extra={"labeler": labeler, "model": model, **({"answers": answers} if answers else {})})
+        versions[table] = catalog.write_table(table, pa.Table.from_pylist([row for _, row in tagged]), lineage,
+                                              mode="append")
     return versions
 
 
-def _committed(catalog: Catalog, table: str, key: str) -> bool:
+def _written(catalog: Catalog, table: str) -> tuple[set[str], set[str]]:
+    """(content keys, journaled answer ids) of every commit of ``table``."""
     if catalog.version(table) is None:
-        return False
-    return any(r.lineage is not None and r.lineage.content_key == key for r in catalog.history(table))
+        return set(), set()
+    keys, answers = set(), set()
+    for record in catalog.history(table):
+        if record.lineage is not None:
+            keys.add(record.lineage.content_key)
+            answers.update(record.lineage.extra.get("answers", ()))
+    return keys, answers
 
 
 def _request_row(route: RouteInput, labeler: str, model: str, prompt_hash: str, key: str, outcome: str,
