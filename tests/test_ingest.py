@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import os
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
 from clap.catalog import Catalog
+from clap.navsim import CAMERAS
 from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
+from clap.navsim.ingest import ingest_log
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings
 from clap.errors import ClapError
+from tests.navsim_fixtures import SPLIT, fixture_frames, write_fixture_log
 
 
 def ingest(sample, catalog_root, strategy="geofence"):
@@ -128,3 +134,81 @@ def test_fingerprint_sees_the_camera_listing(sample):
     after = {r.log_name: r.fingerprint for r in discover_logs(sample.root, sample.split)}
     changed = [name for name in before if before[name] != after[name]]
     assert changed == [sample.log_names[2]]
+
+
+# ------------------------------------------------------------------ hostile logs (docs/ingestion.md, Quarantine)
+def _ingest_one(root: Path, frames: list, name: str = "log-a") -> tuple[list[dict], pa.Table]:
+    """``frames`` through the ingest task's function; their camera files are already written."""
+    path = write_fixture_log(root, frames, name=name, images=False)
+    tables = ingest_log(path, root, IngestSettings(split=SPLIT), make_strategy("navsim-route"))
+    return tables.quarantine.to_pylist(), tables.frames
+
+
+def test_sensor_paths_that_leave_sensor_blobs_are_quarantined_and_the_rest_ingested(tmp_path):
+    # the attack: a log naming files outside the split's sensor folder, which later stages would open
+    frames = fixture_frames(n=16)
+    hostile = {3: ("CAM_F0", "../../../../etc/hostname"), 5: ("CAM_B0", "/etc/hostname"),
+               7: ("CAM_L2", "log-a/CAM_L2/../../../../../etc/hostname"), 9: ("lidar", "../../secret.pcd"),
+               11: ("lidar", "/etc/hostname")}
+    original = copy.deepcopy(frames)
+    for i, (cam, path) in hostile.items():
+        if cam == "lidar":
+            frames[i]["lidar_path"] = path
+        else:
+            frames[i]["cams"][cam]["data_path"] = path
+    write_fixture_log(tmp_path, original)  # the images of every frame exist under their proper names
+    quarantine, table = _ingest_one(tmp_path, frames)
+    assert [(q["frame_index"], q["action"]) for q in quarantine] == [(i, "dropped_frame") for i in sorted(hostile)]
+    for q in quarantine:
+        cam, path = hostile[q["frame_index"]]
+        field = "lidar_path" if cam == "lidar" else f"cams['{cam}'].data_path"
+        assert q["reason"].startswith(f"navsim_logs/{SPLIT}/log-a.pkl frame {q['frame_index']} (token ")
+        assert f"{field} {path!r}" in q["reason"], q["reason"]
+        assert ("is absolute" if path.startswith("/") else "climbs out of the folder with '..'") in q["reason"]
+        assert f"expected a path relative to sensor_blobs/{SPLIT}" in q["reason"]
+    assert table.num_rows == 16 - len(hostile)
+    paths = [p for cam in CAMERAS for p in table.column(cam.lower()).to_pylist()] + table["lidar_path"].to_pylist()
+    assert not [p for p in paths if p.startswith("/") or ".." in p.split("/")]
+
+
+def test_a_sensor_folder_linked_from_elsewhere_is_followed(tmp_path):
+    # paths are judged as written: a symbolic link inside sensor_blobs is the operator's (clap/navsim/view.py links
+    # whole log folders), so a linked log folder ingests like a copied one
+    frames = fixture_frames(n=14)
+    write_fixture_log(tmp_path / "store", frames)
+    (tmp_path / "sensor_blobs" / SPLIT).mkdir(parents=True)
+    os.symlink(tmp_path / "store" / "sensor_blobs" / SPLIT / "log-a", tmp_path / "sensor_blobs" / SPLIT / "log-a")
+    quarantine, table = _ingest_one(tmp_path, frames)
+    assert quarantine == [] and table.num_rows == 14
+
+
+@pytest.mark.parametrize("key, value", [
+    ("token", "a\ud800b"),  # a lone surrogate: Python holds it, UTF-8 (and so Arrow) cannot
+    ("scene_token", "\udcff"),
+    ("map_location", "us-nv-\ud800"),
+    ("roadblock_ids", ["10001", "\ud800"]),
+    ("cam", "log-a/CAM_F0/\udcff.jpg"),
+    ("lidar_path", "log-a/MergedPointCloud/\ud800.pcd"),
+    ("cam", "log-a/CAM_F0/a\x00b.jpg"),
+    ("cam", "log-a/CAM_F0/" + "x" * 300 + ".jpg"),  # a file name no file system takes
+])
+def test_strings_the_catalog_cannot_store_drop_their_frame(tmp_path, key, value):
+    frames = fixture_frames(n=14)
+    write_fixture_log(tmp_path, copy.deepcopy(frames))
+    if key == "cam":
+        frames[6]["cams"]["CAM_F0"]["data_path"] = value
+    else:
+        frames[6][key] = value
+    quarantine, table = _ingest_one(tmp_path, frames)
+    assert [(q["frame_index"], q["action"]) for q in quarantine] == [(6, "dropped_frame")], quarantine
+    reason = quarantine[0]["reason"]
+    assert reason.startswith(f"navsim_logs/{SPLIT}/log-a.pkl frame 6") and len(reason) < 600, reason
+    assert table.num_rows == 13
+
+
+def test_a_log_file_name_that_is_not_utf8_is_refused_by_name(tmp_path):
+    write_fixture_log(tmp_path, fixture_frames(n=12))
+    folder = tmp_path / "navsim_logs" / SPLIT
+    os.rename(os.fsencode(folder / "log-a.pkl"), os.fsencode(folder) + b"/log-\xff.pkl")
+    with pytest.raises(ClapError, match=r"the file name 'log-\\udcff.pkl' is not UTF-8; rename it"):
+        discover_logs(tmp_path, SPLIT)

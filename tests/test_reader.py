@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -198,3 +202,121 @@ def test_v1_0_frames_without_token_or_timestamp_are_quarantined_not_lost(tmp_pat
     result = _read(tmp_path, write_raw(tmp_path, "log-a", pickled(v10)))
     assert result.n_raw_frames == 14 and len(result.frames) == 12
     assert len(result.quarantine) == 2
+
+
+# ------------------------------------------------------------------ hostile pickles and values
+class _Call:
+    """Pickles as ``fn(*args)``, then ``__setstate__(state)``: what a crafted file holds."""
+
+    def __init__(self, fn, args, state=None):
+        self.fn, self.args, self.state = fn, args, state
+
+
+class _CallPickler(pickle.Pickler):
+    def reducer_override(self, obj):
+        if isinstance(obj, _Call):
+            return (obj.fn, obj.args) if obj.state is None else (obj.fn, obj.args, obj.state)
+        return NotImplemented
+
+
+def _with_value(key, value) -> bytes:
+    """The fixture log with frame 3's ``key`` set to ``value``, pickled."""
+    frames = fixture_frames(n=14)
+    frames[3][key] = value
+    buf = io.BytesIO()
+    _CallPickler(buf, protocol=4).dump(frames)
+    return buf.getvalue()
+
+
+def _numpy_helpers():
+    import numpy._core.multiarray as multiarray
+    import numpy._core.numeric as numeric
+
+    return multiarray, numeric
+
+
+def _crashing_pickles() -> dict[str, bytes]:
+    multiarray, _ = _numpy_helpers()
+    return {
+        # an object array given fewer items than its shape: numpy leaves NULL pointers that its repr follows
+        "object array": _with_value("ego2global_translation", _Call(
+            multiarray._reconstruct, (np.ndarray, (0,), b"b"), (1, (3,), np.dtype("O"), False, [1.0, 2.0]))),
+        # a string dtype whose state sets a negative item size, then a scalar of it
+        "negative item size": _with_value("timestamp", _Call(multiarray.scalar, (
+            _Call(np.dtype, ("S1", False, True), (3, "|", None, None, None, -5, 1, 0)), b"x" * 8))),
+    }
+
+
+def read_crashing_pickles(root: str) -> None:
+    """Run in a child process by the test below: each crafted log read, its outcome printed."""
+    for name, data in _crashing_pickles().items():
+        path = write_raw(Path(root), "log-a", data)
+        result = read_log(path, Path(root), SPLIT)
+        print(name, "|", [(q.action, q.reason) for q in result.quarantine], flush=True)
+
+
+def test_numpy_pickles_that_crash_the_interpreter_are_refused(tmp_path):
+    # in a child process: before the unpickler checked numpy's constructors, each of these killed the interpreter
+    # with SIGSEGV (numpy 2.4), which would take the test run with it
+    code = f"from tests.test_reader import read_crashing_pickles; read_crashing_pickles({str(tmp_path)!r})"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, f"the reader crashed (exit {run.returncode}): {run.stderr[-2000:]}"
+    lines = dict(line.split(" | ", 1) for line in run.stdout.splitlines())
+    assert "dropped_file" in lines["object array"] and "numpy dtype |O is not allowed" in lines["object array"]
+    assert "dropped_file" in lines["negative item size"] and "malformed state" in lines["negative item size"]
+
+
+def test_numpy_constructors_are_checked(tmp_path):
+    multiarray, numeric = _numpy_helpers()
+    cases = {
+        # a structured dtype whose field lies past its item size: numpy reads memory outside the buffer
+        "not allowed": _with_value("ego2global_translation", _Call(numeric._frombuffer, (
+            b"x" * 24, _Call(np.dtype, ("V8", False, True), (3, "|", None, ("a",), {"a": (np.dtype("f8"), 100)},
+                                                             8, 1, 0)), (3,), "C"))),
+        # numpy.ndarray called directly: an uninitialised array, whatever memory held, as a pose
+        "numpy.ndarray is not called": _with_value("ego2global_translation", _Call(np.ndarray, ((3,), "f8"))),
+        # 800 MB asked for by a file of a few kB
+        "needs more bytes than the file's": _with_value(
+            "ego2global_translation", _Call(multiarray._reconstruct, (np.ndarray, (10**8,), "f8"))),
+    }
+    for needle, data in cases.items():
+        entry = _only_entry(_read(tmp_path, write_raw(tmp_path, "log-a", data)), "dropped_file")
+        assert needle in entry.reason and entry.reason.startswith(SOURCE), entry.reason
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("ego2global_rotation", np.array([1e200, 0.0, 0.0, 0.0]), "has norm inf; expected a unit"),
+    ("ego2global_translation", np.array([1e200, 0.0, 0.0]), "lies beyond 1e+08 m of the map's origin"),
+    ("ego_dynamic_state", [1e300, 0.0, 0.0, 0.0], "exceeds 10000 in magnitude"),
+    ("timestamp", 2**63, "lies outside 0..2^62"),
+    ("timestamp", -1, "lies outside 0..2^62"),
+    ("frame_idx", 2**64, "is negative or past int64"),
+    ("roadblock_ids", ["1", 10**5000], "roadblock_ids[1] is"),
+    ("scene_token", None, "scene_token None is not a string"),
+])
+def test_numbers_out_of_reach_drop_the_frame(tmp_path, key, value, needle):
+    frames = fixture_frames(n=14)
+    frames[7][key] = value
+    entry = _only_entry(_read(tmp_path, write_fixture_log(tmp_path, frames)))
+    assert entry.frame_index == 7 and needle in entry.reason, entry.reason
+
+
+def test_camera_keys_of_mixed_types_are_named(tmp_path):
+    frames = fixture_frames(n=14)
+    path = write_fixture_log(tmp_path, frames, mutate=lambda f: f[2]["cams"].update({0: {}, "CAM_X": {}}))
+    entry = _only_entry(_read(tmp_path, path))
+    assert entry.frame_index == 2 and "unknown camera key(s) ['CAM_X', 0]" in entry.reason, entry.reason
+
+
+def test_a_reason_quotes_a_huge_value_in_part(tmp_path):
+    def mutate(frames):
+        frames[4]["token"] = "t" * 100_000
+        frames[5]["cams"]["CAM_F0"]["data_path"] = "log-a/CAM_F0/" + "d/" * 400 + "x.jpg"  # named, not written
+        frames[6]["cams"]["CAM_F0"]["data_path"] = "log-a/CAM_F0/" + "d/" * 600 + "x.jpg"  # past MAX_PATH_BYTES
+
+    result = _read(tmp_path, write_fixture_log(tmp_path, fixture_frames(n=14), mutate=mutate))
+    assert [(q.frame_index, q.action) for q in result.quarantine] == [
+        (4, "dropped_frame"), (5, "kept_pose_only"), (6, "dropped_frame")]
+    assert all(len(q.reason) < 600 for q in result.quarantine), [len(q.reason) for q in result.quarantine]
+    assert "(100000 characters)" in result.quarantine[0].reason

@@ -7,6 +7,7 @@ is validated here with pydantic, whatever the server promised.
 
 from __future__ import annotations
 
+import reprlib
 from dataclasses import dataclass
 from typing import Literal
 
@@ -68,11 +69,31 @@ def _answer_model(taxonomy: Taxonomy) -> type[BaseModel]:
     return create_model("SegmentsAnswer", __config__=ConfigDict(extra="forbid"), segments=(list[item], ...))
 
 
+def _brief(text: str, limit: int) -> str:
+    """``text`` on one line and at most ``limit`` characters: the reason goes back to the model on the re-ask, so
+    it names what was wrong without echoing a 100 kB answer (and paying for it)."""
+    head = text[:limit]
+    if not head.isprintable():
+        head = "".join(c if c.isprintable() else repr(c)[1:-1] for c in head)
+    return head if len(text) <= limit else f"{head}... ({len(text)} characters)"
+
+
+_INPUT = reprlib.Repr()
+_INPUT.maxlevel, _INPUT.maxstring, _INPUT.maxother, _INPUT.maxlong = 2, 60, 60, 40
+
+
+def _shown(value: object) -> str:
+    try:
+        return _brief(_INPUT.repr(value), 100)
+    except ValueError:  # an integer past Python's 4,300-digit str() limit
+        return "a number too long to show"
+
+
 def _explain(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors()[:6]:
-        where = ".".join(str(p) for p in err["loc"])
-        parts.append(f"{where}: {err['msg']} (got {err.get('input')!r})")
+        where = ".".join(_brief(str(p), 40) for p in err["loc"])
+        parts.append(f"{where}: {_brief(err['msg'], 200)} (got {_shown(err.get('input'))})")
     more = f"; and {exc.error_count() - 6} more" if exc.error_count() > 6 else ""
     return "; ".join(parts) + more
 
@@ -87,8 +108,8 @@ def parse_segments(tool_input: object, n_frames: int, taxonomy: Taxonomy) -> tup
     last = n_frames - 1
     for k, s in enumerate(segments):
         if not 0 <= s.start_frame <= last or not 0 <= s.end_frame <= last:
-            raise LabelValidationError(f"segments.{k}: frames {s.start_frame}..{s.end_frame} lie outside the "
-                                       f"route's frames 0..{last}")
+            raise LabelValidationError(f"segments.{k}: frames {_shown(s.start_frame)}..{_shown(s.end_frame)} lie "
+                                       f"outside the route's frames 0..{last}")
         if s.end_frame < s.start_frame:
             raise LabelValidationError(f"segments.{k}: end_frame {s.end_frame} comes before start_frame "
                                        f"{s.start_frame}")

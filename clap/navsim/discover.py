@@ -45,6 +45,12 @@ def log_paths(navsim_root: Path, split: str) -> list[Path]:
     paths = sorted(folder.glob("*.pkl"))
     if not paths:
         raise ClapError(f"{folder} holds no .pkl log files")
+    for p in paths:
+        try:
+            p.name.encode("utf-8")
+        except UnicodeEncodeError:  # bytes that are not UTF-8, which Python keeps as lone surrogates
+            raise ClapError(f"{folder}: the file name {ascii(p.name)} is not UTF-8; rename it (the catalog stores "
+                            "log names as text)") from None
     return paths
 
 

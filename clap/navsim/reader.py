@@ -5,6 +5,11 @@ listing per camera folder, never opened. Every problem becomes a
 ``QuarantineEntry`` that names the file, the frame and what was expected; the
 frames that pass go on. Format: docs/ingestion.md (NAVSIM v1.1 flat list of
 frame dicts; the older OpenScene v1.0 dict of scenes is read by flattening).
+
+A log is untrusted input: the unpickler admits only containers and plain numpy
+arrays, every path it names must stay under sensor_blobs/<split>, every string
+must be storable (UTF-8) and every number finite and within reach of a map, and
+a reason quotes a value only in part, whatever its size.
 """
 
 from __future__ import annotations
@@ -12,6 +17,8 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import reprlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,28 +47,231 @@ REQUIRED_KEYS = frozenset(
     }
 )
 
-# A log pickle holds plain containers, numpy arrays and numpy scalars. Loading
-# anything else would run code named by the file, so the default loader refuses it.
-_ALLOWED_GLOBALS = {
-    ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "scalar"),
-    ("numpy.core.numeric", "_frombuffer"),
-    ("numpy._core.numeric", "_frombuffer"),
-    ("numpy", "ndarray"),
-    ("numpy", "dtype"),
-    ("collections", "OrderedDict"),
-}
+# Bounds a frame's numbers must keep: far past any map or vehicle, and small enough that the poses, windows and
+# speeds computed from them stay finite (a squared coordinate of 1e200 overflows).
+MAX_COORDINATE_M = 1e8  # 2.5 times the Earth's circumference, from the map's origin
+MAX_DYNAMIC = 1e4  # m/s and m/s^2 in ego_dynamic_state
+QUATERNION_NORM = (1e-6, 1e6)  # a rotation is normalised on use; outside this it is no rotation
+MAX_TIMESTAMP_US = 2**62  # Unix microseconds (year 148,000): differences of two stay inside int64
+MAX_TOKEN = 256  # characters of a token (NAVSIM's are 16 hex)
+MAX_PATH_BYTES = 1024  # a sensor path, as the file system takes it: 255 bytes a name
+MAX_NAME_BYTES = 255
+
+# A log pickle holds plain containers, numpy arrays and numpy scalars. Loading anything else would run code named by
+# the file, so the default loader refuses it. The numpy constructors it admits are checked too: numpy trusts its
+# own pickles, and a crafted one crashes the interpreter (an object array given fewer items than its shape, a string
+# dtype whose state sets a negative item size) or reads memory outside its buffer (a structured dtype whose field
+# lies past its item size). So only numeric, boolean, string and datetime dtypes pass, each checked again once the
+# file is read (a pickle can set a dtype's state after it was used), no array may ask for more bytes than the file
+# has, and numpy.ndarray itself is never called.
+_DTYPE_KINDS = frozenset("biufcSUMm")
+_MULTIARRAY = ("numpy.core.multiarray", "numpy._core.multiarray")
+_NUMERIC = ("numpy.core.numeric", "numpy._core.numeric")
+
+
+def _dtype_problem(dtype: Any) -> str | None:
+    """Why a dtype from a log must not be used, or None."""
+    if not isinstance(dtype, np.dtype):
+        return f"{_show(dtype)} is not a numpy dtype"
+    if dtype.kind not in _DTYPE_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        return (f"numpy dtype {_clip(dtype.str, 40)} is not allowed; expected numbers, booleans, strings or datetimes "
+                "(object and structured arrays cannot be checked)")
+    try:
+        canonical = np.dtype(dtype.str)
+    except Exception:
+        canonical = None
+    if canonical is None or canonical != dtype or canonical.itemsize != dtype.itemsize or dtype.itemsize <= 0:
+        return f"numpy dtype {_clip(dtype.str, 40)} has a malformed state (item size {dtype.itemsize})"
+    return None
+
+
+try:  # numpy's own pickle helpers: numpy._core in numpy 2, numpy.core in numpy 1
+    from numpy._core.multiarray import _reconstruct as _RECONSTRUCT
+    from numpy._core.multiarray import scalar as _SCALAR
+    from numpy._core.numeric import _frombuffer as _FROMBUFFER
+except ImportError:  # pragma: no cover (numpy 1)
+    from numpy.core.multiarray import _reconstruct as _RECONSTRUCT
+    from numpy.core.multiarray import scalar as _SCALAR
+    from numpy.core.numeric import _frombuffer as _FROMBUFFER
+
+
+def _checked(dtype: Any) -> np.dtype:
+    problem = _dtype_problem(dtype)
+    if problem:
+        raise pickle.UnpicklingError(problem)
+    return dtype
+
+
+class _Guard:
+    """A numpy constructor as the unpickler hands it out, checking its arguments (one Python call per array: these
+    run for every array of a log). It refuses a state: a pickle's BUILD on it would otherwise set its attributes."""
+
+    __slots__ = ("_loader", "_name")
+
+    def __init__(self, loader: "_NumpyOnlyUnpickler", name: str) -> None:
+        self._loader, self._name = loader, name
+
+    def __setstate__(self, state: Any) -> None:
+        raise pickle.UnpicklingError(f"{self._name} takes no state")
+
+
+class _NoCall(_Guard):
+    __slots__ = ()
+
+    def __call__(self, *args: Any) -> Any:
+        raise pickle.UnpicklingError("numpy.ndarray is not called by a log's pickle (arrays are rebuilt by "
+                                     "_reconstruct or _frombuffer)")
+
+
+class _Dtype(_Guard):
+    __slots__ = ()
+
+    def __call__(self, *args: Any) -> np.dtype:
+        dtype = _checked(np.dtype(*args))
+        self._loader.dtypes[id(dtype)] = dtype
+        return dtype
+
+
+class _Reconstruct(_Guard):
+    __slots__ = ()
+
+    def __call__(self, subtype: Any, shape: Any, typecode: Any) -> np.ndarray:
+        if subtype is not self._loader.ndarray:
+            raise pickle.UnpicklingError(f"_reconstruct of {_show(subtype)}; only numpy.ndarray is allowed")
+        if shape == (0,) and typecode == b"b":  # how numpy pickles every array: its data follows in its state
+            return _RECONSTRUCT(np.ndarray, shape, typecode)
+        dtype = _checked(typecode if isinstance(typecode, np.dtype) else np.dtype(typecode))
+        count = 1
+        for d in shape if isinstance(shape, tuple) else (shape,):
+            if not isinstance(d, int) or d < 0:
+                raise pickle.UnpicklingError(f"_reconstruct shape {_show(shape)}; expected non-negative integers")
+            count *= d
+        if count * dtype.itemsize > self._loader.size:
+            raise pickle.UnpicklingError(f"an array of shape {_show(shape)} needs more bytes than the file's "
+                                         f"{self._loader.size}")
+        return _RECONSTRUCT(np.ndarray, shape, dtype)
+
+
+class _Scalar(_Guard):
+    __slots__ = ()
+
+    def __call__(self, dtype: Any, data: Any = None) -> Any:
+        _checked(dtype)  # every time: scalars are few, and a state set since would crash numpy here
+        if not isinstance(data, bytes) or len(data) != dtype.itemsize:
+            raise pickle.UnpicklingError(f"a numpy {dtype.str} scalar needs {dtype.itemsize} bytes, got {_show(data)}")
+        return _SCALAR(dtype, data)
+
+
+class _Frombuffer(_Guard):
+    __slots__ = ()
+
+    def __call__(self, buf: Any, dtype: Any, *rest: Any) -> np.ndarray:
+        # a pickle refers to one dtype object for all its arrays: checked when the file made it, so the common case
+        # is one dictionary lookup. A state the file sets on it later is caught by load()'s final check, before
+        # anything reads an element (numpy's frombuffer only makes a view)
+        if self._loader.dtypes.get(id(dtype)) is not dtype:
+            _checked(dtype)
+        return _FROMBUFFER(buf, dtype, *rest)
 
 
 class _NumpyOnlyUnpickler(pickle.Unpickler):
+    def __init__(self, file: io.BytesIO, size: int) -> None:
+        super().__init__(file)
+        self.size = size  # bytes in the file: an array's data comes from the file, so it is never larger
+        self.dtypes: dict[int, np.dtype] = {}  # every dtype the file made, by id
+        self.ndarray = _NoCall(self, "numpy.ndarray")
+        self._globals: dict[tuple[str, str], Any] = {
+            ("numpy", "ndarray"): self.ndarray,
+            ("numpy", "dtype"): _Dtype(self, "numpy.dtype"),
+            ("collections", "OrderedDict"): OrderedDict,
+        }
+        for module in _MULTIARRAY:
+            self._globals[(module, "_reconstruct")] = _Reconstruct(self, f"{module}._reconstruct")
+            self._globals[(module, "scalar")] = _Scalar(self, f"{module}.scalar")
+        for module in _NUMERIC:
+            self._globals[(module, "_frombuffer")] = _Frombuffer(self, f"{module}._frombuffer")
+
     def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _ALLOWED_GLOBALS:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(
-            f"global {module}.{name} is not allowed (a NAVSIM log holds only containers and numpy arrays)"
-        )
+        found = self._globals.get((module, name))
+        if found is None:
+            raise pickle.UnpicklingError(f"global {_clip(str(module), 60)}.{_clip(str(name), 60)} is not allowed "
+                                         "(a NAVSIM log holds only containers and numpy arrays)")
+        return found
+
+    def load(self) -> Any:
+        value = super().load()
+        for dtype in self.dtypes.values():  # their final state, after any BUILD the file applied to them
+            _checked(dtype)
+        return value
+
+
+class _ShortRepr(reprlib.Repr):
+    """reprlib's bounded repr, with numpy arrays by shape and dtype only (numpy's own repr reads every element)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.maxlevel, self.maxstring, self.maxother, self.maxlong = 3, 60, 60, 40
+        self.maxlist = self.maxtuple = self.maxdict = self.maxset = self.maxfrozenset = 6
+
+    def repr_str(self, x: str, level: int) -> str:
+        return repr(x) if len(x) <= self.maxstring else f"{x[:self.maxstring]!r}... ({len(x)} characters)"
+
+    def repr_ndarray(self, x: np.ndarray, level: int) -> str:
+        return f"array(shape {x.shape}, dtype {x.dtype.str})"
+
+    def repr_OrderedDict(self, x: OrderedDict, level: int) -> str:  # noqa: N802 (reprlib dispatches by type name)
+        return self.repr_dict(x, level)
+
+
+_SHORT = _ShortRepr()
+
+
+def _show(value: Any) -> str:
+    """A value for a reason: its repr, cut short, on one line, storable as UTF-8."""
+    try:
+        text = _SHORT.repr(value)
+    except Exception as exc:  # a value whose repr fails is still named by its type
+        text = f"<{type(value).__name__}: repr failed with {type(exc).__name__}>"
+    return _clip(text, 160)
+
+
+def _clip(text: str, limit: int = 120) -> str:
+    """``text`` cut to ``limit`` characters, with control characters and lone surrogates escaped."""
+    head = text[:limit]
+    if not head.isprintable():
+        head = "".join(c if c.isprintable() else repr(c)[1:-1] for c in head)
+    return head if len(text) <= limit else f"{head}... ({len(text)} characters)"
+
+
+def _storable(text: str) -> bool:
+    """Whether the catalog can store ``text``: UTF-8 has no lone surrogates."""
+    if text.isascii():
+        return True
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _path_problem(path: Any) -> str | None:
+    """Why ``path`` does not name a file under sensor_blobs/<split>, or None. Lexical: symbolic links inside the
+    folder are the operator's (a view links whole log folders, clap/navsim/view.py) and are followed."""
+    if isinstance(path, str) and path.isascii() and len(path) <= MAX_NAME_BYTES and ".." not in path \
+            and "\x00" not in path and path and path[0] != "/":
+        return None  # the usual short relative path, decided by four scans of a short string
+    if not isinstance(path, str) or not path:
+        return f"is {_show(path)}"
+    if "\x00" in path or not _storable(path):
+        return f"{_show(path)} holds a NUL byte or a character UTF-8 cannot encode"
+    parts = path.split("/")
+    if len(path.encode()) > MAX_PATH_BYTES or any(len(p.encode()) > MAX_NAME_BYTES for p in parts):
+        return f"{_show(path)} is longer than a file system takes"
+    if path.startswith("/"):
+        return f"{_show(path)} is absolute"
+    if ".." in parts:
+        return f"{_show(path)} climbs out of the folder with '..'"
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,10 +356,11 @@ def load_log_pickle(path: Path, *, trusted: bool = False) -> Any:
     try:
         if trusted:
             return pickle.loads(data)
-        return _NumpyOnlyUnpickler(io.BytesIO(data)).load()
-    except Exception as exc:  # corrupt or truncated files raise many types
+        return _NumpyOnlyUnpickler(io.BytesIO(data), len(data)).load()
+    except Exception as exc:  # corrupt or truncated files raise many types (MemoryError for a huge length field)
         raise InputFormatError(
-            f"cannot unpickle ({type(exc).__name__}: {exc}); expected a NAVSIM log pickle (list of frame dicts)"
+            f"cannot unpickle ({_clip(f'{type(exc).__name__}: {exc}', 300)}); expected a NAVSIM log pickle "
+            "(list of frame dicts)"
         ) from None
 
 
@@ -193,14 +404,15 @@ def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -
     quarantine: list[QuarantineEntry] = []
 
     def reject(i: int, frame: Any, problem: str, action: str = "dropped_frame") -> None:
-        token = frame.get("token") if isinstance(frame, dict) and isinstance(frame.get("token"), str) else None
+        token = frame.get("token") if isinstance(frame, dict) else None
+        token = token if _usable_token(token) else None
         where = f"{source} frame {i}" + (f" (token {token})" if token else "")
         quarantine.append(QuarantineEntry(source, action, f"{where}: {problem}", log_name, i, token))
 
     # 1. structure, per frame
     candidates: list[tuple[int, dict]] = []
     for i, frame in enumerate(raw):
-        problem = _structure_problem(frame)
+        problem = _structure_problem(frame, split)
         if problem:
             reject(i, frame, problem)
         else:
@@ -212,18 +424,27 @@ def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -
         rot = np.array([f["ego2global_rotation"] for _, f in candidates], dtype=np.float64).reshape(-1, 4)
         dyn = np.array([f["ego_dynamic_state"] for _, f in candidates], dtype=np.float64).reshape(-1, 4)
         cmd = np.array([f["driving_command"] for _, f in candidates], dtype=np.float64).reshape(-1, 4)
-        bad_pose = ~np.isfinite(trans).all(1) | ~np.isfinite(rot).all(1)
-        bad_rot = np.linalg.norm(np.where(np.isfinite(rot), rot, 1.0), axis=1) < 1e-6
-        bad_dyn = ~np.isfinite(dyn).all(1)
-        one_hot = (np.isin(cmd, (0.0, 1.0)).all(1)) & (cmd.sum(1) == 1.0)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge values are refused below, not warned about
+            bad_pose = ~np.isfinite(trans).all(1) | ~np.isfinite(rot).all(1)
+            far = (np.abs(trans) > MAX_COORDINATE_M).any(1)
+            norm = np.linalg.norm(np.where(np.isfinite(rot), rot, 1.0), axis=1)
+            bad_rot = ~((norm >= QUATERNION_NORM[0]) & (norm <= QUATERNION_NORM[1]))
+            bad_dyn = ~np.isfinite(dyn).all(1)
+            huge_dyn = (np.abs(dyn) > MAX_DYNAMIC).any(1)
+            one_hot = np.isin(cmd, (0.0, 1.0)).all(1) & ((cmd == 1.0).sum(1) == 1)
         keep = np.ones(len(candidates), dtype=bool)
         for k, (i, frame) in enumerate(candidates):
             if bad_pose[k]:
                 reject(i, frame, f"pose is not finite (translation {trans[k].tolist()}, rotation {rot[k].tolist()}); expected finite numbers")
+            elif far[k]:
+                reject(i, frame, f"ego2global_translation {trans[k].tolist()} lies beyond {MAX_COORDINATE_M:g} m of the map's origin; expected map coordinates in metres")
             elif bad_rot[k]:
-                reject(i, frame, f"ego2global_rotation {rot[k].tolist()} has zero norm; expected a unit (w, x, y, z) quaternion")
+                what = "zero norm" if norm[k] < QUATERNION_NORM[0] else f"norm {norm[k]:.3g}"
+                reject(i, frame, f"ego2global_rotation {rot[k].tolist()} has {what}; expected a unit (w, x, y, z) quaternion")
             elif bad_dyn[k]:
                 reject(i, frame, f"ego_dynamic_state {dyn[k].tolist()} is not finite; expected [vx, vy, ax, ay]")
+            elif huge_dyn[k]:
+                reject(i, frame, f"ego_dynamic_state {dyn[k].tolist()} exceeds {MAX_DYNAMIC:g} in magnitude; expected [vx, vy, ax, ay] in m/s and m/s^2")
             elif not one_hot[k]:
                 reject(i, frame, f"driving_command {cmd[k].tolist()} is not one-hot; expected (left, straight, right, unknown)")
             else:
@@ -266,7 +487,7 @@ def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -
                 missing.append(cam)
         missing_cameras.append(missing)
         if missing:
-            files = ", ".join(f"sensor_blobs/{split}/{cams[c]['data_path']}" for c in missing)
+            files = ", ".join(f"sensor_blobs/{split}/{_clip(cams[c]['data_path'], 200)}" for c in missing)
             reject(i, frame, f"missing image file(s) {files}; expected every camera file to exist (incomplete download?); kept for its pose only", "kept_pose_only")
 
     sel = np.flatnonzero(order_keep)
@@ -277,17 +498,17 @@ def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -
         format_version=version,
         frame_index=np.array([i for i, _ in kept], dtype=np.int64),
         tokens=[f["token"] for _, f in kept],
-        scene_tokens=[str(f["scene_token"]) for _, f in kept],
+        scene_tokens=[f["scene_token"] for _, f in kept],
         frame_idx=np.array([int(f["frame_idx"]) for _, f in kept], dtype=np.int64),
         timestamp_us=np.array([int(f["timestamp"]) for _, f in kept], dtype=np.int64),
-        map_location=[str(f["map_location"]) for _, f in kept],
+        map_location=[f["map_location"] for _, f in kept],
         roadblock_ids=[[str(r) for r in f["roadblock_ids"]] for _, f in kept],
         translation=trans[sel],
         rotation=rot[sel],
         dynamic=dyn[sel],
         command=np.argmax(cmd[sel], axis=1).astype(np.int32) if len(sel) else np.zeros(0, np.int32),
         cam_paths=cam_paths,
-        lidar_paths=[f.get("lidar_path") if isinstance(f.get("lidar_path"), str) else None for _, f in kept],
+        lidar_paths=[f.get("lidar_path") for _, f in kept],
         missing_cameras=missing_cameras,
     )
     quarantine.sort(key=lambda q: (q.frame_index if q.frame_index is not None else -1))
@@ -305,45 +526,76 @@ def _time_key(frame: Any) -> tuple[int, int]:
     return (1, 0)
 
 
-def _structure_problem(frame: Any) -> str | None:
+def _usable_token(token: Any) -> bool:
+    return isinstance(token, str) and 0 < len(token) <= MAX_TOKEN and _storable(token)
+
+
+def _integer(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _string_problem(key: str, value: Any) -> str | None:
+    if not isinstance(value, str):
+        return f"{key} {_show(value)} is not a string"
+    if not _storable(value):
+        return f"{key} {_show(value)} holds a character UTF-8 cannot encode (a lone surrogate); expected text"
+    return None
+
+
+def _structure_problem(frame: Any, split: str) -> str | None:
     """Why a frame's structure is unusable, or None."""
     if not isinstance(frame, dict):
         return f"frame is a {type(frame).__name__}; expected a dict"
     missing = REQUIRED_KEYS - frame.keys()
     if missing:
         return f"missing keys {sorted(missing)}; expected every key of a NAVSIM v1.1 frame"
-    if not isinstance(frame["token"], str) or not frame["token"]:
-        return f"token {frame['token']!r} is not a non-empty string"
-    if not isinstance(frame["timestamp"], (int, np.integer)) or isinstance(frame["timestamp"], bool):
-        return f"timestamp {frame['timestamp']!r} is not an integer; expected Unix time in microseconds"
-    if not isinstance(frame["frame_idx"], (int, np.integer)) or isinstance(frame["frame_idx"], bool):
-        return f"frame_idx {frame['frame_idx']!r} is not an integer; expected the index within the scene"
+    if not _usable_token(frame["token"]):
+        return (f"token {_show(frame['token'])} is not a non-empty string of at most {MAX_TOKEN} characters "
+                "that UTF-8 can encode")
+    timestamp = frame["timestamp"]
+    if not _integer(timestamp):
+        return f"timestamp {_show(timestamp)} is not an integer; expected Unix time in microseconds"
+    if not 0 <= int(timestamp) < MAX_TIMESTAMP_US:
+        return f"timestamp {_show(timestamp)} lies outside 0..2^62; expected Unix time in microseconds"
+    frame_idx = frame["frame_idx"]
+    if not _integer(frame_idx):
+        return f"frame_idx {_show(frame_idx)} is not an integer; expected the index within the scene"
+    if not 0 <= int(frame_idx) < 2**63:
+        return f"frame_idx {_show(frame_idx)} is negative or past int64; expected the index within the scene"
+    for key in ("scene_token", "map_location"):
+        problem = _string_problem(key, frame[key])
+        if problem:
+            return problem
     for key, shape in _SHAPES:
         value = frame[key]
-        if type(value) is np.ndarray:  # the common case, without np.shape's overhead
-            got = value.shape
-        else:
-            try:
+        try:
+            if type(value) is np.ndarray:  # the common case, without np.shape's overhead
+                got, kind = value.shape, value.dtype.kind
+            else:
                 got = np.shape(value)
-            except Exception:
-                got = None
+                kind = np.asarray(value).dtype.kind if got == shape else ""
+        except Exception:  # ragged lists, integers past int64, ...
+            got, kind = None, ""
         if got != shape:
-            return f"{key} has shape {got}; expected {shape}"
-        kind = value.dtype.kind if type(value) is np.ndarray else np.asarray(value).dtype.kind
+            return f"{key} has shape {_show(got)}; expected {shape}"
         if kind not in "biuf":
-            return f"{key} holds non-numeric values {value!r}; expected numbers"
+            return f"{key} holds non-numeric values {_show(value)}; expected numbers"
     roadblocks = frame["roadblock_ids"]
     if not isinstance(roadblocks, (list, tuple)):
         return f"roadblock_ids is a {type(roadblocks).__name__}; expected a list of strings"
+    for k, rb in enumerate(roadblocks):
+        if not (isinstance(rb, str) and _storable(rb)) and not (_integer(rb) and -(2**63) <= int(rb) < 2**63):
+            return f"roadblock_ids[{k}] is {_show(rb)}; expected a string (or an integer id within int64)"
     cams = frame["cams"]
     if not isinstance(cams, dict):
         return f"cams is a {type(cams).__name__}; expected a dict of the 8 cameras"
     if cams.keys() != CAMERA_SET:
-        unknown = sorted(set(cams) - CAMERA_SET)
+        # keys of any type, sorted by how they read: mixed str and int keys do not compare
+        unknown = sorted((_show(k) for k in cams if k not in CAMERA_SET))
         absent = sorted(CAMERA_SET - set(cams))
         parts = []
         if unknown:
-            parts.append(f"unknown camera key(s) {unknown}")
+            parts.append(f"unknown camera key(s) [{', '.join(unknown[:8])}{', ...' if len(unknown) > 8 else ''}]")
         if absent:
             parts.append(f"missing camera key(s) {absent}")
         return f"{' and '.join(parts)}; expected exactly {list(CAMERAS)}"
@@ -351,6 +603,16 @@ def _structure_problem(frame: Any) -> str | None:
         entry = cams[cam]
         if not isinstance(entry, dict) or not isinstance(entry.get("data_path"), str):
             return f"cams[{cam!r}] has no data_path string; expected a dict with data_path"
+        problem = _path_problem(entry["data_path"])
+        if problem:
+            return (f"cams[{cam!r}].data_path {problem}; expected a path relative to sensor_blobs/{split} such as "
+                    f"<log>/{cam}/<token>.jpg")
+    lidar = frame.get("lidar_path")
+    if lidar is not None:  # optional: a log without lidar is still a log
+        problem = _path_problem(lidar)
+        if problem:
+            return (f"lidar_path {problem}; expected a path relative to sensor_blobs/{split} such as "
+                    "<log>/MergedPointCloud/<token>.pcd")
     return None
 
 

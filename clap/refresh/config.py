@@ -7,6 +7,7 @@ check names the key it is about (``prompts.methods[2]: ...``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -142,24 +143,81 @@ class RefreshConfig:
         return () if self.augment.editor == "none" else self.augment.conditions
 
 
+# A refresh config holds about a hundred values. YAML aliases can make a few lines stand for billions of them
+# (each alias of a list of aliases multiplies), which a reader that walks or prints the value never finishes.
+MAX_VALUES = 100_000
+
+
 def _is_uri(text: str) -> bool:
     return "://" in text
 
 
 def _resolve(config: RefreshConfig, base: Path) -> RefreshConfig:
     """Relative paths read against ``base``, the config file's folder."""
-    def path(value: str | None) -> str | None:
+    def path(key: str, value: str | None) -> str | None:
         if value is None or _is_uri(value):
             return value
-        return str((base / Path(value).expanduser()).resolve())
+        if "\x00" in value:
+            raise ConfigError(f"{key}: {value!r} holds a NUL byte; expected a path")
+        try:
+            return str((base / Path(value).expanduser()).resolve())
+        except (RuntimeError, OSError, ValueError) as exc:  # ~user without a home, a symbolic link loop, ...
+            raise ConfigError(f"{key}: cannot read {value!r} as a path ({exc})") from None
 
     r = dataclasses.replace
-    return r(config, catalog=path(config.catalog), report=path(config.report),
-             sources=r(config.sources, navsim_root=path(config.sources.navsim_root)),
-             roadblocks=r(config.roadblocks, file=path(config.roadblocks.file), map=path(config.roadblocks.map)),
-             planner=r(config.planner, model_dir=path(config.planner.model_dir)),
-             partition=r(config.partition, oracle=path(config.partition.oracle)),
-             augment=r(config.augment, model_dir=path(config.augment.model_dir)))
+    return r(config, catalog=path("catalog", config.catalog), report=path("report", config.report),
+             sources=r(config.sources, navsim_root=path("sources.navsim_root", config.sources.navsim_root)),
+             roadblocks=r(config.roadblocks, file=path("roadblocks.file", config.roadblocks.file),
+                          map=path("roadblocks.map", config.roadblocks.map)),
+             planner=r(config.planner, model_dir=path("planner.model_dir", config.planner.model_dir)),
+             partition=r(config.partition, oracle=path("partition.oracle", config.partition.oracle)),
+             augment=r(config.augment, model_dir=path("augment.model_dir", config.augment.model_dir)))
+
+
+def _non_finite(record: Any, prefix: str = "") -> str | None:
+    """The dotted key of the first number that is NaN or infinite (a NaN budget compares false with every spend,
+    so it would never stop one), or None."""
+    if dataclasses.is_dataclass(record):
+        items = [(f.name, getattr(record, f.name)) for f in dataclasses.fields(record)]
+    elif isinstance(record, dict):
+        items = [(str(k), v) for k, v in record.items()]
+    elif isinstance(record, (list, tuple)):
+        items = [(f"[{i}]", v) for i, v in enumerate(record)]
+    else:
+        return None
+    for name, value in items:
+        key = f"{prefix}{name}" if name.startswith("[") or not prefix else f"{prefix}.{name}"
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"{key}: expected a finite number, got {value}"
+        found = _non_finite(value, key)
+        if found:
+            return found
+    return None
+
+
+def _too_many_values(values: Any) -> bool:
+    """Whether the document holds more than MAX_VALUES values once its aliases are expanded (walked without
+    recursion, and stopped at the bound, so a self-referencing alias ends too)."""
+    stack, seen = [values], 0
+    while stack:
+        value = stack.pop()
+        seen += 1
+        if seen > MAX_VALUES:
+            return True
+        if isinstance(value, dict):
+            stack.extend(value.keys())
+            stack.extend(value.values())
+        elif isinstance(value, (list, tuple, set, frozenset)):
+            stack.extend(value)
+    return False
+
+
+def _one_line(text: str, limit: int = 500) -> str:
+    """A message on one line and at most ``limit`` characters: a value quoted in it may be 100 kB of YAML."""
+    head = text[:limit]
+    if not head.isprintable():
+        head = "".join(c if c.isprintable() else repr(c)[1:-1] for c in head)
+    return head if len(text) <= limit else f"{head}... ({len(text)} characters)"
 
 
 def check(config: RefreshConfig) -> RefreshConfig:
@@ -178,6 +236,9 @@ def check(config: RefreshConfig) -> RefreshConfig:
             raise ConfigError(f"{key}: {value} is not a {kind}")
 
     stages = config.stages
+    problem = _non_finite(config)
+    if problem:
+        raise ConfigError(problem)
     need("sources.navsim_root", config.sources.navsim_root, "folder")
     if not config.sources.splits:
         raise ConfigError("sources.splits: expected at least one split")
@@ -285,7 +346,7 @@ def parse(values: Any, base: Path | None = None, where: str = "the config") -> R
             config = _resolve(config, base)
         return check(config)
     except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+        raise ConfigError(f"{where}: {_one_line(str(exc))}") from None
 
 
 def load(path: str | Path) -> RefreshConfig:
@@ -293,9 +354,18 @@ def load(path: str | Path) -> RefreshConfig:
     if not path.is_file():
         raise ConfigError(f"{path}: no such config file (`clap refresh init` writes one)")
     try:
-        values = yaml.safe_load(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); expected a YAML file") from None
+    try:
+        values = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+        raise ConfigError(f"{path}: not valid YAML ({_one_line(' '.join(str(exc).split()))})") from None
+    except RecursionError:  # PyYAML composes nested collections recursively
+        raise ConfigError(f"{path}: not valid YAML (nested deeper than the reader follows)") from None
+    if _too_many_values(values):
+        raise ConfigError(f"{path}: the document expands to more than {MAX_VALUES:,} values (aliases of aliases?); "
+                          "a refresh config holds about a hundred")
     return parse(values, path.resolve().parent, str(path))
 
 
