@@ -17,7 +17,7 @@ from clap.catalog import Catalog, FileRef
 from clap.hashing import file_digest, stable_hash
 from clap.partition.inputs import roadblock_keys
 from clap.version import code_version
-from tasks.cache import partition_content
+from tasks.cache import CatalogCache, partition_content
 from tasks.policy import retry_on_io_error
 from tasks.workers import run_in_worker
 
@@ -61,8 +61,8 @@ def augment_key(context, parameters) -> str:
 # Cached on its inputs; inside, every edit is also keyed on its source pixels and the editor's fingerprint, so a
 # task that runs again (a changed label, a new code version) edits only what changed. A timeout is no use here:
 # it cannot interrupt the editor's native code.
-@task(task_run_name="augment-{split}-{roadblock_id}", cache_key_fn=augment_key, persist_result=True, retries=2,
-      retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
+@task(task_run_name="augment-{split}-{roadblock_id}", cache_policy=CatalogCache(cache_key_fn=augment_key),
+      persist_result=True, retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
 def augment_roadblock(catalog_root: str, spec: EditorSpec, settings: AugmentSettings, split: str, roadblock_id: str,
                       labels: str | None, partition_version: int | None, inputs: str = "") -> AugmentShard:
     """``inputs``: the roadblock's content key (roadblock_inputs); only the cache key reads it."""

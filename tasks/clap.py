@@ -22,6 +22,7 @@ from clap.partition.oracle import write_oracle_partition, write_validation_split
 from clap.planner.artifacts import PlannerRef
 from clap.planner.data import scene_words
 from clap.version import code_version
+from tasks.cache import CatalogCache
 from tasks.policy import retry_on_io_error
 from tasks.workers import run_in_worker
 
@@ -110,8 +111,8 @@ def _reads_edits(job: PromptJob, settings: ClapSettings) -> bool:
     return bool(job.settings(settings).train_conditions) or any(v.endswith("/edited") for v in job.eval_views)
 
 
-@task(task_run_name="{job.method}-{job.scope}-seed{job.seed}", cache_key_fn=job_key, persist_result=True,
-      retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
+@task(task_run_name="{job.method}-{job.scope}-seed{job.seed}", cache_policy=CatalogCache(cache_key_fn=job_key),
+      persist_result=True, retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
 def train_and_evaluate(catalog_root: str, planner: PlannerRef, job: PromptJob, settings: ClapSettings,
                        partition_version: int, validation_version: int | None, roadblocks: tuple[str, ...],
                        notice: dict[str, list[str]], inputs: str = "") -> JobResult:

@@ -12,7 +12,7 @@ from clap.planner.artifacts import PlannerRef
 from clap.planner.frozen import diagnose_planner, predict_split
 from clap.planner.pretrain import PlannerSettings
 from clap.version import code_version
-from tasks.cache import partition_content
+from tasks.cache import CatalogCache, partition_content
 
 
 def _code() -> str:
@@ -35,11 +35,11 @@ def diagnose_key(context, parameters) -> str:
         dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
 
 
-@task(task_run_name="predict-{split}", cache_key_fn=predict_key, persist_result=True)
+@task(task_run_name="predict-{split}", cache_policy=CatalogCache(cache_key_fn=predict_key), persist_result=True)
 def predict(catalog_root: str, planner: PlannerRef, split: str) -> int:
     return predict_split(Catalog(catalog_root), planner, split, _code())
 
 
-@task(cache_key_fn=diagnose_key, persist_result=True)
+@task(cache_policy=CatalogCache(cache_key_fn=diagnose_key), persist_result=True)
 def diagnose(catalog_root: str, planner: PlannerRef, oracle: str, geofence: str, settings: PlannerSettings) -> dict:
     return diagnose_planner(Catalog(catalog_root), planner, oracle, geofence, settings, _code())

@@ -13,6 +13,7 @@ from clap.navsim.discover import LogRef, discover_logs
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings
 from clap.version import code_version
+from tasks.cache import CatalogCache
 from tasks.policy import retry_on_io_error
 
 # No timeout_seconds here: these tasks run in worker threads doing blocking file
@@ -47,7 +48,7 @@ def find_logs(navsim_root: str, split: str) -> list[LogRef]:
 
 @task(
     task_run_name="ingest-{log.log_name}",
-    cache_key_fn=log_cache_key,
+    cache_policy=CatalogCache(cache_key_fn=log_cache_key),
     persist_result=True,
     retries=2,
     retry_delay_seconds=[1, 4],

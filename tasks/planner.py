@@ -15,7 +15,7 @@ from clap.hashing import file_digest, stable_hash
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pretrain import PlannerSettings, pretrain_planner
 from clap.version import code_version
-from tasks.cache import partition_content
+from tasks.cache import CatalogCache, partition_content
 
 
 def _code() -> str:
@@ -30,6 +30,6 @@ def pretrain_key(context, parameters) -> str:
         dataclasses.asdict(parameters["settings"]), _code(), cat.instance_id(), length=32)
 
 
-@task(cache_key_fn=pretrain_key, persist_result=True)
+@task(cache_policy=CatalogCache(cache_key_fn=pretrain_key), persist_result=True)
 def pretrain(catalog_root: str, geofence: str, settings: PlannerSettings) -> PlannerRef:
     return pretrain_planner(Catalog(catalog_root), geofence, settings, _code())

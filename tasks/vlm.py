@@ -13,7 +13,7 @@ from clap.hashing import file_digest, stable_hash
 from clap.planner.artifacts import PlannerRef
 from clap.planner.qwen_planner import QwenPlannerSettings, check_model_dir, train_decoder
 from clap.version import code_version
-from tasks.cache import partition_content
+from tasks.cache import CatalogCache, partition_content
 
 
 def _code() -> str:
@@ -37,7 +37,7 @@ def vlm_key(context, parameters) -> str:
         cat.instance_id(), length=32)
 
 
-@task(cache_key_fn=vlm_key, persist_result=True)
+@task(cache_policy=CatalogCache(cache_key_fn=vlm_key), persist_result=True)
 def pretrain_vlm(catalog_root: str, family: str, model_dir: str, settings: QwenPlannerSettings,
                  decoder: str | None = None) -> PlannerRef:
     notices = [hint_words(text) for text in notice_hints().values()]

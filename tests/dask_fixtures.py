@@ -1,5 +1,6 @@
 """A real Dask cluster on loopback for the tests: a scheduler and two worker processes (one declares a GPU), each a
-`dask` command of the installed distributed package, with the Prefect API the test harness serves."""
+`dask` command of the installed distributed package, with the Prefect API the test harness serves. Each worker has
+a home of its own (HOME, PREFECT_HOME and its result storage path), as each machine of a cluster has its own disk."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 
 def _free_port() -> int:
@@ -19,8 +21,9 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def local_cluster(api_url: str, timeout_s: float = 120.0) -> Iterator[str]:
-    """Yield the scheduler's address once both workers ("cpu", and "gpu" with resources GPU=1) have joined."""
+def local_cluster(api_url: str, homes: Path, timeout_s: float = 120.0) -> Iterator[str]:
+    """Yield the scheduler's address once both workers ("cpu", and "gpu" with resources GPU=1) have joined; the
+    worker named N lives in ``homes/N``."""
     from distributed import Client
 
     port = _free_port()
@@ -31,8 +34,12 @@ def local_cluster(api_url: str, timeout_s: float = 120.0) -> Iterator[str]:
                                "--port", str(port), "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)]
     for name, extra in (("cpu", []), ("gpu", ["--resources", "GPU=1"])):
+        home = homes / name
+        home.mkdir(parents=True)
+        own = {**env, "HOME": str(home), "PREFECT_HOME": str(home / ".prefect"),
+               "PREFECT_RESULTS_LOCAL_STORAGE_PATH": str(home / ".prefect" / "storage")}
         procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--name", name,
-                                       "--nthreads", "1", "--no-dashboard", *extra], env=env,
+                                       "--nthreads", "1", "--no-dashboard", *extra], env=own,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     try:
         deadline = time.monotonic() + timeout_s

@@ -5,6 +5,7 @@ named, then rerun so that only labeling and what follows it executes."""
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 import pandas.testing
@@ -239,14 +240,16 @@ def test_a_labeling_outage_fails_the_refresh_at_its_stage_and_the_rerun_redoes_o
 
 
 @pytest.mark.usefixtures("prefect_harness")
-def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_edits_stay_on_the_gpu_worker(
-        staged, tmp_path):
+def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_nothing_new_executes_nothing(
+        staged, tmp_path, monkeypatch):
     """The same refresh as the local one above (every log delivered by now), on a real scheduler and two worker
     processes: the tables equal the local catalog's, which got there incrementally; the augment stage's tasks all
-    ran on the worker that declares a GPU."""
+    ran on the worker that declares a GPU. Then the refresh again, from another flow process on a cluster of new
+    workers: not one work task executes, because every result is read from the catalog, not from a home."""
     from distributed import Client, get_task_stream
-    from prefect.settings import PREFECT_API_URL
+    from prefect.settings import PREFECT_API_URL, PREFECT_RESULTS_LOCAL_STORAGE_PATH, temporary_settings
 
+    from benchmarks.refresh_incremental import TABLES, _counts
     from tests.dask_fixtures import local_cluster
 
     root, view, config, _ = staged
@@ -255,16 +258,38 @@ def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_e
                   runner={"kind": "dask", "address": "tcp://127.0.0.1:1", "gpu_stages": ["augment"]})
     remote = tmp_path / "refresh.yaml"
     remote.write_text(yaml.safe_dump(values))
-    with local_cluster(PREFECT_API_URL.value()) as address, Client(address) as client:
-        with get_task_stream(client) as stream:
-            result = CliRunner().invoke(_app(), ["refresh", "--config", str(remote), "--address", address])
-        assert result.exit_code == 0, result.output
-        workers = {a: w["name"] for a, w in client.scheduler_info()["workers"].items()}
+    # Prefect's default result path, ~/.prefect/storage: the flow process's store travels to the workers with the
+    # run's context, so on one machine an absolute path would be one shared folder; under ~ it is each process's
+    # own, as it is each machine's own disk on a real cluster
+    homes = {name: tmp_path / "homes" / name for name in ("flow-a", "flow-b", "cluster-a", "cluster-b")}
+    monkeypatch.setenv("HOME", str(homes["flow-a"]))
+    with temporary_settings({PREFECT_RESULTS_LOCAL_STORAGE_PATH: "~/.prefect/storage"}):
+        with local_cluster(PREFECT_API_URL.value(), homes["cluster-a"]) as address, Client(address) as client:
+            with get_task_stream(client) as stream:
+                result = CliRunner().invoke(_app(), ["refresh", "--config", str(remote), "--address", address])
+            assert result.exit_code == 0, result.output
+            workers = {a: w["name"] for a, w in client.scheduler_info()["workers"].items()}
+        versions = {t: Catalog(tmp_path / "catalog").version(t) for t in TABLES}
+        monkeypatch.setenv("HOME", str(homes["flow-b"]))
+        with local_cluster(PREFECT_API_URL.value(), homes["cluster-b"]) as address:
+            t0 = time.perf_counter()
+            again = CliRunner().invoke(_app(), ["refresh", "--config", str(remote), "--address", address])
+            print(f"nothing new, new workers: {time.perf_counter() - t0:.1f} s")  # a figure, never an assertion
+        assert again.exit_code == 0, again.output
     ran = [(t["key"], workers.get(t["worker"])) for t in stream.data]
     edits = [name for key, name in ran if "augment_roadblock" in str(key)]
     assert edits and set(edits) == {"gpu"}, ran
     assert {name for key, name in ran if "ingest_log" in str(key)} <= {"cpu", "gpu"}
     assert any("train_and_evaluate" in str(key) for key, _ in ran) and any("ingest_log" in str(k) for k, _ in ran)
+
+    # nothing new: every log, the planner, its predictions, every edit and prompt job is Cached, though no process
+    # of the second refresh ever ran one of them; the records are the catalog's, none is left in a home
+    work = _counts(_run_id(again.output))["work"]
+    assert set(work) == {"Cached"} and work["Cached"] >= len(edits), work
+    assert len(list((tmp_path / "catalog" / "_results").iterdir())) >= work["Cached"]
+    left = [p for home in homes.values() for p in (home / ".prefect" / "storage").rglob("*") if p.is_file()]
+    assert not left, left
+    assert {t: Catalog(tmp_path / "catalog").version(t) for t in TABLES} == versions  # and nothing is committed
 
     local, dask = Catalog(root / "catalog"), Catalog(tmp_path / "catalog")
     for table, keys in (("samples", ["token"]), ("augmented_frames", ["token", "condition", "attempt"]),
@@ -277,4 +302,3 @@ def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_e
         assert len(a) == len(b) > 0, table
         pandas.testing.assert_frame_equal(a.drop(columns=drop), b.drop(columns=drop), check_exact=table != "evaluation",
                                         rtol=1e-9)
-
