@@ -77,6 +77,9 @@ class CommitRecord:
     rows_added: int | None
     lineage: Lineage | None
     commit_id: str | None = None
+    # how often delta-rs tried this commit again after another writer took the version it read first (its
+    # conflict check found the two compatible); None for a commit that does not record it
+    retries: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -299,8 +302,21 @@ class Catalog:
         table = self._delta(name)
         if table is None:
             return []
+        tries = 10
+        for _ in range(tries):
+            # delta-rs 1.7 lists every commit in the log but numbers them down from the version the table was
+            # loaded at: a commit that lands in between shifts every number by one. Read again until no commit
+            # landed before the listing, which the table's version after it shows.
+            loaded = table.version()
+            entries = list(table.history())
+            table.update_incremental()
+            if table.version() == loaded:
+                break
+        else:
+            raise CatalogError(f"dataset {name!r}: its history kept changing while it was read "
+                               f"({tries} tries); writers are committing faster than it can be listed")
         records = []
-        for entry in table.history():
+        for entry in entries:
             raw = entry.get(_LINEAGE_KEY)
             params = entry.get("operationParameters") or {}
             metrics = entry.get("operationMetrics") or {}
@@ -314,6 +330,7 @@ class Catalog:
                     rows_added=metrics.get("num_added_rows"),
                     lineage=Lineage.from_json(raw) if raw else None,
                     commit_id=entry.get(_COMMIT_KEY),
+                    retries=metrics.get("num_retries"),
                 )
             )
         return sorted(records, key=lambda r: r.version, reverse=True)

@@ -1,6 +1,7 @@
 """The catalog on an object store: a moto S3 server on loopback, the catalog at s3://clap/<prefix>. A refresh
-ingests, plans, labels and trains prompt jobs there; export and time travel read it back; a rerun finds its cache;
-and writers committing to one table at once all land, through Delta's own conflict detection."""
+ingests, plans, labels and trains prompt jobs there; export and time travel read it back; a rerun finds its cache
+there; and writers committing to one table in lockstep race for each version, the loser retried or refused by
+Delta's own conflict detection."""
 
 from __future__ import annotations
 
@@ -56,8 +57,12 @@ def test_a_refresh_writes_its_catalog_to_s3_and_reads_it_back(s3, tiny_world, tm
     assert not Path("s3:").exists()  # nothing went to a local folder named like the URI
 
     cat = Catalog("s3://clap/refresh")
-    keys = [o["Key"] for o in boto3.client("s3").list_objects_v2(Bucket="clap", Prefix="refresh/")["Contents"]]
+    pages = boto3.client("s3").get_paginator("list_objects_v2").paginate(Bucket="clap", Prefix="refresh/")
+    keys = [o["Key"] for page in pages for o in page.get("Contents", [])]
     assert "refresh/_clap_catalog_id" in keys
+    # the cached tasks' results and cache records live with the catalog, on S3 (tasks/results.py)
+    assert any(k.startswith("refresh/_results/ingest-log-") for k in keys)
+    assert any(k.startswith("refresh/_results/clap-job-") for k in keys)
     assert any(k.startswith("refresh/tables/samples/_delta_log/") for k in keys)
     assert any(k.startswith("refresh/files/ingest_shards/") for k in keys)
     ev = cat.read_table("evaluation").to_pandas()
@@ -97,37 +102,45 @@ SPEC = {"version": 1, "datasets": {"events": {
                 {"name": "i", "type": "int64", "nullable": False}]}}}
 
 
-def _writer(root: str, spec_file: str, writer: str, n: int, mode: str, start, env: dict, report: str) -> None:
-    """One process committing ``n`` times, from the moment ``start`` is set (so the writers overlap); what it
-    committed and the errors it met go to ``report`` (JSON)."""
+def _writer(root: str, spec_file: str, writer: str, n: int, mode: str, barrier, env: dict, report: str) -> None:
+    """One process committing ``n`` times; what each commit returned (its version, or the error) goes to ``report``
+    (JSON). The two writers meet at ``barrier`` once each has read the table and streamed its rows, before either
+    commits: every round, both commits race for the same next version."""
     os.environ.update(env)
+    import clap.catalog
+
+    # the catalog's commit point after the rows are streamed (clap.faults) is where a writer waits for the other
+    clap.catalog.commit_point = lambda name: barrier.wait(60) if name == "table:events:streamed" else None
     cat = Catalog(root, spec=CatalogSpec.load(spec_file))
-    start.wait(60)
-    committed, errors = 0, []
+    outcomes: list = []
     for i in range(n):
         part = writer if mode == "own-partition" else "shared"
         rows = pa.table({"part": [part] * 3, "writer": [writer] * 3, "i": [i] * 3})
-        lineage = Lineage(producer="tests", code_version="1", config_hash=writer, partition={"part": part})
+        lineage = Lineage(producer="tests", code_version="1", config_hash=writer, partition={"part": part},
+                          extra={"i": i})
         try:
             if mode == "append":
-                cat.write_table("events", rows, lineage, mode="append")
+                outcomes.append(cat.write_table("events", rows, lineage, mode="append"))
             else:
-                cat.write_table("events", rows, lineage, replace_where={"part": part})
-            committed += 1
+                outcomes.append(cat.write_table("events", rows, lineage, replace_where={"part": part}))
         except Exception as exc:  # the shared partition's lost race: recorded, the writer goes on
-            errors.append(f"{type(exc).__name__}: {exc}")
-    Path(report).write_text(json.dumps({"committed": committed, "errors": errors}))
+            outcomes.append(f"{type(exc).__name__}: {exc}")
+    Path(report).write_text(json.dumps(outcomes))
 
 
-def _race(root: str, spec_file: Path, tmp_path: Path, mode: str, n: int, env: dict) -> list[dict]:
+def _race(root: str, spec_file: Path, tmp_path: Path, mode: str, n: int, env: dict) -> list[list]:
+    """Each writer's outcomes, after an empty first commit (version 0): the table exists before the race."""
+    cat = Catalog(root, spec=CatalogSpec.load(spec_file))
+    empty = pa.table({"part": pa.array([], pa.string()), "writer": pa.array([], pa.string()),
+                      "i": pa.array([], pa.int64())})
+    assert cat.write_table("events", empty, Lineage(producer="tests", code_version="1", config_hash="")) == 0
     ctx = multiprocessing.get_context("spawn")
-    start = ctx.Event()
+    barrier = ctx.Barrier(2)
     reports = [tmp_path / f"{w}.json" for w in ("a", "b")]
-    procs = [ctx.Process(target=_writer, args=(root, str(spec_file), w, n, mode, start, env, str(r)))
+    procs = [ctx.Process(target=_writer, args=(root, str(spec_file), w, n, mode, barrier, env, str(r)))
              for w, r in zip(("a", "b"), reports)]
     for p in procs:
         p.start()
-    start.set()
     for p in procs:
         p.join(180)
     assert [p.exitcode for p in procs] == [0, 0]
@@ -135,40 +148,54 @@ def _race(root: str, spec_file: Path, tmp_path: Path, mode: str, n: int, env: di
 
 
 @pytest.mark.parametrize("mode", ["append", "own-partition"])
-def test_writers_committing_to_one_table_at_once_all_land(s3, tmp_path, mode):
-    """Two processes commit 5 times each to one table on S3 at the same moments: every commit gets its own version
-    and no row is lost. delta-rs writes a commit file only if absent (S3's conditional put, which moto enforces);
-    the loser of a race re-reads the log, finds no logical conflict (appends; replacements of other partitions)
-    and commits at the next version."""
+def test_writers_committing_to_one_table_in_lockstep_all_land_and_a_lost_race_is_retried(s3, tmp_path, mode):
+    """Two processes commit 4 times each to one table on S3, in lockstep: each round both read version V and both
+    commit. delta-rs writes a commit file only if absent (S3's conditional put, which moto enforces); the loser of
+    a round finds V+1 taken, re-reads the log, finds no logical conflict (appends; replacements of other
+    partitions) and commits at V+2, recording the retry. Every commit lands, at the version it was told."""
+    n = 4
     spec_file = tmp_path / "catalog.yaml"
     spec_file.write_text(yaml.safe_dump(SPEC))
     root = f"s3://clap/writers-{mode}"
-    reports = _race(root, spec_file, tmp_path, mode, 5, s3)
-    assert [r["errors"] for r in reports] == [[], []] and [r["committed"] for r in reports] == [5, 5]
+    reports = _race(root, spec_file, tmp_path, mode, n, s3)
+    assert all(isinstance(v, int) for r in reports for v in r), reports  # no writer met an error
+    assert sorted(v for r in reports for v in r) == list(range(1, 2 * n + 1)), reports  # each its own version
     cat = Catalog(root, spec=CatalogSpec.load(spec_file))
     history = cat.history("events")
-    assert sorted(r.version for r in history) == list(range(10))  # ten commits, ten versions
+    assert sorted(r.version for r in history) == list(range(2 * n + 1))
+    # each round's two commits try V+1 at once: the loser's put finds it taken, and delta-rs checks it against the
+    # winner and retries at V+2, counting the retry. (Now and then the winner's data files take long enough that
+    # the two tries do not overlap and the round counts none; a race that never happened counts none at all.)
+    retried = [r.version for r in history if r.retries]
+    assert retried, [(r.version, r.retries) for r in history]
+    print(f"{mode} race: {len(retried)} of {n} rounds retried")  # a figure, never an assertion
     rows = cat.read_table("events").to_pandas()
     if mode == "append":
-        assert len(rows) == 30 and rows.groupby("writer").i.nunique().to_dict() == {"a": 5, "b": 5}
+        assert len(rows) == 6 * n and rows.groupby("writer").i.nunique().to_dict() == {"a": n, "b": n}
     else:  # each writer's partition holds its last commit, whole
         assert rows.groupby("writer").i.agg(["min", "max", "count"]).to_dict("index") == {
-            "a": {"min": 4, "max": 4, "count": 3}, "b": {"min": 4, "max": 4, "count": 3}}
+            "a": {"min": n - 1, "max": n - 1, "count": 3}, "b": {"min": n - 1, "max": n - 1, "count": 3}}
 
 
-def test_two_replacements_of_one_partition_never_mix(s3, tmp_path):
-    """Both writers replace the same partition: whichever commits last wins, whole; a commit that raced and lost
-    is refused by Delta's conflict check rather than merged, and the writer sees the error. Never a mix."""
+def test_two_replacements_of_one_partition_in_lockstep_one_lands_the_other_is_refused(s3, tmp_path):
+    """Both writers replace the same partition, in lockstep: each round exactly one commit lands and the other is
+    refused by Delta's conflict check (the rows it replaced changed under it), never merged; the partition holds
+    the last landed commit's rows, whole."""
+    n = 3
     spec_file = tmp_path / "catalog.yaml"
     spec_file.write_text(yaml.safe_dump(SPEC))
     root = "s3://clap/writers-shared"
-    reports = _race(root, spec_file, tmp_path, "shared", 3, s3)
+    reports = _race(root, spec_file, tmp_path, "shared", n, s3)
+    landed = sorted(v for r in reports for v in r if isinstance(v, int))
+    refused = [e for r in reports for e in r if not isinstance(e, int)]
+    assert landed == list(range(1, n + 1)) and len(refused) == n, reports  # one of each per round
+    for round_ in range(n):
+        assert sum(isinstance(r[round_], int) for r in reports) == 1, reports
+    for error in refused:  # a loser is told of the conflict, nothing else
+        assert error.startswith("CommitFailedError") and "concurrent" in error.lower(), error
     cat = Catalog(root, spec=CatalogSpec.load(spec_file))
+    newest = cat.history("events")[0]
+    assert newest.version == n and not newest.retries
     rows = cat.read_table("events").to_pandas()
-    assert len(rows) == 3 and rows.writer.nunique() == 1 and rows.i.nunique() == 1
-    versions = sorted(r.version for r in cat.history("events"))
-    assert versions == list(range(sum(r["committed"] for r in reports)))  # every commit that returned is there
-    for error in (e for r in reports for e in r["errors"]):  # a loser is told of the conflict, nothing else
-        assert any(w in error.lower() for w in ("conflict", "concurrent", "commitfailed")), error
-    print(f"shared-partition race: {[r['committed'] for r in reports]} commits, "
-          f"{sum(len(r['errors']) for r in reports)} refused")  # a figure, never an assertion
+    assert len(rows) == 3 and set(rows.writer) == {newest.lineage.config_hash}
+    assert set(rows.i) == {newest.lineage.extra["i"]} == {n - 1}
