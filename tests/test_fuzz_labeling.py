@@ -95,8 +95,8 @@ def json_texts(draw) -> str:
     tree = draw(_TOP)
     try:
         text = json.dumps(tree, allow_nan=True)
-    except ValueError:  # 10**5000 has no decimal text in Python: its repr is a case all the same
-        text = repr(tree)
+    except ValueError:  # 10**5000 has no decimal text in Python (str() stops at 4,300 digits): a long number instead
+        text = '{"segments": [{"start_frame": ' + "9" * 5000 + "}]}"
     return text[: draw(st.integers(0, len(text)))] if kind == "cut" else text
 
 
@@ -109,7 +109,10 @@ class Answer:
         self.structured, self.answer, self.n_frames, self.stop = structured, answer, n_frames, stop
 
     def __repr__(self) -> str:
-        text = repr(self.answer)
+        try:
+            text = repr(self.answer)
+        except ValueError:  # it holds 10**5000
+            text = "<an answer holding an integer past 4,300 digits>"
         shown = text if len(text) <= 300 else f"{text[:300]}... ({len(text)} characters)"
         return f"Answer({self.structured}, {self.n_frames} frames, stop {self.stop}: {shown})"
 
