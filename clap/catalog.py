@@ -16,6 +16,7 @@ unreferenced files behind.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -34,11 +35,12 @@ from deltalake import CommitProperties, DeltaTable, WriterProperties, write_delt
 
 import data_catalog
 from clap.catalog_spec import CatalogSpec, DatasetSpec
-from clap.errors import CatalogError
+from clap.errors import CatalogError, disk_full, is_disk_full
 from clap.faults import commit_point
 from clap.hashing import bytes_digest
 
 DEFAULT_ROOT = "./data"
+AUGMENTED_ROOT = "augmented"  # edited images mirror sensor_blobs/<split>/... under <catalog>/augmented/<split>/...
 _LINEAGE_KEY = "clap_lineage"
 _COMMIT_KEY = "clap_commit_id"
 _MAINTENANCE = {"OPTIMIZE", "VACUUM START", "VACUUM END", "CREATE CHECKPOINT"}  # never change a table's rows
@@ -57,6 +59,9 @@ class Lineage:
     prompt_hashes: Mapping[str, str] = field(default_factory=dict)
     content_key: str = ""  # hash of everything that determines the written rows; equal keys mean equal data
     partition: Mapping[str, str] = field(default_factory=dict)  # the partition this commit replaced, if any
+    # catalog-relative paths of the staged files (shards) this commit was built from: clap doctor keeps them, and
+    # calls a staged file that no commit names an orphan
+    staged: tuple[str, ...] = ()
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
@@ -202,11 +207,13 @@ class Catalog:
                               commit_id)
             # committed, and the caller does not know it yet: a rerun must find the commit by its content key
             commit_point(f"table:{name}:committed")
-        except Exception:
+        except Exception as exc:
             # A refusal raised while streaming reaches us wrapped in a DeltaError;
             # the caller should see the refusal itself. Nothing was committed.
             if problems:
                 raise problems[0] from None
+            if is_disk_full(exc):
+                raise disk_full(self.table_uri(name), f"a new version of table {name!r}") from exc
             raise
         # the version this commit got (another writer may have committed right after it)
         for record in self.history(name):
@@ -469,8 +476,15 @@ class Catalog:
             parent = final.rsplit("/", 1)[0]
             self._fs.create_dir(parent, recursive=True)
             tmp = f"{parent}/.{digest}.{uuid.uuid4().hex}.tmp"
-            with self._fs.open_output_stream(tmp) as stream:
-                stream.write(data)
+            try:
+                with self._fs.open_output_stream(tmp) as stream:
+                    stream.write(data)
+            except OSError as exc:
+                with contextlib.suppress(OSError):  # a short temporary file would only be an orphan
+                    self._fs.delete_file(tmp)
+                if is_disk_full(exc):
+                    raise disk_full(final, f"a file of {dataset!r} ({len(data):,} bytes)") from exc
+                raise
             commit_point(f"files:{dataset}:written")  # whole under a temporary name, not yet at its address
             # Rename is atomic on a local filesystem; on object stores the final
             # name only ever holds these exact bytes, so a racing copy is harmless.

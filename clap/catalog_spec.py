@@ -40,15 +40,25 @@ def arrow_type(type_name: str) -> pa.DataType:
     raise CatalogError(f"unknown column type {type_name!r}; expected one of {sorted(_SCALARS)} or list<T>")
 
 
+# where a column that names a file has it: relative to the catalog root, or to <catalog>/augmented/
+FILE_ROOTS = ("catalog", "augmented")
+
+
 @dataclass(frozen=True, slots=True)
 class ColumnSpec:
     name: str
     type: str
     nullable: bool = True
     doc: str = ""
+    file: str | None = None  # the column holds a path under this root (FILE_ROOTS); clap doctor checks it
+    digest: str | None = None  # the file's sha256: another column's name, or "name" (the file's stem is its digest)
 
     def __post_init__(self) -> None:
         arrow_type(self.type)
+        if self.file is not None and self.file not in FILE_ROOTS:
+            raise CatalogError(f"column {self.name!r}: file must be one of {FILE_ROOTS}, not {self.file!r}")
+        if self.digest is not None and self.file is None:
+            raise CatalogError(f"column {self.name!r}: digest needs file")
 
     @property
     def arrow(self) -> pa.Field:
@@ -63,10 +73,15 @@ class DatasetSpec:
     producer: str
     columns: tuple[ColumnSpec, ...] = ()
     partition_by: tuple[str, ...] = ()
+    # files: work a later run finishes (answers paid for and not yet committed): no commit names them, and clap
+    # doctor never calls them orphans
+    pending: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in ("table", "files"):
             raise CatalogError(f"dataset {self.name!r}: kind must be 'table' or 'files', not {self.kind!r}")
+        if self.pending and self.kind != "files":
+            raise CatalogError(f"dataset {self.name!r}: only files can be pending")
         if self.kind == "table" and not self.columns:
             raise CatalogError(f"dataset {self.name!r}: a table must declare its columns")
         names = [c.name for c in self.columns]
@@ -84,9 +99,13 @@ class DatasetSpec:
     def column_names(self) -> tuple[str, ...]:
         return tuple(c.name for c in self.columns)
 
+    @property
+    def file_columns(self) -> tuple[ColumnSpec, ...]:
+        return tuple(c for c in self.columns if c.file is not None)
 
-_DATASET_KEYS = {"kind", "description", "producer", "columns", "partition_by"}
-_COLUMN_KEYS = {"name", "type", "nullable", "doc"}
+
+_DATASET_KEYS = {"kind", "description", "producer", "columns", "partition_by", "pending"}
+_COLUMN_KEYS = {"name", "type", "nullable", "doc", "file", "digest"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +136,10 @@ class CatalogSpec:
                 if not isinstance(col, dict) or set(col) - _COLUMN_KEYS or "name" not in col or "type" not in col:
                     raise CatalogError(f"{path}: dataset {name!r}: bad column entry {col!r}; expected keys {sorted(_COLUMN_KEYS)}")
                 columns.append(ColumnSpec(**col))
+            for col in columns:
+                if col.digest not in (None, "name") and col.digest not in {c.name for c in columns}:
+                    raise CatalogError(f"{path}: dataset {name!r}: column {col.name!r} takes its digest from "
+                                       f"{col.digest!r}, which is not a column")
             datasets[name] = DatasetSpec(
                 name=name,
                 kind=body.get("kind", ""),
@@ -124,6 +147,7 @@ class CatalogSpec:
                 producer=str(body.get("producer", "")),
                 columns=tuple(columns),
                 partition_by=tuple(body.get("partition_by", []) or []),
+                pending=body.get("pending", False) is True,
             )
         return cls(datasets=datasets)
 

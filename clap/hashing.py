@@ -61,3 +61,19 @@ def combine(digests: Iterable[str]) -> str:
         h.update(d.encode())
         h.update(b"\0")
     return h.hexdigest()
+
+
+def canonical_safetensors(data: bytes) -> bytes:
+    """The same safetensors file with its header's keys in sorted order.
+
+    The library writes the ``__metadata__`` mapping in the order of a Rust hash map, which changes from process to
+    process, so the same weights and metadata gave files with other bytes, and other content addresses, in every
+    run. The tensors' offsets are relative to the data after the header, so only the header is rewritten."""
+    import json
+    import struct
+
+    (size,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + size])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the library pads its header to 8 bytes too
+    return struct.pack("<Q", len(text)) + text + data[8 + size:]

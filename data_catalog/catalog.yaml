@@ -4,6 +4,9 @@
 # kind: table  -> a Delta Lake table under <root>/tables/<name>; one atomic commit per write
 # kind: files  -> content-addressed files under <root>/files/<name>/<aa>/<digest>.<ext>
 # column types: string, bool, int32, int64, float32, float64, list<T>
+# file: catalog|augmented -> the column names a file, relative to the catalog root or to <root>/augmented/;
+#   digest: the column holding its sha256, or "name" when the file's stem is its digest (clap doctor checks both)
+# pending: true (files) -> work a later run finishes, named by no commit yet; clap doctor never calls them orphans
 version: 1
 datasets:
   frames:
@@ -107,7 +110,7 @@ datasets:
       - {name: name, type: string, nullable: false, doc: "reference, or the VLM's folder name"}
       - {name: config_json, type: string, nullable: false, doc: "the kind's config: the reference planner's, or a VLM's template, tokens, image sizes and decoder"}
       - {name: settings_json, type: string, nullable: false}
-      - {name: weights_path, type: string, nullable: false, doc: "safetensors file, relative to the catalog root: the whole reference planner, or a VLM's trajectory decoder"}
+      - {name: weights_path, type: string, nullable: false, file: catalog, digest: weights_sha256, doc: "safetensors file, relative to the catalog root: the whole reference planner, or a VLM's trajectory decoder"}
       - {name: weights_sha256, type: string, nullable: false}
       - {name: model_dir, type: string, nullable: true, doc: "the local folder a VLM's frozen weights are read from; null for the reference planner"}
       - {name: n_parameters, type: int64, nullable: false}
@@ -248,6 +251,7 @@ datasets:
     kind: files
     description: "Each answer of a sync labeling run as it arrives, one JSON file per answer at <answer id>.json under the labeler's folder (not content-addressed: a journal, discarded once the answer is committed); a run that dies before its chunk's commit leaves them for the next run to commit."
     producer: tasks.labeling.label_chunk (clap.labeling.journal)
+    pending: true             # paid for and not yet committed: the next run commits them; never an orphan
 
   label_batches:
     kind: table
@@ -305,10 +309,14 @@ datasets:
       - {name: min_tile_edge_recall, type: float64, nullable: true, doc: "the gate's worst camera and tile: share of source edges found in the edit"}
       - {name: gate_reason, type: string, nullable: false, doc: "empty when kept; else why the last attempt failed"}
       - {name: edit_root, type: string, nullable: false, doc: "the folder under <catalog>/augmented/ this editor configuration writes to"}
-      - {name: cam_f0, type: string, nullable: true, doc: "edited CAM_F0 relative to <catalog>/augmented/: <edit_root>/<split>/<log>/CAM_F0/<stem>_<condition>.jpg; for a rejected row the last attempt under <edit_root>/rejected/"}
-      - {name: cam_l0, type: string, nullable: true}
-      - {name: cam_r0, type: string, nullable: true}
-      - {name: cam_b0, type: string, nullable: true}
+      - {name: cam_f0, type: string, nullable: true, file: augmented, digest: cam_f0_sha256, doc: "edited CAM_F0 relative to <catalog>/augmented/: <edit_root>/<split>/<log>/CAM_F0/<stem>_<condition>.jpg; for a rejected row the last attempt under <edit_root>/rejected/"}
+      - {name: cam_l0, type: string, nullable: true, file: augmented, digest: cam_l0_sha256}
+      - {name: cam_r0, type: string, nullable: true, file: augmented, digest: cam_r0_sha256}
+      - {name: cam_b0, type: string, nullable: true, file: augmented, digest: cam_b0_sha256}
+      - {name: cam_f0_sha256, type: string, nullable: true, doc: "sha256 of the edited CAM_F0 file's bytes"}
+      - {name: cam_l0_sha256, type: string, nullable: true}
+      - {name: cam_r0_sha256, type: string, nullable: true}
+      - {name: cam_b0_sha256, type: string, nullable: true}
       - {name: source_cam_f0, type: string, nullable: false, doc: "the original's data_path, relative to the frame's sensor_root"}
       - {name: source_cam_l0, type: string, nullable: false}
       - {name: source_cam_r0, type: string, nullable: false}
@@ -366,7 +374,7 @@ datasets:
       - {name: n_train_frames, type: int64, nullable: false}
       - {name: train_losses_json, type: string, nullable: false}
       - {name: train_seconds, type: float64, nullable: false}
-      - {name: path, type: string, nullable: false, doc: "safetensors (the prompts, d_star, gate, mixture), relative to the catalog root"}
+      - {name: path, type: string, nullable: false, file: catalog, digest: name, doc: "safetensors (the prompts, d_star, gate, mixture), relative to the catalog root"}
 
   prompt_weights:
     kind: files
@@ -393,7 +401,7 @@ datasets:
       - {name: partition_source, type: string, nullable: false, doc: "the partition source the prompts trained on"}
       - {name: eval_partition_source, type: string, nullable: false, doc: "the partition source whose held-out labels define the subsets"}
       - {name: view, type: string, nullable: false, doc: "the pixels the held-out frames were seen in: clear, <condition>/edited (an editor's kept edits), <condition>/world (the world's own renders)"}
-      - {name: prompts_path, type: string, nullable: true, doc: "null for methods without trained prompts (frozen, notice)"}
+      - {name: prompts_path, type: string, nullable: true, file: catalog, digest: name, doc: "null for methods without trained prompts (frozen, notice)"}
 
   prompt_registry:
     kind: table
@@ -408,11 +416,11 @@ datasets:
       - {name: action, type: string, nullable: false, doc: "promote or rollback"}
       - {name: outcome, type: string, nullable: false, doc: "promoted (the candidate is now current), kept (the current pair stays), rolled_back (back to the pair before)"}
       - {name: reason, type: string, nullable: false, doc: "the rule's verdict in words, with its numbers"}
-      - {name: candidate_path, type: string, nullable: true, doc: "the pair judged (promote) or put back (rollback): current after the row unless it was kept; null: the frozen planner"}
+      - {name: candidate_path, type: string, nullable: true, file: catalog, digest: name, doc: "the pair judged (promote) or put back (rollback): current after the row unless it was kept; null: the frozen planner"}
       - {name: candidate_method, type: string, nullable: false}
       - {name: candidate_seed, type: int64, nullable: true}
       - {name: candidate_layer, type: int64, nullable: true}
-      - {name: incumbent_path, type: string, nullable: true, doc: "the pair current before this decision; null: the frozen planner"}
+      - {name: incumbent_path, type: string, nullable: true, file: catalog, digest: name, doc: "the pair current before this decision; null: the frozen planner"}
       - {name: incumbent_method, type: string, nullable: false}
       - {name: incumbent_seed, type: int64, nullable: true}
       - {name: incumbent_layer, type: int64, nullable: true}
@@ -428,3 +436,16 @@ datasets:
       - {name: n_normal, type: int64, nullable: true}
       - {name: min_gain, type: float64, nullable: true}
       - {name: normal_tolerance, type: float64, nullable: true}
+
+  catalog_lease:
+    kind: table
+    description: The lease of a catalog on an object store (clap.lease), as a log of events; replayed in commit order, the first live acquire holds it, so of two refreshes started together one refuses. A local catalog uses a file lock instead.
+    producer: clap.lease
+    partition_by: []
+    columns:
+      - {name: lease_id, type: string, nullable: false}
+      - {name: event, type: string, nullable: false, doc: "acquire, renew or release"}
+      - {name: holder_json, type: string, nullable: false, doc: "what holds it: the run, pid, host, since"}
+      - {name: at, type: string, nullable: false, doc: "UTC, ISO 8601, by the writer's clock"}
+      - {name: expires_at, type: string, nullable: false, doc: "an acquire or renew: the lease ends then unless renewed"}
+      - {name: breaks, type: string, nullable: true, doc: "an acquire that takes over a lease whose holder is gone: that lease's id"}

@@ -12,8 +12,11 @@ from clap.augment.factory import EditorSpec
 from clap.augment.settings import AugmentSettings
 from clap.augment.stage import StageCounts
 from clap.augment.sources import roadblocks_with_labels
+from clap.augment.store import staged_rows_whole
 from clap.catalog import Catalog
 from clap.progress import progress
+from flows.catalog_lease import holds_catalog
+from flows.recover import results_whole
 from tasks.augment import AugmentShard, augment_roadblock, commit_augmented, roadblock_inputs
 
 
@@ -28,6 +31,7 @@ class AugmentRun:
 
 # two threads keep the two worker processes busy (tasks/workers.py); a GPU editor runs its tasks one at a time
 @flow(name="augment", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
+@holds_catalog()
 def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
                  splits: tuple[str, ...] = ("trainval", "test"), roadblocks: tuple[str, ...] | None = None,
                  labels: str | None = "oracle", show_progress: bool | None = None) -> AugmentRun:
@@ -55,7 +59,10 @@ def augment_flow(catalog_root: str, spec: EditorSpec, settings: AugmentSettings,
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(futures)} augmentation tasks failed; nothing committed. First "
                            f"failure: {failed[0].state.message}. Rerun: finished roadblocks come from the cache.")
-    shards = [f.result() for f in futures]
+    shards = results_whole(futures, lambda s: s.rows is not None and not staged_rows_whole(cat, s.rows),
+                           lambda i: augment_roadblock.with_options(refresh_cache=True).submit(
+                               catalog_root, spec, settings, *work[i], labels, partition_version,
+                               keys[work[i][0]][work[i][1]]))
     # a task answered from Prefect's cache did no work this run: its edits count as cached
     counts = [StageCounts(cached=s.counts.edited + s.counts.cached) if f.state.name == "Cached" else s.counts
               for f, s in zip(futures, shards)]

@@ -8,6 +8,7 @@ from prefect import flow
 from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.jobs.commit import RunCommit
 from clap.methods.registry import ALL_METHODS
@@ -15,6 +16,8 @@ from clap.methods.settings import ClapSettings
 from clap.partition.frames import EvalProtocol
 from clap.planner.artifacts import PlannerRef
 from clap.progress import progress
+from flows.catalog_lease import holds_catalog
+from flows.recover import results_whole
 from tasks.clap import build_partition, build_validation_split, commit, plan_run, train_and_evaluate
 
 
@@ -32,6 +35,7 @@ class ClapRun:
 
 # Each job's compute runs in a worker process (tasks/workers.py); two threads keep both workers busy.
 @flow(name="clap", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
+@holds_catalog()
 def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofence: str,
               methods: tuple[str, ...] = ALL_METHODS, seeds: tuple[int, ...] = (0,),
               settings: ClapSettings = ClapSettings(), protocol: EvalProtocol = "test",
@@ -65,7 +69,11 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
         raise RuntimeError(f"{len(failed)} of {len(futures)} prompt jobs failed ({names}); nothing committed. "
                            f"First failure: {failed[0][1].state.message}. After a transient error, rerun the same "
                            "command: finished jobs come from the cache.")
-    results = [f.result() for f in futures]
+    cat = Catalog(catalog_root)
+    results = results_whole(futures, lambda r: r.prompts is not None and not cat.has_file(r.prompts),
+                            lambda i: train_and_evaluate.with_options(refresh_cache=True).submit(
+                                catalog_root, planner, plan.jobs[i], settings, partition_version, validation_version,
+                                plan.roadblocks, plan.notice, plan.job_inputs(plan.jobs[i], settings)))
     states = {f"{j.method}-{j.scope}-seed{j.seed}": f.state.name for j, f in zip(plan.jobs, futures)}
     return ClapRun(partition_version, validation_version,
                    commit(catalog_root, results, planner, partition_version), states)

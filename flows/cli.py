@@ -781,6 +781,10 @@ from flows.cli_promote import register as _register_promote  # noqa: E402
 _register_promote(prompts_app, out, cli_errors, CatalogOpt, _planner, _quiet_prefect)
 
 
+from flows.cli_doctor import register as _register_doctor  # noqa: E402
+
+_register_doctor(app, out, cli_errors, CatalogOpt)
+
 from flows.cli_refresh import register as _register_refresh  # noqa: E402
 
 _register_refresh(app, out, cli_errors, _quiet_prefect)

@@ -8,9 +8,12 @@ from prefect import flow, unmapped
 from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from clap.catalog import Catalog
 from clap.navsim.commit import IngestCommit
 from clap.navsim.settings import IngestSettings
 from clap.progress import progress
+from flows.catalog_lease import holds_catalog
+from flows.recover import results_whole
 from tasks.ingest import commit, find_logs, ingest_log
 
 
@@ -26,6 +29,7 @@ class IngestRun:
 
 # Unpickling is GIL-bound: more threads than cores only adds contention.
 @flow(name="ingest", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
+@holds_catalog()
 def ingest_flow(navsim_root: str, settings: IngestSettings, catalog_root: str = "./data",
                 show_progress: bool | None = None) -> IngestRun:
     logs = find_logs(navsim_root, settings.split)
@@ -42,5 +46,8 @@ def ingest_flow(navsim_root: str, settings: IngestSettings, catalog_root: str = 
             f"{len(failed)} of {len(logs)} log tasks failed ({', '.join(failed[:5])}); nothing committed. "
             "Rerun the same command: finished logs come from the cache."
         )
-    staged = [f.result() for f in futures]
+    catalog = Catalog(catalog_root)
+    staged = results_whole(futures, lambda s: not all(catalog.has_file(ref) for _, ref in s.shards),
+                           lambda i: ingest_log.with_options(refresh_cache=True).submit(logs[i], settings,
+                                                                                        catalog_root))
     return IngestRun(commit=commit(staged, settings, catalog_root, navsim_root), log_states=states)

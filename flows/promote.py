@@ -10,6 +10,7 @@ from clap.partition.frames import EvalProtocol
 from clap.planner.artifacts import PlannerRef
 from clap.promote.registry import Decision
 from clap.promote.rule import PromotionRule
+from flows.catalog_lease import holds_catalog
 from tasks.promote import decide_promotions, decide_rollback, record_decisions
 
 
@@ -20,6 +21,7 @@ class PromotionRun:
 
 
 @flow(name="promote", validate_parameters=False)
+@holds_catalog()
 def promote_flow(catalog_root: str, planner: PlannerRef, method: str, seed: int = 0, protocol: EvalProtocol = "test",
                  source: str = "oracle", rule: PromotionRule = PromotionRule(),
                  roadblocks: tuple[str, ...] | None = None, dry_run: bool = False) -> PromotionRun:
@@ -28,6 +30,7 @@ def promote_flow(catalog_root: str, planner: PlannerRef, method: str, seed: int 
 
 
 @flow(name="rollback", validate_parameters=False)
+@holds_catalog()
 def rollback_flow(catalog_root: str, backbone_hash: str, roadblock_id: str) -> PromotionRun:
     plan = decide_rollback(catalog_root, backbone_hash, roadblock_id)
     return PromotionRun(plan.decisions, record_decisions(catalog_root, plan))

@@ -14,12 +14,14 @@ from dataclasses import dataclass
 
 from prefect import flow
 from prefect.runtime import deployment as run_deployment
+from prefect.runtime import flow_run as run_flow
 
 from clap.augment.factory import EditorSpec
 from clap.augment.settings import AugmentSettings
 from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.labeling.factory import LabelerSpec
+from clap.lease import hold
 from clap.methods.settings import settings_from_dict
 from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
@@ -90,6 +92,12 @@ def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
     deployment = run_deployment.id  # set when a schedule or the API started this run, not `clap refresh`
     if deployment:
         refuse_trusted_pickle(cfg, f"a run of deployment {deployment}")
+    # one refresh per catalog at a time: a second one refuses here, before it reads or writes anything
+    with hold(Catalog(cfg.catalog), f"refresh run {run_flow.id} ({run_flow.name})"):
+        return _run_stages(cfg, show_progress)
+
+
+def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
     catalog, stages, runner, done = cfg.catalog, cfg.stages, cfg.runner, []
 
     def finish(summary: StageSummary) -> None:

@@ -209,7 +209,8 @@ def commit_labels(catalog_root: str, spec: LabelerSpec, result: ChunkResult | No
     versions = commit_outcomes(cat, routes, outcomes, [by_id[i] for i in triaged], spec.kind, plan.model,
                                plan.prompt_hash, _code(), keys=plan.plan.keys, triage=plan.triage,
                                restored=[(by_id[r], outcome, n) for r, outcome, n in restored],
-                               commit_key=commit_key, budget_key=budget_key)
+                               commit_key=commit_key, budget_key=budget_key,
+                               staged=(result.staged.path,) if commit_key else ())
     journaled = [o.answer_id for o in outcomes if o.answer_id]
     if journaled:  # committed: the journal's copies are no longer needed
         AnswerJournal(cat, spec.kind).discard(journaled)

@@ -321,3 +321,19 @@ def test_a_table_written_under_another_declaration_is_refused_with_a_reason(tmp_
     with pytest.raises(CatalogError, match="lacks trained_at"):
         cat.write_table("planners", pa.table({**row, "trained_at": ["2026-12-17"]}), Lineage("new", "new", "new", {}),
                         mode="append")
+
+
+def test_safetensors_bytes_do_not_depend_on_the_process(tmp_path):
+    """The same tensors and metadata give the same file bytes (so the same content address) in every process: the
+    library writes its metadata in hash-map order, which changes between processes."""
+    import subprocess
+    import sys
+
+    script = ("import sys, torch; from safetensors.torch import save; from clap.hashing import canonical_safetensors; "
+              "sys.stdout.buffer.write(canonical_safetensors(save({'w': torch.arange(4.0), 'b': torch.ones(2)}, "
+              "metadata={k: k * 3 for k in 'abcdefgh'})))")
+    outs = {subprocess.run([sys.executable, "-c", script], capture_output=True, check=True).stdout for _ in range(3)}
+    assert len(outs) == 1
+    from safetensors.torch import load
+
+    assert load(outs.pop())["w"].tolist() == [0.0, 1.0, 2.0, 3.0]

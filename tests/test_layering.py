@@ -31,9 +31,12 @@ def _imports(tree: ast.AST) -> list[tuple[int, str]]:
 # above or a sibling of its own layer (clap.train and clap.evaluate know nothing of each other; clap.jobs, which
 # trains and then evaluates, sits above both)
 LAYERS = (
-    ("clap", "clap.errors", "clap.hashing", "clap.version", "clap.progress", "clap.gcpause", "clap.metrics"),
-    ("clap.catalog_spec",),
+    ("clap", "clap.errors", "clap.hashing", "clap.version", "clap.progress", "clap.gcpause", "clap.metrics",
+     "clap.faults"),
+    ("clap.paths", "clap.catalog_spec"),
     ("clap.catalog",),
+    ("clap.lease",),  # one writer of a catalog at a time
+
     ("clap.navsim",),
     ("clap.labeling",),  # route labeling knows nothing of planners, prompts or training
     ("clap.sim",),
@@ -44,7 +47,9 @@ LAYERS = (
     ("clap.train", "clap.evaluate"),
     ("clap.jobs",),
     ("clap.promote",),  # scores trained pairs on held-out frames and records which one each roadblock uses
-    ("clap.refresh",),  # the refresh's config and stage records: it names every stage, so it sits above them all
+    # the refresh's config and stage records: it names every stage, so it sits above them all; the doctor checks
+    # what every stage wrote
+    ("clap.refresh", "clap.doctor"),
 )
 DATA_PACKAGES = ("data_catalog", "prompts")  # declarations and prompt text any layer may read
 

@@ -91,7 +91,15 @@ def _plain(value):
 
 
 def _files_present(base: Path, row) -> bool:
-    return all(isinstance(getattr(row, c), str) and (base / getattr(row, c)).exists() for c in EDITED_CAMERAS)
+    """Every edited camera of ``row`` is on disk with the bytes the row recorded (a file a crash or a full disk
+    left short is edited again, not trusted)."""
+    for c in EDITED_CAMERAS:
+        path, digest = getattr(row, c), getattr(row, f"{c}_sha256")
+        if not isinstance(path, str) or not isinstance(digest, str) or not (base / path).is_file():
+            return False
+        if bytes_digest((base / path).read_bytes()) != digest:
+            return False
+    return True
 
 
 def local_edit_base(catalog_root: str | Path) -> Path:
@@ -161,15 +169,19 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
             for c in EDITED_CAMERAS:
                 under_root(base / folder, rel[c].removeprefix(f"{folder}/"), f"frame {src.token} of log "
                            f"{src.log_name}, {c} edit")
+            written = {}
             for c, img in zip(EDITED_CAMERAS, edited):
-                atomic_write_bytes(base / rel[c], _encode(img, settings.jpeg_quality), point="augment:edit")
+                jpeg = _encode(img, settings.jpeg_quality)
+                atomic_write_bytes(base / rel[c], jpeg, point="augment:edit",
+                                   what=f"the {condition} edit of {c} of frame {src.token}")
+                written[f"{c}_sha256"] = bytes_digest(jpeg)
             shift, recall, reason = _worst(scores)
             rows.append({
                 **inherited, "condition": condition, "preset_json": preset.to_json(), "attempt": attempt,
                 "editor": editor.name, "model": editor.model, "editor_fingerprint": editor.fingerprint(),
                 "prompt_hash": prompt_hash, "seed": settings.seed, "edit_key": key,
                 "status": "kept" if kept else "rejected", "corner_shift_px": shift, "min_tile_edge_recall": recall,
-                "gate_reason": "" if kept else reason, "edit_root": root, **rel,
+                "gate_reason": "" if kept else reason, "edit_root": root, **rel, **written,
                 **{f"source_{c}": getattr(src, c) for c in EDITED_CAMERAS}, "edit_seconds": seconds,
             })
             counts += StageCounts(edited=1, rejected=int(not kept), retried=int(attempt > 0), edit_seconds=seconds,

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import io
 from collections.abc import Sequence
+from pathlib import Path
 
 import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from clap.catalog import Catalog, FileRef, Lineage
+from clap.augment.settings import EDITED_CAMERAS
+from clap.catalog import AUGMENTED_ROOT, Catalog, FileRef, Lineage
 from clap.hashing import stable_hash
 
 TABLE = "augmented_frames"
@@ -38,6 +40,16 @@ def stage_rows(catalog: Catalog, rows: list[dict]) -> FileRef:
     sink = io.BytesIO()
     pq.write_table(table, sink)
     return catalog.put_file("augment_shards", sink.getvalue(), "parquet")
+
+
+def staged_rows_whole(catalog: Catalog, ref: FileRef) -> bool:
+    """The staged shard and every edited image its rows name are there (a repair may have removed the files of a
+    run that died before its commit, which the task cache still names)."""
+    if not catalog.has_file(ref):
+        return False
+    rows = read_staged(catalog, ref)
+    base = Path(catalog.root) / AUGMENTED_ROOT
+    return all((base / p).is_file() for c in EDITED_CAMERAS for p in rows[c] if isinstance(p, str))
 
 
 def read_staged(catalog: Catalog, ref: FileRef) -> pd.DataFrame:
@@ -69,5 +81,5 @@ def commit_rows(catalog: Catalog, shards: Sequence[FileRef], code: str, inputs: 
     merged = merged.sort_values(["editor", "split", "condition", "log_name", "timestamp_us"]).reset_index(drop=True)
     table = pa.Table.from_pandas(merged, schema=_schema(catalog), preserve_index=False)
     lineage = Lineage(producer="tasks.augment.commit_augmented", code_version=code, config_hash=key, inputs=inputs,
-                      content_key=key, partition={})
+                      content_key=key, partition={}, staged=tuple(ref.path for ref in shards))
     return catalog.write_table(TABLE, table, lineage), True

@@ -112,7 +112,7 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
                     triaged: Sequence[RouteInput], labeler: str, model: str, prompt_hash: str, code: str,
                     keys: dict[str, str] | None = None, triage: TriageMark | None = None,
                     restored: Sequence[tuple[RouteInput, str, int]] = (), commit_key: str = "",
-                    budget_key: str | None = None) -> dict[str, int]:
+                    budget_key: str | None = None, staged: tuple[str, ...] = ()) -> dict[str, int]:
     """Append one chunk's rows; ``label_requests`` last, so a crash before it leaves the chunk's routes unmarked.
 
     ``restored``: (route, outcome, n_segments) of routes whose unchanged request was answered before a newer one
@@ -120,7 +120,7 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
     digest) makes each table's append idempotent: a retried commit skips the tables it already wrote. An outcome
     with an ``answer_id`` (a journaled answer) is written to a table only if no commit of that table lists its id,
     so an answer is committed once whichever commit, complete or killed half-way, wrote it first.
-    ``budget_key``: the budget its usage rows are charged to.
+    ``budget_key``: the budget its usage rows are charged to. ``staged``: the shard's path, for the lineage.
     """
     by_id = {r.route_id: r for r in routes}
     at = _now()
@@ -178,7 +178,7 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
             continue  # every answer was written by an earlier commit that a kill stopped before the journal's discard
         answers = sorted({aid for aid, _ in tagged if aid})
         lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=prompt_hash,
-                          prompt_hashes={"labeling": prompt_hash}, content_key=key,
+                          prompt_hashes={"labeling": prompt_hash}, content_key=key, staged=staged,
                           extra={"labeler": labeler, "model": model, **({"answers": answers} if answers else {})})
         versions[table] = catalog.write_table(table, pa.Table.from_pylist([row for _, row in tagged]), lineage,
                                               mode="append")

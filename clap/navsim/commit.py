@@ -143,6 +143,7 @@ def commit_ingest(
             inputs=inputs,
             content_key=content_key,
             partition=partition,
+            staged=tuple(d.path for s in staged for _, d in s.shards),
             # each log's own key: what a roadblock's content key is made of (clap/partition/inputs.py), so a new
             # log changes the keys of the roadblocks it drives through and no other
             extra={"navsim_root": navsim_root, "strategy": settings.strategy, **counts,

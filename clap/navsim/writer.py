@@ -18,6 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from clap.errors import disk_full, is_disk_full
 from clap.faults import commit_point
 from clap.navsim import CAMERAS
 
@@ -142,13 +143,18 @@ def make_frame(
     }
 
 
-def atomic_write_bytes(path: Path, data: bytes, point: str | None = None) -> None:
+def atomic_write_bytes(path: Path, data: bytes, point: str | None = None, what: str = "a file") -> None:
     """Write ``data`` under a temporary name, then rename it to ``path``; ``point`` names the write as a commit point
-    (clap.faults) just before and just after the rename."""
+    (clap.faults) just before and just after the rename; ``what`` says what it is when the disk is full."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
-        tmp.write_bytes(data)
+        try:
+            tmp.write_bytes(data)
+        except OSError as exc:
+            if is_disk_full(exc):
+                raise disk_full(path, what) from exc
+            raise
         if point:
             commit_point(f"{point}:written")
         os.replace(tmp, path)

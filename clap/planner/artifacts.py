@@ -20,6 +20,7 @@ from safetensors.torch import save as st_save
 
 from clap.catalog import Catalog, FileRef, Lineage
 from clap.errors import ClapError
+from clap.hashing import canonical_safetensors
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,8 +44,8 @@ def save_planner(catalog: Catalog, kind: str, state: dict[str, torch.Tensor], co
                  lineage: Lineage, model_dir: str | None = None, name: str | None = None) -> PlannerRef:
     """Store ``state`` (the weights the catalog keeps for this kind) and append the row that rebuilds it."""
     config_json = json.dumps(config, sort_keys=True)
-    data = st_save({k: v.detach().contiguous() for k, v in state.items()}, metadata={"config": config_json,
-                                                                                      "kind": kind})
+    data = canonical_safetensors(st_save({k: v.detach().contiguous() for k, v in state.items()},
+                                         metadata={"config": config_json, "kind": kind}))
     ref = catalog.put_file("planner_weights", data, "safetensors")
     out = PlannerRef(backbone_hash, ref.path, ref.digest, config_json, kind, model_dir)
     row = {

@@ -17,7 +17,7 @@ import pandas as pd
 import pyarrow.dataset as pads
 import torch
 
-from clap.catalog import Catalog
+from clap.catalog import AUGMENTED_ROOT, Catalog  # noqa: F401  (AUGMENTED_ROOT: read from here too)
 from clap.errors import ClapError
 from clap.gcpause import gc_paused
 from clap.progress import progress
@@ -76,7 +76,6 @@ class NoImagesError(ClapError):
 
 ViewSource = Literal["original", "world", "edited"]
 CAMERA_COLUMNS = ("cam_f0", *SIDE_CAMERAS)  # the cameras the planner reads
-AUGMENTED_ROOT = "augmented"  # edited images mirror sensor_blobs/<split>/... under <catalog>/augmented/<split>/...
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,6 +18,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from clap.catalog import Catalog, FileRef
+from clap.hashing import canonical_safetensors
 from clap.prompting.adapter import LowRankAdapter
 from clap.prompting.gate import Gate
 from clap.prompting.mixture import PromptMixture
@@ -77,7 +78,8 @@ def prompt_bytes(pset: PromptSet) -> bytes:
         tensors.update(pset.adapter.tensors())
         metadata["adapter_scale"] = repr(pset.adapter.scale)
     # the file is the same whatever device trained the prompts
-    return st_save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
+    return canonical_safetensors(st_save({k: v.detach().cpu().contiguous() for k, v in tensors.items()},
+                                         metadata=metadata))
 
 
 def store_prompts(catalog: Catalog, pset: PromptSet) -> FileRef:
