@@ -355,7 +355,6 @@ def _refresh_config(world, path: Path, changes: dict) -> Path:
 
 def test_a_refresh_that_spent_its_labeling_budget_and_failed_sends_nothing_when_rerun(world, tmp_path, monkeypatch):
     from clap.labeling.fake_api import status
-    from flows.label import BUDGET_TAG
 
     def outage_first(body):  # the first request meets an outage, the others are answered
         return status(529) if len(api.message_requests) == 1 else {"segments": []}
@@ -383,6 +382,8 @@ def test_a_refresh_that_spent_its_labeling_budget_and_failed_sends_nothing_when_
     paid = usage[usage.budget_key == f"refresh:{run_id}"]
     assert len(paid) == 2 and paid.dollars.sum() >= 0.05
     from prefect.client.orchestration import get_client
+
+    from flows.label import BUDGET_TAG
 
     rerun_id = re.search(r"^run ([0-9a-f-]{36})$", rerun.output, re.M).group(1)
     with get_client(sync_client=True) as client:
