@@ -16,6 +16,7 @@ can write them, as anyone who could write a Prefect home could write the ones th
 from __future__ import annotations
 
 import asyncio
+import functools
 import re
 import uuid
 
@@ -90,6 +91,8 @@ class CatalogResults(WritableFileSystem):
         return await asyncio.to_thread(self.write_path, path, content)
 
 
+@functools.lru_cache(maxsize=64)
 def catalog_results(catalog_root: str) -> CatalogResults:
-    """The result storage of the catalog at ``catalog_root``."""
+    """The result storage of the catalog at ``catalog_root`` (kept per root: a Catalog reads its spec when made,
+    and every cached task run asks once)."""
     return CatalogResults(basepath=f"{Catalog(catalog_root).root}/{RESULTS_DIR}")
