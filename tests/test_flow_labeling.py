@@ -453,6 +453,9 @@ def test_a_batch_run_killed_right_after_create_is_adopted_by_the_rerun_and_paid_
     batches = cat.read_table("label_batches").to_pandas()
     [batch_id] = api.batches
     assert sorted(batches.state[batches.batch_id == batch_id]) == ["collected", "submitted"]  # adopted
+    [adopted] = batches[(batches.batch_id == batch_id) & (batches.state == "submitted")].itertuples()
+    [intent] = batches[(batches.intent_id == adopted.intent_id) & (batches.state == "intent")].itertuples()
+    assert list(adopted.route_ids) == list(intent.route_ids)  # as its own run would have recorded it
 
 
 def test_a_sync_run_killed_after_an_answer_resends_nothing_it_was_answered(world, oracle_api, tmp_path, monkeypatch):

@@ -44,9 +44,10 @@ class CatalogBatchStore:
 
     def __init__(self, catalog: Catalog, route_ids: Sequence[str] = (), budget_key: str | None = None) -> None:
         self.catalog = catalog
-        self.route_ids = list(route_ids)
+        self.route_ids = sorted(route_ids)  # a set: the same order whichever run records it
         self.budget_key = budget_key
         self.read: list[tuple[str, str]] = []  # (run key, batch id) read in this run, not yet marked collected
+        self._intent_routes: dict[str, list[str]] = {}  # intent id -> the routes its run recorded with it
 
     def _write(self, rows: list[dict]) -> None:
         at = _now()
@@ -73,7 +74,10 @@ class CatalogBatchStore:
         df = self._rows()
         if df is None:
             return []
-        return _open_intents(df[df.run_key == run_key])
+        df = df[df.run_key == run_key]
+        self._intent_routes.update({i: list(r) for i, r in zip(df.intent_id, df.route_ids)
+                                    if isinstance(i, str) and r is not None})
+        return _open_intents(df)
 
     def known_batches(self) -> set[str]:
         df = self._rows()
@@ -102,8 +106,10 @@ class CatalogBatchStore:
                       "route_ids": self.route_ids, "recorded_at": intent.at.isoformat(timespec="microseconds")}])
 
     def submitted(self, run_key: str, batch_id: str, custom_ids: Sequence[str], intent_id: str | None = None) -> None:
+        # an adopted batch keeps the routes its own run recorded, not those of the run that found it
+        routes = self._intent_routes.get(intent_id, self.route_ids) if intent_id is not None else self.route_ids
         self._write([{"run_key": run_key, "batch_id": batch_id, "state": "submitted", "intent_id": intent_id,
-                      "n_requests": len(custom_ids), "route_ids": self.route_ids}])
+                      "n_requests": len(custom_ids), "route_ids": routes}])
 
     def void(self, run_key: str, intent_id: str) -> None:
         self._write([{"run_key": run_key, "state": "void", "intent_id": intent_id}])
