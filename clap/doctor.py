@@ -41,6 +41,7 @@ from clap.promote.registry import read_rows, stacks
 
 ProblemKind = Literal["schema", "missing", "corrupt", "registry", "undeclared", "orphan"]
 _HASH_CHUNK = 1 << 20
+RESULTS_DIR = "_results"  # <root>/_results: the cached tasks' results (tasks/results.py)
 _LOG_TEMP = re.compile(r"\.tmp$|^_delta_log/_commit_")  # a log entry delta-rs was writing when its process died
 
 
@@ -117,6 +118,10 @@ def _find_file_orphans(fs: pafs.FileSystem, root: str, scan: _Scan, pending: set
         if rel not in scan.referenced:
             scan.problems.append(Problem("orphan", rel, _orphan_reason(rel, "no row of any augmented_frames "
                                                                             "version names it")))
+    # the task results' folder is a cache no commit names; only a result a killed writer never moved is garbage
+    for rel in _files_under(fs, root, RESULTS_DIR):
+        if rel.endswith(".tmp"):
+            scan.problems.append(Problem("orphan", rel, _orphan_reason(rel, "")))
 
 
 def repair(catalog: Catalog, report: Report) -> list[str]:

@@ -23,6 +23,7 @@ from clap.errors import ClapError
 from clap.labeling.factory import LabelerSpec
 from clap.labeling.journal import Recovered
 from clap.progress import progress
+from flows.catalog_lease import holds_catalog
 from tasks.labeling import (ChunkResult, LabelingPlan, budget_spent, commit_labels, label_batch, label_chunk,
                             mark_batches_collected, pending_batch_runs, plan_labeling, recover_answers)
 
@@ -80,6 +81,7 @@ def _left(budget_usd: float | None, spent: float) -> float | None:
 
 
 @flow(name="label", validate_parameters=False)
+@holds_catalog()
 def label_flow(catalog_root: str, spec: LabelerSpec, backbone_hash: str,
                splits: tuple[str, ...] = ("trainval", "test"), map_file: str | None = None,
                budget_usd: float | None = None, chunk_routes: int = CHUNK_ROUTES,

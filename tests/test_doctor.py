@@ -207,3 +207,14 @@ def test_journaled_answers_are_pending_never_orphans(tmp_path):
     report = check(cat)
     assert report.problems == () and report.pending == 1
     assert repair(cat, report) == [] and answer.exists()
+
+
+def test_a_task_result_never_moved_into_place_is_an_orphan_and_finished_results_are_not(tmp_path):
+    cat = Catalog(tmp_path / "cat")
+    results = Path(cat.root) / "_results"
+    results.mkdir(parents=True)
+    (results / "ingest-log-abc").write_bytes(b"a cached result")
+    (results / ".ingest-log-def.0123.tmp").write_bytes(b"half a res")
+    (problem,) = check(cat).problems
+    assert problem.kind == "orphan" and problem.path == "_results/.ingest-log-def.0123.tmp"
+    assert "temporary file" in problem.reason
