@@ -187,13 +187,19 @@ class _LogLease:
                                          extra={"lease": e}), mode="append")
 
     def acquire(self):
-        live = replay(self._events())
-        breaks = None
-        if live is not None and live.expires_at >= _now():
-            if not live.holder.gone():
-                raise _refusal(self.catalog.root, live.holder, self.me)
-            breaks = live.lease_id
-        self._append("acquire", breaks)
+        for attempt in range(3):
+            live = replay(self._events())
+            breaks = None
+            if live is not None and live.expires_at >= _now():
+                if not live.holder.gone():
+                    raise _refusal(self.catalog.root, live.holder, self.me)
+                breaks = live.lease_id
+            try:
+                self._append("acquire", breaks)
+                break
+            except Exception:  # two first commits of the table at once: one made it; read it and decide again
+                if attempt == 2:
+                    raise
         live = replay(self._events())  # the commit order decides between two that wrote at once
         if live is None or live.lease_id != self.lease_id:
             raise _refusal(self.catalog.root, live.holder if live else None, self.me)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -199,3 +200,48 @@ def test_two_replacements_of_one_partition_in_lockstep_one_lands_the_other_is_re
     rows = cat.read_table("events").to_pandas()
     assert len(rows) == 3 and set(rows.writer) == {newest.lineage.config_hash}
     assert set(rows.i) == {newest.lineage.extra["i"]} == {n - 1}
+
+
+def _leaser(root: str, name: str, barrier, env: dict, report: str) -> None:
+    """One refresh taking the catalog's lease on S3: the two meet at ``barrier`` once each has streamed its acquire,
+    before either commits, so both append an acquire at the same moment. It writes 'held' or the refusal."""
+    os.environ.update(env)
+    import clap.catalog
+    from clap.lease import CatalogHeld, hold
+
+    waited = []
+
+    def meet(point: str) -> None:  # the first acquire only: a retry after a lost first commit goes on alone
+        if point == "table:catalog_lease:streamed" and not waited:
+            waited.append(point)
+            barrier.wait(60)
+
+    clap.catalog.commit_point = meet
+    try:
+        with hold(Catalog(root), f"refresh run {name}"):
+            Path(report).write_text("held")
+            clap.catalog.commit_point = lambda point: None  # the other's release is not waited for
+            time.sleep(3)  # long enough that the loser, replaying, sees this lease live
+    except CatalogHeld as exc:
+        Path(report).write_text(str(exc))
+
+
+def test_two_refreshes_taking_an_s3_catalogs_lease_at_once_one_holds_it_and_the_other_refuses(s3, tmp_path):
+    """The object-store lease (a log of events in catalog_lease, ordered by Delta's conditional-put commits): two
+    acquires appended in lockstep both land, and the replay gives the lease to the earlier commit."""
+    root = "s3://clap/lease-race"
+    ctx = multiprocessing.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    reports = [tmp_path / f"{w}.txt" for w in ("a", "b")]
+    procs = [ctx.Process(target=_leaser, args=(root, w, barrier, s3, str(r))) for w, r in zip(("a", "b"), reports)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(180)
+    assert [p.exitcode for p in procs] == [0, 0]
+    said = sorted(r.read_text() for r in reports)  # "held" sorts first
+    assert said[0] == "held", said
+    assert "is held by refresh run" in said[1] and "refuses to start beside it" in said[1], said
+    history = Catalog(root).history("catalog_lease")
+    events = [r.lineage.extra["lease"]["event"] for r in sorted(history, key=lambda r: r.version)]
+    assert events.count("acquire") == 2 and events[-1] == "release"
