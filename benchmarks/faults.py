@@ -1,6 +1,7 @@
 """A refresh killed with SIGKILL at each commit point, then run again: nothing lost, nothing twice, nothing paid twice.
 
     python -m benchmarks.faults --world DIR --out DIR [--points all|quick|NAME@K,...] [--mode batch|sync]
+        [--last] [--until STAGE]
 
 1. An uninterrupted refresh of the world (labeling by Claude through the real SDK against the fake Messages API on
    loopback, served from this process so it outlives every kill) records each commit point it passes
@@ -37,7 +38,7 @@ import yaml
 
 # the quick subset the test suite runs: a Delta commit killed mid-write, and the batch labeler killed right after
 # its create returned (chosen by kind before any result; the whole set runs from the command above)
-QUICK = ("table:frames:streamed@1", "label:batch:created@1")
+QUICK = ("table:quarantine:streamed@1", "label:batch:created@1")
 # columns that say when or how long, or name a run: they differ between any two runs
 VOLATILE_SUFFIXES = ("_seconds", "_at")
 VOLATILE = {"batch_id", "intent_id", "budget_key", "recorded_at", "decided_at", "trained_at"}
@@ -130,8 +131,8 @@ class _Router:
 
 
 class Harness:
-    def __init__(self, world: Path, out: Path, mode: str = "batch") -> None:
-        self.world, self.out, self.mode = world.resolve(), out.resolve(), mode
+    def __init__(self, world: Path, out: Path, mode: str = "batch", until: str = "report") -> None:
+        self.world, self.out, self.mode, self.until = world.resolve(), out.resolve(), mode, until
         self.out.mkdir(parents=True, exist_ok=True)
         self.env = {**os.environ, "PREFECT_HOME": str(self.out / "prefect"), "CLAP_PREFECT_SERVER": "reuse",
                     "PREFECT_LOGGING_LEVEL": "WARNING", "ANTHROPIC_API_KEY": "fake-key"}
@@ -182,6 +183,7 @@ class Harness:
                                   settings={"mode": self.mode, "batch_poll_s": 0.2, "max_retries": 0,
                                             "requests_per_minute": 6000.0})
         values["augment"]["conditions"] = ["rain"]
+        values["until"] = self.until
         path.write_text(yaml.safe_dump(values))
         return path
 
@@ -320,8 +322,8 @@ def choose(points: list[str], which: str, last: bool = False) -> list[Point]:
 
 
 def run(world: Path, out: Path, which: str = "all", mode: str = "batch", last: bool = False,
-        progress=print) -> dict:
-    with Harness(world, out, mode) as harness:
+        until: str = "report", progress=print) -> dict:
+    with Harness(world, out, mode, until) as harness:
         points = harness.reference()
         chosen = choose(points, which, last)
         progress(f"reference refresh: {harness.reference_seconds:.0f} s, {len(points)} commit point arrivals of "
@@ -337,7 +339,7 @@ def run(world: Path, out: Path, which: str = "all", mode: str = "batch", last: b
                      + ("" if trial.survived else f": {trial.error or trial.doctor_after_kill or trial.doctor_final or trial.differences}"))
             if trial.survived:  # a failed trial's catalog stays for a look
                 shutil.rmtree(out / f"trial-{i:03d}", ignore_errors=True)
-    doc = {"world": str(world), "mode": mode, "which": which, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    doc = {"world": str(world), "mode": mode, "which": which, "until": until, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "reference_seconds": round(harness.reference_seconds, 1), "arrivals": len(points),
            "kinds": sorted(set(points)), "reference_requests": len(harness.reference_requests),
@@ -354,8 +356,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", default="all", help="all, quick, or NAME@K,... (NAME alone: its first arrival)")
     parser.add_argument("--mode", default="batch", choices=("batch", "sync"), help="the labeler's API mode")
     parser.add_argument("--last", action="store_true", help="with --points all: also each point's last arrival")
+    parser.add_argument("--until", default="report", help="the last stage of the refresh (report: every stage)")
     args = parser.parse_args(argv)
-    doc = run(args.world, args.out, args.points, args.mode, args.last)
+    doc = run(args.world, args.out, args.points, args.mode, args.last, args.until)
     print(f"{doc['survived']} of {doc['kill_points']} kill points survived; {doc['double_sent']} requests sent "
           f"twice; wrote {args.out / 'faults.json'}")
     raise SystemExit(0 if doc["survived"] == doc["kill_points"] else 1)

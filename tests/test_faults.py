@@ -43,7 +43,8 @@ def test_a_refresh_killed_at_commit_points_completes_on_rerun_equal_to_an_uninte
     from benchmarks.faults import QUICK, run
 
     lines = []
-    doc = run(tiny_world, tmp_path / "faults", "quick", "batch", progress=lines.append)
+    # the quick subset's points are in ingestion and labeling: the refresh runs up to the partition that reads them
+    doc = run(tiny_world, tmp_path / "faults", "quick", "batch", until="partition", progress=lines.append)
     print("\n".join(lines))
     assert doc["kill_points"] == len(QUICK)
     failed = [t for t in doc["trials"] if not (t["killed"] and t["rerun_ok"] and not t["differences"]
@@ -51,8 +52,8 @@ def test_a_refresh_killed_at_commit_points_completes_on_rerun_equal_to_an_uninte
                                                and t["double_sent"] == 0 and not t["error"])]
     assert not failed, failed
     assert doc["survived"] == doc["kill_points"] and doc["double_sent"] == 0
-    # the kill left something behind to find at least once (an uncommitted write), and the repair took it
-    assert any(t["orphans_after_kill"] for t in doc["trials"])
+    # the kill in ingestion left staged shards no commit names: doctor saw orphans there, not damage
+    assert any(t["orphans_after_kill"] for t in doc["trials"]), doc["trials"]
 
 
 # ------------------------------------------------------------------------------------ two at once
@@ -69,11 +70,13 @@ def api_env(prefect_harness):
 @pytest.mark.parametrize("second", ["same config", "another config"])
 def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it(tiny_world, tmp_path, api_env,
                                                                                  second):
+    # the lease is taken before the first stage: ingestion alone shows who runs and who refuses
     base = {"labeling": {"labeler": "kinematic"}, "augment": {"editor": "none"},
-            "prompts": {"methods": ["frozen"]}, "until": "planner"}
+            "prompts": {"methods": ["frozen"]}, "until": "ingest"}
     first = write_config(tmp_path, tiny_world, base, name="a.yaml")
     other = (first if second == "same config" else
-             write_config(tmp_path, tiny_world, {**base, "planner": {"pretrain": {"epochs": 2}}}, name="b.yaml"))
+             write_config(tmp_path, tiny_world, {**base, "sources": {"splits": ["pretrain", "trainval"]}},
+                          name="b.yaml"))
     procs = {"a": _clap_process(first, api_env), "b": _clap_process(other, api_env)}
     outputs = {k: p.communicate(timeout=900)[0] for k, p in procs.items()}
     codes = {k: p.returncode for k, p in procs.items()}
@@ -118,7 +121,8 @@ def test_a_disk_that_fills_during_augmentation_fails_naming_the_path_and_the_rer
         assert full.exit_code == 1, full.output
         said = " ".join(full.output.split())
         assert "refresh stopped at stage augment" in said and "no space left on the device of" in said, said
-        assert str(edits) in said and "the rain edit of CAM_" in said, said
+        squeezed = "".join(full.output.split())  # the console wraps long paths mid-word
+        assert str(edits) in squeezed and "theraineditofCAM_F0offrame" in squeezed, said
         assert _versions(tmp_path / "catalog") == versions  # nothing committed
         assert check(Catalog(tmp_path / "catalog")).damage == ()
         subprocess.run(["mount", "-o", "remount,size=64m", str(edits)], check=True)  # space freed

@@ -74,10 +74,11 @@ class Case:
     """A log file's bytes and how they were made. Not a dataclass: hypothesis prints a dataclass field by field,
     and a failing case should print as this short line."""
 
-    __slots__ = ("data", "how")
+    __slots__ = ("data", "how", "damaged")
 
-    def __init__(self, data: bytes, how: str) -> None:
+    def __init__(self, data: bytes, how: str, damaged: bool = False) -> None:
         self.data, self.how = data, how
+        self.damaged = damaged  # bytes no pickler wrote (cut, flipped, random): only these can hold a memo bomb
 
     def __repr__(self) -> str:
         return f"Case({self.how}; {len(self.data)} bytes, blake2b {hashlib.blake2b(self.data, digest_size=6).hexdigest()})"
@@ -257,7 +258,7 @@ def mutated_logs(draw) -> Case:
     damaged = draw(byte_damage(data))
     top = "frame list" if payload is frames else f"top level {short(payload)}"
     return Case(damaged, f"edits {short(edits)}, {top}, protocol {protocol}"
-                + ("" if damaged == data else f", bytes damaged ({len(data)} -> {len(damaged)})"))
+                + ("" if damaged == data else f", bytes damaged ({len(data)} -> {len(damaged)})"), damaged != data)
 
 
 # Globals a log must never call; the arguments are harmless, in case one ran.
@@ -332,9 +333,10 @@ _IN_FRAME_KEYS = st.sampled_from(ARRAY_KEYS + ("token", "timestamp", "cams", "ro
 def hostile_pickles(draw) -> Case:
     kind = draw(_HOSTILE_KINDS)
     if kind == "bytes":
-        return Case(draw(st.binary(max_size=256)), "random bytes")
+        return Case(draw(st.binary(max_size=256)), "random bytes", damaged=True)
     if kind == "opcodes":  # a protocol header, then noise
-        return Case(bytes([0x80, draw(st.integers(0, 6))]) + draw(st.binary(max_size=128)), "header and noise")
+        return Case(bytes([0x80, draw(st.integers(0, 6))]) + draw(st.binary(max_size=128)), "header and noise",
+                    damaged=True)
     if kind == "raw_global":
         m, n = draw(_GLOBAL_MODULES), draw(_GLOBAL_NAMES)
         return Case(_raw_global(m, n, ("true",)), f"GLOBAL {m}.{n}('true')")
@@ -386,7 +388,7 @@ def memo_bomb(data: bytes) -> bool:
 
 def check_log(root: Path, case: Case) -> str:
     """Ingest the case's bytes as a log under ``root``; the outcome's name, or an AssertionError saying what broke."""
-    if memo_bomb(case.data):
+    if case.damaged and memo_bomb(case.data):
         return "memo bomb (left out)"
     path = root / "navsim_logs" / SPLIT / f"{LOG}.pkl"
     path.write_bytes(case.data)

@@ -244,6 +244,9 @@ def _crashing_pickles() -> dict[str, bytes]:
         # a string dtype whose state sets a negative item size, then a scalar of it
         "negative item size": _with_value("timestamp", _Call(multiarray.scalar, (
             _Call(np.dtype, ("S1", False, True), (3, "|", None, None, None, -5, 1, 0)), b"x" * 8))),
+        # a datetime dtype given a state without its unit: numpy crashes applying it
+        "datetime state": _with_value("timestamp", _Call(multiarray.scalar, (
+            _Call(np.dtype, ("M8", False, True), (3, "<", None, None, None, 0, 0, 0)), b"x" * 8))),
     }
 
 
@@ -256,7 +259,7 @@ def read_crashing_pickles(root: str) -> None:
 
 
 def test_numpy_pickles_that_crash_the_interpreter_are_refused(tmp_path):
-    # in a child process: before the unpickler checked numpy's constructors, each of these killed the interpreter
+    # in a child process: before the unpickler guarded numpy's constructors, each of these killed the interpreter
     # with SIGSEGV (numpy 2.4), which would take the test run with it
     code = f"from tests.test_reader import read_crashing_pickles; read_crashing_pickles({str(tmp_path)!r})"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
@@ -264,7 +267,8 @@ def test_numpy_pickles_that_crash_the_interpreter_are_refused(tmp_path):
     assert run.returncode == 0, f"the reader crashed (exit {run.returncode}): {run.stderr[-2000:]}"
     lines = dict(line.split(" | ", 1) for line in run.stdout.splitlines())
     assert "dropped_file" in lines["object array"] and "numpy dtype |O is not allowed" in lines["object array"]
-    assert "dropped_file" in lines["negative item size"] and "malformed state" in lines["negative item size"]
+    assert "dropped_file" in lines["negative item size"] and "|S1 given the state" in lines["negative item size"]
+    assert "dropped_file" in lines["datetime state"] and "numpy dtype <M8 is not allowed" in lines["datetime state"]
 
 
 def test_numpy_constructors_are_checked(tmp_path):
@@ -274,6 +278,9 @@ def test_numpy_constructors_are_checked(tmp_path):
         "not allowed": _with_value("ego2global_translation", _Call(numeric._frombuffer, (
             b"x" * 24, _Call(np.dtype, ("V8", False, True), (3, "|", None, ("a",), {"a": (np.dtype("f8"), 100)},
                                                              8, 1, 0)), (3,), "C"))),
+        # an array viewing another: a later state given to the viewed one frees the memory the view reads
+        "_frombuffer of a": _with_value("ego2global_translation", _Call(numeric._frombuffer, (
+            np.zeros(3), np.dtype("f8"), (3,), "C"))),
         # numpy.ndarray called directly: an uninitialised array, whatever memory held, as a pose
         "numpy.ndarray is not called": _with_value("ego2global_translation", _Call(np.ndarray, ((3,), "f8"))),
         # 800 MB asked for by a file of a few kB

@@ -173,7 +173,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
             for c, img in zip(EDITED_CAMERAS, edited):
                 jpeg = _encode(img, settings.jpeg_quality)
                 atomic_write_bytes(base / rel[c], jpeg, point="augment:edit",
-                                   what=f"the {condition} edit of {c} of frame {src.token}")
+                                   what=f"the {condition} edit of {c.upper()} of frame {src.token}")
                 written[f"{c}_sha256"] = bytes_digest(jpeg)
             shift, recall, reason = _worst(scores)
             rows.append({

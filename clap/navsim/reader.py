@@ -58,30 +58,30 @@ MAX_PATH_BYTES = 1024  # a sensor path, as the file system takes it: 255 bytes a
 MAX_NAME_BYTES = 255
 
 # A log pickle holds plain containers, numpy arrays and numpy scalars. Loading anything else would run code named by
-# the file, so the default loader refuses it. The numpy constructors it admits are checked too: numpy trusts its
-# own pickles, and a crafted one crashes the interpreter (an object array given fewer items than its shape, a string
-# dtype whose state sets a negative item size) or reads memory outside its buffer (a structured dtype whose field
-# lies past its item size). So only numeric, boolean, string and datetime dtypes pass, each checked again once the
-# file is read (a pickle can set a dtype's state after it was used), no array may ask for more bytes than the file
-# has, and numpy.ndarray itself is never called.
-_DTYPE_KINDS = frozenset("biufcSUMm")
+# the file, so the default loader refuses it. numpy's own constructors are guarded too, because numpy trusts its
+# pickles, and crafted ones crashed the interpreter (numpy 2.4, SIGSEGV): an object array given fewer items than its
+# shape; a string dtype whose state sets a negative item size; random dtype states; an array viewing another whose
+# state is then replaced (a use after free). Hence:
+# - only numeric, boolean and string dtypes (no object, structured or datetime ones);
+# - the file never holds a dtype object: ``numpy.dtype`` gives a ``_DtypeProxy``, whose state must be the one numpy
+#   writes for that dtype (any byte order), and the array and scalar constructors below take the dtype from it.
+#   numpy's own ``ndarray.__setstate__`` needs a real dtype, so a pickle cannot call it; arrays of protocols 0-4
+#   are ``_PickledArray``\ s, whose ``__setstate__`` takes the proxy's dtype;
+# - an array's buffer is bytes or a bytearray, never another array; no array asks for more bytes than the file has;
+#   ``numpy.ndarray`` itself is never called.
+_DTYPE_KINDS = frozenset("biufcSU")
+_BYTE_ORDERS = ("<", ">", "|", "=")
 _MULTIARRAY = ("numpy.core.multiarray", "numpy._core.multiarray")
 _NUMERIC = ("numpy.core.numeric", "numpy._core.numeric")
 
 
-def _dtype_problem(dtype: Any) -> str | None:
+def _dtype_problem(dtype: np.dtype) -> str | None:
     """Why a dtype from a log must not be used, or None."""
-    if not isinstance(dtype, np.dtype):
-        return f"{_show(dtype)} is not a numpy dtype"
     if dtype.kind not in _DTYPE_KINDS or dtype.fields is not None or dtype.subdtype is not None:
-        return (f"numpy dtype {_clip(dtype.str, 40)} is not allowed; expected numbers, booleans, strings or datetimes "
-                "(object and structured arrays cannot be checked)")
-    try:
-        canonical = np.dtype(dtype.str)
-    except Exception:
-        canonical = None
-    if canonical is None or canonical != dtype or canonical.itemsize != dtype.itemsize or dtype.itemsize <= 0:
-        return f"numpy dtype {_clip(dtype.str, 40)} has a malformed state (item size {dtype.itemsize})"
+        return (f"numpy dtype {_clip(dtype.str, 40)} is not allowed; expected numbers, booleans or strings (object, "
+                "structured and datetime arrays cannot be checked)")
+    if dtype.itemsize <= 0:
+        return f"numpy dtype {_clip(dtype.str, 40)} has no size"
     return None
 
 
@@ -95,11 +95,40 @@ except ImportError:  # pragma: no cover (numpy 1)
     from numpy.core.numeric import _frombuffer as _FROMBUFFER
 
 
-def _checked(dtype: Any) -> np.dtype:
-    problem = _dtype_problem(dtype)
-    if problem:
-        raise pickle.UnpicklingError(problem)
-    return dtype
+class _DtypeProxy:
+    """A dtype as a log's pickle holds it. numpy applies whatever state a pickle gives a dtype; this takes only the
+    state numpy writes for it, in any byte order."""
+
+    __slots__ = ("dtype", "_made")
+
+    def __init__(self, dtype: np.dtype) -> None:
+        self.dtype = self._made = dtype
+
+    def __setstate__(self, state: Any) -> None:
+        expected = self._made.__reduce__()[2]
+        same = (isinstance(state, tuple) and len(state) == len(expected) and state[1] in _BYTE_ORDERS
+                and all(type(a) is type(b) and a == b for k, (a, b) in enumerate(zip(state, expected)) if k != 1))
+        if not same:
+            raise pickle.UnpicklingError(f"numpy dtype {self._made.str} given the state {_show(state)}; expected "
+                                         f"{expected!r} in any byte order")
+        self.dtype = self._made if state[1] == expected[1] else self._made.newbyteorder(state[1])
+
+
+def _dtype_of(value: Any) -> np.dtype:
+    if type(value) is _DtypeProxy:
+        return value.dtype
+    raise pickle.UnpicklingError(f"{_show(value)} is not a dtype the file made with numpy.dtype")
+
+
+class _PickledArray(np.ndarray):
+    """An array of a protocol 0-4 pickle: ``_reconstruct`` makes it empty, then its state gives its shape, dtype and
+    data. numpy checks the data against the (checked) dtype."""
+
+    def __setstate__(self, state: Any, _set: Any = np.ndarray.__setstate__) -> None:  # once per array: kept lean
+        if type(state) is not tuple or len(state) != 5 or type(state[2]) is not _DtypeProxy:
+            raise pickle.UnpicklingError(f"an array's state is {_show(state)}; expected (version, shape, dtype "
+                                         "made by numpy.dtype, fortran order, data)")
+        _set(self, (state[0], state[1], state[2].dtype, state[3], state[4]))
 
 
 class _Guard:
@@ -126,10 +155,12 @@ class _NoCall(_Guard):
 class _Dtype(_Guard):
     __slots__ = ()
 
-    def __call__(self, *args: Any) -> np.dtype:
-        dtype = _checked(np.dtype(*args))
-        self._loader.dtypes[id(dtype)] = dtype
-        return dtype
+    def __call__(self, *args: Any) -> _DtypeProxy:
+        dtype = np.dtype(*args)
+        problem = _dtype_problem(dtype)
+        if problem:
+            raise pickle.UnpicklingError(problem)
+        return _DtypeProxy(dtype)
 
 
 class _Reconstruct(_Guard):
@@ -139,8 +170,11 @@ class _Reconstruct(_Guard):
         if subtype is not self._loader.ndarray:
             raise pickle.UnpicklingError(f"_reconstruct of {_show(subtype)}; only numpy.ndarray is allowed")
         if shape == (0,) and typecode == b"b":  # how numpy pickles every array: its data follows in its state
-            return _RECONSTRUCT(np.ndarray, shape, typecode)
-        dtype = _checked(typecode if isinstance(typecode, np.dtype) else np.dtype(typecode))
+            return _RECONSTRUCT(_PickledArray, shape, typecode)
+        dtype = _dtype_of(typecode) if type(typecode) is _DtypeProxy else np.dtype(typecode)
+        problem = _dtype_problem(dtype)
+        if problem:
+            raise pickle.UnpicklingError(problem)
         count = 1
         for d in shape if isinstance(shape, tuple) else (shape,):
             if not isinstance(d, int) or d < 0:
@@ -149,14 +183,14 @@ class _Reconstruct(_Guard):
         if count * dtype.itemsize > self._loader.size:
             raise pickle.UnpicklingError(f"an array of shape {_show(shape)} needs more bytes than the file's "
                                          f"{self._loader.size}")
-        return _RECONSTRUCT(np.ndarray, shape, dtype)
+        return _RECONSTRUCT(_PickledArray, shape, dtype)
 
 
 class _Scalar(_Guard):
     __slots__ = ()
 
     def __call__(self, dtype: Any, data: Any = None) -> Any:
-        _checked(dtype)  # every time: scalars are few, and a state set since would crash numpy here
+        dtype = _dtype_of(dtype)
         if not isinstance(data, bytes) or len(data) != dtype.itemsize:
             raise pickle.UnpicklingError(f"a numpy {dtype.str} scalar needs {dtype.itemsize} bytes, got {_show(data)}")
         return _SCALAR(dtype, data)
@@ -166,19 +200,15 @@ class _Frombuffer(_Guard):
     __slots__ = ()
 
     def __call__(self, buf: Any, dtype: Any, *rest: Any) -> np.ndarray:
-        # a pickle refers to one dtype object for all its arrays: checked when the file made it, so the common case
-        # is one dictionary lookup. A state the file sets on it later is caught by load()'s final check, before
-        # anything reads an element (numpy's frombuffer only makes a view)
-        if self._loader.dtypes.get(id(dtype)) is not dtype:
-            _checked(dtype)
-        return _FROMBUFFER(buf, dtype, *rest)
+        if type(buf) is not bytes and type(buf) is not bytearray:  # an array viewing another array: see above
+            raise pickle.UnpicklingError(f"_frombuffer of a {type(buf).__name__}; expected bytes")
+        return _FROMBUFFER(buf, _dtype_of(dtype), *rest)
 
 
 class _NumpyOnlyUnpickler(pickle.Unpickler):
     def __init__(self, file: io.BytesIO, size: int) -> None:
         super().__init__(file)
         self.size = size  # bytes in the file: an array's data comes from the file, so it is never larger
-        self.dtypes: dict[int, np.dtype] = {}  # every dtype the file made, by id
         self.ndarray = _NoCall(self, "numpy.ndarray")
         self._globals: dict[tuple[str, str], Any] = {
             ("numpy", "ndarray"): self.ndarray,
@@ -197,12 +227,6 @@ class _NumpyOnlyUnpickler(pickle.Unpickler):
             raise pickle.UnpicklingError(f"global {_clip(str(module), 60)}.{_clip(str(name), 60)} is not allowed "
                                          "(a NAVSIM log holds only containers and numpy arrays)")
         return found
-
-    def load(self) -> Any:
-        value = super().load()
-        for dtype in self.dtypes.values():  # their final state, after any BUILD the file applied to them
-            _checked(dtype)
-        return value
 
 
 class _ShortRepr(reprlib.Repr):
