@@ -202,9 +202,12 @@ def test_an_intent_whose_create_got_no_answer_is_looked_for_then_sent_once(promp
     run_key = batch_labeler(api, prompt).run_key(two)
     assert len(store.open_intents(run_key)) == 1 and api.batches == {}  # not retried: it may have made one
 
+    [intent] = store.open_intents(run_key)
     again = batch_labeler(api, prompt, store).label(two, Budget(None))
     assert all(o.labelled for o in again) and len(api.batches) == 1 and api.batch_lists == 1
     assert store.open_intents(run_key) == []
+    # sent under the intent it had: the store holds what one unbroken run records (an intent, then its batch)
+    assert list(store.intents[run_key]) == [intent.intent_id] and intent.intent_id in store.resolved
 
 
 def test_a_create_whose_answer_is_lost_is_not_sent_again_by_the_sdk(prompt, routes):

@@ -124,3 +124,24 @@ def test_the_reference_planner_declares_every_capability_and_its_inputs(model):
     assert batch["hints"].tolist() == [[SCENE_WORDS.index("stop_sign"), 0], [0, 0],
                                        [SCENE_WORDS.index("construction"), SCENE_WORDS.index("slow_bus")]]
     assert torch.equal(model.inputs(data, [1])["front"], data.front[[1]])
+
+
+def test_the_same_training_stored_again_adds_no_row_and_another_one_does(tmp_path):
+    # a run killed after its planners commit is run again and trains the same weights: one row, not two
+    from clap.catalog import Catalog, Lineage
+    from clap.planner.artifacts import latest_planner, save_planner
+
+    cat = Catalog(tmp_path / "cat")
+    model = random_planner()
+    lineage = Lineage(producer="tests", code_version="t", config_hash="c")
+
+    def store(settings: dict) -> None:
+        save_planner(cat, "reference", model.state_dict(), model.cfg.to_dict(), model.weights_hash(), 10, settings,
+                     "trainval", [1.0, 0.5], 1.0, lineage)
+
+    store({"epochs": 1})
+    store({"epochs": 1})
+    assert cat.read_table("planners").num_rows == 1
+    store({"epochs": 2})
+    assert cat.read_table("planners").num_rows == 2
+    assert latest_planner(cat).backbone_hash == model.weights_hash()

@@ -81,9 +81,15 @@ def test_promotion_records_every_decision_and_changes_only_what_won(tmp_path):
     assert rows.candidate_hard_ade.tolist() == [2.4, 2.5] and rows.incumbent_hard_ade.tolist() == [3.0, 3.0]
     assert rows.n_hard.tolist() == [10, 8] and "+30.0%" in rows.reason.iloc[1]
 
-    # the same run again: rb-a's candidate is current (nothing to decide), rb-b is judged again against frozen
+    # the same run again (a rerun after a kill, say): rb-a's candidate is current and rb-b's was kept out under this
+    # rule, so nothing is decided and no row lands twice; under another rule rb-b is judged again
     again = FakeScorer(scores)
-    assert [d.roadblock_id for d in _promote(cat, again)] == ["rb-b"] and [c[0] for c in again.calls] == ["rb-b"]
+    assert _promote(cat, again) == [] and again.calls == [] and len(read_rows(cat)) == 2
+    looser = FakeScorer(scores)
+    assert [d.outcome for d in _promote(cat, looser, rule=PromotionRule(normal_tolerance=0.5))] == ["promoted"]
+    assert [c[0] for c in looser.calls] == ["rb-b"]
+    back = rollback(cat, BACKBONE, "rb-b")  # and back to frozen, for what follows
+    record(cat, back.decisions, "2026-12-18T00:00:00+00:00", "code", back.seen_version)
 
     # a newer run is judged against what is current, on the same frames: worse on rb-a, so rb-a keeps r1
     _prompts(cat, "r2")

@@ -137,6 +137,7 @@ class BatchLabeler:
         self.max_resubmits = max_resubmits
         self.output_tokens = output_tokens
         self._reserved_any = False  # a run's first reservation is priced with the prompt cache's write
+        self._unsent: dict[tuple[str, ...], BatchIntent] = {}  # open intents that made no batch, by their requests
 
     def request_key(self, route: RouteInput) -> str:
         return request_key(route, self.settings, self.prompt)
@@ -172,6 +173,7 @@ class BatchLabeler:
                 on_outcome(outcome)
 
         queue: dict[str, _Route] = {}
+        self._unsent: dict[tuple[str, ...], BatchIntent] = {}
         for intent in store.open_intents(run_key):
             self._resolve_intent(store, run_key, intent)
         pending = store.pending(run_key)
@@ -187,6 +189,8 @@ class BatchLabeler:
             if not submitted:
                 break
             queue = self._collect(store, run_key, submitted, in_flight, budget, emit, done, expect_all=True)
+        for intent in self._unsent.values():  # made no batch, and this run sent other requests: closed
+            store.void(run_key, intent.intent_id)
         return [done[k] for k in state if k in done]
 
     # -- an intent without a batch id ------------------------------------------------------------------------------
@@ -194,9 +198,11 @@ class BatchLabeler:
     def _resolve_intent(self, store: BatchStore, run_key: str, intent: BatchIntent) -> None:
         batch_id = self._find_batch(intent, store.known_batches())
         if batch_id is None:
+            # sent again under the same intent when this run makes the same batch (as an unkilled run would have:
+            # the tables then hold the same rows), else closed at the end of the run
             log.info("intent %s made no batch: its %d request(s) are submitted again", intent.intent_id,
                      len(intent.custom_ids))
-            store.void(run_key, intent.intent_id)
+            self._unsent[tuple(intent.custom_ids)] = intent
         else:
             log.info("adopting batch %s, which intent %s created before its id was recorded", batch_id,
                      intent.intent_id)
@@ -317,9 +323,11 @@ class BatchLabeler:
     def _create(self, store: BatchStore, run_key: str, chunk: list[tuple[str, _Route, dict]], budget: Budget,
                 emit: Callable[[LabelOutcome], None]) -> str | None:
         cids = tuple(cid for cid, _, _ in chunk)
-        intent = BatchIntent(uuid.uuid4().hex, cids, datetime.now(timezone.utc))
-        # durable before the create is sent: from here on a kill leaves a trace a rerun follows to the batch
-        store.intend(run_key, intent)
+        intent = self._unsent.pop(cids, None)  # an earlier run's intent for these very requests, which made no batch
+        if intent is None:
+            intent = BatchIntent(uuid.uuid4().hex, cids, datetime.now(timezone.utc))
+            # durable before the create is sent: from here on a kill leaves a trace a rerun follows to the batch
+            store.intend(run_key, intent)
         try:
             batch = self._create_once([request for _, _, request in chunk])
         except anthropic.APIError as exc:

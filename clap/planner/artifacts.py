@@ -55,8 +55,24 @@ def save_planner(catalog: Catalog, kind: str, state: dict[str, torch.Tensor], co
         "train_split": [split], "train_losses": [losses], "train_seconds": [seconds],
         "trained_at": [datetime.now(timezone.utc).isoformat(timespec="microseconds")],
     }
-    catalog.write_table("planners", pa.table(row), lineage, mode="append")
+    if not _already_stored(catalog, row):
+        catalog.write_table("planners", pa.table(row), lineage, mode="append")
     return out
+
+
+# what makes two rows the same training: the rest says when it ran and how long it took
+_IDENTITY = ("backbone_hash", "kind", "name", "config_json", "settings_json", "weights_sha256", "model_dir",
+             "train_split")
+
+
+def _already_stored(catalog: Catalog, row: dict) -> bool:
+    """Whether a row of the same training is in the table: a run killed after its commit, run again, trains the same
+    weights (training is deterministic), and its row must not land twice."""
+    if catalog.version("planners") is None:
+        return False
+    wanted = {k: row[k][0] for k in _IDENTITY}
+    stored = catalog.read_table("planners", columns=list(_IDENTITY)).to_pylist()
+    return any(all(r[k] == v for k, v in wanted.items()) for r in stored)
 
 
 def stored_weights(catalog: Catalog, ref: PlannerRef) -> dict[str, torch.Tensor]:

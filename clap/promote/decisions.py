@@ -58,11 +58,14 @@ def promotions(catalog: Catalog, backbone_hash: str, method: str, seed: int, pro
                             f"it has {', '.join(sorted(found))}")
         found = {rb: found[rb] for rb in roadblocks}
     current = current_pairs(catalog, backbone_hash)
+    last = _last_decisions(catalog, backbone_hash)
     out = []
     for rb, (candidate, version) in sorted(found.items()):
         incumbent = current.get(rb, Pair())
         if incumbent.path == candidate.path:
             continue  # promoting what is current decides nothing
+        if _judged_already(last.get(rb), candidate, incumbent, protocol, source, rule):
+            continue  # kept against this incumbent under this rule: a rerun (after a kill) would only repeat it
         if protocol == "validation" and incumbent.protocol == "test":
             # it trained on every trainval frame, the held-out traversal among them: scored there it looks better
             # than it is, and honest candidates would be kept out
@@ -76,6 +79,26 @@ def promotions(catalog: Catalog, backbone_hash: str, method: str, seed: int, pro
                             eval_split(protocol), version, source, cand.hard_ade, inc.hard_ade, cand.normal_ade,
                             inc.normal_ade, cand.n_hard, cand.n_normal, rule.min_gain, rule.normal_tolerance))
     return Plan(out, seen)
+
+
+def _last_decisions(catalog: Catalog, backbone_hash: str) -> dict[str, object]:
+    """Roadblock -> its newest decision row on ``backbone_hash``."""
+    rows = read_rows(catalog, backbone_hash)
+    return {row.roadblock_id: row for row in rows.itertuples(index=False)}  # oldest first: the newest wins
+
+
+def _judged_already(row: object | None, candidate: Pair, incumbent: Pair, protocol: str, source: str,
+                    rule: PromotionRule) -> bool:
+    """Whether the newest decision kept ``incumbent`` over this very candidate, judged the same way."""
+    return (row is not None and row.outcome == "kept" and row.candidate_path == candidate.path
+            and _path(row.incumbent_path) == _path(incumbent.path) and row.protocol == protocol
+            and row.partition_source == source and row.min_gain == rule.min_gain
+            and row.normal_tolerance == rule.normal_tolerance)
+
+
+def _path(value: object) -> str | None:
+    """A pair's path, None for the frozen planner (a table row holds it as null, pandas reads NaN)."""
+    return None if value is None or (isinstance(value, float) and pd.isna(value)) or value == "" else str(value)
 
 
 def rollback(catalog: Catalog, backbone_hash: str, roadblock_id: str) -> Plan:
