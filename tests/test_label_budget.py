@@ -203,8 +203,12 @@ def test_an_intent_whose_create_got_no_answer_is_looked_for_then_sent_once(promp
     assert len(store.open_intents(run_key)) == 1 and api.batches == {}  # not retried: it may have made one
 
     [intent] = store.open_intents(run_key)
-    again = batch_labeler(api, prompt, store).label(two, Budget(None))
-    assert all(o.labelled for o in again) and len(api.batches) == 1 and api.batch_lists == 1
+    # a call that only collects for that run (no routes of its own to send) leaves the intent to the one that sends
+    assert batch_labeler(api, prompt, store).label([], Budget(None), run_key=run_key) == []
+    assert store.open_intents(run_key) == [intent]
+    again = batch_labeler(api, prompt, store).label(list(reversed(two)), Budget(None))
+    # each call that found the intent open looked for its batch once (a list is free; a create is paid)
+    assert all(o.labelled for o in again) and len(api.batches) == 1 and api.batch_lists == 2
     assert store.open_intents(run_key) == []
     # sent under the intent it had: the store holds what one unbroken run records (an intent, then its batch)
     assert list(store.intents[run_key]) == [intent.intent_id] and intent.intent_id in store.resolved

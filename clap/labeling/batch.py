@@ -137,7 +137,8 @@ class BatchLabeler:
         self.max_resubmits = max_resubmits
         self.output_tokens = output_tokens
         self._reserved_any = False  # a run's first reservation is priced with the prompt cache's write
-        self._unsent: dict[tuple[str, ...], BatchIntent] = {}  # open intents that made no batch, by their requests
+        self._unsent: dict[frozenset[str], BatchIntent] = {}  # open intents that made no batch, by their requests
+        self._created_any = False
 
     def request_key(self, route: RouteInput) -> str:
         return request_key(route, self.settings, self.prompt)
@@ -173,7 +174,7 @@ class BatchLabeler:
                 on_outcome(outcome)
 
         queue: dict[str, _Route] = {}
-        self._unsent: dict[tuple[str, ...], BatchIntent] = {}
+        self._unsent, self._created_any = {}, False
         for intent in store.open_intents(run_key):
             self._resolve_intent(store, run_key, intent)
         pending = store.pending(run_key)
@@ -189,8 +190,11 @@ class BatchLabeler:
             if not submitted:
                 break
             queue = self._collect(store, run_key, submitted, in_flight, budget, emit, done, expect_all=True)
-        for intent in self._unsent.values():  # made no batch, and this run sent other requests: closed
-            store.void(run_key, intent.intent_id)
+        if self._created_any:  # these made no batch, and this run sent their requests otherwise: closed
+            for intent in self._unsent.values():
+                store.void(run_key, intent.intent_id)
+        # else they stay open: a run that sends nothing (one that only collects, or is out of budget) leaves them
+        # to the run that sends their requests
         return [done[k] for k in state if k in done]
 
     # -- an intent without a batch id ------------------------------------------------------------------------------
@@ -202,7 +206,7 @@ class BatchLabeler:
             # the tables then hold the same rows), else closed at the end of the run
             log.info("intent %s made no batch: its %d request(s) are submitted again", intent.intent_id,
                      len(intent.custom_ids))
-            self._unsent[tuple(intent.custom_ids)] = intent
+            self._unsent[frozenset(intent.custom_ids)] = intent
         else:
             log.info("adopting batch %s, which intent %s created before its id was recorded", batch_id,
                      intent.intent_id)
@@ -323,7 +327,8 @@ class BatchLabeler:
     def _create(self, store: BatchStore, run_key: str, chunk: list[tuple[str, _Route, dict]], budget: Budget,
                 emit: Callable[[LabelOutcome], None]) -> str | None:
         cids = tuple(cid for cid, _, _ in chunk)
-        intent = self._unsent.pop(cids, None)  # an earlier run's intent for these very requests, which made no batch
+        intent = self._unsent.pop(frozenset(cids), None)  # an earlier run's intent for these very requests, which
+        # made no batch (in any order: a resumed run lists its routes sorted)
         if intent is None:
             intent = BatchIntent(uuid.uuid4().hex, cids, datetime.now(timezone.utc))
             # durable before the create is sent: from here on a kill leaves a trace a rerun follows to the batch
@@ -345,6 +350,7 @@ class BatchLabeler:
                                   issue_kind="api_error", transient=transient, usage=tuple(item.usage), batch=True))
             return None
         # the batch exists and is paid for, and only this process knows its id yet
+        self._created_any = True
         commit_point("label:batch:created")
         # recorded before the first poll: from here on a crash resumes this batch instead of paying for it again
         store.submitted(run_key, batch.id, cids, intent_id=intent.intent_id)
