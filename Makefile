@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.clap-installed
 
-.PHONY: demo paper test test-fast bench clean
+.PHONY: demo paper test test-fast test-faults bench clean
 
 TEST_STAMP := $(VENV)/.clap-test-installed
 
@@ -34,15 +34,21 @@ demo: $(STAMP)
 paper: $(STAMP)
 	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset demo --methods all --seeds 3 --workdir paper_data
 
-# Every test, the slow ones (flows through Prefect, demo runs) included; CI runs this.
-# pytest exits 5 when it collected nothing: say so, and fail.
+# Every test but the long fault runs, the slow ones (flows through Prefect, demo runs) included; CI runs this.
+# pytest exits 5 when it collected nothing: say so, and fail. The slowest 25 are listed: where the time goes.
 test: $(TEST_STAMP)
-	@$(PY) -m pytest -q; rc=$$?; \
+	@$(PY) -m pytest -q -m "not faults" --durations=25; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
+
+# The long fault runs (SIGKILLs at commit points, two refreshes at once, a full disk, clusters sharing nothing):
+# docs/operations.md, "Faults: what survives what". The full kill sweep is `python -m benchmarks.faults`.
+test-faults: $(TEST_STAMP)
+	@$(PY) -m pytest -q -m faults --durations=0; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test-faults: pytest collected no tests" >&2; fi; exit $$rc
 
 # The edit loop: everything but the tests marked slow (about 1.5 min on 2 cores).
 test-fast: $(TEST_STAMP)
-	@$(PY) -m pytest -q -m "not slow"; rc=$$?; \
+	@$(PY) -m pytest -q -m "not slow and not faults"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 bench: $(STAMP)

@@ -6,7 +6,7 @@
 1. An uninterrupted refresh of the world (labeling by Claude through the real SDK against the fake Messages API on
    loopback, served from this process so it outlives every kill) records each commit point it passes
    (clap.faults): the reference catalog and the list of points.
-2. For each chosen point (every point's first arrival and, where it recurs, its last), a fresh catalog and the
+2. For each chosen point (every point's first arrival; with ``--last`` also its last where it recurs), a fresh catalog and the
    same refresh in its own process group, killed with SIGKILL by the fault hook when it arrives there. Then
    ``clap doctor`` (damage must be none; orphans are expected), the same ``clap refresh`` again (it must
    complete), ``clap doctor --repair`` and ``clap doctor`` (it must be healthy), and the comparison: every table

@@ -109,6 +109,13 @@ def register(app: typer.Typer, out, cli_errors, quiet_prefect) -> None:
                 raise ClapError(f"--runner/--address: {exc}") from None
         name = {"dask": "Dask", "ray": "Ray"}.get(cfg.runner.kind)
         where = f"; tasks on the {name} cluster at {cfg.runner.address}" if name else ""
+        if "://" not in str(cfg.catalog):
+            from clap.catalog import Catalog
+            from clap.lease import refuse_if_held
+
+            # before a flow run exists, so a refusal is one line (the flow takes the lease itself, and refuses a
+            # refresh that started in the same moment with Prefect's traceback in the log)
+            refuse_if_held(Catalog(cfg.catalog), f"refresh {config}")
         out.print(f"refresh {config}: stages {', '.join(cfg.stages)}; catalog {cfg.catalog}{where}")
         quiet_prefect()
         run_id = _run(out, as_parameters(cfg))

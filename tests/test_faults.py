@@ -1,6 +1,6 @@
-"""A refresh under faults, each in real processes: SIGKILL at commit points (the quick subset; the whole set is
-`python -m benchmarks.faults`), two refreshes started together on one catalog, and a disk that fills during
-augmentation."""
+"""A refresh under faults, each in real processes: SIGKILL at commit points (one in the suite, two more marked
+`faults`; the whole set is `python -m benchmarks.faults`), two refreshes started together on one catalog, and a disk
+that fills during augmentation. `make test-faults` runs the ones marked `faults`."""
 
 from __future__ import annotations
 
@@ -39,21 +39,30 @@ def _versions(catalog: Path) -> dict[str, int | None]:
 
 
 # ------------------------------------------------------------------------------------------- SIGKILL
-def test_a_refresh_killed_at_commit_points_completes_on_rerun_equal_to_an_uninterrupted_one(tiny_world, tmp_path):
-    from benchmarks.faults import QUICK, run
+@pytest.mark.parametrize("points, until", [
+    # in the suite: a kill in ingestion, which leaves staged shards no commit names
+    pytest.param("table:quarantine:streamed@1", "ingest", id="ingestion"),
+    # the paid points: right after a batch was created (its id not yet recorded), and after its results were read
+    pytest.param("label:batch:created@1,files:label_shards:written@1", "label", id="labeling",
+                 marks=pytest.mark.faults),
+])
+def test_a_refresh_killed_at_commit_points_completes_on_rerun_equal_to_an_uninterrupted_one(tiny_world, tmp_path,
+                                                                                           points, until):
+    from benchmarks.faults import run
 
     lines = []
-    # the quick subset's points are in ingestion and labeling: the refresh runs up to the partition that reads them
-    doc = run(tiny_world, tmp_path / "faults", "quick", "batch", until="partition", progress=lines.append)
+    doc = run(tiny_world, tmp_path / "faults", points, "batch", until=until, progress=lines.append)
     print("\n".join(lines))
-    assert doc["kill_points"] == len(QUICK)
+    assert doc["kill_points"] == len(points.split(","))
     failed = [t for t in doc["trials"] if not (t["killed"] and t["rerun_ok"] and not t["differences"]
                                                and not t["doctor_after_kill"] and not t["doctor_final"]
                                                and t["double_sent"] == 0 and not t["error"])]
     assert not failed, failed
     assert doc["survived"] == doc["kill_points"] and doc["double_sent"] == 0
-    # the kill in ingestion left staged shards no commit names: doctor saw orphans there, not damage
-    assert any(t["orphans_after_kill"] for t in doc["trials"]), doc["trials"]
+    if until == "ingest":  # doctor saw what the kill left as orphans, not as damage
+        assert all(t["orphans_after_kill"] for t in doc["trials"]), doc["trials"]
+    else:
+        assert doc["reference_requests"] > 0  # the labeling was paid for, once
 
 
 # ------------------------------------------------------------------------------------ two at once
@@ -67,7 +76,7 @@ def api_env(prefect_harness):
     return env
 
 
-@pytest.mark.parametrize("second", ["same config", "another config"])
+@pytest.mark.parametrize("second", ["same config", pytest.param("another config", marks=pytest.mark.faults)])
 def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it(tiny_world, tmp_path, api_env,
                                                                                  second):
     # the lease is taken before the first stage: ingestion alone shows who runs and who refuses
@@ -102,6 +111,7 @@ def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it
 
 
 # -------------------------------------------------------------------------------------- a full disk
+@pytest.mark.faults
 @pytest.mark.skipif(sys.platform != "linux" or os.geteuid() != 0, reason="mounting a tmpfs needs root on Linux")
 @pytest.mark.usefixtures("prefect_harness")
 def test_a_disk_that_fills_during_augmentation_fails_naming_the_path_and_the_rerun_completes(tiny_world, tmp_path):

@@ -353,6 +353,7 @@ def _refresh_config(world, path: Path, changes: dict) -> Path:
     return path
 
 
+@pytest.mark.faults  # two refreshes through the fake API's server: a minute
 def test_a_refresh_that_spent_its_labeling_budget_and_failed_sends_nothing_when_rerun(world, tmp_path, monkeypatch):
     from clap.labeling.fake_api import status
 

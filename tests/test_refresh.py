@@ -239,6 +239,7 @@ def test_a_labeling_outage_fails_the_refresh_at_its_stage_and_the_rerun_redoes_o
     assert refused.exit_code == 1 and "not failed; pass --force" in refused.output
 
 
+@pytest.mark.faults  # two Dask clusters and three refreshes: minutes
 @pytest.mark.usefixtures("prefect_harness")
 def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_nothing_new_executes_nothing(
         staged, tmp_path, monkeypatch):
@@ -284,8 +285,11 @@ def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_n
 
     # nothing new: every log, the planner, its predictions, every edit and prompt job is Cached, though no process
     # of the second refresh ever ran one of them; the records are the catalog's, none is left in a home
+    from flows.run_tasks import flow_run_tasks
+
     work = _counts(_run_id(again.output))["work"]
-    assert set(work) == {"Cached"} and work["Cached"] >= len(edits), work
+    executed = [(t.flow, t.name) for t in flow_run_tasks(_run_id(again.output)) if t.state == "Completed"]
+    assert set(work) == {"Cached"} and work["Cached"] >= len(edits), (work, executed)
     assert len(list((tmp_path / "catalog" / "_results").iterdir())) >= work["Cached"]
     left = [p for home in homes.values() for p in (home / ".prefect" / "storage").rglob("*") if p.is_file()]
     assert not left, left
