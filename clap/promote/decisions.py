@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.partition.frames import eval_split
-from clap.promote.registry import TABLE, Decision, Pair, current_pairs, read_rows, stacks
+from clap.promote.registry import TABLE, Decision, Pair, current_of, pair_of, read_rows, stacks
 from clap.promote.rule import PromotionRule, decide
 from clap.promote.score import PairScorer
 
@@ -57,8 +57,9 @@ def promotions(catalog: Catalog, backbone_hash: str, method: str, seed: int, pro
             raise ClapError(f"method {method!r} seed {seed} has no prompts for roadblock(s) {', '.join(unknown)}; "
                             f"it has {', '.join(sorted(found))}")
         found = {rb: found[rb] for rb in roadblocks}
-    current = current_pairs(catalog, backbone_hash)
-    last = _last_decisions(catalog, backbone_hash)
+    rows = read_rows(catalog, backbone_hash)
+    current = current_of(rows, backbone_hash)
+    last = {row.roadblock_id: row for row in rows.itertuples(index=False)}  # oldest first: the newest wins
     out = []
     for rb, (candidate, version) in sorted(found.items()):
         incumbent = current.get(rb, Pair())
@@ -81,24 +82,13 @@ def promotions(catalog: Catalog, backbone_hash: str, method: str, seed: int, pro
     return Plan(out, seen)
 
 
-def _last_decisions(catalog: Catalog, backbone_hash: str) -> dict[str, object]:
-    """Roadblock -> its newest decision row on ``backbone_hash``."""
-    rows = read_rows(catalog, backbone_hash)
-    return {row.roadblock_id: row for row in rows.itertuples(index=False)}  # oldest first: the newest wins
-
-
 def _judged_already(row: object | None, candidate: Pair, incumbent: Pair, protocol: str, source: str,
                     rule: PromotionRule) -> bool:
     """Whether the newest decision kept ``incumbent`` over this very candidate, judged the same way."""
-    return (row is not None and row.outcome == "kept" and row.candidate_path == candidate.path
-            and _path(row.incumbent_path) == _path(incumbent.path) and row.protocol == protocol
+    return (row is not None and row.outcome == "kept" and pair_of(row, "candidate").path == candidate.path
+            and pair_of(row, "incumbent").path == incumbent.path and row.protocol == protocol
             and row.partition_source == source and row.min_gain == rule.min_gain
             and row.normal_tolerance == rule.normal_tolerance)
-
-
-def _path(value: object) -> str | None:
-    """A pair's path, None for the frozen planner (a table row holds it as null, pandas reads NaN)."""
-    return None if value is None or (isinstance(value, float) and pd.isna(value)) or value == "" else str(value)
 
 
 def rollback(catalog: Catalog, backbone_hash: str, roadblock_id: str) -> Plan:

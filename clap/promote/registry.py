@@ -78,8 +78,12 @@ def stacks(rows: pd.DataFrame) -> dict[tuple[str, str], list[Pair]]:
 
 def current_pairs(catalog: Catalog, backbone_hash: str) -> dict[str, Pair]:
     """Roadblock -> the pair its vehicles use now, for every roadblock with a decision (the rest: frozen)."""
-    return {rb: (stack[-1] if stack else Pair()) for (rb, bb), stack in stacks(read_rows(catalog, backbone_hash)).items()
-            if bb == backbone_hash}
+    return current_of(read_rows(catalog, backbone_hash), backbone_hash)
+
+
+def current_of(rows: pd.DataFrame, backbone_hash: str) -> dict[str, Pair]:
+    """``current_pairs`` of decision rows already read."""
+    return {rb: (stack[-1] if stack else Pair()) for (rb, bb), stack in stacks(rows).items() if bb == backbone_hash}
 
 
 def current_rows(catalog: Catalog, backbone_hash: str | None = None) -> pd.DataFrame:
