@@ -1,6 +1,6 @@
-"""A refresh under faults, each in real processes: SIGKILL at commit points (one in the suite, two more marked
-`faults`; the whole set is `python -m benchmarks.faults`), two refreshes started together on one catalog, and a disk
-that fills during augmentation. `make test-faults` runs the ones marked `faults`."""
+"""A refresh under faults, each in real processes: SIGKILL at commit points (two kinds here; the whole set is
+`python -m benchmarks.faults`), two refreshes started together on one catalog, and a disk that fills during
+augmentation. Every test here is marked `faults`: `make test-faults` runs them, `make test` does not."""
 
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ from clap.catalog import Catalog
 from clap.doctor import check
 from tests.test_refresh import write_config
 
-pytestmark = pytest.mark.slow
+# every test here is a long fault run: make test-faults runs them, make test does not
+pytestmark = [pytest.mark.slow, pytest.mark.faults]
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -43,8 +44,7 @@ def _versions(catalog: Path) -> dict[str, int | None]:
     # in the suite: a kill in ingestion, which leaves staged shards no commit names
     pytest.param("table:quarantine:streamed@1", "ingest", id="ingestion"),
     # the paid points: right after a batch was created (its id not yet recorded), and after its results were read
-    pytest.param("label:batch:created@1,files:label_shards:written@1", "label", id="labeling",
-                 marks=pytest.mark.faults),
+    pytest.param("label:batch:created@1,files:label_shards:written@1", "label", id="labeling"),
 ])
 def test_a_refresh_killed_at_commit_points_completes_on_rerun_equal_to_an_uninterrupted_one(tiny_world, tmp_path,
                                                                                            points, until):
@@ -76,7 +76,7 @@ def api_env(prefect_harness):
     return env
 
 
-@pytest.mark.parametrize("second", ["same config", pytest.param("another config", marks=pytest.mark.faults)])
+@pytest.mark.parametrize("second", ["same config", "another config"])
 def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it(tiny_world, tmp_path, api_env,
                                                                                  second):
     # the lease is taken before the first stage: ingestion alone shows who runs and who refuses
@@ -111,7 +111,6 @@ def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it
 
 
 # -------------------------------------------------------------------------------------- a full disk
-@pytest.mark.faults
 @pytest.mark.skipif(sys.platform != "linux" or os.geteuid() != 0, reason="mounting a tmpfs needs root on Linux")
 @pytest.mark.usefixtures("prefect_harness")
 def test_a_disk_that_fills_during_augmentation_fails_naming_the_path_and_the_rerun_completes(tiny_world, tmp_path):

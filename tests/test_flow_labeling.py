@@ -422,6 +422,7 @@ def _killed(result: subprocess.CompletedProcess, faults: Path, point: str) -> No
     assert (faults / "killed").read_text().split("\t")[0] == point
 
 
+@pytest.mark.faults  # a SIGKILLed labeling run and its rerun
 def test_a_batch_run_killed_right_after_create_is_adopted_by_the_rerun_and_paid_once(world, oracle_api, tmp_path,
                                                                                       monkeypatch):
     from clap.labeling.batch import parse_custom_id
@@ -459,6 +460,7 @@ def test_a_batch_run_killed_right_after_create_is_adopted_by_the_rerun_and_paid_
     assert list(adopted.route_ids) == list(intent.route_ids)  # as its own run would have recorded it
 
 
+@pytest.mark.faults  # a SIGKILLed labeling run and its rerun
 def test_a_sync_run_killed_after_an_answer_resends_nothing_it_was_answered(world, oracle_api, tmp_path, monkeypatch):
     from clap.labeling.fake_api import route_id_of
     from flows.cli_labeling import _label_spec

@@ -148,6 +148,7 @@ def _race(root: str, spec_file: Path, tmp_path: Path, mode: str, n: int, env: di
     return [json.loads(r.read_text()) for r in reports]
 
 
+@pytest.mark.faults  # races: writers in lockstep through moto's server
 @pytest.mark.parametrize("mode", ["append", "own-partition"])
 def test_writers_committing_to_one_table_in_lockstep_all_land_and_a_lost_race_is_retried(s3, tmp_path, mode):
     """Two processes commit 4 times each to one table on S3, in lockstep: each round both read version V and both
@@ -178,6 +179,7 @@ def test_writers_committing_to_one_table_in_lockstep_all_land_and_a_lost_race_is
             "a": {"min": n - 1, "max": n - 1, "count": 3}, "b": {"min": n - 1, "max": n - 1, "count": 3}}
 
 
+@pytest.mark.faults  # a race
 def test_two_replacements_of_one_partition_in_lockstep_one_lands_the_other_is_refused(s3, tmp_path):
     """Both writers replace the same partition, in lockstep: each round exactly one commit lands and the other is
     refused by Delta's conflict check (the rows it replaced changed under it), never merged; the partition holds
@@ -226,6 +228,7 @@ def _leaser(root: str, name: str, barrier, env: dict, report: str) -> None:
         Path(report).write_text(str(exc))
 
 
+@pytest.mark.faults  # two processes racing for the lease
 def test_two_refreshes_taking_an_s3_catalogs_lease_at_once_one_holds_it_and_the_other_refuses(s3, tmp_path):
     """The object-store lease (a log of events in catalog_lease, ordered by Delta's conditional-put commits): two
     acquires appended in lockstep both land, and the replay gives the lease to the earlier commit."""
