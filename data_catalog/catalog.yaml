@@ -79,6 +79,23 @@ datasets:
       - {name: end_us, type: int64, nullable: false}
       - {name: n_frames, type: int32, nullable: false}
 
+  annotations:
+    kind: table
+    description: The annotated boxes of each frame that carries them (NAVSIM's anns), in the frame's ego frame; a frame without anns has no row.
+    producer: flows.ingest.ingest_flow / tasks.ingest.commit
+    partition_by: [split]
+    columns:
+      - {name: token, type: string, nullable: false, doc: "frame token"}
+      - {name: log_name, type: string, nullable: false}
+      - {name: split, type: string, nullable: false}
+      - {name: n_boxes, type: int32, nullable: false}
+      - {name: n_dropped, type: int32, nullable: false, doc: "boxes of the frame quarantined (dropped_box): the scene is not whole when > 0"}
+      - {name: names, type: "list<string>", nullable: false, doc: "NAVSIM class per box: vehicle, pedestrian, bicycle, traffic_cone, barrier, czone_sign, generic_object"}
+      - {name: track_tokens, type: "list<string>", nullable: false, doc: "one per object for its whole life in the log"}
+      - {name: instance_tokens, type: "list<string>", nullable: false, doc: "one per box"}
+      - {name: boxes, type: "list<list<float64>>", nullable: false, doc: "(N, 7) x, y, z, length, width, height, yaw; ego frame, metres and rad"}
+      - {name: velocities, type: "list<list<float64>>", nullable: false, doc: "(N, 3) the object's velocity in the ego frame, m/s"}
+
   quarantine:
     kind: table
     description: Input that a stage could not use, with the reason; every stage appends its own rows.
@@ -91,12 +108,12 @@ datasets:
       - {name: log_name, type: string, nullable: true}
       - {name: frame_index, type: int64, nullable: true, doc: "position of the frame in the log pickle"}
       - {name: token, type: string, nullable: true}
-      - {name: action, type: string, nullable: false, doc: "dropped_file, dropped_frame or kept_pose_only"}
+      - {name: action, type: string, nullable: false, doc: "dropped_file, dropped_frame, kept_pose_only, dropped_box or dropped_annotations"}
       - {name: reason, type: string, nullable: false, doc: "names the file, the frame and what was expected"}
 
   ingest_shards:
     kind: files
-    description: Per-log staged Parquet shards of frames, samples, routes and quarantine, committed together by the ingest flow.
+    description: Per-log staged Parquet shards of frames, samples, routes, annotations and quarantine, committed together by the ingest flow.
     producer: tasks.ingest.ingest_log
 
   planners:

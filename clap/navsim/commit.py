@@ -27,7 +27,7 @@ from clap.navsim.ingest import LogTables, ingest_log
 from clap.navsim.roadblocks import RoadblockStrategy
 from clap.navsim.settings import IngestSettings
 
-INGEST_TABLES = ("quarantine", "frames", "samples", "routes")
+INGEST_TABLES = ("quarantine", "frames", "samples", "routes", "annotations")
 SHARD_DATASET = "ingest_shards"
 # delta-rs keeps a data file's open row group in memory until the file reaches
 # its target size. Frame rows are mostly paths that compress ~10x, so the default

@@ -1,4 +1,4 @@
-"""One log file -> the rows it contributes to frames, samples, routes and quarantine."""
+"""One log file -> the rows it contributes to frames, samples, routes, annotations and quarantine."""
 
 from __future__ import annotations
 
@@ -24,11 +24,13 @@ class LogTables:
     frames: pa.Table
     samples: pa.Table
     routes: pa.Table
+    annotations: pa.Table
     quarantine: pa.Table
     n_raw_frames: int
 
     def items(self) -> dict[str, pa.Table]:
-        return {"frames": self.frames, "samples": self.samples, "routes": self.routes, "quarantine": self.quarantine}
+        return {"frames": self.frames, "samples": self.samples, "routes": self.routes,
+                "annotations": self.annotations, "quarantine": self.quarantine}
 
 
 def nested_list_array(values: np.ndarray) -> pa.Array:
@@ -37,6 +39,34 @@ def nested_list_array(values: np.ndarray) -> pa.Array:
     flat = pa.array(values.reshape(-1).astype(np.float64), type=pa.float64())
     inner = pa.ListArray.from_arrays(pa.array(np.arange(0, s * r * c + 1, c, dtype=np.int32)), flat)
     return pa.ListArray.from_arrays(pa.array(np.arange(0, s * r + 1, r, dtype=np.int32)), inner)
+
+
+def ragged_rows(rows: list[np.ndarray], width: int) -> pa.Array:
+    """Per row an (N_i, width) float array -> Arrow list<list<float64>>, N_i free per row."""
+    counts = np.array([len(r) for r in rows], dtype=np.int64)
+    flat = np.concatenate([r.reshape(-1) for r in rows]) if rows else np.zeros(0)
+    inner = pa.ListArray.from_arrays(pa.array(np.arange(0, len(flat) + 1, width, dtype=np.int32)),
+                                     pa.array(flat.astype(np.float64), pa.float64()))
+    return pa.ListArray.from_arrays(pa.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)), inner)
+
+
+def annotations_table(f: LogFrames, split: str) -> pa.Table:
+    """One row per frame that carries a scene (a frame without ``anns`` has none, which differs from an empty one)."""
+    rows = [(token, scene) for token, scene in zip(f.tokens, f.scenes) if scene is not None]
+    return pa.table(
+        {
+            "token": pa.array([t for t, _ in rows], pa.string()),
+            "log_name": pa.array([f.log_name] * len(rows), pa.string()),
+            "split": pa.array([split] * len(rows), pa.string()),
+            "n_boxes": pa.array([len(s) for _, s in rows], pa.int32()),
+            "n_dropped": pa.array([s.dropped for _, s in rows], pa.int32()),
+            "names": pa.array([s.names for _, s in rows], _STR_LIST),
+            "track_tokens": pa.array([s.track_tokens for _, s in rows], _STR_LIST),
+            "instance_tokens": pa.array([s.instance_tokens for _, s in rows], _STR_LIST),
+            "boxes": ragged_rows([s.boxes for _, s in rows], 7),
+            "velocities": ragged_rows([s.velocities for _, s in rows], 3),
+        }
+    )
 
 
 def quarantine_table(entries: list[QuarantineEntry], split: str, stage: str = "ingest") -> pa.Table:
@@ -144,6 +174,7 @@ def _tables(f: LogFrames, quarantine: list[QuarantineEntry], navsim_root: Path,
         frames=pa.table(frames_columns),
         samples=pa.table(samples_columns),
         routes=pa.table(routes_columns),
+        annotations=annotations_table(f, split),
         quarantine=quarantine_table(quarantine, split),
         n_raw_frames=n_raw,
     )
@@ -157,5 +188,5 @@ def _empty_frames(result, path: Path, split: str) -> LogFrames:
         frame_index=np.zeros(0, np.int64), tokens=[], scene_tokens=[], frame_idx=np.zeros(0, np.int64),
         timestamp_us=np.zeros(0, np.int64), map_location=[], roadblock_ids=[], translation=z(0, 3),
         rotation=z(0, 4), dynamic=z(0, 4), command=np.zeros(0, np.int32),
-        cam_paths={cam: [] for cam in CAMERAS}, lidar_paths=[], missing_cameras=[],
+        cam_paths={cam: [] for cam in CAMERAS}, lidar_paths=[], missing_cameras=[], scenes=[],
     )

@@ -28,6 +28,7 @@ import numpy as np
 from clap.errors import InputFormatError
 from clap.gcpause import gc_paused
 from clap.navsim import CAMERAS
+from clap.navsim.annotations import FrameScene, read_scene
 
 CAMERA_SET = frozenset(CAMERAS)
 REQUIRED_KEYS = frozenset(
@@ -301,7 +302,7 @@ def _path_problem(path: Any) -> str | None:
 @dataclass(frozen=True, slots=True)
 class QuarantineEntry:
     source: str  # path relative to the NAVSIM root
-    action: str  # dropped_file | dropped_frame | kept_pose_only
+    action: str  # dropped_file | dropped_frame | kept_pose_only | dropped_box | dropped_annotations
     reason: str
     log_name: str | None = None
     frame_index: int | None = None  # position in the pickle's frame list
@@ -330,9 +331,12 @@ class LogFrames:
     cam_paths: dict[str, list[str]]  # camera -> data_path per frame, relative to sensor_blobs/<split>
     lidar_paths: list[str | None]
     missing_cameras: list[list[str]]
+    scenes: list[FrameScene | None]  # the annotated boxes; None where the frame carries no usable anns
 
     def __post_init__(self) -> None:
         n = len(self.tokens)
+        if len(self.scenes) != n:
+            raise ValueError(f"scenes must have length {n}")
         for name in ("frame_index", "frame_idx", "timestamp_us", "command"):
             if getattr(self, name).shape != (n,):
                 raise ValueError(f"{name} must have shape ({n},)")
@@ -513,6 +517,15 @@ def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -
         if missing:
             files = ", ".join(f"sensor_blobs/{split}/{_clip(cams[c]['data_path'], 200)}" for c in missing)
             reject(i, frame, f"missing image file(s) {files}; expected every camera file to exist (incomplete download?); kept for its pose only", "kept_pose_only")
+    # 5. the annotated boxes: a bad box is dropped, the frame keeps the rest (clap.navsim.annotations)
+    scenes: list[FrameScene | None] = []
+    for i, frame in kept:
+        scene, box_problems, unusable = read_scene(frame.get("anns"), _usable_token, _show)
+        if unusable:
+            reject(i, frame, f"{unusable}; the frame is kept without its boxes", "dropped_annotations")
+        for problem in box_problems:
+            reject(i, frame, f"{problem}; the box is dropped, the frame kept", "dropped_box")
+        scenes.append(scene)
 
     sel = np.flatnonzero(order_keep)
     frames = LogFrames(
@@ -534,6 +547,7 @@ def _read_log(path: Path, navsim_root: Path, split: str, trusted_pickle: bool) -
         cam_paths=cam_paths,
         lidar_paths=[f.get("lidar_path") for _, f in kept],
         missing_cameras=missing_cameras,
+        scenes=scenes,
     )
     quarantine.sort(key=lambda q: (q.frame_index if q.frame_index is not None else -1))
     return LogReadResult(frames, quarantine, n_raw_frames=len(raw))

@@ -35,6 +35,19 @@ class PlacedRoadblock:
         return self.start + ROADBLOCK_LENGTH
 
 
+@dataclass(frozen=True, slots=True)
+class Mover:
+    """A moving object as one frame records it: where it is on the road, its box, the object it is for its whole
+    life (``track``, unique in the log) and its rates along (``ds``) and across (``dd``) the road, m/s."""
+
+    s: float
+    d: float
+    box: Box
+    track: str
+    ds: float = 0.0
+    dd: float = 0.0
+
+
 @dataclass(frozen=True)
 class Trace:
     """One log's recorded frames (N at 2 Hz) and the moving objects seen in each."""
@@ -47,7 +60,7 @@ class Trace:
     accel: np.ndarray  # (N,) longitudinal
     lat_accel: np.ndarray  # (N,)
     roadblock: list[PlacedRoadblock]  # the roadblock each frame is in
-    movers: list[list[tuple[float, float, Box]]]  # per frame: (s, d, box) of pedestrians, bus, traffic
+    movers: list[list[Mover]]  # per frame: the pedestrians, buses and traffic in sight
 
 
 def _detour_offset(blocks: list[PlacedRoadblock], s: float) -> float:
@@ -102,14 +115,18 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
             movers = []
             for i, d_p in ped_d.items():
                 if d_p < 9:
-                    movers.append((blocks[i].start + blocks[i].layout.crosswalk_at + 1.5, d_p,
-                                   Box(0, 0, 0.5, 0.6, 1.75, (60, 40, 160), "pedestrian")))
+                    movers.append(Mover(blocks[i].start + blocks[i].layout.crosswalk_at + 1.5, d_p,
+                                        Box(0, 0, 0.5, 0.6, 1.75, (60, 40, 160), "pedestrian"), f"pedestrian-{i}",
+                                        dd=dyn.pedestrian_speed if ped_walking[i] else 0.0))
             for i, sb in bus_s.items():
-                if sb < blocks[i].end + 10:
-                    movers.append((sb, 0.0, Box(0, 0, BUS_LENGTH, 2.5, 3.2, (0, 190, 250), "vehicle")))
-            for st, _ in traffic:
-                if s - 30 < st < s + 80:
-                    movers.append((st, LANE_WIDTH, Box(0, 0, 4.5, 1.9, 1.5, (150, 90, 40), "vehicle")))
+                if sb < blocks[i].end + 10 and sb <= road.length:
+                    movers.append(Mover(sb, 0.0, Box(0, 0, BUS_LENGTH, 2.5, 3.2, (0, 190, 250), "vehicle"), f"bus-{i}",
+                                        ds=BUS_SPEED if s >= blocks[i].start - 5 else 0.0))
+            for k, (st, sp) in enumerate(traffic):
+                # off either end of the road a car is off the map (Road.point would pin it to the end)
+                if s - 30 < st < s + 80 and 0.0 <= st <= road.length:
+                    movers.append(Mover(st, LANE_WIDTH, Box(0, 0, 4.5, 1.9, 1.5, (150, 90, 40), "vehicle"),
+                                        f"traffic-{k}", ds=sp))
             rec["t"].append(t), rec["s"].append(s), rec["v"].append(v), rec["a"].append(a), rec["movers"].append(movers)
         a = float(np.clip((v_ref - v) / 0.7, -5.0, 1.5))
         if stop_dist < np.inf and v > 0:

@@ -183,14 +183,14 @@ def _movers_quads(scene: RoadScene, movers, lamps: bool = False) -> tuple[np.nda
     """Box faces of the frame's moving objects: (M, 4, 3) quads, (M, 3) colours and (M,) lamp kinds; with
     ``lamps`` the vehicles' front and rear faces are tiled with their lamps (atmosphere.lamp_faces)."""
     quads, colours, kinds = [], [], []
-    for s, d, box in movers:
-        x, y = scene.road.point(s, d)
-        _, _, h = scene.road.frame_at(s)
-        q = box_quads(float(x), float(y), float(h), box.length, box.width, box.height)
-        if lamps and box.name == "vehicle":
-            q, c, k = lamp_faces(q, box.colour)
+    for m in movers:
+        x, y = scene.road.point(m.s, m.d)
+        _, _, h = scene.road.frame_at(m.s)
+        q = box_quads(float(x), float(y), float(h), m.box.length, m.box.width, m.box.height)
+        if lamps and m.box.name == "vehicle":
+            q, c, k = lamp_faces(q, m.box.colour)
         else:
-            c, k = np.array([box.colour] * len(q), np.float64), np.zeros(len(q), np.int8)
+            c, k = np.array([m.box.colour] * len(q), np.float64), np.zeros(len(q), np.int8)
         quads.append(q), colours.append(c), kinds.append(k)
     if not quads:
         return np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros(0, np.int8)
@@ -204,7 +204,7 @@ class FrameGeometry:
     ground: tuple[np.ndarray, np.ndarray]  # (G, 4, 3) road-surface quads, (G, 3) BGR
     paint: tuple[np.ndarray, np.ndarray]
     static: tuple[np.ndarray, np.ndarray]  # box faces of the roadblocks' layouts
-    movers: list  # (s, d, Box) of the frame's pedestrians, bus and traffic
+    movers: list  # the frame's pedestrians, buses and traffic (clap.sim.drive.Mover)
 
 
 def _geometry(scene: RoadScene, s_ego: float, movers) -> FrameGeometry:
@@ -262,10 +262,14 @@ def _camera_images(scene: RoadScene, cams: dict[str, Camera], pose: np.ndarray, 
     return out
 
 
-def _annotations(scene: RoadScene, pose: np.ndarray, s_ego: float, movers) -> dict:
-    boxes, names, vels = [], [], []
+def _annotations(scene: RoadScene, pose: np.ndarray, s_ego: float, movers, frame_token: str, log_key: tuple) -> dict:
+    """The frame's boxes as a NAVSIM log carries them: in the ego frame, each object's velocity (global, turned into
+    the ego frame), one track token per object for its whole life in the log and one instance token per box."""
     c, s = np.cos(pose[2]), np.sin(pose[2])
-    for s_obj, d, box in list(scene.static_boxes) + list(movers):
+    seen = [(k_s, d, box, f"static-{k}", 0.0, 0.0) for k, (k_s, d, box) in enumerate(scene.static_boxes)]
+    seen += [(m.s, m.d, m.box, m.track, m.ds, m.dd) for m in movers]
+    boxes, names, vels, tracks = [], [], [], []
+    for s_obj, d, box, track, ds, dd in seen:
         if abs(s_obj - s_ego) > 60:
             continue
         x, y = scene.road.point(s_obj, d)
@@ -273,12 +277,16 @@ def _annotations(scene: RoadScene, pose: np.ndarray, s_ego: float, movers) -> di
         dx, dy = float(x) - pose[0], float(y) - pose[1]
         boxes.append([c * dx + s * dy, -s * dx + c * dy, box.z + box.height / 2, box.length, box.width, box.height,
                       float(np.arctan2(np.sin(h + box.yaw - pose[2]), np.cos(h + box.yaw - pose[2])))])
+        # along the road's tangent and its left normal, as Road.point offsets d
+        vx, vy = ds * np.cos(h) - dd * np.sin(h), ds * np.sin(h) + dd * np.cos(h)
+        vels.append([c * vx + s * vy, -s * vx + c * vy, 0.0])
         names.append(box.name)
-        vels.append([0.0, 0.0, 0.0])
+        tracks.append(track)
     n = len(boxes)
     return {"gt_boxes": np.array(boxes, dtype=np.float64).reshape(n, 7), "gt_names": np.array(names, dtype="<U16"),
             "gt_velocity_3d": np.array(vels, dtype=np.float64).reshape(n, 3),
-            "instance_tokens": [token_for("obj", k) for k in range(n)], "track_tokens": [token_for("trk", k) for k in range(n)]}
+            "instance_tokens": [token_for(frame_token, "box", t) for t in tracks],
+            "track_tokens": [token_for(*log_key, "track", t) for t in tracks]}
 
 
 def _plain_jpeg(width: int, height: int) -> bytes:
@@ -353,7 +361,8 @@ def generate_log(preset: WorldPreset, seed: int, plan: LogPlan, out: str,
             acceleration=(float(trace.accel[i]), float(trace.lat_accel[i])), command=_command(scene.road, s_ego),
             roadblock_ids=route, map_location="sim-" + plan.road,
             sample_prev=tokens[i - 1] if i > 0 else None, sample_next=tokens[i + 1] if i + 1 < n else None,
-            calibration=calib, anns=_annotations(scene, trace.pose[i], s_ego, trace.movers[i]),
+            calibration=calib,
+            anns=_annotations(scene, trace.pose[i], s_ego, trace.movers[i], tokens[i], (seed, plan.split, plan.index)),
         )
         frames.append(frame)
         for condition in ("clear", *conditions):
