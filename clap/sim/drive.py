@@ -22,6 +22,11 @@ YIELD_BRAKE = 3.5  # m/s^2, for a pedestrian who steps out
 EGO_FRONT = 4.0  # rear axle to front bumper, m
 BUS_SPEED = 4.0
 BUS_LENGTH = 12.0
+# Left-lane traffic makes room for a detour (the human's detour does not look; the traffic does): from this far
+# before a detour until it ends, a car not clearly ahead of the ego falls back to a gap behind it
+DETOUR_WARNING_M = 30.0
+YIELD_AHEAD_M = 6.0  # a car whose centre is further ahead than this is past the ego and faster than it
+YIELD_GAP_M = 10.0  # the car's centre this far behind the ego's rear axle
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +83,7 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
     ped_d = {i: -3.5 for i, b in enumerate(blocks) if b.layout.crosswalk_at is not None}
     ped_walking = {i: False for i in ped_d}
     bus_s = {i: b.start + dyn.bus_start for i, b in enumerate(blocks) if b.layout.bus}
-    traffic = [(blocks[0].start + off, speed) for off, speed in dyn.traffic]
+    traffic = [(blocks[0].start + off, speed, speed) for off, speed in dyn.traffic]  # s, cruise speed, speed now
     rec = {k: [] for k in ("t", "s", "v", "a", "movers")}
     step = 0
     a = 0.0
@@ -122,11 +127,11 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
                 if sb < blocks[i].end + 10 and sb <= road.length:
                     movers.append(Mover(sb, 0.0, Box(0, 0, BUS_LENGTH, 2.5, 3.2, (0, 190, 250), "vehicle"), f"bus-{i}",
                                         ds=BUS_SPEED if s >= blocks[i].start - 5 else 0.0))
-            for k, (st, sp) in enumerate(traffic):
+            for k, (st, _, v_car) in enumerate(traffic):
                 # off either end of the road a car is off the map (Road.point would pin it to the end)
                 if s - 30 < st < s + 80 and 0.0 <= st <= road.length:
                     movers.append(Mover(st, LANE_WIDTH, Box(0, 0, 4.5, 1.9, 1.5, (150, 90, 40), "vehicle"),
-                                        f"traffic-{k}", ds=sp))
+                                        f"traffic-{k}", ds=v_car))
             rec["t"].append(t), rec["s"].append(s), rec["v"].append(v), rec["a"].append(a), rec["movers"].append(movers)
         a = float(np.clip((v_ref - v) / 0.7, -5.0, 1.5))
         if stop_dist < np.inf and v > 0:
@@ -142,7 +147,16 @@ def simulate(road: Road, blocks: list[PlacedRoadblock], dyn: Dynamics) -> Trace:
         for i, b in enumerate(blocks):
             if i in bus_s and s >= b.start - 5:  # the bus pulls out as the ego arrives
                 bus_s[i] += BUS_SPEED * DT
-        traffic = [(st + sp * DT, sp) for st, sp in traffic]
+        detour_near = any(b.layout.detour is not None
+                          and b.start + b.layout.detour.out0 - DETOUR_WARNING_M <= s <= b.start + b.layout.detour.back1
+                          for b in blocks)
+        moved = []
+        for st, sp, _ in traffic:
+            v_car = sp
+            if detour_near and st < s + YIELD_AHEAD_M:
+                v_car = float(np.clip(v + 0.5 * ((s - YIELD_GAP_M) - st), 0.0, sp))
+            moved.append((st + v_car * DT, sp, v_car))
+        traffic = moved
 
     s_arr = np.array(rec["s"])
     d_arr = np.array([_detour_offset(blocks, x) for x in s_arr]) + dyn.lateral_bias

@@ -46,6 +46,9 @@ T0_US = 1_900_000_000_000_000
 # map context written into the geofence (docs/world.md): every road is the same two-lane surface (clap/sim/road.py:
 # the ego lane and the left lane between RIGHT_EDGE and LEFT_EDGE), and each scene name has one road type
 LANE_COUNT = round((LEFT_EDGE - RIGHT_EDGE) / LANE_WIDTH)
+ROAD_SHOULDER_M = 0.6  # the paved strip beyond each edge line: drawn as road surface, and drivable
+# how far the drivable area runs on past each end of a road: the map ends there, the road does not
+ROAD_RUN_ON_M = 15.0
 ROAD_TYPES = {"main": "arterial", "suburb": "residential"}
 
 
@@ -92,7 +95,7 @@ def _road_scene(name: str, road: Road, blocks: list[PlacedRoadblock]) -> RoadSce
     for s0 in np.arange(0.0, road.length - 4.0, 4.0):
         s1 = s0 + 4.0
         g_s.append(s0)
-        g_q.append(_quad(road, s0, s1, RIGHT_EDGE - 0.6, LEFT_EDGE + 0.6))
+        g_q.append(_quad(road, s0, s1, RIGHT_EDGE - ROAD_SHOULDER_M, LEFT_EDGE + ROAD_SHOULDER_M))
         g_c.append(ASPHALT)
         p_s += [s0] * 2
         p_q += [_quad(road, s0, s1, RIGHT_EDGE - 0.08, RIGHT_EDGE + 0.08),
@@ -464,6 +467,26 @@ def _geofence(world: dict[str, RoadScene]) -> dict:
     return {"type": "FeatureCollection", "features": features}
 
 
+def _drivable_area(world: dict[str, RoadScene]) -> dict:
+    """The road surfaces (the two lanes and their shoulders) as one polygon per road, in map coordinates."""
+    features = []
+    for scene in world.values():
+        road = scene.road
+        ring = scene.road.corridor(0.0, road.length, RIGHT_EDGE - ROAD_SHOULDER_M, LEFT_EDGE + ROAD_SHOULDER_M)
+        half = len(ring) // 2  # the right edge forwards, then the left edge back (corridor's order), then closed
+        right, left = np.array(ring[:half]), np.array(ring[half:-1])
+        ends = []
+        for s, sign in ((0.0, -1.0), (road.length, 1.0)):
+            _, _, h = road.frame_at(s)
+            ends.append(sign * ROAD_RUN_ON_M * np.array([np.cos(h), np.sin(h)]))
+        right = np.vstack([right[:1] + ends[0], right, right[-1:] + ends[1]])
+        left = np.vstack([left[:1] + ends[1], left, left[-1:] + ends[0]])
+        outline = np.vstack([right, left, right[:1]]).round(3).tolist()
+        features.append({"type": "Feature", "properties": {"road": scene.name, "layer": "drivable_area"},
+                         "geometry": {"type": "Polygon", "coordinates": [outline]}})
+    return {"type": "FeatureCollection", "features": features}
+
+
 def generate_world(preset: WorldPreset, seed: int, out: str | Path, workers: int | None = None,
                    show_progress: bool | None = None, weather: tuple[str, ...] = ()) -> WorldSummary:
     """Write the world of (preset, seed) into the empty folder ``out``; ``weather`` conditions (rain, dusk) are
@@ -493,6 +516,7 @@ def generate_world(preset: WorldPreset, seed: int, out: str | Path, workers: int
         weather_marker.write(root, key, {weather_marker.pair(c, s): weather_marker.DONE
                                          for c in weather for s in WEATHER_SPLITS})
     atomic_write_bytes(root / "maps" / "roadblocks.geojson", json.dumps(_geofence(world), indent=0).encode())
+    atomic_write_bytes(root / "maps" / "drivable_area.geojson", json.dumps(_drivable_area(world), indent=0).encode())
     table = pa.Table.from_pylist(rows, schema=ORACLE_SCHEMA)
     (root / "oracle").mkdir(parents=True, exist_ok=True)
     sink = pa.BufferOutputStream()
