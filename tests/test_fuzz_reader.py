@@ -106,6 +106,13 @@ def template() -> list[dict]:
 
 
 _TEMPLATE = fixture_frames(name=LOG, n=13)
+for _k, _frame in enumerate(_TEMPLATE):  # three objects in every frame, so that box by box edits have a target
+    _frame["anns"] = {
+        "gt_boxes": np.array([[8.0 + _k, 3.5, 0.75, 4.5, 1.9, 1.5, 0.0], [15.0, -2.0, 0.4, 0.5, 0.5, 0.8, 0.3],
+                              [20.0, 1.0, 0.9, 0.6, 0.5, 1.75, 1.6]]),
+        "gt_names": np.array(["vehicle", "traffic_cone", "pedestrian"]),
+        "gt_velocity_3d": np.array([[10.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 1.2, 0.0]]),
+        "instance_tokens": [f"inst{_k}-{j}" for j in range(3)], "track_tokens": ["car", "cone", "walker"]}
 _TEMPLATE_BYTES = pickle.dumps(_TEMPLATE, protocol=5)
 
 
@@ -142,7 +149,8 @@ FIELD_VALUES = {key: _field_values(key) for key in FRAME_KEYS}
 N_TEMPLATE = len(_TEMPLATE)
 _FRAME_INDEX = st.integers(0, N_TEMPLATE - 1)
 _EDIT_KINDS = st.sampled_from(("drop", "set", "set", "element", "cam_path", "cam_path", "cam_entry", "cams", "frame",
-                               "insert", "duplicate", "swap", "alias"))
+                               "insert", "duplicate", "swap", "alias", "box", "box", "anns_key"))
+ANN_KEYS = ("gt_boxes", "gt_names", "gt_velocity_3d", "instance_tokens", "track_tokens")
 _CAM_PATHS = st.one_of(st.sampled_from(fv.TRAVERSALS), fv.TEXTS, fv.SMALL_VALUES)
 _ELEMENT_VALUES = st.one_of(fv.FLOATS, st.sampled_from([1e200, -1e200, 1e12, -5.0, 2.0]))
 
@@ -162,6 +170,13 @@ def frame_edit(draw):
         return (kind, i, draw(st.sampled_from(CAMERAS)), draw(_CAM_PATHS))
     if kind == "cam_entry":
         return (kind, i, draw(st.sampled_from(CAMERAS + ("CAM_X9",))), draw(fv.VALUES))
+    if kind == "box":  # one number or entry of one box
+        key = draw(st.sampled_from(ANN_KEYS))
+        value = draw(st.one_of(_ELEMENT_VALUES, fv.VALUES)) if key in ("gt_boxes", "gt_velocity_3d") else draw(
+            st.one_of(fv.TEXTS, fv.VALUES, st.sampled_from(("vehicle", "car", "cone", ""))))
+        return (kind, i, key, draw(st.integers(0, 3)), draw(st.integers(0, 6)), value)
+    if kind == "anns_key":  # one part of anns replaced or dropped
+        return (kind, i, draw(st.sampled_from(ANN_KEYS)), draw(st.one_of(fv.VALUES, fv.SMALL_ARRAYS)))
     if kind in ("cams", "frame", "insert"):
         return (kind, i, draw(fv.VALUES))
     return (kind, i, draw(_FRAME_INDEX))
@@ -170,7 +185,29 @@ def frame_edit(draw):
 def apply_edit(frames: list, edit: tuple) -> None:
     kind, i = edit[0], edit[1]
     frame = frames[i] if i < len(frames) else None
-    if kind in ("drop", "set", "element", "cam_path", "cam_entry", "cams") and not isinstance(frame, dict):
+    if kind in ("drop", "set", "element", "cam_path", "cam_entry", "cams", "box", "anns_key") and not isinstance(frame, dict):
+        return
+    if kind in ("box", "anns_key"):
+        anns = frame.get("anns")
+        if not isinstance(anns, dict):
+            return
+        key = edit[2]
+        if kind == "anns_key":
+            if edit[3] is None:  # None drops the part
+                anns.pop(key, None)
+            else:
+                anns[key] = edit[3]
+            return
+        part, row, col, value = anns.get(key), edit[3], edit[4], edit[5]
+        if isinstance(part, np.ndarray) and part.ndim == 2 and part.dtype.kind == "f" and row < len(part):
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                part = part.copy()
+                part[row, col % part.shape[1]] = value
+                anns[key] = part
+        elif isinstance(part, (list, np.ndarray)) and np.ndim(part) == 1 and row < len(part):
+            part = list(part)
+            part[row] = value
+            anns[key] = part
         return
     if kind == "drop":
         frame.pop(edit[2], None)
@@ -423,6 +460,14 @@ def check_log(root: Path, case: Case) -> str:
         assert _finite(frames.column(name), name == "heading_change"), f"frames.{name}: a number that is not finite"
     for name in ("history", "future"):
         assert _finite(tables.samples.column(name)), f"samples.{name}: a number that is not finite"
+    ann = tables.annotations
+    for name in ("boxes", "velocities"):
+        assert _finite(ann.column(name)), f"annotations.{name}: a number that is not finite"
+    for row in ann.select(["n_boxes", "names", "track_tokens", "instance_tokens", "boxes", "velocities"]).to_pylist():
+        assert {len(row[k]) for k in ("names", "track_tokens", "instance_tokens", "boxes", "velocities")} == {row["n_boxes"]}
+        assert all(len(b) == 7 for b in row["boxes"]) and all(len(v) == 3 for v in row["velocities"])
+        assert len(set(row["track_tokens"])) == row["n_boxes"], "two boxes of one object in a frame"
+    assert set(ann.column("token").to_pylist()) <= set(frames.column("token").to_pylist())
     return "ingested" if not quarantine else "quarantined"
 
 
