@@ -400,7 +400,7 @@ datasets:
 
   evaluation:
     kind: table
-    description: ADE@4s / FDE@4s per method, roadblock, frame subset and seed on held-out frames (prompts never see them).
+    description: ADE@4s / FDE@4s and safety sub-scores per method, roadblock, frame subset and seed on held-out frames (prompts never see them).
     producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
     partition_by: [split, method, partition_source, eval_partition_source]
     columns:
@@ -419,6 +419,14 @@ datasets:
       - {name: eval_partition_source, type: string, nullable: false, doc: "the partition source whose held-out labels define the subsets"}
       - {name: view, type: string, nullable: false, doc: "the pixels the held-out frames were seen in: clear, <condition>/edited (an editor's kept edits), <condition>/world (the world's own renders)"}
       - {name: prompts_path, type: string, nullable: true, file: catalog, digest: name, doc: "null for methods without trained prompts (frozen, notice)"}
+      - {name: n_scored, type: int64, nullable: false, doc: "frames of the subset whose whole 4 s scene is annotated: the safety columns are means over these (clap.evaluate.frame_safety)"}
+      - {name: collision_rate, type: float64, nullable: true, doc: "share of the scored frames whose plan collides at fault (NAVSIM's rules, docs/evaluation.md); null when none was scored"}
+      - {name: nc, type: float64, nullable: true, doc: "mean no-at-fault-collision sub-score: 1, 0.5 for a static object, 0 for an agent"}
+      - {name: dac, type: float64, nullable: true, doc: "mean drivable-area compliance; null without a drivable-area map"}
+      - {name: ep, type: float64, nullable: true, doc: "mean ego progress along the ground truth's path"}
+      - {name: ttc, type: float64, nullable: true, doc: "mean time-to-collision sub-score (1: never within 1 s of a collision in front)"}
+      - {name: comfort, type: float64, nullable: true, doc: "share of plans within NAVSIM's comfort bounds, at 2 Hz"}
+      - {name: pdm, type: float64, nullable: true, doc: "mean composite nc x dac x (5 ep + 5 ttc + 2 comfort) / 12; null without a drivable-area map"}
 
   prompt_registry:
     kind: table

@@ -41,11 +41,13 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
               settings: ClapSettings = ClapSettings(), protocol: EvalProtocol = "test",
               show_progress: bool | None = None, labels: str = "oracle", eval_labels: str | None = None,
               label_partition_version: int | None = None,
-              eval_views: tuple[str, ...] = ("clear",)) -> ClapRun:
+              eval_views: tuple[str, ...] = ("clear",), drivable_area: str | None = None) -> ClapRun:
     """``labels``: the partition source prompts train on (a labeler's, built by the partition flow, whose
     version is ``label_partition_version``); ``eval_labels``: the source of the held-out labels (default the
     same). The oracle's partition is (re)built from the world's labels here; a labeler's only by its own flow.
-    ``eval_views``: the pixels every job is evaluated in (clear, and for Table 3 the shifted views)."""
+    ``eval_views``: the pixels every job is evaluated in (clear, and for Table 3 the shifted views).
+    ``drivable_area``: the map's GeoJSON of road surfaces, for the plans' drivable-area compliance and PDM-shaped
+    score (None: collisions, progress, time to collision and comfort only)."""
     eval_labels = eval_labels or labels
     versions = [v for v in (build_partition(catalog_root, oracle) if oracle is not None else None,
                             label_partition_version) if v is not None]
@@ -58,7 +60,7 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
                     eval_labels, eval_views)
     futures = [train_and_evaluate.submit(catalog_root, planner, job, settings, partition_version,
                                          validation_version, plan.roadblocks, plan.notice,
-                                         plan.job_inputs(job, settings)) for job in plan.jobs]
+                                         plan.job_inputs(job, settings), drivable_area) for job in plan.jobs]
     with progress(f"prompt jobs ({protocol} protocol)", len(futures), show_progress) as advance:
         for _ in as_completed(futures):
             advance()
@@ -73,7 +75,8 @@ def clap_flow(catalog_root: str, planner: PlannerRef, oracle: str | None, geofen
     results = results_whole(futures, lambda r: r.prompts is not None and not cat.has_file(r.prompts),
                             lambda i: train_and_evaluate.with_options(refresh_cache=True).submit(
                                 catalog_root, planner, plan.jobs[i], settings, partition_version, validation_version,
-                                plan.roadblocks, plan.notice, plan.job_inputs(plan.jobs[i], settings)))
+                                plan.roadblocks, plan.notice, plan.job_inputs(plan.jobs[i], settings),
+                                drivable_area))
     states = {f"{j.method}-{j.scope}-seed{j.seed}": f.state.name for j, f in zip(plan.jobs, futures)}
     return ClapRun(partition_version, validation_version,
                    commit(catalog_root, results, planner, partition_version), states)

@@ -598,10 +598,13 @@ def prompts_train(world: Path = typer.Option(..., "--world", help="World folder 
     _quiet_prefect()
     from flows.clap import clap_flow
 
+    from clap.sim.world import drivable_area
+
     run = clap_flow(catalog, ref, oracle, geofence, _methods(methods), _seeds(seeds), settings, protocol,
                     labels=partition, eval_labels=eval_partition,
                     label_partition_version=_label_partition_version(catalog, partition, eval_partition),
-                    eval_views=tuple(v.strip() for v in eval_views.split(",") if v.strip()))
+                    eval_views=tuple(v.strip() for v in eval_views.split(",") if v.strip()),
+                    drivable_area=drivable_area(world))
     out.print(f"{len(run.job_states)} jobs ({run.trained} trained, {len(run.job_states) - run.trained} cached); "
               f"committed {', '.join(run.commit.written) or 'nothing new'}")
 
@@ -627,7 +630,11 @@ def evaluate(catalog: str = CatalogOpt,
 
         df = read_evaluation(cat, split, planner, partition, eval_partition)
         means = method_means(df)
-        print(json.dumps({"methods": {m: {k: v[k] for k in ("hard", "normal", "overall")} for m, v in means.items()},
+        keys = ("hard", "normal", "overall", "collision_rate", "hard_collision_rate", "nc", "dac", "ep", "ttc",
+                "comfort", "pdm", "n_scored")
+        # NaN (a sub-score no frame had) is not JSON: null
+        print(json.dumps({"methods": {m: {k: (None if isinstance(v[k], float) and v[k] != v[k] else v[k])
+                                          for k in keys} for m, v in means.items()},
                           "gates": gate_rates(df)}))
         return
     from clap.evaluate.report import write_evaluation_report

@@ -16,7 +16,7 @@ from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pretrain import PlannerSettings
 from clap.sim.presets import WorldPreset
-from clap.sim.world import SPLITS
+from clap.sim.world import SPLITS, drivable_area
 from clap.labeling.factory import LabelerSpec
 from flows.augment import AugmentRun, augment_flow
 from flows.clap import ClapRun, clap_flow
@@ -96,7 +96,7 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
         augment = augment_flow(catalog, EditorSpec("classical"), AugmentSettings(conditions=conditions),
                                ("trainval", "test"), None, "oracle", show_progress=show_progress)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress,
-                     eval_views=demo_views(conditions))
+                     eval_views=demo_views(conditions), drivable_area=drivable_area(world))
     figure_method = "clap" if "clap" in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method,
                                    planner.backbone_hash)

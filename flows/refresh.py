@@ -176,7 +176,8 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
                 catalog, planner, oracle, cfg.map_file, cfg.prompts.methods, tuple(range(cfg.prompts.seeds)),
                 settings_from_dict(cfg.prompts.settings), cfg.prompts.protocol, show_progress,
                 labels=cfg.partition.train_on, label_partition_version=label_version,
-                eval_views=("clear", *(f"{c}/edited" for c in cfg.conditions)))
+                eval_views=("clear", *(f"{c}/edited" for c in cfg.conditions)),
+                drivable_area=cfg.roadblocks.drivable_area)
             jobs = len(run.job_states)
             finish(StageSummary("train", jobs, jobs, 0, jobs, jobs - run.trained, time.monotonic() - clock["t0"],
                                 note=f"{', '.join(cfg.prompts.methods)} x {cfg.prompts.seeds} seed(s); "

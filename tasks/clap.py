@@ -104,7 +104,10 @@ def job_key(context, parameters) -> str:
         dataclasses.asdict(job), parameters["planner"].backbone_hash, dataclasses.asdict(parameters["settings"]),
         parameters.get("inputs"), sorted(parameters["roadblocks"]) if job.scope == MERGED else None,
         parameters["notice"] if job.method == "notice" else None,
-        file_digest(NOTICE_FILE) if job.method == "notice" else None, _code(), cat.instance_id(), length=32)
+        file_digest(NOTICE_FILE) if job.method == "notice" else None, _code(), cat.instance_id(),
+        # the map the plans are checked against enters by content (extended only when there is one: the keys of
+        # runs without one stay as they were)
+        *([file_digest(parameters["drivable_area"])] if parameters.get("drivable_area") else []), length=32)
 
 
 def _reads_edits(job: PromptJob, settings: ClapSettings) -> bool:
@@ -115,10 +118,11 @@ def _reads_edits(job: PromptJob, settings: ClapSettings) -> bool:
       persist_result=True, retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
 def train_and_evaluate(catalog_root: str, planner: PlannerRef, job: PromptJob, settings: ClapSettings,
                        partition_version: int, validation_version: int | None, roadblocks: tuple[str, ...],
-                       notice: dict[str, list[str]], inputs: str = "") -> JobResult:
-    """``inputs``: the content key of what the job reads (RunPlan.job_inputs); only its cache key uses it."""
+                       notice: dict[str, list[str]], inputs: str = "", drivable_area: str | None = None) -> JobResult:
+    """``inputs``: the content key of what the job reads (RunPlan.job_inputs); only its cache key uses it.
+    ``drivable_area``: the GeoJSON of road surfaces the plans are checked against (None: not checked)."""
     return run_in_worker(run_job_at, catalog_root, planner, job, settings, partition_version, validation_version,
-                         list(roadblocks), notice)
+                         list(roadblocks), notice, drivable_area)
 
 
 @task(retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)

@@ -22,8 +22,13 @@ def _code() -> str:
 
 def predict_key(context, parameters) -> str:
     cat = Catalog(parameters["catalog_root"])
-    return "predict-" + stable_hash(partition_content(cat, "samples", parameters["split"]), parameters["split"],
-                                    parameters["planner"].backbone_hash, _code(), cat.instance_id(), length=32)
+    split, backbone = parameters["split"], parameters["planner"].backbone_hash
+    # a split's predictions hold one planner's rows: once another planner's replaced them, this planner's cached
+    # run no longer describes the table and must run again (predict_split then writes only what is not there)
+    record = cat.latest_commit_for("predictions", {"split": split})
+    holds = (record.lineage.content_key or str(record.version)) if record is not None and record.lineage else None
+    return "predict-" + stable_hash(partition_content(cat, "samples", split), split, backbone, _code(),
+                                    cat.instance_id(), holds, length=32)
 
 
 def diagnose_key(context, parameters) -> str:

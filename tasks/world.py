@@ -17,12 +17,16 @@ def _code() -> str:
     return code_version(__name__)
 
 
-def world_cache_key(context, parameters) -> str:
-    """Generation key x the resolved folder x what its marker says now: a deleted or replaced world misses."""
+def world_cache_key(context, parameters) -> str | None:
+    """Generation key x the resolved folder x what its marker says now: a replaced world misses. A folder without
+    a marker (never generated, or deleted since) has no key, so no earlier run's result stands in for it: the key a
+    first run computed before it generated was that same "no marker" key."""
     out = Path(parameters["out"]).resolve()
     marker = out / MARKER
+    if not marker.exists():
+        return None
     return "world-" + stable_hash(world_key(parameters["preset"], parameters["seed"], _code()),
-                                  str(out), marker.read_text() if marker.exists() else "missing", length=32)
+                                  str(out), marker.read_text(), length=32)
 
 
 @task(cache_key_fn=world_cache_key, persist_result=True, retries=1, retry_delay_seconds=2)

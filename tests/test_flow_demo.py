@@ -167,10 +167,19 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
     assert set(doc["gates"]) == {"soft_prompt_gated", "clap_gated", "lora_gated"}
     for rates in doc["gates"].values():
         assert 0 <= rates["hard_on"] <= 1 and 0 <= rates["normal_on"] <= 1
+    safety = {"collision_rate", "hard_collision_rate", "nc", "dac", "ep", "ttc", "comfort", "pdm", "n_scored"}
     for name, entry in doc["methods"].items():
-        assert set(entry) == {"hard", "normal", "overall"}
+        assert set(entry) == {"hard", "normal", "overall"} | safety
         assert entry["hard"] == pytest.approx(first.means[name]["hard"])
+        # the world's logs carry anns and its map a drivable area: every method's plans were checked against both
+        assert entry["n_scored"] > 0 and 0 <= entry["collision_rate"] <= 1 and 0 < entry["pdm"] <= 1, (name, entry)
+        assert 0 <= entry["dac"] <= 1 and 0 <= entry["ep"] <= 1
     ev = Catalog(workdir / "catalog").read_table("evaluation").to_pandas()
+    clear = ev[(ev.view == "clear") & ev.subset.isin(["hard", "normal"])]
+    # the same frames for every method (those whose 4 s of scene is whole), most of the held-out ones
+    scored = clear.groupby(["method", "seed"]).n_scored.sum()
+    assert scored.nunique() == 1 and scored.iloc[0] > 0.8 * clear.groupby(["method", "seed"]).n_frames.sum().iloc[0]
+    assert "## Safety beside ADE" in (workdir / "report" / "report.md").read_text()
     hard = ev[(ev.method == "clap_paper") & (ev.subset == "hard")]
     per_seed = [(g.ade * g.n_frames).sum() / g.n_frames.sum() for _, g in hard.groupby("seed")]
     assert doc["methods"]["clap_paper"]["hard"] == pytest.approx(sum(per_seed) / len(per_seed))

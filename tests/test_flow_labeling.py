@@ -107,6 +107,9 @@ def test_kinematic_labels_become_a_partition_with_a_reason_for_every_proposed_fr
     assert run.dollars == 0.0
     build = _partition(world, "kinematic")
     cat = Catalog(world["catalog"])
+    # triage leaves the test split alone: its labels do not pass validation, so all its routes were sent
+    split_of = cat.read_table("routes").to_pandas().set_index("route_id").split
+    assert set(split_of[list(plan.triaged)]) == {"trainval"} and "test" in set(split_of[list(plan.send)])
     part = cat.read_table("partition").to_pandas()
     kin = part[part.source == "kinematic"]
     samples = cat.read_table("samples").to_pandas()

@@ -149,6 +149,28 @@ def test_triage_never_drops_a_route_validation_could_keep():
             assert worth_sending(tokens, ade, 0.5)
 
 
+def test_triage_leaves_the_test_split_alone(tmp_path):
+    """A route the frozen planner drives evenly is triaged on trainval (validation could keep nothing of it) but
+    sent on test, whose labels do not pass validation."""
+    import dataclasses
+
+    import pandas as pd
+
+    from clap.labeling.plan import plan_labels
+
+    route = _route(tmp_path)
+    flat = {t: 0.3 for t in route.tokens}
+    test = dataclasses.replace(route, route_id="log-a:test", split="test")
+
+    class Keys:
+        def request_key(self, r):
+            return "key-" + r.route_id
+
+    plan = plan_labels([route, test], Keys(), flat, 0.5, pd.DataFrame(columns=["route_id", "request_key", "outcome",
+                                                                               "n_segments"]))
+    assert plan.triaged == (route.route_id,) and plan.send == ("log-a:test",)
+
+
 def test_the_kinematic_labeler_finds_a_stop_and_leaves_steady_driving_alone(tmp_path):
     labeler = KinematicLabeler(KinematicSettings(), PROMPT)
     assert labeler.segments(_route(tmp_path)) == ()  # steady 10 m/s, straight

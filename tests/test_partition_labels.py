@@ -111,3 +111,27 @@ def test_precision_and_recall_against_a_reference():
 def test_partition_settings_refuse_nonsense():
     with pytest.raises(ClapError, match="delta"):
         PartitionSettings(delta=-1)
+
+
+def test_the_test_splits_labels_do_not_look_at_the_frozen_planners_error():
+    """The same route and segment: on trainval, validation drops the segment the frozen planner drives well; on
+    test the label stands (only coherence, which reads positions, may drop it), unless validate_test asks for the
+    paper's validation there too."""
+    tokens = [f"c{i}" for i in range(8)]
+    flat = {t: 0.3 for t in tokens}  # the planner is as good on the segment as anywhere on the route
+    xy = {t: (5.0 * i, 0.0) for i, t in enumerate(tokens)}
+    labels = {"longitudinal": "stop_static", "lateral": "lane_keep", "component": "yield_stop_high",
+              "uncertainty": "low", "reasoning": "stop line"}
+    segments = pd.DataFrame([{"route_id": "C", "segment_index": 0, "start_frame": 2, "end_frame": 5, **labels}])
+    for split, settings, hard in (("trainval", PartitionSettings(), set()),
+                                  ("test", PartitionSettings(), {"c2", "c3", "c4", "c5"}),
+                                  ("test", PartitionSettings(validate_test=True), set())):
+        routes = pd.DataFrame({"route_id": ["C"], "roadblock_id": ["rb"], "split": [split], "tokens": [tokens]})
+        part = build_label_partition(routes, segments, flat, xy, "kinematic", settings).partition.to_pandas()
+        assert set(part.token[part.is_challenging]) == hard, (split, settings)
+    # and whatever the planner's error, the test labels are the same
+    steep = {t: (3.0 if t in {"c3", "c4"} else 0.1) for t in tokens}
+    routes = pd.DataFrame({"route_id": ["C"], "roadblock_id": ["rb"], "split": ["test"], "tokens": [tokens]})
+    a = build_label_partition(routes, segments, flat, xy, "kinematic", PartitionSettings()).partition.to_pandas()
+    b = build_label_partition(routes, segments, steep, xy, "kinematic", PartitionSettings()).partition.to_pandas()
+    assert a.equals(b)

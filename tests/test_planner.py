@@ -145,3 +145,33 @@ def test_the_same_training_stored_again_adds_no_row_and_another_one_does(tmp_pat
     store({"epochs": 2})
     assert cat.read_table("planners").num_rows == 2
     assert latest_planner(cat).backbone_hash == model.weights_hash()
+
+
+def test_predictions_of_a_planner_come_back_after_another_planners_replaced_them_and_are_not_written_twice(
+        tiny_world, tmp_path):
+    # a split's predictions hold one planner's rows; predicting with planner A after B must bring A's back (its
+    # cached run no longer describes the table), and predicting A again writes nothing
+    from clap.catalog import Catalog, Lineage
+    from clap.planner.artifacts import save_planner
+    from clap.planner.frozen import predict_split
+    from tests.test_annotations import _ingest
+
+    cat = _ingest(tiny_world, "test", tmp_path / "cat")
+    lineage = Lineage(producer="tests", code_version="t", config_hash="c")
+    refs = []
+    for seed in (0, 1):
+        m = random_planner(seed)
+        refs.append(save_planner(cat, "reference", m.state_dict(), m.cfg.to_dict(), m.weights_hash(), 10,
+                                 {"seed": seed}, "trainval", [1.0], 1.0, lineage))
+    a, b = refs
+
+    def holder() -> set:
+        return set(cat.read_table("predictions").to_pandas().backbone_hash)
+
+    first = predict_split(cat, a, "test", "code")
+    predict_split(cat, b, "test", "code")
+    assert holder() == {b.backbone_hash}
+    again = predict_split(cat, a, "test", "code")
+    assert holder() == {a.backbone_hash} and again > first
+    assert predict_split(cat, a, "test", "code") == again  # nothing new: no commit
+    assert predict_split(cat, a, "test", "other code") > again

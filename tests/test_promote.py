@@ -17,6 +17,18 @@ BACKBONE = "b" * 16
 ROADBLOCKS = ("rb-a", "rb-b")
 
 
+def test_a_pair_that_collides_more_than_the_current_one_is_refused_however_good_its_ade():
+    rule = PromotionRule()
+    current = Scores(2.0, 1.0, 10, 30, collision_rate=0.025, n_scored=40)
+    swerves = decide(Scores(1.0, 0.9, 10, 30, collision_rate=0.05, n_scored=40), current, rule)
+    assert not swerves.promote and "collisions on 5.0% of 40 scored frames" in swerves.reason
+    assert "2.5%" in swerves.reason
+    assert decide(Scores(1.8, 1.0, 10, 30, collision_rate=0.025, n_scored=40), current, rule).promote  # as many
+    assert decide(Scores(1.8, 1.0, 10, 30, collision_rate=0.0, n_scored=40), current, rule).promote
+    # without annotations there is nothing to compare: ADE alone decides, as before
+    assert decide(Scores(1.8, 1.0, 10, 30), Scores(2.0, 1.0, 10, 30), rule).promote
+
+
 def test_the_rule_wants_better_hard_frames_and_no_normal_regression_beyond_the_tolerance():
     rule = PromotionRule(normal_tolerance=0.02)
     current = Scores(2.0, 1.0, 10, 30)

@@ -119,3 +119,28 @@ def test_the_worlds_ground_truth_drives_without_collision_on_the_drivable_area(t
     hits = [score(_straight(8.0), np.array([list(p) for p in s.future]), scenes[s.token], None).collided_with
             for s in blocked.itertuples()]
     assert "vehicle" in hits
+
+
+def test_frames_are_scored_from_the_catalog_and_a_frame_without_a_whole_scene_is_left_unscored(tiny_world, tmp_path):
+    """SafetyInputs reads a held-out frame's scene, future and pose from the catalog: the ground truth of every
+    scored frame has no collision and stays on the road; a plan swerving 4 m left leaves the drivable area."""
+    from clap.evaluate.frame_safety import SafetyInputs
+    from clap.sim.world import drivable_area
+
+    cat = _ingest(tiny_world, "test", tmp_path / "cat")
+    samples = cat.read_table("samples").to_pandas()
+    tokens = samples.token.tolist()
+    gt = np.stack([np.array([list(p) for p in f]) for f in samples.future])
+    inputs = SafetyInputs.load(cat, tokens + ["0" * 16], drivable_area(tiny_world))
+    truth = inputs.score(tokens + ["0" * 16], np.concatenate([gt, gt[:1]]))
+    assert truth.scored[:-1].all() and not truth.scored[-1]  # an unknown token: no scene, no score
+    assert not truth.collided.any() and np.nanmin(truth.values["dac"]) == 1.0
+    summary = truth.subset(np.ones(len(tokens) + 1, dtype=bool))
+    assert summary["n_scored"] == len(tokens) and summary["collision_rate"] == 0.0 and summary["dac"] == 1.0
+    swerve = gt.copy()
+    swerve[:, :, 1] += np.linspace(0.5, 8.0, 8)  # 8 m left by the end: over the left edge of every road
+    off = inputs.score(tokens, swerve)
+    assert np.nanmean(off.values["dac"]) < 0.2 and np.nanmean(off.values["pdm"]) < np.nanmean(truth.values["pdm"])
+    # no map: the map's two scores are not scored, the rest are
+    bare = SafetyInputs.load(cat, tokens).score(tokens, gt)
+    assert np.isnan(bare.values["dac"]).all() and np.isnan(bare.values["pdm"]).all() and bare.scored.all()

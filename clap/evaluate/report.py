@@ -51,6 +51,26 @@ def _table1(means: dict) -> list[str]:
     return lines
 
 
+def _safety_table(means: dict) -> list[str]:
+    """Safety beside ADE: the plans against the annotated scene and the map (clap.evaluate.safety)."""
+    if not any(v.get("n_scored") for v in means.values()):
+        return ["## Safety", "", "No frame was scored: the catalog has no annotations (logs without `anns`, or "
+                "ingested before clap read them).", ""]
+    def pct(x):
+        return "-" if x is None or not np.isfinite(x) else f"{x:.1%}"
+    lines = ["## Safety beside ADE", "",
+             "The plans of the hard and normal frames against the annotated boxes at their logged future poses and "
+             "the drivable-area map, scored as NAVSIM's PDM score is (docs/evaluation.md says where it differs): "
+             "collisions are at-fault ones; NC, DAC, EP, TTC and comfort are means of the sub-scores; PDM is "
+             "NC x DAC x (5 EP + 5 TTC + 2 comfort) / 12. Mean over seeds.", "",
+             "| method | frames scored | collisions | on hard frames | NC | DAC | EP | TTC | comfort | PDM |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for m, v in means.items():
+        lines.append(f"| {m} | {v['n_scored']:,} | {pct(v['collision_rate'])} | {pct(v['hard_collision_rate'])} | "
+                     + " | ".join(_fmt(v[k]) for k in ("nc", "dac", "ep", "ttc", "comfort", "pdm")) + " |")
+    return lines + [""]
+
+
 def _table3(df: pd.DataFrame) -> list[str]:
     """Table 3 (the paper's augmentation experiment): hard and normal ADE matched and shifted, for frozen, the
     augmented methods and their twins; empty when the run evaluated no shifted view."""
@@ -261,7 +281,8 @@ def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "tes
           f"{df.roadblock_id.nunique()} roadblocks; written {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "
           "ADE@4s in metres, frame-weighted over roadblocks, mean over seeds (± the standard deviation over seeds).", "",
           "## Table 1: every method", "", *_table1(means), "",
-          *[f"- **Not comparable:** {line}." for line in coverage_warnings(df)], "", "![methods](methods.png)", ""]
+          *[f"- **Not comparable:** {line}." for line in coverage_warnings(df)], "", "![methods](methods.png)", "",
+          *_safety_table(means)]
     frozen = {"frozen": means["frozen"]} if "frozen" in means else {}
     for base, names in ablation_groups().items():
         ablation = {m: means[m] for m in names if m in means}

@@ -1,10 +1,12 @@
-"""Per-frame errors folded into the evaluation table's subsets."""
+"""Per-frame errors and safety sub-scores folded into the evaluation table's subsets."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from clap.evaluate.frame_safety import FrameSafety
 
 SUBSETS = ("hard", "normal", "normal_before", "normal_after", "normal_during", "normal_no_event",
            "hard_gated_on", "normal_gated_on")  # the last two: frames a per-frame rule gave the prompts
@@ -18,10 +20,21 @@ class SubsetRow:
     fde: float
     n_frames: int
     view: str = "clear"  # the pixels the frames were seen in (clap.planner.data.ImageView.label)
+    # safety over the subset's frames whose whole 4 s scene is annotated (clap.evaluate.frame_safety): how many,
+    # the share with an at-fault collision, and each sub-score's mean (None: no frame scored, or no map for dac/pdm)
+    n_scored: int = 0
+    collision_rate: float | None = None
+    nc: float | None = None
+    dac: float | None = None
+    ep: float | None = None
+    ttc: float | None = None
+    comfort: float | None = None
+    pdm: float | None = None
 
 
 def subset_rows(roadblock_ids: list[str | None], ade: np.ndarray, fde: np.ndarray, challenging: np.ndarray,
-                phase: np.ndarray, applied: np.ndarray | None = None, view: str = "clear") -> list[SubsetRow]:
+                phase: np.ndarray, applied: np.ndarray | None = None, view: str = "clear",
+                safety: FrameSafety | None = None) -> list[SubsetRow]:
     """One row per roadblock and non-empty subset: hard, normal, normal by phase of the drive, and with a
     per-frame rule the hard / normal frames it gave the prompts (their n_frames against hard / normal's is the
     rule's true-positive / false-positive rate)."""
@@ -37,5 +50,7 @@ def subset_rows(roadblock_ids: list[str | None], ade: np.ndarray, fde: np.ndarra
         for subset in SUBSETS:
             m = masks[subset]
             if m.any():
-                rows.append(SubsetRow(rb, subset, float(ade[m].mean()), float(fde[m].mean()), int(m.sum()), view))
+                extra = safety.subset(m) if safety is not None else {}
+                rows.append(SubsetRow(rb, subset, float(ade[m].mean()), float(fde[m].mean()), int(m.sum()), view,
+                                      **extra))
     return rows

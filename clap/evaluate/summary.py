@@ -50,27 +50,49 @@ def _weighted(g: pd.DataFrame) -> tuple[float, int]:
     return (float((g.ade * g.n_frames).sum() / n) if n else float("nan")), int(n)
 
 
+SAFETY = ("collision_rate", "nc", "dac", "ep", "ttc", "comfort", "pdm")
+
+
+def _safety(g: pd.DataFrame) -> dict[str, float]:
+    """Each safety column's mean over the scored frames of ``g``'s rows (weighted by n_scored; NaN where none)."""
+    out = {}
+    if "n_scored" not in g:  # rows built without safety columns (an older frame of rows)
+        return {col: float("nan") for col in SAFETY}
+    for col in SAFETY:
+        have = g[g[col].notna() & (g.n_scored > 0)]
+        n = have.n_scored.sum()
+        out[col] = float((have[col] * have.n_scored).sum() / n) if n else float("nan")
+    return out
+
+
 def per_seed(df: pd.DataFrame) -> pd.DataFrame:
-    """One row per method and seed: hard, normal and overall ADE over every roadblock's frames."""
+    """One row per method and seed: hard, normal and overall ADE over every roadblock's frames; the safety
+    sub-scores over the hard and normal frames together (``collision_rate``, ``pdm``, ...) and the share of hard
+    frames with a collision (``hard_collision_rate``); ``n_scored``: the frames they are over."""
     rows = []
     for (method, seed), g in df.groupby(["method", "seed"], sort=False):
         hard, n_hard = _weighted(g[g.subset == "hard"])
         normal, n_normal = _weighted(g[g.subset == "normal"])
         overall = (hard * n_hard + normal * n_normal) / max(n_hard + n_normal, 1)
+        both = g[g.subset.isin(["hard", "normal"])]
         rows.append({"method": method, "seed": seed, "hard": hard, "normal": normal, "overall": overall,
-                     "n_hard": n_hard, "n_normal": n_normal})
+                     "n_hard": n_hard, "n_normal": n_normal, **_safety(both),
+                     "hard_collision_rate": _safety(g[g.subset == "hard"])["collision_rate"],
+                     "n_scored": int(both.n_scored.sum()) if "n_scored" in both else 0})
     return pd.DataFrame(rows)
 
 
 def method_means(df: pd.DataFrame) -> dict[str, dict[str, float]]:
-    """{method: {hard, normal, overall, *_std over seeds, n_seeds, n_roadblocks}} in the report's order."""
+    """{method: {hard, normal, overall, *_std over seeds, the safety sub-scores (per_seed), n_seeds, n_scored,
+    n_roadblocks}} in the report's order."""
     seeds = per_seed(df)
     out = {}
     for method in method_order(seeds.method.unique()):
         g = seeds[seeds.method == method]
-        entry = {k: float(g[k].mean()) for k in ("hard", "normal", "overall")}
+        entry = {k: float(g[k].mean()) for k in ("hard", "normal", "overall", *SAFETY, "hard_collision_rate")}
         entry.update({f"{k}_std": float(g[k].std(ddof=1)) if len(g) > 1 else 0.0 for k in ("hard", "normal", "overall")})
         entry["n_seeds"] = int(len(g))
+        entry["n_scored"] = int(g.n_scored.iloc[0]) if len(g) else 0
         entry["n_roadblocks"] = int(df[df.method == method].roadblock_id.nunique())
         out[method] = entry
     return out

@@ -17,9 +17,13 @@ from dataclasses import dataclass
 import pyarrow as pa
 
 from clap.catalog import Catalog, Lineage
+from clap.evaluate.frame_safety import SUB_SCORES
 from clap.hashing import stable_hash
 from clap.jobs.run import JobResult, settings_hash
 from clap.planner.artifacts import PlannerRef
+
+
+SAFETY_COLUMNS = ("n_scored", "collision_rate", *SUB_SCORES)
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +58,7 @@ def _evaluation_rows(results: list[JobResult], planner: PlannerRef, partition_ve
                 "n_frames": row.n_frames, "view": row.view, "backbone_hash": planner.backbone_hash,
                 "partition_version": partition_version, "partition_source": r.job.labels,
                 "eval_partition_source": r.job.eval_labels, "prompts_path": r.prompts.path if r.prompts else None,
+                **{k: getattr(row, k) for k in SAFETY_COLUMNS},
             })
     return pa.Table.from_pylist(rows)
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from clap.catalog import Catalog, FileRef
 from clap.errors import ClapError
+from clap.evaluate.frame_safety import SafetyInputs
 from clap.evaluate.predict import predict_frames
 from clap.evaluate.subsets import SubsetRow, subset_rows
 from clap.hashing import stable_hash
@@ -140,11 +141,14 @@ def check_methods(planner: PlannerRef, methods: list[str]) -> None:
 
 
 def run_job(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: ClapSettings, partition_version: int,
-            validation_version: int | None, roadblocks: list[str], notice: dict[str, list[str]]) -> JobResult:
-    """Train (unless the method needs no training) and evaluate one job; the backbone is asserted frozen."""
+            validation_version: int | None, roadblocks: list[str], notice: dict[str, list[str]],
+            drivable_area: str | None = None) -> JobResult:
+    """Train (unless the method needs no training) and evaluate one job; the backbone is asserted frozen.
+    ``drivable_area``: the map's GeoJSON of road surfaces the plans' drivable-area compliance is checked against
+    (None: not checked)."""
     check_methods(planner, [job.method])
     return run_recipe(catalog, planner, job, job.settings(settings), method(job.method).recipe, partition_version,
-                      validation_version, roadblocks, notice)
+                      validation_version, roadblocks, notice, drivable_area=drivable_area)
 
 
 Trainer = Callable[[Backbone, RoadblockInputs, ClapSettings, Recipe], PromptSet]
@@ -152,7 +156,8 @@ Trainer = Callable[[Backbone, RoadblockInputs, ClapSettings, Recipe], PromptSet]
 
 def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: ClapSettings, recipe: Recipe | None,
                partition_version: int, validation_version: int | None, roadblocks: list[str],
-               notice: dict[str, list[str]], train: Trainer = train_method) -> JobResult:
+               notice: dict[str, list[str]], train: Trainer = train_method,
+               drivable_area: str | None = None) -> JobResult:
     """``run_job`` with its recipe, settings and trainer given (research variants are not registered methods):
     train with ``recipe`` (None: nothing is trained), then evaluate on the job's held-out frames."""
     model = load_backbone(catalog, planner)  # checked against planner.backbone_hash: no second pass over the weights
@@ -170,7 +175,7 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
         pset = dataclasses.replace(pset, method=job.method, seconds=seconds)
     if job.method == "notice" and any(rb not in notice for rb in scope):
         raise ClapError(f"job {job}: the notice method has no hint words for roadblock {job.scope}")
-    rows = []
+    rows, safety = [], None
     for label in job.eval_views:
         try:
             held = load_frames(catalog, model.cameras, partition_version, scope, "eval", job.protocol,
@@ -180,8 +185,10 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
                 raise
             continue  # a shifted view without images of this scope: no rows (the report counts frames per view)
         pred = predict_frames(model, held.data, pset, settings.layer, notice if job.method == "notice" else None)
+        if safety is None:  # every view's frames are frames of the same samples: their scenes are read once
+            safety = SafetyInputs.load(catalog, held.data.tokens, drivable_area)
         rows += subset_rows(held.data.roadblock_ids, pred.ade, pred.fde, held.challenging, held.phase,
-                            pred.applied, view=label)
+                            pred.applied, view=label, safety=safety.score(held.data.tokens, pred.trajectory))
     if model.weights_hash() != planner.backbone_hash:
         raise RuntimeError(f"job {job}: the frozen backbone's weights changed")
     ref = store_prompts(catalog, pset) if pset is not None else None
@@ -212,7 +219,7 @@ def settings_hash(settings_json: str) -> str:
 
 def run_job_at(catalog_root: str, planner: PlannerRef, job: PromptJob, settings: ClapSettings,
                partition_version: int, validation_version: int | None, roadblocks: list[str],
-               notice: dict[str, list[str]]) -> JobResult:
+               notice: dict[str, list[str]], drivable_area: str | None = None) -> JobResult:
     """``run_job`` from plain, picklable arguments: the entry point of a worker process."""
     return run_job(Catalog(catalog_root), planner, job, settings, partition_version, validation_version, roadblocks,
-                   notice)
+                   notice, drivable_area)

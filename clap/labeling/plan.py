@@ -15,7 +15,7 @@ from clap.labeling.routes import RouteInput
 from clap.labeling.segments import tool_definition
 from clap.labeling.settings import LabelSettings
 from clap.labeling.store import CACHED_OUTCOMES
-from clap.labeling.triage import worth_sending
+from clap.labeling.triage import TRIAGED_SPLITS, worth_sending
 
 # the system prompt the API adds for tool use with a forced tool_choice (Anthropic's tool-use pricing table)
 TOOL_OVERHEAD_TOKENS = 313
@@ -51,7 +51,7 @@ def plan_labels(routes: Sequence[RouteInput], labeler: SegmentLabeler, ade: Mapp
             cached.append(r.route_id)
             if previous is None or previous[0] != key:
                 restored.append((r.route_id, *answered[(r.route_id, key)]))
-        elif not worth_sending(r.tokens, ade, delta):
+        elif r.split in TRIAGED_SPLITS and not worth_sending(r.tokens, ade, delta):
             triaged.append(r.route_id)
             if previous != (key, "triaged"):
                 newly.append(r.route_id)

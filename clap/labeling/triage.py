@@ -17,6 +17,11 @@ from clap.catalog import Catalog
 from clap.errors import ClapError
 
 
+# Only splits whose labels pass empirical validation can lose nothing by triage: the test split's labels are the
+# labeler's segments alone (clap.partition.settings.PartitionSettings.validate_test), so its routes are all sent
+TRIAGED_SPLITS = frozenset({"trainval"})
+
+
 def frozen_ade(catalog: Catalog, backbone_hash: str, splits: Sequence[str]) -> dict[str, float]:
     """The frozen planner's ADE@4s per sample token (the ``predictions`` table, method ``frozen``)."""
     if catalog.version("predictions") is None:

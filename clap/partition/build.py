@@ -48,6 +48,11 @@ def _check_triage(state: pd.DataFrame, source: str, backbone_hash: str, settings
     triaged = state[state.outcome == "triaged"]
     if triaged.empty:
         return
+    if not settings.validate_test and "split" in triaged and (triaged.split == "test").any():
+        n = int((triaged.split == "test").sum())
+        raise ClapError(f"{n} test routes of labeler {source!r} were triaged (left unsent for a low frozen-planner "
+                        "error), so their labels would look at the score the test split judges methods by; run "
+                        f"`clap label --labeler {source}` again (it sends them now) or build with validate_test")
     looser = triaged[triaged.triage_delta.astype(float) > settings.delta + 1e-12]
     if not looser.empty:
         raise ClapError(f"{len(looser)} routes of labeler {source!r} were triaged with delta "

@@ -1,5 +1,6 @@
 """A partition from a labeler's segments (the paper's steps 2-4): empirical validation against the frozen
-planner, spatial coherence per roadblock, one fine label per surviving cluster.
+planner (on trainval; the test split's labels do not look at the planner's error unless
+``PartitionSettings.validate_test``), spatial coherence per roadblock, one fine label per surviving cluster.
 
 The rows have the oracle partition's columns with the labeler's name as ``source``, so nothing downstream can tell
 where a partition came from. Every frame a labeler proposed gets a ``partition_decisions`` row: the step that
@@ -18,7 +19,7 @@ import pyarrow as pa
 from clap.errors import ClapError
 from clap.partition.coherence import CandidateFrame, coherent_clusters
 from clap.partition.settings import PartitionSettings
-from clap.partition.validation import FrameDecision, LabeledSegment, validate_route
+from clap.partition.validation import Confirmed, FrameDecision, LabeledSegment, validate_route
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,8 +47,13 @@ def build_label_partition(routes: pd.DataFrame, segments: pd.DataFrame, ade: Map
                                   f"{s.longitudinal}__{s.lateral}__{s.component}__{s.uncertainty}")
                    for s in segs.sort_values("segment_index").itertuples(index=False)]
         proposed += sum(s.end_frame - s.start_frame + 1 for s in labeled)
-        confirmed, removed = validate_route(tokens, labeled, ade, settings.delta)
-        decisions += [(d, route.roadblock_id, route.split, route.route_id) for d in removed]
+        if route.split == "test" and not settings.validate_test:
+            # held-out labels that do not look at the score: every segment frame that is a planner sample
+            confirmed = [Confirmed(tokens[i], s.fine_label) for s in labeled
+                         for i in range(s.start_frame, s.end_frame + 1) if tokens[i] in ade]
+        else:
+            confirmed, removed = validate_route(tokens, labeled, ade, settings.delta)
+            decisions += [(d, route.roadblock_id, route.split, route.route_id) for d in removed]
         for c in confirmed:
             if c.token not in xy:
                 raise ClapError(f"route {route.route_id}: frame {c.token} has no map position in the frames table; "

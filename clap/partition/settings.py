@@ -18,6 +18,11 @@ class PartitionSettings:
     max_clusters: int = 3  # "one or a few" clusters per roadblock: the largest are kept
     # a route whose frames in a cluster lie farther than this from the other routes' frames there is incidental
     max_route_offset_m: float = 25.0
+    # The paper validates every split's segments against the frozen planner's ADE. On the test split that picks
+    # hard frames for the frozen planner's high error on those very frames, and any other planner then scores
+    # better there on average (regression to the mean; docs/evaluation.md measures it). False: the test split's
+    # labels are the labeler's segments and spatial coherence alone, and its routes are never triaged.
+    validate_test: bool = False
 
     def __post_init__(self) -> None:
         if self.delta < 0:

@@ -42,7 +42,14 @@ def _prediction_rows(data: PlannerData, traj: np.ndarray, split: str, backbone: 
 
 def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
                   show_progress: bool | None = None) -> int:
-    """Frozen-planner and constant-velocity predictions for every sample of ``split``; returns the version."""
+    """Frozen-planner and constant-velocity predictions for every sample of ``split``; returns the version. When the
+    split's newest predictions are already this planner's on these samples with this code, nothing is written."""
+    samples = catalog.latest_commit_for("samples", {"split": split})
+    key = stable_hash(ref.backbone_hash, samples.lineage.content_key or samples.version if samples else None, code,
+                      length=32)
+    previous = catalog.latest_commit_for("predictions", {"split": split})
+    if previous is not None and previous.lineage is not None and previous.lineage.content_key == key:
+        return previous.version
     model = load_backbone(catalog, ref)
     before = model.weights_hash()
     data = load_split(catalog, split, model.cameras, show_progress=show_progress)
@@ -54,7 +61,7 @@ def predict_split(catalog: Catalog, ref: PlannerRef, split: str, code: str,
                               _prediction_rows(data, cv, split, ref.backbone_hash, "constant_velocity", 0)])
     lineage = dataclasses.replace(
         lineage_of("tasks.frozen.predict", catalog, code, ref.backbone_hash, ("samples", "frames", "planners")),
-        partition={"split": split})
+        partition={"split": split}, content_key=key)
     return catalog.write_table("predictions", table, lineage, replace_where={"split": split})
 
 

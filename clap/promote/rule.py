@@ -1,4 +1,5 @@
-"""The promotion rule: better on the held-out hard frames, no worse than a tolerance on the normal ones."""
+"""The promotion rule: better on the held-out hard frames, no worse than a tolerance on the normal ones, and no more
+collisions than the current pair."""
 
 from __future__ import annotations
 
@@ -31,6 +32,10 @@ class Scores:
     normal_ade: float
     n_hard: int
     n_normal: int
+    # the share of the held-out frames with a whole annotated scene whose plan collides at fault, over n_scored
+    # of them (None: no annotations to check against)
+    collision_rate: float | None = None
+    n_scored: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +58,11 @@ def decide(candidate: Scores, current: Scores, rule: PromotionRule) -> Verdict:
     if candidate.n_normal and (not math.isfinite(current.normal_ade) or current.normal_ade <= 0.0):
         return Verdict(False, f"the current pair's held-out normal ADE is {current.normal_ade}: no tolerance to "
                               "measure a regression against")
+    if (candidate.collision_rate is not None and current.collision_rate is not None
+            and candidate.collision_rate > current.collision_rate):
+        # an ADE gain bought by driving into the scene is no gain: refused whatever the ADE says
+        return Verdict(False, f"collisions on {candidate.collision_rate:.1%} of {candidate.n_scored} scored frames "
+                              f"against the current pair's {current.collision_rate:.1%}")
     bar = current.hard_ade * (1.0 - rule.min_gain)
     change = candidate.hard_ade / current.hard_ade - 1.0
     if candidate.hard_ade >= bar:

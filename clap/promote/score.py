@@ -7,6 +7,7 @@ from typing import Protocol
 import numpy as np
 
 from clap.catalog import Catalog, FileRef
+from clap.evaluate.frame_safety import FrameSafety, SafetyInputs
 from clap.evaluate.predict import predict_frames
 from clap.partition.frames import EvalProtocol, load_frames
 from clap.planner.artifacts import PlannerRef
@@ -22,10 +23,12 @@ class PairScorer(Protocol):
         ...
 
 
-def scores_of(ade: np.ndarray, challenging: np.ndarray) -> Scores:
+def scores_of(ade: np.ndarray, challenging: np.ndarray, safety: FrameSafety | None = None) -> Scores:
     hard, normal = ade[challenging], ade[~challenging]
+    collisions = safety.subset(np.ones(len(ade), dtype=bool)) if safety is not None else {}
     return Scores(float(hard.mean()) if len(hard) else float("nan"),
-                  float(normal.mean()) if len(normal) else float("nan"), int(len(hard)), int(len(normal)))
+                  float(normal.mean()) if len(normal) else float("nan"), int(len(hard)), int(len(normal)),
+                  collisions.get("collision_rate"), int(collisions.get("n_scored", 0)))
 
 
 class HeldOutScorer:
@@ -44,6 +47,7 @@ class HeldOutScorer:
         model = self._model
         held = load_frames(self.catalog, model.cameras, partition_version, [roadblock_id], "eval", self.protocol,
                            self.validation_version, source=self.source)
+        scenes = SafetyInputs.load(self.catalog, held.data.tokens)  # collisions need the boxes, not the map
         out = []
         for pair in pairs:
             pset = None
@@ -51,7 +55,7 @@ class HeldOutScorer:
                 ref = FileRef("prompt_weights", pair.path, pair.path.rsplit("/", 1)[-1].split(".")[0], 0)
                 pset = load_prompts(self.catalog, ref, pair.method)
             pred = predict_frames(model, held.data, pset, pair.layer if pair.layer is not None else 0)
-            out.append(scores_of(pred.ade, held.challenging))
+            out.append(scores_of(pred.ade, held.challenging, scenes.score(held.data.tokens, pred.trajectory)))
         if model.weights_hash() != self.planner.backbone_hash:
             raise RuntimeError(f"scoring {roadblock_id}: the frozen backbone's weights changed")
         return out

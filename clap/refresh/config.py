@@ -37,6 +37,9 @@ class Roadblocks:
     strategy: Literal["geofence", "navsim-route", "trace-cluster"] = "geofence"
     file: str | None = None  # the strategy's file: the geofence GeoJSON, or a fitted trace-cluster model
     map: str | None = None  # the GeoJSON map with scene words (planner hints, labeling context); default: file
+    # GeoJSON polygons of the road surfaces the evaluation checks plans against (drivable-area compliance and the
+    # PDM-shaped score, docs/evaluation.md); without one those two are not scored
+    drivable_area: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,7 +171,8 @@ def _resolve(config: RefreshConfig, base: Path) -> RefreshConfig:
     return r(config, catalog=path("catalog", config.catalog), report=path("report", config.report),
              sources=r(config.sources, navsim_root=path("sources.navsim_root", config.sources.navsim_root)),
              roadblocks=r(config.roadblocks, file=path("roadblocks.file", config.roadblocks.file),
-                          map=path("roadblocks.map", config.roadblocks.map)),
+                          map=path("roadblocks.map", config.roadblocks.map),
+                          drivable_area=path("roadblocks.drivable_area", config.roadblocks.drivable_area)),
              planner=r(config.planner, model_dir=path("planner.model_dir", config.planner.model_dir)),
              partition=r(config.partition, oracle=path("partition.oracle", config.partition.oracle)),
              augment=r(config.augment, model_dir=path("augment.model_dir", config.augment.model_dir)))
@@ -249,6 +253,7 @@ def check(config: RefreshConfig) -> RefreshConfig:
         raise ConfigError(f"roadblocks: {exc}") from None
     need("roadblocks.file", config.roadblocks.file, "file")
     need("roadblocks.map", config.roadblocks.map, "file")
+    need("roadblocks.drivable_area", config.roadblocks.drivable_area, "file")
     if config.map_file is None and "planner" in stages:
         raise ConfigError("roadblocks.map: the planner, labeling and prompts read a GeoJSON map of the roadblocks "
                           "(its scene words); give one")

@@ -25,6 +25,7 @@ roadblocks:
   strategy: geofence        # geofence | navsim-route | trace-cluster
   file: {geofence}          # the strategy's file (geofence: the GeoJSON of roadblock polygons)
   # map: ...                # the GeoJSON with scene words, when it is not `file`
+  {drivable}
 
 planner:
   backbone: reference       # reference (pretrained here), or qwen2_5_vl / qwen3_vl with model_dir
@@ -89,7 +90,10 @@ def world_config(world: str | Path, out: str | Path, *, methods: tuple[str, ...]
         name=out.name, catalog="catalog", report="report", world=rel(Path(logs).resolve() if logs else world),
         geofence=rel(world / "maps" / "roadblocks.geojson"), oracle=rel(world / "oracle" / "labels.parquet"),
         methods=", ".join(methods or Prompts().methods), seeds=seeds, cron=cron, stages=", ".join(STAGES),
-        planner=QUICK_PLANNER if quick else "", prompt_settings=QUICK_PROMPTS if quick else "")
+        planner=QUICK_PLANNER if quick else "", prompt_settings=QUICK_PROMPTS if quick else "",
+        drivable=(f"drivable_area: {rel(area)}  # road surfaces the plans are checked against (safety scores)"
+                  if (area := world / "maps" / "drivable_area.geojson").is_file()
+                  else "# drivable_area: ...     # GeoJSON road surfaces, for drivable-area compliance"))
     return text
 
 

@@ -467,6 +467,15 @@ def _geofence(world: dict[str, RoadScene]) -> dict:
     return {"type": "FeatureCollection", "features": features}
 
 
+DRIVABLE_AREA_FILE = Path("maps") / "drivable_area.geojson"
+
+
+def drivable_area(world: str | Path) -> str | None:
+    """The world's drivable-area map, or None for a world written before it had one."""
+    path = Path(world) / DRIVABLE_AREA_FILE
+    return str(path) if path.is_file() else None
+
+
 def _drivable_area(world: dict[str, RoadScene]) -> dict:
     """The road surfaces (the two lanes and their shoulders) as one polygon per road, in map coordinates."""
     features = []
@@ -516,7 +525,7 @@ def generate_world(preset: WorldPreset, seed: int, out: str | Path, workers: int
         weather_marker.write(root, key, {weather_marker.pair(c, s): weather_marker.DONE
                                          for c in weather for s in WEATHER_SPLITS})
     atomic_write_bytes(root / "maps" / "roadblocks.geojson", json.dumps(_geofence(world), indent=0).encode())
-    atomic_write_bytes(root / "maps" / "drivable_area.geojson", json.dumps(_drivable_area(world), indent=0).encode())
+    atomic_write_bytes(root / DRIVABLE_AREA_FILE, json.dumps(_drivable_area(world), indent=0).encode())
     table = pa.Table.from_pylist(rows, schema=ORACLE_SCHEMA)
     (root / "oracle").mkdir(parents=True, exist_ok=True)
     sink = pa.BufferOutputStream()
