@@ -652,12 +652,18 @@ def print_means(means: dict, split: str = "test", world: str | None = None) -> N
 
     where = f" of world {world}" if world else ""
     table = Table(title=f"ADE@4s on the {split} frames of the scenario roadblocks{where} (mean over seeds)")
-    for col in ("method", "hard", "vs frozen", "normal", "vs frozen", "overall", "seeds"):
+    for col in ("method", "hard", "vs frozen", "normal", "vs frozen", "overall", "collisions", "PDM", "seeds"):
         table.add_column(col)
     ref = means.get("frozen")
+
+    def share(x) -> str:  # a safety figure no frame had (no annotations): a dash
+        return f"{x:.1%}" if isinstance(x, float) and x == x else "-"
+
     for m, v in means.items():
+        pdm = v.get("pdm", float("nan"))
         table.add_row(m, f"{v['hard']:.3f}", relative(v["hard"], ref["hard"]) if ref else "-", f"{v['normal']:.3f}",
-                      relative(v["normal"], ref["normal"]) if ref else "-", f"{v['overall']:.3f}", str(v["n_seeds"]))
+                      relative(v["normal"], ref["normal"]) if ref else "-", f"{v['overall']:.3f}",
+                      share(v.get("collision_rate")), f"{pdm:.3f}" if pdm == pdm else "-", str(v["n_seeds"]))
     out.print(table)
 
 
