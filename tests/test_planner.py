@@ -151,7 +151,7 @@ def test_predictions_of_a_planner_come_back_after_another_planners_replaced_them
         tiny_world, tmp_path):
     # a split's predictions hold one planner's rows; predicting with planner A after B must bring A's back (its
     # cached run no longer describes the table), and predicting A again writes nothing
-    from clap.catalog import Catalog, Lineage
+    from clap.catalog import Lineage
     from clap.planner.artifacts import save_planner
     from clap.planner.frozen import predict_split
     from tests.test_annotations import _ingest
