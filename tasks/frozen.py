@@ -20,15 +20,17 @@ def _code() -> str:
     return code_version(__name__)
 
 
-def predict_key(context, parameters) -> str:
+def predict_key(context, parameters) -> str | None:
     cat = Catalog(parameters["catalog_root"])
     split, backbone = parameters["split"], parameters["planner"].backbone_hash
-    # a split's predictions hold one planner's rows: once another planner's replaced them, this planner's cached
-    # run no longer describes the table and must run again (predict_split then writes only what is not there)
+    # A split's predictions hold one planner's rows. While they are another planner's, no cached run of this one
+    # describes the table: no key, so it runs (and writes this planner's rows back); while they are this planner's
+    # (or none yet), the key is the same one every time, so a rerun with nothing new is read from the cache.
     record = cat.latest_commit_for("predictions", {"split": split})
-    holds = (record.lineage.content_key or str(record.version)) if record is not None and record.lineage else None
+    if record is not None and record.lineage is not None and record.lineage.config_hash != backbone:
+        return None
     return "predict-" + stable_hash(partition_content(cat, "samples", split), split, backbone, _code(),
-                                    cat.instance_id(), holds, length=32)
+                                    cat.instance_id(), length=32)
 
 
 def diagnose_key(context, parameters) -> str:

@@ -175,3 +175,12 @@ def test_predictions_of_a_planner_come_back_after_another_planners_replaced_them
     assert holder() == {a.backbone_hash} and again > first
     assert predict_split(cat, a, "test", "code") == again  # nothing new: no commit
     assert predict_split(cat, a, "test", "other code") > again
+    # the task's cache key: the same one while the split holds A's rows, none (run, never read from a cache) while
+    # it holds another planner's
+    from tasks.frozen import predict_key
+
+    params = {"catalog_root": str(tmp_path / "cat"), "split": "test"}
+    key_a = predict_key(None, {**params, "planner": a})
+    assert key_a is not None and predict_key(None, {**params, "planner": b}) is None
+    predict_split(cat, b, "test", "code")
+    assert predict_key(None, {**params, "planner": a}) is None and predict_key(None, {**params, "planner": b})
