@@ -27,7 +27,7 @@ def run(sample, catalog_root):
 def test_rerun_with_unchanged_logs_is_all_cached_and_commits_nothing(sample, tmp_path):
     first = run(sample, tmp_path / "cat")
     assert set(first.log_states.values()) == {"Completed"}
-    assert first.commit.written == ("quarantine", "frames", "samples", "routes", "annotations")
+    assert first.commit.written == ("quarantine", "frames", "annotations", "samples", "routes")
     versions = {t: Catalog(tmp_path / "cat").version(t) for t in first.commit.versions}
 
     second = run(sample, tmp_path / "cat")

@@ -37,7 +37,7 @@ def test_sample_tables_have_the_expected_rows(sample_readonly, tmp_path):
     assert (result.n_logs, result.n_raw_frames, result.n_frames) == (3, 92, 92)
     # log A: 40 frames -> 29 samples; log B: two 14-frame runs -> 3 + 3; log C: 24 -> 13, less the missing image
     assert result.n_samples == 29 + 6 + 12
-    assert result.written == ("quarantine", "frames", "samples", "routes", "annotations")
+    assert result.written == ("quarantine", "frames", "annotations", "samples", "routes")
     frames = cat.read_table("frames")
     assert frames.num_rows == 92 and set(frames["split"].to_pylist()) == {"mini"}
     quarantine = cat.read_table("quarantine").to_pylist()

@@ -135,3 +135,9 @@ def test_the_test_splits_labels_do_not_look_at_the_frozen_planners_error():
     a = build_label_partition(routes, segments, flat, xy, "kinematic", PartitionSettings()).partition.to_pandas()
     b = build_label_partition(routes, segments, steep, xy, "kinematic", PartitionSettings()).partition.to_pandas()
     assert a.equals(b)
+    # a proposed test frame that is no planner sample gets no partition row, and a decision saying why
+    sparse = {t: v for t, v in flat.items() if t != "c4"}
+    built = build_label_partition(routes, segments, sparse, xy, "kinematic", PartitionSettings())
+    decisions = built.decisions.to_pandas().set_index("token")
+    assert "c4" not in set(built.partition.to_pandas().token)
+    assert decisions.loc["c4", "reason"] == "no planner prediction for this frame"

@@ -141,6 +141,10 @@ def test_frames_are_scored_from_the_catalog_and_a_frame_without_a_whole_scene_is
     swerve[:, :, 1] += np.linspace(0.5, 8.0, 8)  # 8 m left by the end: over the left edge of every road
     off = inputs.score(tokens, swerve)
     assert np.nanmean(off.values["dac"]) < 0.2 and np.nanmean(off.values["pdm"]) < np.nanmean(truth.values["pdm"])
+    # a plan that is not finite is unscored, not collision-free
+    broken = gt.copy()
+    broken[0, 3, 0] = np.nan
+    assert not inputs.score(tokens, broken).scored[0] and inputs.score(tokens, broken).scored[1:].all()
     # no map: the map's two scores are not scored, the rest are
     bare = SafetyInputs.load(cat, tokens).score(tokens, gt)
     assert np.isnan(bare.values["dac"]).all() and np.isnan(bare.values["pdm"]).all() and bare.scored.all()

@@ -83,7 +83,9 @@ class SafetyInputs:
         values = {name: np.full(n, np.nan) for name in SUB_SCORES}
         for i, token in enumerate(tokens):
             scene = self.scenes.get(token)
-            if scene is None or token not in self.futures:
+            # a plan that is not finite has no footprint to check (its overlaps would all read False): unscored,
+            # which n_scored shows, rather than collision-free
+            if scene is None or token not in self.futures or not np.isfinite(trajectories[i]).all():
                 continue
             on_drivable = None
             if self.area is not None and token in self.poses:

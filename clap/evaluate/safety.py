@@ -16,8 +16,9 @@ their logged future poses (NAVSIM's non-reactive agents). Sub-scores:
 - ``pdm = nc * dac * (5 ep + 5 ttc + 2 comfort) / 12``.
 
 Where it differs from NAVSIM (docs/evaluation.md): the plan is scored as given (NAVSIM first tracks it with an LQR
-controller at 10 Hz), at 2 Hz, and progress is measured against the ground truth's path (NAVSIM's against the
-PDM-Closed planner's).
+controller at 10 Hz), at 2 Hz, from the plan alone (the ego's speed now is taken as the plan's first step's, so a
+plan that brakes hard within its first half second is not seen doing so), and progress is measured against the
+ground truth's path (NAVSIM's against the PDM-Closed planner's).
 """
 
 from __future__ import annotations

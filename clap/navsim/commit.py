@@ -27,7 +27,9 @@ from clap.navsim.ingest import LogTables, ingest_log
 from clap.navsim.roadblocks import RoadblockStrategy
 from clap.navsim.settings import IngestSettings
 
-INGEST_TABLES = ("quarantine", "frames", "samples", "routes", "annotations")
+# annotations before samples: a prompt job's cache key is made of the samples commit's log keys, so once samples
+# name a log its scene must already be committed (a kill between the two must not let jobs score without it)
+INGEST_TABLES = ("quarantine", "frames", "annotations", "samples", "routes")
 SHARD_DATASET = "ingest_shards"
 # delta-rs keeps a data file's open row group in memory until the file reaches
 # its target size. Frame rows are mostly paths that compress ~10x, so the default

@@ -49,8 +49,12 @@ def build_label_partition(routes: pd.DataFrame, segments: pd.DataFrame, ade: Map
         proposed += sum(s.end_frame - s.start_frame + 1 for s in labeled)
         if route.split == "test" and not settings.validate_test:
             # held-out labels that do not look at the score: every segment frame that is a planner sample
-            confirmed = [Confirmed(tokens[i], s.fine_label) for s in labeled
-                         for i in range(s.start_frame, s.end_frame + 1) if tokens[i] in ade]
+            segment_frames = [(i, s.fine_label) for s in labeled for i in range(s.start_frame, s.end_frame + 1)]
+            confirmed = [Confirmed(tokens[i], label) for i, label in segment_frames if tokens[i] in ade]
+            # no planner sample, no partition row: said as validation says it, so every proposed frame has a decision
+            decisions += [(FrameDecision(tokens[i], "validation", "no planner prediction for this frame"),
+                           route.roadblock_id, route.split, route.route_id) for i, _ in segment_frames
+                          if tokens[i] not in ade]
         else:
             confirmed, removed = validate_route(tokens, labeled, ade, settings.delta)
             decisions += [(d, route.roadblock_id, route.split, route.route_id) for d in removed]

@@ -21,7 +21,8 @@ class PartitionSettings:
     # The paper validates every split's segments against the frozen planner's ADE. On the test split that picks
     # hard frames for the frozen planner's high error on those very frames, and any other planner then scores
     # better there on average (regression to the mean; docs/evaluation.md measures it). False: the test split's
-    # labels are the labeler's segments and spatial coherence alone, and its routes are never triaged.
+    # labels are the labeler's segments and spatial coherence alone. Test routes are never triaged, whatever this
+    # says (clap.labeling.triage.TRIAGED_SPLITS): True brings back validation, for comparison, not triage.
     validate_test: bool = False
 
     def __post_init__(self) -> None:
