@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from clap.catalog import Catalog
-from clap.evaluate import safety
+from clap.evaluate.safety import comfort_exceeded
 from clap.evaluate.frame_safety import SUB_SCORES, SafetyInputs
 from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
@@ -38,24 +38,6 @@ def ingest(world: Path, splits: list[str], root: Path) -> Catalog:
     return cat
 
 
-def comfort_failures(traj: np.ndarray) -> list[str]:
-    """The comfort bounds one plan exceeds (safety.comfort's checks, one by one)."""
-    poses = np.vstack([np.zeros(3), traj])
-    vel = np.diff(poses[:, :2], axis=0) / safety.DT
-    heading = np.unwrap(poses[:, 2])
-    yaw_rate = np.diff(heading) / safety.DT
-    c, s = np.cos(heading[1:]), np.sin(heading[1:])
-    acc = np.diff(vel, axis=0) / safety.DT
-    lon, lat = acc[:, 0] * c[1:] + acc[:, 1] * s[1:], -acc[:, 0] * s[1:] + acc[:, 1] * c[1:]
-    checks = {"acceleration": lon.max() > safety.MAX_LON_ACCEL, "deceleration": lon.min() < safety.MIN_LON_ACCEL,
-              "lateral": np.abs(lat).max() > safety.MAX_LAT_ACCEL,
-              "jerk": np.linalg.norm(np.diff(acc, axis=0) / safety.DT, axis=1).max() > safety.MAX_JERK,
-              "longitudinal jerk": np.abs(np.diff(lon) / safety.DT).max() > safety.MAX_LON_JERK,
-              "yaw rate": np.abs(yaw_rate).max() > safety.MAX_YAW_RATE,
-              "yaw acceleration": np.abs(np.diff(yaw_rate) / safety.DT).max() > safety.MAX_YAW_ACCEL}
-    return [k for k, failed in checks.items() if failed]
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("worlds", nargs="+", type=Path)
@@ -71,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
         futures = np.stack([np.array([list(p) for p in f]) for f in samples.future])
         scored = SafetyInputs.load(cat, tokens, drivable_area(world)).score(tokens, futures)
         means = [f"{np.nanmean(scored.values[k]):.3f}" for k in SUB_SCORES]
-        bounds = Counter(b for i in np.flatnonzero(scored.values["comfort"] < 1) for b in comfort_failures(futures[i]))
+        bounds = Counter(b for i in np.flatnonzero(scored.values["comfort"] < 1) for b in comfort_exceeded(futures[i]))
         print(f"| {world.name} | {len(tokens)} | {int(scored.scored.sum())} | {int(scored.collided.sum())} | "
               + " | ".join(means) + f" | {', '.join(f'{k} {n}' for k, n in bounds.most_common()) or '-'} |")
 

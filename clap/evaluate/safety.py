@@ -201,8 +201,8 @@ def progress(traj: np.ndarray, gt: np.ndarray) -> float:
     return 1.0 if along >= total - 1e-6 else float(max(along, 0.0) / total)  # the end itself, not 1 - 1e-16
 
 
-def comfort(traj: np.ndarray) -> float:
-    """1 when the plan's accelerations, jerks and yaw rates stay within NAVSIM's bounds, else 0."""
+def comfort_exceeded(traj: np.ndarray) -> list[str]:
+    """The NAVSIM comfort bounds the plan exceeds, by name (empty: comfortable)."""
     poses = np.vstack([np.zeros(3), np.asarray(traj, dtype=np.float64)])
     vel = np.diff(poses[:, :2], axis=0) / DT  # (8, 2) between poses
     heading = np.unwrap(poses[:, 2])
@@ -214,10 +214,16 @@ def comfort(traj: np.ndarray) -> float:
     jerk = np.diff(acc, axis=0) / DT
     lon_jerk = np.diff(lon) / DT
     yaw_accel = np.diff(yaw_rate) / DT
-    ok = (lon.max(initial=0) <= MAX_LON_ACCEL and lon.min(initial=0) >= MIN_LON_ACCEL
-          and np.abs(lat).max(initial=0) <= MAX_LAT_ACCEL
-          and np.linalg.norm(jerk, axis=1).max(initial=0) <= MAX_JERK
-          and np.abs(lon_jerk).max(initial=0) <= MAX_LON_JERK
-          and np.abs(yaw_rate).max(initial=0) <= MAX_YAW_RATE
-          and np.abs(yaw_accel).max(initial=0) <= MAX_YAW_ACCEL)
-    return float(ok)
+    checks = {"acceleration": lon.max(initial=0) > MAX_LON_ACCEL,
+              "deceleration": lon.min(initial=0) < MIN_LON_ACCEL,
+              "lateral": np.abs(lat).max(initial=0) > MAX_LAT_ACCEL,
+              "jerk": np.linalg.norm(jerk, axis=1).max(initial=0) > MAX_JERK,
+              "longitudinal jerk": np.abs(lon_jerk).max(initial=0) > MAX_LON_JERK,
+              "yaw rate": np.abs(yaw_rate).max(initial=0) > MAX_YAW_RATE,
+              "yaw acceleration": np.abs(yaw_accel).max(initial=0) > MAX_YAW_ACCEL}
+    return [name for name, exceeded in checks.items() if exceeded]
+
+
+def comfort(traj: np.ndarray) -> float:
+    """1 when the plan's accelerations, jerks and yaw rates stay within NAVSIM's bounds, else 0."""
+    return float(not comfort_exceeded(traj))
