@@ -52,6 +52,10 @@ class ResearchSettings(ClapSettings):
         "camera_columns"
     mixture_layer: int | None = None  # the block the mixture's visual mean or readout is read at (None: layer)
     mixture_l2: float = 0.0  # L2 penalty on the mixture's weights
+    # issue 28: what L_plan pulls toward: the expert's trajectory, or the trajectory of a teacher (every weight of a
+    # copy of the planner fine-tuned on the same training frames for teacher_epochs), or their mean
+    plan_target: Literal["expert", "teacher", "mean"] = "expert"
+    teacher_epochs: int = 100
 
     def __post_init__(self) -> None:
         ClapSettings.__post_init__(self)
@@ -69,6 +73,8 @@ class ResearchSettings(ClapSettings):
         if self.mixture is None and (self.mixture_feature != "camera_columns" or self.mixture_layer is not None
                                      or self.mixture_l2):
             raise SettingsError("mixture_feature, mixture_layer and mixture_l2 need a mixture")
+        if self.plan_target != "expert" and self.teacher_epochs < 1:
+            raise SettingsError("a teacher needs teacher_epochs >= 1")
         if self.mixture_feature == "stage1" and self.mixture_layer not in (None, self.layer):
             raise SettingsError("a stage-1 mixture feature is read where stage 1 trained: mixture_layer None or layer")
 
@@ -272,10 +278,52 @@ def research_parts() -> TrainingParts:
                          mixture_read=research_mixture_read)
 
 
+def teacher_targets(model: Backbone, inputs: RoadblockInputs, epochs: int, seed: int, lr: float = 1e-3,
+                    batch_size: int = 8) -> torch.Tensor:
+    """(N, 8, 3) trajectories of a teacher on the training frames: a copy of the planner with every weight after
+    its embedding trained on L_plan over those frames (Adam, ``epochs``), the distillation target of issue 28."""
+    import copy
+
+    from clap.train.batching import trajectory_ade
+
+    tuned = copy.deepcopy(model).train()
+    params = [p for p in tuned.parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=lr)
+    gen = torch.Generator().manual_seed(seed + 104729)
+    n = len(inputs)
+    for _ in range(epochs):
+        for idx in torch.randperm(n, generator=gen).split(batch_size):
+            idx = idx.to(inputs.future.device)
+            loss = trajectory_ade(tuned.run(inputs.emb.select(idx)).trajectory, inputs.future[idx]).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    tuned.eval()
+    with torch.no_grad():
+        out = torch.cat([tuned.run(inputs.emb.select(idx)).trajectory for idx in
+                         torch.arange(n, device=inputs.future.device).split(256)])
+    return out.to(inputs.future.dtype)
+
+
+def _with_targets(model: Backbone, inputs: RoadblockInputs, settings: ClapSettings) -> RoadblockInputs:
+    target = getattr(settings, "plan_target", "expert")
+    if target == "expert":
+        return inputs
+    teacher = teacher_targets(model, inputs, settings.teacher_epochs, settings.seed)
+    future = teacher if target == "teacher" else (teacher + inputs.future) / 2
+    return dataclasses.replace(inputs, future=future)
+
+
 def train_variants(model: Backbone, inputs: RoadblockInputs, settings_list: list[ClapSettings], recipe: str):
     """The product's ``train_methods`` with the research parts, plus the gates fitted after stage 2."""
     from clap.train.batching import check_batchable
 
+    targets = {(getattr(s, "plan_target", "expert"), getattr(s, "teacher_epochs", 0), s.seed) for s in settings_list}
+    if len(targets) > 1:
+        raise SettingsError("configurations trained in one batch must share plan_target, teacher_epochs and seed")
+    inputs = _with_targets(model, inputs, settings_list[0])
     if recipe == "low_rank_adapter":
         return [train_adapter(model, inputs, s, _adapter_extra(model, inputs, s),
                               *adapter_gate(model, inputs, s, research_parts())) for s in settings_list]

@@ -192,6 +192,16 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     # a stronger L2 penalty on the gate (standardised features; 1e-2 until now)
     **{f"{name}_gl2{x}": (recipe, {**changes, "gate_l2": x}) for x in (0.1, 1.0)
        for name, (recipe, changes) in ROUND14.items()},
+    # issue 28's screen of development worlds: the shipped methods at a third of their epochs (15 + 35)
+    **{f"{name}_short": (METHODS[name].recipe, {**dict(METHODS[name].changes), "stage1_epochs": 15,
+                                                "stage2_epochs": 35})
+       for name in ("clap", "soft_prompt_mixture")},
+    # issue 28, rounds on the development worlds: L_plan toward a fine-tuned teacher's trajectories (distillation),
+    # toward the mean of the teacher's and the expert's; and more optimisation (3x stage 2's epochs, a higher lr)
+    **{f"{name}_{tag}": (METHODS[name].recipe, {**dict(METHODS[name].changes), **extra})
+       for tag, extra in {"teacher": {"plan_target": "teacher"}, "teachermean": {"plan_target": "mean"},
+                          "s2x3": {"stage2_epochs": 300}, "lr3e-2": {"lr": 3e-2}}.items()
+       for name in ("clap", "soft_prompt_mixture")},
 }
 
 

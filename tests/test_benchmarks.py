@@ -68,6 +68,7 @@ def test_worlds_table(capsys):
     out = capsys.readouterr().out
     assert "world 1: planner" in out and "world 2: planner" in out
     assert "| clap |" in out and "| lora |" in out and "| every weight fine-tuned" in out
+    assert "| 1 | clap |" in out and "targets for clap:" in out and "no more collisions than frozen" in out
 
 
 @pytest.mark.usefixtures("prefect_harness")
