@@ -18,9 +18,13 @@ from pathlib import Path
 
 # Chosen before the first round and never changed: every choice is made on the mean over the development worlds'
 # validation splits; the report worlds are read once, for the final table. Seed 0 is neither (its test split has
-# been read in 23 rounds).
-DEV_WORLDS = (1, 2, 3, 4)
-REPORT_WORLDS = (101, 102, 103)
+# been read in 23 rounds). Issue 15 used development worlds 1-4 and report worlds 101-103; issue 28 (after the
+# worlds changed, 2026-12-24) screens 301-310 and reports on 201-206, which no round reads. Every other seed stays
+# out of research.
+ISSUE15_DEV_WORLDS = (1, 2, 3, 4)
+SCREEN_WORLDS = tuple(range(301, 311))
+DEV_WORLDS = ISSUE15_DEV_WORLDS
+REPORT_WORLDS = (201, 202, 203, 204, 205, 206)
 
 
 def world_dir(root: Path, seed: int) -> Path:

@@ -241,3 +241,22 @@ def test_the_adapter_can_be_held_to_the_frozen_trajectory_on_normal_frames(setup
         return (model.run(emb, [], cache=model.cache_prefix(emb, adapter=a), adapter=a).trajectory[normal]
                 - frozen).norm(dim=-1).mean()
     assert drift(kept) < 0.5 * drift(plain)
+
+
+def test_a_teacher_fits_its_training_frames_and_becomes_the_prompts_target(setup):
+    from research.engine import _with_targets, teacher_targets
+    from clap.train.batching import frozen_outputs, trajectory_ade
+
+    model, inputs = setup
+    before = model.weights_hash()
+    frozen = frozen_outputs(model, inputs, FAST.layer).trajectory
+    teacher = teacher_targets(model, inputs, epochs=30, seed=0)
+    assert model.weights_hash() == before  # the teacher is a copy: the frozen planner stays frozen
+    assert trajectory_ade(teacher, inputs.future).mean() < 0.5 * trajectory_ade(frozen, inputs.future).mean()
+    s = dataclasses.replace(FAST, plan_target="mean", teacher_epochs=30)
+    mean = _with_targets(model, inputs, s).future
+    assert torch.allclose(mean, (teacher + inputs.future) / 2, atol=1e-5)
+    assert _with_targets(model, inputs, FAST) is inputs
+    with pytest.raises(SettingsError, match="share plan_target"):
+        from research.engine import train_variants
+        train_variants(model, inputs, [FAST, s], "soft_prompt")
