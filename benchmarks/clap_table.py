@@ -23,7 +23,7 @@ from pathlib import Path
 
 def print_normal_views(evaluation, methods: list[str]) -> None:
     """The normal frames without the roadblock holding the largest share of the frozen planner's normal-frame error
-    (it can carry the normal column alone, docs/method.md round 21), and those before and after the event."""
+    (it can carry the normal column alone, research/journal.md round 21), and those before and after the event."""
     frozen_normal = evaluation[(evaluation.method == "frozen") & (evaluation.subset == "normal")]
     if frozen_normal.empty:
         return

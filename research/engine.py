@@ -1,6 +1,6 @@
 """The knobs the method research tried, on top of the product's training code.
 
-The product (clap.train) ships only what a registered method sets. Rounds 1-23 (docs/method.md) also tried other
+The product (clap.train) ships only what a registered method sets. Rounds 1-23 (research/journal.md) also tried other
 initialisations, stage-1 readouts and terms, gates read from other features or fitted after stage 2, other frames for
 stage 2, deep prompts, and other features, blocks and penalties for the prompt mixture. ``ResearchSettings`` holds
 them beside the product's settings (it is a ClapSettings, so the product code reads it unchanged), and
@@ -48,8 +48,8 @@ class ResearchSettings(ClapSettings):
     stage2_frames: Literal["gate_accepted", "gate_accepted_hard", "all"] = "gate_accepted"
     stage2_threshold: float | None = None  # the p(challenging) a frame needs to enter stage 2 (None: the gate's)
     deep_prompt: bool = False  # P_B (the soft prompt's rows) at the input of every block
-    mixture_feature: Literal["camera_columns", "visual", "cameras", "readout", "visual_readout", "stage1"] = \
-        "camera_columns"
+    mixture_feature: Literal["camera_columns", "visual", "cameras", "readout", "visual_readout", "stage1",
+                             "camera_columns_ego"] = "camera_columns"
     mixture_layer: int | None = None  # the block the mixture's visual mean or readout is read at (None: layer)
     mixture_l2: float = 0.0  # L2 penalty on the mixture's weights
     # issue 28: what L_plan pulls toward: the expert's trajectory, or the trajectory of a teacher (every weight of a
@@ -90,7 +90,7 @@ class ResearchSettings(ClapSettings):
             needs.add(Capability.DEEP_PROMPTS)
         if self.stage1_readout == "prompt_rows":
             needs.add(Capability.PROMPT_ROW_READOUT)
-        if self.mixture is not None and self.mixture_feature in ("camera_columns", "cameras"):
+        if self.mixture is not None and self.mixture_feature in ("camera_columns", "cameras", "camera_columns_ego"):
             needs.add(Capability.CAMERA_MEANS)
         return frozenset(needs)
 
@@ -142,6 +142,17 @@ register_feature("readout", lambda m, e, c, layer, p, n: _frame_rows(m, e, c, la
 register_feature("visual_readout", lambda m, e, c, layer, p, n: _frame_rows(m, e, c, layer, ("visual", "readout")))
 register_feature("cameras", lambda m, e, c, layer, p, n: _frame_rows(m, e, c, layer, ("visual", "cameras")))
 register_feature("stage1_prompt_rows", lambda m, e, c, layer, p, n: stage1_prompt_rows(m, e, p, n, layer, c))
+
+
+def _camera_columns_ego(model: Backbone, emb, cache, layer: int, prompt, n_reserved: int) -> torch.Tensor:
+    """Issue 28: the product's camera_columns plus the reference planner's embedded ego-status and four history
+    rows (suffix rows 1-5), so the mixture can weigh its basis prompts by how fast the ego goes and has gone: the
+    screen found the prompts weakest where the planner must time a stop."""
+    cols = read_feature(model, emb, cache, "camera_columns", layer)
+    return torch.cat([cols, emb.suffix[:, 1:6].float().flatten(1)], dim=1)
+
+
+register_feature("camera_columns_ego", _camera_columns_ego)
 assert FRONT_COLUMNS == 4  # camera_columns, the product's, pools the front camera in four column groups
 
 

@@ -1,5 +1,5 @@
 """A research round over several worlds: variants trained on each world's validation train role, scored on its
-held-out traversal, summarised as the mean over worlds with the spread beside it (docs/method.md, issue 15).
+held-out traversal, summarised as the mean over worlds with the spread beside it (research/journal.md, issue 15).
 
 Every world comes from research/worlds.py (built and cached once). All (world, variant, roadblock, seed) jobs share
 one pool of worker processes. Per world the ratios are frame-weighted ADE against that world's frozen planner; the

@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from clap.methods.registry import METHODS
-from clap.methods.settings import AdapterSettings, GateSettings
+from clap.methods.settings import AdapterSettings, GateSettings, MixtureSettings
 
 LR = {"lr": 1e-2}
 # the presets round 10 fixed, the baseline rounds 11-14 vary (lr 1e-2, batch 8, init 0.1, gate p > 0.9; normalised h
@@ -96,7 +96,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "clap_norm_gate_lr1e-2_e600": ("clap_paper", {**LR, "apply_rule": "gate", "normalise_h": True,
                                                   "stage2_epochs": 600}),
     # rounds 9 and 10 varied the presets as they stood then (lr 1e-2, batch 8, normalised h for CLAP, gate), spelled
-    # out here so that the commands in docs/method.md keep meaning what they ran as the presets move on
+    # out here so that the commands in research/journal.md keep meaning what they ran as the presets move on
     **{f"{name}_t{t}": (recipe, {**changes, "gate_threshold": t}) for t in (0.7, 0.9)
        for name, (recipe, changes) in ROUND9.items()},
     **{f"{name}_scale{x}": (recipe, {**changes, "gate_threshold": 0.9, "init_scale": x}) for x in (0.1, 0.3)
@@ -200,7 +200,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     # toward the mean of the teacher's and the expert's; and more optimisation (3x stage 2's epochs, a higher lr)
     **{f"{name}_{tag}": (METHODS[name].recipe, {**dict(METHODS[name].changes), **extra})
        for tag, extra in {"teacher": {"plan_target": "teacher"}, "teachermean": {"plan_target": "mean"},
-                          "s2x3": {"stage2_epochs": 300}, "lr3e-2": {"lr": 3e-2}}.items()
+                          "s2x3": {"stage2_epochs": 300}, "lr3e-2": {"lr": 3e-2},
+                          "ego": {"mixture_feature": "camera_columns_ego"},
+                          "mix8ego": {"mixture_feature": "camera_columns_ego", "mixture": MixtureSettings(k=8)}}.items()
        for name in ("clap", "soft_prompt_mixture")},
 }
 
@@ -279,7 +281,7 @@ def print_table(outputs, roadblocks, names: list[str], seeds: list[int], planner
           f"{planner.backbone_hash}; validation split: {n_hard} hard + {n_norm} normal frames of {len(roadblocks)} "
           f"roadblocks; seeds {seeds}; {len(outputs)} jobs in {wall:.0f} s ({workers} workers)")
     # the roadblock holding the largest share of the frozen planner's normal-frame error can carry the normal column
-    # alone (docs/method.md, round 21), so the table also gives the normal frames of every other roadblock
+    # alone (research/journal.md, round 21), so the table also gives the normal frames of every other roadblock
     heavy = max(roadblocks, key=lambda rb: sum(r.ade * r.n_frames for r in outputs[("frozen", rb, 0)][0].rows
                                                if r.subset == "normal"))
     rest = [rb for rb in roadblocks if rb != heavy]

@@ -1,4 +1,4 @@
-"""The worlds of the multi-world protocol (docs/method.md, "The multi-world protocol"), built once and cached.
+"""The worlds of the multi-world protocol (research/journal.md, "The multi-world protocol"), built once and cached.
 
 A world is a demo-preset synthetic world at one seed, ingested into its own catalog, with its own reference planner
 pretrained on its pretrain split: exactly what ``clap demo --seed S`` builds before any prompt, without Prefect. Each
@@ -23,7 +23,7 @@ from pathlib import Path
 # out of research.
 ISSUE15_DEV_WORLDS = (1, 2, 3, 4)
 SCREEN_WORLDS = tuple(range(301, 311))
-DEV_WORLDS = ISSUE15_DEV_WORLDS
+DEV_WORLDS = (303, 304, 305, 309, 310)  # issue 28: the screen's worst on hard and normal frames, and its median
 REPORT_WORLDS = (201, 202, 203, 204, 205, 206)
 
 

@@ -1,5 +1,5 @@
 """The research code: every script imports against the product's API, the research settings with their knobs off
-train exactly as the product does, and each knob the rounds tried still does what docs/method.md says it did."""
+train exactly as the product does, and each knob the rounds tried still does what research/journal.md says it did."""
 
 from __future__ import annotations
 

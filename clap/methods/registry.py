@@ -2,7 +2,7 @@
 
 A run's ClapSettings carry the budget (prompt rows, epochs) that every method shares; a method changes only how it
 trains and applies its prompts (learning rate, batch size, per-frame rule, ...), never the budget, so that methods
-compared in one run had the same rows and epochs. `clap` is the project's method (docs/method.md says what it
+compared in one run had the same rows and epochs. `clap` is the project's method (research/journal.md says what it
 changes from the paper and the validation evidence for each change); `clap_paper` is the paper's recipe read
 literally. Every rule or loss `clap` adds is offered to the soft prompt too (`soft_prompt_mixture`: the frame-
 conditioned prompt and the optimiser; `soft_prompt_gated`: the per-frame gate, which `clap_gated` keeps for CLAP),
@@ -89,7 +89,7 @@ _OPTIMISER = {
     # times further than a N(0, 1) row
     "init_scale": 0.1,
 }
-# What `clap` changes from the paper's recipe (docs/method.md gives the validation evidence for each)
+# What `clap` changes from the paper's recipe (research/journal.md gives the validation evidence for each)
 CLAP_CHANGES = MappingProxyType({
     **_OPTIMISER,
     "normalise_h": True,  # L_dir and L_reg on the unit sphere, as SupCon reads h; raw h lets -L_dir grow unbounded
@@ -113,12 +113,12 @@ CLAP_GATED_CHANGES = MappingProxyType({**{k: v for k, v in CLAP_CHANGES.items() 
                                        "gate": GATE})
 
 # A low-rank adapter of the planner's attention in place of a prompt, on the same frames and epochs (L_plan on every
-# training frame, batch 8): how much of the fine-tuning bound a prompt leaves (docs/method.md, issue 15)
+# training frame, batch 8): how much of the fine-tuning bound a prompt leaves (research/journal.md, issue 15)
 LORA_CHANGES = MappingProxyType({"lr": 1e-3, "batch_size": 8, "plan_frames": "all",
                                  "adapter": AdapterSettings(rank=4)})
 # The adapter behind the soft prompt's per-frame gate (p > 0.9), trained on the frames the gate accepts: chosen on
 # the development worlds' validation splits over p > 0.5 and 0.7, where it alone kept the normal frames next to an
-# event (1.08x; issue 15 round 4). On the report worlds it did not (1.21x; docs/method.md, "The final table")
+# event (1.08x; issue 15 round 4). On the report worlds it did not (1.21x; research/journal.md, "The final table")
 LORA_GATED_CHANGES = MappingProxyType({**LORA_CHANGES, "gate": GATE})
 
 AUGMENTED = ("rain", "dusk")

@@ -2,7 +2,7 @@
 the frame-conditioned prompt are optional nested records.
 
 Only what a shipped method sets lives here (clap/methods/registry.py); the knobs the method research tried and
-did not keep live in research/ beside the rounds that tried them (docs/method.md).
+did not keep live in research/ beside the rounds that tried them (research/journal.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The Backbone protocol: what CLAP needs from a frozen planner, and what only some backbones can do.
 
-Sequence layout at the transformer input (docs/method.md, readout section):
+Sequence layout at the transformer input (research/journal.md, readout section):
 
     [prefix: system + visual rows] [prompt slot: P_A, P_B, ...] [suffix: command, ego status,
                                                                  history, hint tokens, trajectory queries]

@@ -30,7 +30,7 @@ How a forward is built (``run``):
 3. The language model runs on those rows with the explicit position ids; a masked prompt gets an additive 4-D
    attention mask (its columns closed for every query but its own rows), which the model passes through unchanged.
    With a prefix cache, only the rows after the prefix run, on a copy of the cached keys/values.
-4. Readout (docs/method.md): h = mean over the suffix rows (every row after the prompts) of
+4. Readout (research/journal.md): h = mean over the suffix rows (every row after the prompts) of
    ``hidden_states[layer + 1]`` in fp32, the output of decoder block ``layer``. Hugging Face by default overwrites
    the last entry of ``hidden_states`` with the final-normed output; we ask for the untied one
    (``tie_last_hidden_states=False``) so the last layer means the same as every other.

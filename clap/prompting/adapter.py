@@ -8,7 +8,7 @@ while W itself stays frozen and unchanged (the backbone applies the update on th
 serves every roadblock's adapter and the frozen run alike). U starts at zero, so training starts from the frozen
 planner. Unlike a prompt, the update also changes how the visual rows attend to each other, so the prefix rows can
 no longer be cached once per frame for every step: the adapter is a method of its own beside the prompts, to say how
-much of the fine-tuning bound a prompt leaves (docs/method.md, issue 15). It is stored in a prompt set's file and
+much of the fine-tuning bound a prompt leaves (research/journal.md, issue 15). It is stored in a prompt set's file and
 applied like one.
 """
 

@@ -2,7 +2,7 @@
 
 A constant prompt gives every frame the same rows at the prompt slot's input, so at block 0 the suffix reads the
 same keys and values from it whatever the scene; on this planner that caps what a prompt can do even when it is
-fitted to the very frames it is scored on (docs/method.md has the measurement). Here the rows become
+fitted to the very frames it is scored on (research/journal.md has the measurement). Here the rows become
 
     P(frame) = P + sum_k a_k(frame) B_k,   a(frame) = W z(frame),
 

@@ -1,6 +1,6 @@
 """Stage 1, contrastive direction discovery: P_A trained with SupCon on h(P_A), then d* from the challenging residuals.
 
-Readout (docs/method.md): h = mean over the suffix rows (every row after P_B) of the output of block
+Readout (research/journal.md): h = mean over the suffix rows (every row after P_B) of the output of block
 ``settings.layer``. "h(P_A) without P_B" is the forward with P_B left out and every position id kept, which equals
 masking P_B's columns (tests/test_planner.py). The frames' visual rows never depend on the prompts, so every step
 runs from the roadblock's prefix cache.
