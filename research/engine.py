@@ -48,8 +48,10 @@ class ResearchSettings(ClapSettings):
     stage2_frames: Literal["gate_accepted", "gate_accepted_hard", "all"] = "gate_accepted"
     stage2_threshold: float | None = None  # the p(challenging) a frame needs to enter stage 2 (None: the gate's)
     deep_prompt: bool = False  # P_B (the soft prompt's rows) at the input of every block
+    # what the mixture reads in place of the product's ``mixture.feature`` (None: the product's)
     mixture_feature: Literal["camera_columns", "visual", "cameras", "readout", "visual_readout", "stage1",
-                             "camera_columns_ego"] = "camera_columns"
+                             "camera_columns_ego"] | None \
+        = None
     mixture_layer: int | None = None  # the block the mixture's visual mean or readout is read at (None: layer)
     mixture_l2: float = 0.0  # L2 penalty on the mixture's weights
     # issue 28: what L_plan pulls toward: the expert's trajectory, or the trajectory of a teacher (every weight of a
@@ -70,7 +72,7 @@ class ResearchSettings(ClapSettings):
                 raise SettingsError("stage2_threshold must lie in (0, 1)")
         if self.deep_prompt and (self.stage2_p_a == "trained" or self.mixture is not None):
             raise SettingsError("deep_prompt needs input prompts: no stage2_p_a='trained', no mixture")
-        if self.mixture is None and (self.mixture_feature != "camera_columns" or self.mixture_layer is not None
+        if self.mixture is None and (self.mixture_feature is not None or self.mixture_layer is not None
                                      or self.mixture_l2):
             raise SettingsError("mixture_feature, mixture_layer and mixture_l2 need a mixture")
         if self.plan_target != "expert" and self.teacher_epochs < 1:
@@ -90,8 +92,12 @@ class ResearchSettings(ClapSettings):
             needs.add(Capability.DEEP_PROMPTS)
         if self.stage1_readout == "prompt_rows":
             needs.add(Capability.PROMPT_ROW_READOUT)
-        if self.mixture is not None and self.mixture_feature in ("camera_columns", "cameras", "camera_columns_ego"):
+        feature = self.mixture_feature or (self.mixture.feature if self.mixture is not None else None)
+        if self.mixture is not None and feature in ("camera_columns", "camera_status", "cameras",
+                                                    "camera_columns_ego"):
             needs.add(Capability.CAMERA_MEANS)
+        if feature in ("camera_status", "camera_columns_ego"):
+            needs.add(Capability.STATUS_ROWS)
         return frozenset(needs)
 
 
@@ -145,9 +151,9 @@ register_feature("stage1_prompt_rows", lambda m, e, c, layer, p, n: stage1_promp
 
 
 def _camera_columns_ego(model: Backbone, emb, cache, layer: int, prompt, n_reserved: int) -> torch.Tensor:
-    """Issue 28: the product's camera_columns plus the reference planner's embedded ego-status and four history
-    rows (suffix rows 1-5), so the mixture can weigh its basis prompts by how fast the ego goes and has gone: the
-    screen found the prompts weakest where the planner must time a stop."""
+    """Issue 28 rounds 2-3 (before the product took it as ``camera_status``): camera_columns plus the reference
+    planner's embedded ego-status and four history rows (suffix rows 1-5), so the mixture can weigh its basis prompts
+    by how fast the ego goes and has gone: the screen found the prompts weakest where the planner must time a stop."""
     cols = read_feature(model, emb, cache, "camera_columns", layer)
     return torch.cat([cols, emb.suffix[:, 1:6].float().flatten(1)], dim=1)
 
@@ -272,7 +278,7 @@ def research_gate(model, inputs, config: Config, p_a, parts: TrainingParts):
 
 
 def research_mixture_read(model, inputs, config: Config, p_a) -> MixtureRead:
-    feature = _knob(config, "mixture_feature", "camera_columns")
+    feature = _knob(config, "mixture_feature", None) or config.settings.mixture.feature
     layer = getattr(config.settings, "mixture_block", config.settings.layer)
     if feature != "stage1":
         return MixtureRead(feature, layer)

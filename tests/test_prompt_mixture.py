@@ -64,22 +64,27 @@ def test_a_mixture_fits_frames_a_constant_prompt_cannot(setup, method):
     assert mixed.losses["plan"][-1] < 0.95 * constant.losses["plan"][-1]
 
 
-@pytest.mark.parametrize("method", ["clap_paper", "soft_prompt"])
-def test_prediction_gives_each_frame_its_own_rows_and_survives_the_catalog(setup, tmp_path, method):
+@pytest.mark.parametrize("method,feature", [("clap_paper", "camera_status"), ("soft_prompt", "camera_status"),
+                                            ("soft_prompt", "camera_columns")])
+def test_prediction_gives_each_frame_its_own_rows_and_survives_the_catalog(setup, tmp_path, method, feature):
     model, data, inputs, future = setup
-    settings = dataclasses.replace(FAST, mixture=MixtureSettings(k=2))
+    settings = dataclasses.replace(FAST, mixture=MixtureSettings(k=2, feature=feature))
     if method == "clap_paper":
         settings = dataclasses.replace(settings, stage2_p_a="trained")
     pset = train_method(model, inputs, settings, method)
     data = dataclasses.replace(data, future=future)
     got = predict_frames(model, data, pset, settings.layer)
-    assert pset.mixture.layer == settings.layer and pset.mixture.feature == "camera_columns"
+    assert pset.mixture.layer == settings.layer and pset.mixture.feature == feature
     assert pset.mixture.prompt is None  # it reads the frame's own rows, no prompt
     with torch.no_grad():  # by hand: each frame's rows from its own inputs, one frame at a time
         emb = model.embed(model.inputs(data, np.arange(N)))
-        feats = torch.cat([model.cache_prefix(emb).visual[settings.layer],
-                           model.camera_means(emb, FRONT_COLUMNS).flatten(1)], dim=1)
-        assert pset.mixture.weight.shape[0] == feats.shape[1] == (1 + 4 + FRONT_COLUMNS) * model.d_model
+        parts = [model.cache_prefix(emb).visual[settings.layer], model.camera_means(emb, FRONT_COLUMNS).flatten(1)]
+        width = (1 + 4 + FRONT_COLUMNS) * model.d_model
+        if feature == "camera_status":  # the ego-status row and the four history rows of the suffix
+            parts.append(emb.suffix[:, 1:6].float().flatten(1))
+            width += 5 * model.d_model
+        feats = torch.cat(parts, dim=1)
+        assert pset.mixture.weight.shape[0] == feats.shape[1] == width
         rows = pset.mixture.prompt_rows(pset.prompts[-1], feats)
         assert not torch.allclose(rows[0], rows[1])
         before = list(pset.prompts[:-1])
@@ -99,6 +104,8 @@ def test_mixture_settings_are_checked(setup):
     model, _, inputs, _ = setup
     with pytest.raises(SettingsError, match="mixture.k"):
         MixtureSettings(k=0)
+    with pytest.raises(SettingsError, match="mixture.feature must be one of camera_status, camera_columns"):
+        MixtureSettings(feature="readout")
     with pytest.raises(SettingsError, match="mixture must be a MixtureSettings"):
         ClapSettings(mixture=2)
     # stage 2 on its own needs the features the mixture reads (the recipes read them with the stored reader)

@@ -103,14 +103,19 @@ def test_a_method_needing_what_the_backbone_lacks_is_refused_naming_all_three(se
         else:
             require(name, METHODS[name].needs, model.kind, model.capabilities)
     assert Capability.PREFIX_EXTENSION not in model.capabilities  # M-RoPE reads token ids: P_A is never cached
-    assert {Capability.PREFIX_CACHE, Capability.CAMERA_MEANS} <= model.capabilities
+    assert {Capability.PREFIX_CACHE, Capability.CAMERA_MEANS, Capability.STATUS_ROWS} <= model.capabilities
+    # its ego status is text: one status row a frame, which differs between frames whose status text differs
+    data, emb = setup[1], setup[2].emb
+    rows = model.status_rows(emb)
+    assert rows.shape == (len(data), 1, D) and rows.dtype == torch.float32
+    assert (rows[0] - rows[1]).abs().max() > 1e-6
 
 
 def test_a_gated_frame_conditioned_prompt_trains_on_qwen(setup):
     model, data, inputs = setup
     settings = dataclasses.replace(FAST, gate=GateSettings(), mixture=MixtureSettings(k=2), stage2_p_a="trained")
     pset = train_method(model, inputs, settings, "clap_paper")
-    assert pset.gate.feature == "stage1_suffix" and pset.mixture.feature == "camera_columns"
+    assert pset.gate.feature == "stage1_suffix" and pset.mixture.feature == "camera_status"
     assert pset.prompts[0].shape == (1, FAST.m + FAST.n, D)
 
 

@@ -260,3 +260,13 @@ def test_a_teacher_fits_its_training_frames_and_becomes_the_prompts_target(setup
     with pytest.raises(SettingsError, match="share plan_target"):
         from research.engine import train_variants
         train_variants(model, inputs, [FAST, s], "soft_prompt")
+
+
+def test_the_ego_history_feature_adds_the_suffixs_ego_and_history_rows_to_the_camera_columns(setup):
+    model, inputs = setup
+    cols = read_feature(model, inputs.emb, inputs.cache, "camera_columns", FAST.layer)
+    ego = read_feature(model, inputs.emb, inputs.cache, "camera_columns_ego", FAST.layer)
+    assert ego.shape == (cols.shape[0], cols.shape[1] + 5 * model.d_model)
+    assert torch.equal(ego[:, :cols.shape[1]], cols)
+    # the added columns are the embedded ego-status row and the four history rows, as the planner reads them
+    assert torch.equal(ego[:, cols.shape[1]:], inputs.emb.suffix[:, 1:6].float().flatten(1))

@@ -71,6 +71,8 @@ def _trained_needs(changes: Mapping[str, object]) -> frozenset[Capability]:
     needs = {Capability.PREFIX_CACHE}
     if changes.get("mixture") is not None:
         needs.add(Capability.CAMERA_MEANS)
+        if changes["mixture"].feature == "camera_status":
+            needs.add(Capability.STATUS_ROWS)
     if changes.get("adapter") is not None:
         needs.add(Capability.WEIGHT_ADAPTER)
     return frozenset(needs)
@@ -98,7 +100,8 @@ CLAP_CHANGES = MappingProxyType({
     # the rows the soft prompt moves, and prompts on this planner are limited by reach
     "stage2_p_a": "trained",
     # the prompt conditioned on the frame: a constant prompt cannot both brake for one scene and leave another
-    # alone; this one can, so it goes on every frame, without the gate
+    # alone; this one can, so it goes on every frame, without the gate. Its weights read the cameras and, since
+    # issue 28, the ego's status and history (`camera_status`): the prompts were weakest where a stop must be timed
     "mixture": MixtureSettings(k=4),
     # and L_plan on every training frame, normal ones too, so the mixture learns to leave normal frames alone
     "plan_frames": "all",

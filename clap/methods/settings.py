@@ -37,17 +37,25 @@ class GateSettings:
             raise SettingsError(f"gate.l2 must be >= 0, got {self.l2}")
 
 
+MIXTURE_FEATURES = ("camera_status", "camera_columns")  # what a shipped mixture may read
+
+
 @dataclass(frozen=True, slots=True)
 class MixtureSettings:
     """Stage 2's prompt conditioned on the frame: its rows plus a mixture of ``k`` basis prompts weighted linearly by
-    the frame's standardised inputs (clap/prompting/mixture.py): the visual rows' mean at the readout block, each
-    camera's mean input row and the front camera's in four column groups (clap/prompting/features.py)."""
+    the frame's standardised inputs (clap/prompting/mixture.py). ``feature`` names them (clap/prompting/features.py):
+    ``camera_columns`` is the visual rows' mean at the readout block, each camera's mean input row and the front
+    camera's in four column groups; ``camera_status`` (the default since issue 28) adds the ego's embedded status
+    and history rows."""
 
     k: int = 4
+    feature: str = "camera_status"
 
     def __post_init__(self) -> None:
         if self.k < 1:
             raise SettingsError(f"mixture.k must be >= 1, got {self.k}")
+        if self.feature not in MIXTURE_FEATURES:
+            raise SettingsError(f"mixture.feature must be one of {', '.join(MIXTURE_FEATURES)}, got {self.feature!r}")
 
 
 @dataclass(frozen=True, slots=True)

@@ -113,6 +113,11 @@ class Backbone(Protocol):
         pooled in that many groups of image columns, left to right (``Capability.CAMERA_MEANS``)."""
         ...
 
+    def status_rows(self, emb: Embedded) -> torch.Tensor:
+        """(B, R, d) fp32: the input rows (before block 0) that carry the ego's status and its recent history, as the
+        backbone embeds them (``Capability.STATUS_ROWS``); R is fixed per backbone."""
+        ...
+
     def notice(self, batch: dict[str, torch.Tensor], words: list[str]) -> dict[str, torch.Tensor]:
         """The batch with an explicit notice (scene words) inserted in the suffix, the same words for every frame."""
         ...

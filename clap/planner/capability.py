@@ -25,6 +25,8 @@ class Capability(str, Enum):
     EARLY_EXIT = "early_exit"
     # camera_means: each camera's mean input row, and the front camera's column groups
     CAMERA_MEANS = "camera_means"
+    # status_rows: the input rows that carry the ego's status and history, as the backbone embeds them
+    STATUS_ROWS = "status_rows"
     # cache_prefix and run take ``adapter``: a low-rank update of every block's attention projections, applied on the
     # fly with the frozen weights left as they are (clap/prompting/adapter.py)
     WEIGHT_ADAPTER = "weight_adapter"

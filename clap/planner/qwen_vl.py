@@ -165,7 +165,8 @@ class QwenVLBackbone(nn.Module):
     the readout block (Hugging Face's decoder runs every layer).
     """
 
-    capabilities = frozenset({Capability.PREFIX_CACHE, Capability.PROMPT_ROW_READOUT, Capability.CAMERA_MEANS})
+    capabilities = frozenset({Capability.PREFIX_CACHE, Capability.PROMPT_ROW_READOUT, Capability.CAMERA_MEANS,
+                              Capability.STATUS_ROWS})
 
     def __init__(self, model: PreTrainedModel, decoder: nn.Module, tokens: PromptTokens,
                  tokenizer: Tokenizer | None = None, notice_template: str = " Notice: {words}.",
@@ -258,6 +259,11 @@ class QwenVLBackbone(nn.Module):
         layout = FrameLayout(prefix_ids, visual_mask, grid.view(b, -1, 3), deepstack)
         return QwenVLEmbedded(prefix=prefix, suffix=embed_tokens(suffix_ids), n_queries=n_queries,
                               base=base.to(prefix.device), suffix_ids=suffix_ids, layout=layout)
+
+    def status_rows(self, emb: QwenVLEmbedded) -> torch.Tensor:
+        """See ``Backbone.status_rows``: the ego's status is text here, so one row, the mean embedding of the
+        suffix's text tokens before the query tokens (the command, the ego status and history, the hints)."""
+        return emb.suffix[:, :emb.suffix.shape[1] - emb.n_queries].float().mean(dim=1, keepdim=True)
 
     def camera_means(self, emb: QwenVLEmbedded, front_columns: int = 0) -> torch.Tensor:
         """See ``Backbone.camera_means``: each image's rows are its merged patches, row-major, in the template's

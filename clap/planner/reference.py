@@ -205,6 +205,10 @@ class ReferencePlanner(nn.Module):
             visual.append(x[:, 1:].float().mean(dim=1))
         return PrefixCache(tuple(kv), tuple(visual), p)
 
+    def status_rows(self, emb: Embedded) -> torch.Tensor:
+        """See ``Backbone.status_rows``: the suffix's ego-status row and its four history rows (after the command)."""
+        return emb.suffix[:, 1:2 + self.history_index.shape[0]].float()
+
     def camera_means(self, emb: Embedded, front_columns: int = 0) -> torch.Tensor:
         """See ``Backbone.camera_means``: the prefix holds the system row, CAM_F0's patches row-major, then the
         three side cameras' patches."""

@@ -2,11 +2,15 @@
 
 At deployment a vehicle has no labels, so every feature here reads only the frame (and, for a stage-1 view, the
 roadblock's stored P_A). A feature is named in the prompt file; ``read_feature`` finds its reader in a registry,
-so a stored gate or mixture is read at evaluation exactly as it was at training. The shipped methods use two:
+so a stored gate or mixture is read at evaluation exactly as it was at training. The shipped methods use these:
 
 - ``camera_columns``: the mean of the visual rows at block ``layer``, then each camera's mean input row, then the
   front camera's rows pooled in four column groups (``Backbone.camera_means``): which camera, and which side of the
   road ahead, a change comes from;
+- ``camera_status``: ``camera_columns`` followed by the backbone's embedded ego-status and history rows
+  (``Backbone.status_rows``): how fast the ego goes and has gone, which a timing scenario (stop sign, crosswalk,
+  slow bus) turns on. The shipped mixture reads it since issue 28 (research/journal.md, issue 28 rounds 2-3);
+  prompt files that name ``camera_columns`` read as they were trained;
 - ``stage1_suffix``: h(P_A) as stage 1 reads it (P_B's rows reserved, left out with every position kept).
 
 Research registers the others it tried with ``register_feature``.
@@ -42,13 +46,19 @@ def _camera_columns(model: Backbone, emb: Embedded, cache: Any, layer: int, prom
     return torch.cat([cache.visual[layer], model.camera_means(emb, FRONT_COLUMNS).flatten(1)], dim=1)
 
 
+def _camera_status(model: Backbone, emb: Embedded, cache: Any, layer: int, prompt, n_reserved: int) -> torch.Tensor:
+    return torch.cat([_camera_columns(model, emb, cache, layer, prompt, n_reserved),
+                      model.status_rows(emb).flatten(1)], dim=1)
+
+
 def _stage1_suffix(model: Backbone, emb: Embedded, cache: Any, layer: int, prompt, n_reserved: int) -> torch.Tensor:
     if prompt is None:
         raise ClapError("the stage1_suffix feature reads h(P_A): it needs the stored P_A")
     return stage1_view(model, emb, prompt, n_reserved, layer, cache)
 
 
-_READERS: dict[str, Reader] = {"camera_columns": _camera_columns, "stage1_suffix": _stage1_suffix}
+_READERS: dict[str, Reader] = {"camera_columns": _camera_columns, "camera_status": _camera_status,
+                               "stage1_suffix": _stage1_suffix}
 
 
 def register_feature(name: str, reader: Reader) -> None:

@@ -39,10 +39,10 @@ class MixtureRead:
     n_reserved: int = 0
 
 
-def camera_columns_read(model: Backbone, inputs: RoadblockInputs, config: Config,
-                        p_a: torch.Tensor | None) -> MixtureRead:
-    """The shipped mixture's feature: the visual mean at the readout block and the cameras' mean input rows."""
-    return MixtureRead("camera_columns", config.settings.layer)
+def shipped_mixture_read(model: Backbone, inputs: RoadblockInputs, config: Config,
+                         p_a: torch.Tensor | None) -> MixtureRead:
+    """The shipped mixture's feature (``settings.mixture.feature``), read at the readout block."""
+    return MixtureRead(config.settings.mixture.feature, config.settings.layer)
 
 
 def fit_gate_and_mask(model: Backbone, inputs: RoadblockInputs, config: Config, p_a: torch.Tensor | None,
@@ -90,7 +90,7 @@ class TrainingParts:
     # (model, inputs, config, P_A or None, parts) -> (gate, stage 2's frames), for a configuration with a gate
     gate: Callable = fit_gate_and_mask
     mixture_read: Callable[[Backbone, RoadblockInputs, Config, "torch.Tensor | None"], MixtureRead] = \
-        camera_columns_read
+        shipped_mixture_read
 
 
 SHIPPED = TrainingParts()
