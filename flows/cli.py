@@ -19,7 +19,7 @@ from rich.table import Table
 
 from clap.catalog import DEFAULT_ROOT, Catalog
 from clap.errors import ClapError
-from clap.methods.registry import DEFAULT_METHODS
+from clap.methods.registry import DEFAULT_METHODS, PRODUCT_METHOD
 
 app = typer.Typer(help="CLAP pipeline: NAVSIM ingestion, labeling, prompt training and evaluation.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
@@ -616,7 +616,7 @@ def evaluate(catalog: str = CatalogOpt,
              split: str = typer.Option("test", "--split", help="test, or val for the validation split."),
              planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest rows)."),
              backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
-             figure_method: str = typer.Option("clap", "--figure-method", help="Method drawn in blue."),
+             figure_method: str = typer.Option(PRODUCT_METHOD, "--figure-method", help="Method drawn in blue."),
              as_json: bool = typer.Option(False, "--json", help="Print the mean over seeds per method as JSON."),
              partition: str = PartitionOpt, eval_partition: Optional[str] = EvalPartitionOpt) -> None:
     """The evaluation report (Markdown + PNG): Table 1, the ablation, merged vs per-roadblock, figures."""

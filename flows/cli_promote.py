@@ -9,6 +9,8 @@ from typing import Optional
 import typer
 from rich.table import Table
 
+from clap.methods.registry import PRODUCT_METHOD
+
 
 def _fmt(x) -> str:
     try:
@@ -22,7 +24,7 @@ def register(prompts_app: typer.Typer, out, cli_errors, CatalogOpt, planner_of, 
     @prompts_app.command("promote")
     @cli_errors
     def promote(catalog: str = CatalogOpt,
-                method: str = typer.Option("clap", "--method", help="The trained method whose pairs are candidates."),
+                method: str = typer.Option(PRODUCT_METHOD, "--method", help="The trained method whose pairs are candidates."),
                 seed: int = typer.Option(0, "--seed", help="Its prompt-training seed."),
                 protocol: str = typer.Option("test", "--protocol", help="The protocol the pairs trained under; its "
                                              "held-out frames judge them (test: the test split, validation: the "

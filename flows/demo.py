@@ -10,7 +10,7 @@ from prefect import flow
 
 from clap.augment.factory import EditorSpec
 from clap.augment.settings import AugmentSettings
-from clap.methods.registry import DEFAULT_METHODS
+from clap.methods.registry import DEFAULT_METHODS, PRODUCT_METHOD
 from clap.methods.settings import ClapSettings
 from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
@@ -97,7 +97,7 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, settings: Planne
                                ("trainval", "test"), None, "oracle", show_progress=show_progress)
     clap = clap_flow(catalog, planner, oracle, geofence, methods, seeds, clap_settings, show_progress=show_progress,
                      eval_views=demo_views(conditions), drivable_area=drivable_area(world))
-    figure_method = "clap" if "clap" in methods else methods[-1]
+    figure_method = PRODUCT_METHOD if PRODUCT_METHOD in methods else methods[-1]
     evaluation = evaluation_report(catalog, str(Path(workdir) / "report"), "test", figure_method,
                                    planner.backbone_hash)
     quality = partition_report(catalog, labeler.kind)

@@ -19,7 +19,7 @@ from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
 from clap.evaluate.summary import (condition_means, coverage_warnings, gate_rates, method_means, per_roadblock,
                                    read_evaluation, relative)
-from clap.methods.registry import ablation_groups, augmentation_pairs, method_order, scope_pairs
+from clap.methods.registry import PRODUCT_METHOD, ablation_groups, augmentation_pairs, method_order, scope_pairs
 from clap.partition.frames import MERGED, load_frames
 from clap.planner.artifacts import latest_planner
 from clap.planner.factory import load_backbone
@@ -261,7 +261,7 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
 
 
 def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
-                            figure_method: str = "clap", model_dir: str | None = None, labels: str = "oracle",
+                            figure_method: str = PRODUCT_METHOD, model_dir: str | None = None, labels: str = "oracle",
                             eval_labels: str | None = None) -> EvaluationReport:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

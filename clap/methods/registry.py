@@ -156,7 +156,12 @@ DEFAULT_METHODS = tuple(name for name, m in METHODS.items() if m.default)
 ALL_METHODS = tuple(METHODS)
 # what answers the paper's question in a newcomer's first run: the frozen planner, the plain soft prompt, CLAP as
 # the paper gives it, CLAP as this project ships it, and CLAP on edited frames (`clap demo`'s default)
-DEMO_METHODS = ("frozen", "soft_prompt", "clap_paper", "clap", "clap_aug")
+DEMO_METHODS = ("frozen", "soft_prompt", "clap_paper", "clap", "soft_prompt_mixture", "clap_aug")
+# The method a refresh promotes, `clap promote` and the report's figures show unless told otherwise. Issue 28 set
+# the rule: `clap` keeps this place only if it beats the soft prompt with the same frame conditioning on hard frames
+# on at least 5 of the 6 report worlds. It did not (docs/method.md, the final table), so the default is the simpler
+# method; `clap` stays one method among the others, and `clap_paper` keeps the paper's table.
+PRODUCT_METHOD = "soft_prompt_mixture"
 # names a --methods list may use for a whole list
 METHOD_LISTS = {"demo": DEMO_METHODS, "default": DEFAULT_METHODS, "all": ALL_METHODS}
 

@@ -15,6 +15,7 @@ from typing import Any, Literal
 import yaml
 
 from clap.errors import ClapError
+from clap.methods.registry import DEMO_METHODS, PRODUCT_METHOD
 from clap.labeling.settings import LabelSettings
 from clap.partition.settings import PartitionSettings
 from clap.planner.train import TrainSettings
@@ -75,7 +76,7 @@ class Augment:
 
 @dataclass(frozen=True, slots=True)
 class Prompts:
-    methods: tuple[str, ...] = ("frozen", "soft_prompt", "clap_paper", "clap", "clap_aug")
+    methods: tuple[str, ...] = DEMO_METHODS
     seeds: int = 1
     protocol: Literal["test", "validation"] = "test"
     settings: dict[str, Any] = field(default_factory=dict)  # ClapSettings overrides (clap prompts train --settings)
@@ -83,7 +84,7 @@ class Prompts:
 
 @dataclass(frozen=True, slots=True)
 class Promotion:
-    method: str = "clap"  # the pairs of this method (seed `seed`) are the candidates
+    method: str = PRODUCT_METHOD  # the pairs of this method (seed `seed`) are the candidates
     seed: int = 0
     min_gain: float = 0.0
     normal_tolerance: float = 0.02

@@ -49,7 +49,7 @@ prompts:
   protocol: test            # test, or validation (a held-out trainval traversal, for choosing settings)
 {prompt_settings}
 promotion:                  # a new pair replaces the current one only if it beats it on held-out hard frames
-  method: clap
+  method: {promoted}
   min_gain: 0.0             # hard ADE below (1 - min_gain) x the current pair's
   normal_tolerance: 0.02    # and normal ADE at most 2% worse
 
@@ -84,12 +84,17 @@ def world_config(world: str | Path, out: str | Path, *, methods: tuple[str, ...]
     def rel(p: Path) -> str:
         return os.path.relpath(p, base)
 
+    from clap.methods.registry import METHODS, PRODUCT_METHOD
     from clap.refresh.config import Prompts
 
+    methods = tuple(methods or Prompts().methods)
+    # promotion needs a trained method of the list: the product's where it is trained, else the first trained one
+    trained = [m for m in methods if m in METHODS and METHODS[m].trained]
+    promoted = PRODUCT_METHOD if PRODUCT_METHOD in methods or not trained else trained[0]
     text = _TEMPLATE.format(
         name=out.name, catalog="catalog", report="report", world=rel(Path(logs).resolve() if logs else world),
         geofence=rel(world / "maps" / "roadblocks.geojson"), oracle=rel(world / "oracle" / "labels.parquet"),
-        methods=", ".join(methods or Prompts().methods), seeds=seeds, cron=cron, stages=", ".join(STAGES),
+        methods=", ".join(methods), promoted=promoted, seeds=seeds, cron=cron, stages=", ".join(STAGES),
         planner=QUICK_PLANNER if quick else "", prompt_settings=QUICK_PROMPTS if quick else "",
         drivable=(f"drivable_area: {rel(area)}  # road surfaces the plans are checked against (safety scores)"
                   if (area := world / "maps" / "drivable_area.geojson").is_file()
