@@ -23,8 +23,6 @@ from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
-import numpy as np
-
 from research.multiworld import run_round, weighted, world_inputs
 
 SUBSETS = {"hard": ("hard",), "normal": ("normal",), "near": ("normal_before", "normal_after")}
