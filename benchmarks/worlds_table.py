@@ -80,6 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")  # as `clap` does
+    from clap.methods.registry import PRODUCT_METHOD
     from research.multiworld import spread_cell
     from research.worlds import REPORT_WORLDS
 
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--methods", default=DEFAULT_METHODS)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="two tiny worlds, 1 seed, smoke-test budgets")
-    parser.add_argument("--target-method", default="clap", help="the method whose targets are checked")
+    parser.add_argument("--target-method", default=PRODUCT_METHOD, help="the method whose targets are checked")
     parser.add_argument("--json", type=Path, default=None, help="write every world's figures here")
     args = parser.parse_args(argv)
     if args.root is None and not args.quick:

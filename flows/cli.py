@@ -742,9 +742,9 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     world = f"{preset_name!r} seed {seed}"
     # seed 0's demo world chose every preset of clap (research/journal.md): its figures are not the method's across worlds;
     # seed 0's intro world has the same main-road layouts (each roadblock's layout is drawn from the seed and its place)
-    tuned = {("demo", 0): "; the world clap's presets were chosen on, so read research/journal.md for other worlds",
+    tuned = {("demo", 0): "; the world clap's presets were chosen on, so read docs/method.md for other worlds",
              ("intro", 0): "; its long-tail roadblocks and trainval traversals are those of demo seed 0, the world "
-                           "clap's presets were chosen on, so read research/journal.md for other worlds"}.get((preset_name, seed), "")
+                           "clap's presets were chosen on, so read docs/method.md for other worlds"}.get((preset_name, seed), "")
     out.print(f"world: preset {world}{tuned}")
     spec = LabelerSpec(labeler)
     run = demo_flow(str(workdir.resolve()), preset(preset_name), seed, methods=chosen, seeds=seed_list,

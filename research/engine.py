@@ -150,15 +150,10 @@ register_feature("cameras", lambda m, e, c, layer, p, n: _frame_rows(m, e, c, la
 register_feature("stage1_prompt_rows", lambda m, e, c, layer, p, n: stage1_prompt_rows(m, e, p, n, layer, c))
 
 
-def _camera_columns_ego(model: Backbone, emb, cache, layer: int, prompt, n_reserved: int) -> torch.Tensor:
-    """Issue 28 rounds 2-3 (before the product took it as ``camera_status``): camera_columns plus the reference
-    planner's embedded ego-status and four history rows (suffix rows 1-5), so the mixture can weigh its basis prompts
-    by how fast the ego goes and has gone: the screen found the prompts weakest where the planner must time a stop."""
-    cols = read_feature(model, emb, cache, "camera_columns", layer)
-    return torch.cat([cols, emb.suffix[:, 1:6].float().flatten(1)], dim=1)
-
-
-register_feature("camera_columns_ego", _camera_columns_ego)
+# Issue 28 rounds 2-3 named the product's ``camera_status`` so before the product took it (camera_columns plus the
+# ego-status and history rows); the name stays so their commands still mean what they ran as
+register_feature("camera_columns_ego",
+                 lambda m, e, c, layer, p, n: read_feature(m, e, c, "camera_status", layer))
 assert FRONT_COLUMNS == 4  # camera_columns, the product's, pools the front camera in four column groups
 
 
@@ -304,10 +299,9 @@ def teacher_targets(model: Backbone, inputs: RoadblockInputs, epochs: int, seed:
     from clap.train.batching import trajectory_ade
 
     tuned = copy.deepcopy(model).train()
-    params = [p for p in tuned.parameters()]
-    for p in params:
+    for p in tuned.parameters():
         p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = torch.optim.Adam(tuned.parameters(), lr=lr)
     gen = torch.Generator().manual_seed(seed + 104729)
     n = len(inputs)
     for _ in range(epochs):

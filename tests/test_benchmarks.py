@@ -64,7 +64,7 @@ def test_clap_table(capsys):
 def test_worlds_table(capsys):
     from benchmarks.worlds_table import main
 
-    main(["--quick", "--methods", "clap,lora"])  # the adapter through the product's own flow, on two worlds
+    main(["--quick", "--methods", "clap,lora", "--target-method", "clap"])  # the adapter through the product's own flow, on two worlds
     out = capsys.readouterr().out
     assert "world 1: planner" in out and "world 2: planner" in out
     assert "| clap |" in out and "| lora |" in out and "| every weight fine-tuned" in out

@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from clap.catalog import Catalog
 from clap.errors import ClapError
+from clap.methods.registry import PRODUCT_METHOD
 from clap.navsim.view import link_logs
 from clap.refresh.config import STAGES, as_parameters, load, parse
 from clap.refresh.template import world_config, write_world_config
@@ -59,6 +60,10 @@ def test_init_writes_a_config_that_loads_with_paths_beside_it(tiny_world, tmp_pa
     assert result.exit_code == 1 and "exists; pass --force" in result.output
     with pytest.raises(ClapError, match="is not a synthetic world"):
         world_config(tmp_path, tmp_path / "x.yaml")
+    # promotion takes the product's method, or the first trained one of a list without it
+    assert yaml.safe_load(path.read_text())["promotion"]["method"] == PRODUCT_METHOD
+    short = yaml.safe_load(world_config(tiny_world, tmp_path / "y.yaml", methods=("frozen", "clap", "lora")))
+    assert short["promotion"]["method"] == "clap"
 
 
 @pytest.mark.parametrize("changes, message", [

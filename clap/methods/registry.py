@@ -2,9 +2,9 @@
 
 A run's ClapSettings carry the budget (prompt rows, epochs) that every method shares; a method changes only how it
 trains and applies its prompts (learning rate, batch size, per-frame rule, ...), never the budget, so that methods
-compared in one run had the same rows and epochs. `clap` is the project's method (research/journal.md says what it
-changes from the paper and the validation evidence for each change); `clap_paper` is the paper's recipe read
-literally. Every rule or loss `clap` adds is offered to the soft prompt too (`soft_prompt_mixture`: the frame-
+compared in one run had the same rows and epochs. `clap` is the paper's method with this project's changes
+(docs/method.md says what they are, research/journal.md the validation evidence for each); `clap_paper` is the
+paper's recipe read literally; the product's default is `PRODUCT_METHOD` (below). Every rule or loss `clap` adds is offered to the soft prompt too (`soft_prompt_mixture`: the frame-
 conditioned prompt and the optimiser; `soft_prompt_gated`: the per-frame gate, which `clap_gated` keeps for CLAP),
 so that a win is attributed to what earned it.
 
