@@ -616,7 +616,9 @@ def evaluate(catalog: str = CatalogOpt,
              split: str = typer.Option("test", "--split", help="test, or val for the validation split."),
              planner: Optional[str] = typer.Option(None, "--planner", help="Backbone hash (default: newest rows)."),
              backbone: Optional[str] = FindBackboneOpt, model_dir: Optional[Path] = ModelDirOpt,
-             figure_method: str = typer.Option(PRODUCT_METHOD, "--figure-method", help="Method drawn in blue."),
+             figure_method: Optional[str] = typer.Option(
+                 None, "--figure-method", help=f"Method drawn in blue (default: {PRODUCT_METHOD} where trained, "
+                 "else the first trained prompt method)."),
              as_json: bool = typer.Option(False, "--json", help="Print the mean over seeds per method as JSON."),
              partition: str = PartitionOpt, eval_partition: Optional[str] = EvalPartitionOpt) -> None:
     """The evaluation report (Markdown + PNG): Table 1, the ablation, merged vs per-roadblock, figures."""

@@ -200,3 +200,14 @@ def test_a_method_left_from_a_run_over_other_roadblocks_is_flagged_as_not_compar
     assert method_means(df)["notice"]["n_roadblocks"] == 2
     (line,) = coverage_warnings(df)
     assert line.startswith("`notice` was evaluated on 2 roadblocks, frozen on 3")
+
+
+def test_the_report_draws_the_product_method_or_else_a_trained_one():
+    from clap.methods.registry import PRODUCT_METHOD, shown_method
+
+    assert shown_method(["frozen", "clap", PRODUCT_METHOD]) == PRODUCT_METHOD
+    assert shown_method(["frozen", "clap", "soft_prompt"]) == "soft_prompt"  # the registry's order, not the list's
+    assert shown_method(["frozen"]) is None
+    assert shown_method(["frozen", "clap"], "clap") == "clap"
+    with pytest.raises(ClapError, match="no evaluation rows"):
+        shown_method(["frozen", "clap"], "lora")

@@ -19,7 +19,7 @@ from clap.evaluate import figures
 from clap.evaluate.predict import predict_frames
 from clap.evaluate.summary import (condition_means, coverage_warnings, gate_rates, method_means, per_roadblock,
                                    read_evaluation, relative)
-from clap.methods.registry import PRODUCT_METHOD, ablation_groups, augmentation_pairs, method_order, scope_pairs
+from clap.methods.registry import ablation_groups, augmentation_pairs, method_order, scope_pairs, shown_method
 from clap.partition.frames import MERGED, load_frames
 from clap.planner.artifacts import latest_planner
 from clap.planner.factory import load_backbone
@@ -261,7 +261,7 @@ def _figures_from_model(catalog: Catalog, df: pd.DataFrame, split: str, method: 
 
 
 def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "test", backbone_hash: str | None = None,
-                            figure_method: str = PRODUCT_METHOD, model_dir: str | None = None, labels: str = "oracle",
+                            figure_method: str | None = None, model_dir: str | None = None, labels: str = "oracle",
                             eval_labels: str | None = None) -> EvaluationReport:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -272,7 +272,8 @@ def write_evaluation_report(catalog: Catalog, out: str | Path, split: str = "tes
     table = table.reindex(pd.MultiIndex.from_tuples(
         sorted(table.index, key=lambda i: (i[0], method_order(methods).index(i[1]) if i[1] in methods else 99))))
     figs = [figures.method_bars(means, out / "methods.png"), figures.roadblock_ratios(table, out / "roadblocks.png")]
-    if figure_method in methods:
+    figure_method = shown_method(methods, figure_method)
+    if figure_method is not None:
         figs += _figures_from_model(catalog, df, split, figure_method, out, model_dir)
     md = [f"# CLAP evaluation on the {split} frames", "",
           f"Catalog `{catalog.root}`, planner `{df.backbone_hash.iloc[0]}`, partition v{int(df.partition_version.iloc[0])} "

@@ -194,6 +194,18 @@ def method_order(names: Iterable[str]) -> list[str]:
     return [m for m in METHODS if m in present] + sorted(present - set(METHODS))
 
 
+def shown_method(trained: Iterable[str], requested: str | None = None) -> str | None:
+    """The method a report draws and a promotion proposes when the user names none: the product's method where it
+    was trained, else the first trained prompt method in the registry's order (None when only frozen ran). A method
+    the user names must have been trained."""
+    present = [m for m in method_order(trained) if m != "frozen"]
+    if requested is not None:
+        if requested not in present:
+            raise ClapError(f"method {requested!r} has no evaluation rows here; trained: {', '.join(present) or 'none'}")
+        return requested
+    return PRODUCT_METHOD if PRODUCT_METHOD in present else (present[0] if present else None)
+
+
 def augmentation_pairs() -> tuple[tuple[str, str], ...]:
     """(method trained with edited frames, the same method without them), for Table 3."""
     out = []
