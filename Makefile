@@ -54,7 +54,7 @@ test-fast: $(TEST_STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.ingest
 
-# the Prefect server the demo's commands shared (flows/prefect_server.py) is stopped before its home goes
+# the Prefect server the demo's commands shared (orchestration/server.py) is stopped before its home goes
 clean:
 	-@[ -x $(VENV)/bin/clap ] && PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap server stop
 	rm -rf demo_data paper_data .prefect .pytest_cache

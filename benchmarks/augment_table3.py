@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     from clap.planner.artifacts import latest_planner
     from clap.sim.weather import render_weather
     from flows.augment import augment_flow
-    from flows.clap import clap_flow
+    from flows.train import clap_flow
 
     catalog, world = str(args.catalog.resolve()), args.world.resolve()
     cat = Catalog(catalog)
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> None:
     weather = render_weather(world, ("rain", "dusk"), ("test",), show_progress=False)
     timings["world weather (test split)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    from tasks.clap import build_partition
+    from tasks.train import build_partition
 
     build_partition.fn(catalog, oracle)
     aug = augment_flow(catalog, EditorSpec("classical"), AugmentSettings(), ("trainval", "test"), None, "oracle",

@@ -5,7 +5,7 @@ Each backbone trains one synthetic roadblock (frames of the tiny models' camera 
 with the run's budget for every method (m = n = 50 rows, 50 + 100 epochs unless --quick), through the same
 recipes as the pipeline, its frames prepared once (embedded and prefix-cached) as a prompt job prepares them; then
 one stage-1 and one stage-2 step with and without the prefix cache. The tiny VLMs (two layers, d = 64) are built
-from configs (tests/planner_fakes.py), so the figures measure the adapter's overhead, not a real VLM's cost: that
+from configs (tests/fakes/planners.py), so the figures measure the adapter's overhead, not a real VLM's cost: that
 is benchmarks/vlm_gpu.py's.
 
 Usage: python -m benchmarks.backbones [--frames 80] [--repeats 5] [--quick]
@@ -25,7 +25,7 @@ from datetime import datetime, timezone
 def _backbones():
     from benchmarks.prefix_cache import frozen_random_planner
     from clap.planner.reference import PlannerConfig
-    from tests.planner_fakes import tiny_qwen_backbone
+    from tests.fakes.planners import tiny_qwen_backbone
 
     reference = frozen_random_planner(PlannerConfig(front_hw=(32, 64), side_hw=(16, 32)))
     return {"reference (d 64, 3 blocks)": reference,

@@ -89,9 +89,9 @@ def main(argv: list[str] | None = None) -> None:
     from clap.evaluate.summary import relative
     from clap.methods.settings import ClapSettings
     from clap.planner.artifacts import latest_planner
-    # as `clap` does: a new PREFECT_HOME's first start outlasts Prefect's 20 s default on a 2-core VM (flows/cli.py)
+    # as `clap` does: a new PREFECT_HOME's first start outlasts Prefect's 20 s default on a 2-core VM (clap_cli/console.py)
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
-    from flows.clap import clap_flow
+    from flows.train import clap_flow
 
     settings = ClapSettings()
     if args.quick:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 def timed(args: list[str], env: dict[str, str]) -> tuple[float, str]:
     t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "flows.cli", *args], env=env, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "clap_cli.main", *args], env=env, capture_output=True, text=True)
     took = time.perf_counter() - t0
     if done.returncode != 0:
         raise SystemExit(f"clap {' '.join(args)} failed: {done.stderr.strip() or done.stdout.strip()}")
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"{mode}: run {k + 1} {took:.1f} s", flush=True)
         finally:
             if mode == "reuse":
-                subprocess.run([sys.executable, "-m", "flows.cli", "server", "stop"], env=env, capture_output=True)
+                subprocess.run([sys.executable, "-m", "clap_cli.main", "server", "stop"], env=env, capture_output=True)
         result[mode] = {"first_s": runs[0], "reruns_s": runs[1:]}
     eph, reuse = result["ephemeral"], result["reuse"]
     result["rerun_reuse_vs_ephemeral"] = min(reuse["reruns_s"]) / min(eph["reruns_s"])

@@ -12,7 +12,7 @@
    complete), ``clap doctor --repair`` and ``clap doctor`` (it must be healthy), and the comparison: every table
    equals the reference row for row (timings and run ids aside), and no request reached the fake API twice.
 
-Every command runs as a user runs it (``python -m flows.cli``), against one Prefect server started for the run.
+Every command runs as a user runs it (``python -m clap_cli.main``), against one Prefect server started for the run.
 Writes DIR/faults.json and prints one line per point.
 """
 
@@ -92,7 +92,7 @@ class _LazyOracle:
         with self._lock:
             if self._answer is None:
                 from clap.catalog import Catalog
-                from clap.labeling.fake_api import OracleAnswerer
+                from tests.fakes.messages_api import OracleAnswerer
 
                 routes = Catalog(self.catalog).read_table("routes").to_pandas()
                 labels = pd.read_parquet(self.world / "oracle" / "labels.parquet")
@@ -143,8 +143,8 @@ class Harness:
 
     # ------------------------------------------------------------------ the run's services
     def __enter__(self) -> "Harness":
-        from clap.labeling.fake_api import FakeMessagesAPI
-        from clap.labeling.fake_server import serve
+        from tests.fakes.messages_api import FakeMessagesAPI
+        from tests.fakes.messages_server import serve
 
         oracle = _LazyOracle(self.world, self.out / "reference" / "catalog")
         self.router = _Router(lambda: FakeMessagesAPI(oracle, in_progress_polls=1))
@@ -164,7 +164,7 @@ class Harness:
         if faults is not None:
             env["CLAP_FAULTS"] = json.dumps(faults)
         # its own session: the fault hook's SIGKILL takes the command's process group, never this one
-        return subprocess.run([sys.executable, "-m", "flows.cli", *args], env=env, capture_output=True, text=True,
+        return subprocess.run([sys.executable, "-m", "clap_cli.main", *args], env=env, capture_output=True, text=True,
                               timeout=COMMAND_TIMEOUT_S, start_new_session=True, cwd=Path(__file__).parent.parent)
 
     # ------------------------------------------------------------------ configs

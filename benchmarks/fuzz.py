@@ -1,13 +1,13 @@
 """The suite's fuzz properties, run longer and with fresh random cases.
 
-Each property of tests/test_fuzz_reader.py, tests/test_fuzz_labeling.py and tests/test_fuzz_config.py runs with
+Each property of tests/navsim/test_fuzz_reader.py, tests/labeling/test_fuzz_labeling.py and tests/refresh/test_fuzz_config.py runs with
 ``--examples`` cases drawn from a random seed (printed, so a run can be repeated with ``--seed``); the suite runs
 the same properties with a few hundred fixed cases. Prints, per property, the cases run, what became of them
 (ingested, quarantined, refused, ...), the seconds taken and the failure hypothesis found, if any (a failure stops
 that property's run after shrinking the case); exits 1 if any property failed.
 
 The process runs under a 6 GiB address-space limit: a case that makes CPython's unpickler allocate gigabytes (a memo
-slot past the file, tests/test_fuzz_reader.py:memo_bomb) then fails with MemoryError instead of exhausting the
+slot past the file, tests/navsim/test_fuzz_reader.py:memo_bomb) then fails with MemoryError instead of exhausting the
 machine.
 
 Usage: python -m benchmarks.fuzz [--examples 20000] [--seed N] [--only reader.mutated,config.random] [--quick]
@@ -33,9 +33,9 @@ ADDRESS_SPACE = 6 * 2**30
 def properties(work: Path) -> dict[str, tuple[object, Callable[[object], str]]]:
     """name -> (strategy, check returning the outcome's name)."""
     from clap.refresh.template import world_config
-    from tests import test_fuzz_config as config
-    from tests import test_fuzz_labeling as labeling
-    from tests import test_fuzz_reader as reader
+    from tests.refresh import test_fuzz_config as config
+    from tests.labeling import test_fuzz_labeling as labeling
+    from tests.navsim import test_fuzz_reader as reader
 
     log_root = work / "log"
     reader.prepare(log_root)
@@ -55,7 +55,7 @@ def run_property(strategy, check: Callable[[object], str], examples: int, seed: 
     from hypothesis import given
     from hypothesis import seed as hypothesis_seed
 
-    from tests.fuzz_values import fuzz_settings
+    from tests.fixtures.fuzz_values import fuzz_settings
 
     outcomes: collections.Counter[str] = collections.Counter()
 

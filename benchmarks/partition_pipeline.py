@@ -4,7 +4,7 @@
    prefix cached, against 1920x1080 sent one by one without a cache; the share of routes triage skips.
 2. Partition quality: precision and recall of the challenging frames against the oracle, overall and per step, for
    the kinematic labeler and for the Claude labeler driven by a fake Messages API (on loopback, through the real
-   SDK) that answers from the oracle's phases with noise (clap.labeling.fake_api.OracleAnswerer's defaults).
+   SDK) that answers from the oracle's phases with noise (tests.fakes.messages_api.OracleAnswerer's defaults).
 3. Training: `clap` and `clap_paper` trained on each partition, every one evaluated on the oracle's test labels,
    against the same methods trained on the oracle's partition.
 
@@ -63,8 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     from clap.catalog import Catalog
     from clap.evaluate.summary import read_evaluation
     from clap.labeling.factory import LabelerSpec
-    from clap.labeling.fake_api import FakeMessagesAPI, OracleAnswerer
-    from clap.labeling.fake_server import serve
+    from tests.fakes.messages_api import FakeMessagesAPI, OracleAnswerer
+    from tests.fakes.messages_server import serve
     from clap.labeling.routes import read_route_inputs
     from clap.labeling.settings import LabelSettings
     from clap.methods.settings import ClapSettings
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     from clap.planner.pretrain import PlannerSettings
     from clap.planner.train import TrainSettings
     from clap.sim.presets import preset
-    from flows.clap import clap_flow
+    from flows.train import clap_flow
     from flows.demo import demo_flow
     from flows.label import label_flow
     from flows.partition import partition_flow

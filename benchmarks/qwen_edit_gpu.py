@@ -73,7 +73,7 @@ def full_size_pipeline(device: str, workdir: Path):
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
     from clap.augment.qwen import image_only_processor
-    from tests.qwen_edit_fixtures import tiny_tokenizer
+    from tests.fixtures.qwen_edit_models import tiny_tokenizer
 
     tokenizer = tiny_tokenizer(workdir / "tokenizer")
     marker = tokenizer.convert_tokens_to_ids
@@ -109,9 +109,9 @@ def build_editor(args, workdir: Path):
     if args.lora:
         raise SystemExit("--lora needs --model-dir: a LoRA is trained for the released weights")
     if args.tiny:
-        from tests.qwen_edit_fixtures import tiny_edit_pipeline
+        from tests.fixtures.qwen_edit_models import tiny_edit_pipeline
 
-        # channels-last VAE weights: equal up to float rounding, ~3x faster on a CPU (tests/qwen_edit_fixtures.py)
+        # channels-last VAE weights: equal up to float rounding, ~3x faster on a CPU (tests/fixtures/qwen_edit_models.py)
         pipeline, what = tiny_edit_pipeline(workdir / "tokenizer", channels_last=True), "tiny random pipeline"
         steps, cfg = args.steps or 2, args.cfg or DEFAULT_CFG
     else:

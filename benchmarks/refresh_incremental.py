@@ -39,7 +39,7 @@ def _refresh(parameters: dict) -> tuple[float, str, dict]:
 
 
 def _counts(run_id: str) -> dict:
-    from flows.run_tasks import flow_run_tasks
+    from orchestration.task_runs import flow_run_tasks
 
     tasks = flow_run_tasks(run_id)
     by_flow: dict[str, Counter] = {}

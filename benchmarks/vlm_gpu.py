@@ -58,7 +58,7 @@ def build(spec: dict, device: str, dtype, template):
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
     from clap.planner.qwen_planner import VLMParts, make_decoder
-    from tests.planner_fakes import QWEN_IDS, byte_level_tokenizer
+    from tests.fakes.planners import QWEN_IDS, byte_level_tokenizer
 
     vision = spec["vision"]
     config = Qwen2_5_VLConfig(text_config=spec["text"], vision_config=vision, **QWEN_IDS)

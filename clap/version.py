@@ -18,7 +18,7 @@ from pathlib import Path
 
 from clap import __version__
 
-FIRST_PARTY = ("clap", "data_catalog", "prompts", "tasks", "flows")
+FIRST_PARTY = ("clap", "data_catalog", "prompts", "tasks", "orchestration", "flows", "clap_cli")
 DATA_SUFFIXES = (".yaml", ".yml", ".md", ".txt")
 # the folder holding the first-party top-level packages (the repository, or site-packages when installed)
 ROOT = Path(__file__).resolve().parents[1]

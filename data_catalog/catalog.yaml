@@ -169,7 +169,7 @@ datasets:
   partition:
     kind: table
     description: Challenging / normal frames per roadblock with fine labels; from the oracle or the labeling pipeline.
-    producer: tasks.clap.build_partition (source oracle) or the labeling flow
+    producer: tasks.train.build_partition (source oracle) or the labeling flow
     partition_by: [source]
     columns:
       - {name: token, type: string, nullable: false}
@@ -362,7 +362,7 @@ datasets:
   validation_split:
     kind: table
     description: The trainval pool of each roadblock split once into train and validation (one traversal held out), for every method.
-    producer: tasks.clap.build_validation_split
+    producer: tasks.train.build_validation_split
     partition_by: []
     columns:
       - {name: token, type: string, nullable: false}
@@ -372,7 +372,7 @@ datasets:
   prompts:
     kind: table
     description: One trained prompt set per scope (roadblock or merged), method, seed and protocol (the deployable artefact and its metadata).
-    producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
+    producer: tasks.train.commit (clap.jobs.commit.commit_runs)
     partition_by: [protocol, method, partition_source]
     columns:
       - {name: roadblock_id, type: string, nullable: false, doc: "the roadblock, or __merged__ for one prompt over every roadblock"}
@@ -396,12 +396,12 @@ datasets:
   prompt_weights:
     kind: files
     description: Prompt tensors per roadblock as safetensors (P_A, P_B and d* when present).
-    producer: tasks.clap.train_and_evaluate
+    producer: tasks.train.train_and_evaluate
 
   evaluation:
     kind: table
     description: ADE@4s / FDE@4s and safety sub-scores per method, roadblock, frame subset and seed on held-out frames (prompts never see them).
-    producer: tasks.clap.commit (clap.jobs.commit.commit_runs)
+    producer: tasks.train.commit (clap.jobs.commit.commit_runs)
     partition_by: [split, method, partition_source, eval_partition_source]
     columns:
       - {name: method, type: string, nullable: false}

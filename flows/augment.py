@@ -15,8 +15,8 @@ from clap.augment.sources import roadblocks_with_labels
 from clap.augment.store import staged_rows_whole
 from clap.catalog import Catalog
 from clap.progress import progress
-from flows.catalog_lease import holds_catalog
-from flows.recover import results_whole
+from orchestration.catalog_lease import holds_catalog
+from orchestration.recovery import results_whole
 from tasks.augment import AugmentShard, augment_roadblock, commit_augmented, roadblock_inputs
 
 

@@ -19,13 +19,13 @@ from clap.sim.presets import WorldPreset
 from clap.sim.world import SPLITS, drivable_area
 from clap.labeling.factory import LabelerSpec
 from flows.augment import AugmentRun, augment_flow
-from flows.clap import ClapRun, clap_flow
+from flows.train import ClapRun, clap_flow
 from flows.ingest import IngestRun, ingest_flow
 from flows.label import LabelRun, label_flow
 from flows.partition import partition_flow
 from flows.planner import diagnose_flow, predict_flow, pretrain_flow, vlm_planner_flow
 from flows.world import world_flow
-from tasks.clap import build_partition
+from tasks.train import build_partition
 from tasks.evaluate import evaluation_report
 from tasks.world import render_world_weather
 from tasks.partition import partition_report

@@ -12,8 +12,8 @@ from clap.catalog import Catalog
 from clap.navsim.commit import IngestCommit
 from clap.navsim.settings import IngestSettings
 from clap.progress import progress
-from flows.catalog_lease import holds_catalog
-from flows.recover import results_whole
+from orchestration.catalog_lease import holds_catalog
+from orchestration.recovery import results_whole
 from tasks.ingest import commit, find_logs, ingest_log
 
 

@@ -23,7 +23,7 @@ from clap.errors import ClapError
 from clap.labeling.factory import LabelerSpec
 from clap.labeling.journal import Recovered
 from clap.progress import progress
-from flows.catalog_lease import holds_catalog
+from orchestration.catalog_lease import holds_catalog
 from tasks.labeling import (ChunkResult, LabelingPlan, budget_spent, commit_labels, label_batch, label_chunk,
                             mark_batches_collected, pending_batch_runs, plan_labeling, recover_answers)
 
@@ -78,6 +78,14 @@ def _stop_on_error(result: ChunkResult) -> None:
 
 def _left(budget_usd: float | None, spent: float) -> float | None:
     return None if budget_usd is None else max(0.0, budget_usd - spent)
+
+
+@flow(name="label-plan", validate_parameters=False)
+def label_plan_flow(catalog_root: str, spec: LabelerSpec, backbone_hash: str,
+                    splits: tuple[str, ...] = ("trainval", "test"), map_file: str | None = None) -> LabelingPlan:
+    """What a labeling run would send, skip and read from the cache, and what it would cost; sends nothing and
+    writes nothing (`clap label --dry-run`)."""
+    return plan_labeling(catalog_root, spec, splits, backbone_hash, map_file)
 
 
 @flow(name="label", validate_parameters=False)

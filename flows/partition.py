@@ -6,7 +6,7 @@ from __future__ import annotations
 from prefect import flow
 
 from clap.partition.settings import PartitionSettings
-from flows.catalog_lease import holds_catalog
+from orchestration.catalog_lease import holds_catalog
 from tasks.partition import PartitionBuild, build_label_partition
 
 

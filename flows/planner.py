@@ -6,7 +6,7 @@ from prefect import flow
 
 from clap.planner.artifacts import PlannerRef
 from clap.planner.pretrain import PlannerSettings
-from flows.catalog_lease import holds_catalog
+from orchestration.catalog_lease import holds_catalog
 from tasks.frozen import diagnose, predict
 from tasks.planner import pretrain
 

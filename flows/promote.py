@@ -10,7 +10,7 @@ from clap.partition.frames import EvalProtocol
 from clap.planner.artifacts import PlannerRef
 from clap.promote.registry import Decision
 from clap.promote.rule import PromotionRule
-from flows.catalog_lease import holds_catalog
+from orchestration.catalog_lease import holds_catalog
 from tasks.promote import decide_promotions, decide_rollback, record_decisions
 
 

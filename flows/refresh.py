@@ -31,14 +31,14 @@ from clap.refresh.config import RefreshConfig, Runner, parse
 from clap.refresh.summary import StageSummary
 from clap.refresh.trust import refuse_trusted_pickle
 from flows.augment import augment_flow
-from flows.clap import clap_flow
+from flows.train import clap_flow
 from flows.ingest import ingest_flow
 from flows.label import label_flow, refresh_budget_key
 from flows.partition import partition_flow
 from flows.planner import predict_flow, pretrain_flow, vlm_planner_flow
 from flows.promote import promote_flow
-from flows.runners import on_runner, stage_resources
-from tasks.clap import build_partition
+from orchestration.runners import on_runner, stage_resources
+from tasks.train import build_partition
 from tasks.evaluate import evaluation_report
 from tasks.refresh import publish_report_link, publish_stage
 

@@ -1,6 +1,6 @@
 """Whether the CPU kernels torch dispatches to change the weights a seeded training run ends with.
 
-Trains the small planner of tests/test_planner.py (same data, seed and settings) once per capability, each in a
+Trains the small planner of tests/planner/test_planner.py (same data, seed and settings) once per capability, each in a
 fresh process because torch reads ``ATEN_CPU_CAPABILITY`` at import, and prints the weights hash and final loss.
 Different hashes mean a planner pretrained on another CPU is another planner (docs/benchmarks.md).
 
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 _TRAIN = """
 import torch
-from tests.planner_fakes import CFG, fake_data
+from tests.fakes.planners import CFG, fake_data
 from clap.planner.reference import ReferencePlanner
 from clap.planner.train import TrainSettings, train
 torch.set_num_threads(2)

@@ -5,7 +5,7 @@ initialisations, stage-1 readouts and terms, gates read from other features or f
 stage 2, deep prompts, and other features, blocks and penalties for the prompt mixture. ``ResearchSettings`` holds
 them beside the product's settings (it is a ClapSettings, so the product code reads it unchanged), and
 ``research_parts`` gives the product's recipes the parts that honour them. With every research knob at its default
-a variant trains exactly as the product does (tests/test_research.py checks that).
+a variant trains exactly as the product does (tests/harnesses/test_research.py checks that).
 
 Old commands name variants in the flat vocabulary the settings had then (``apply_rule="gate"``,
 ``gate_threshold``, ``prompt_mixture``, ...); ``from_flat`` reads it.

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     from clap.evaluate.summary import read_evaluation
     from clap.methods.settings import ClapSettings
     from clap.planner.artifacts import latest_planner
-    from flows.clap import clap_flow
+    from flows.train import clap_flow
 
     catalog = str(args.workdir / "catalog")
     world = args.workdir / "world"

@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> None:
     from clap.planner.data import ImageView, NoImagesError
     from clap.planner.factory import load_backbone
     from clap.sim.weather import render_weather
-    from flows.clap import clap_flow
-    from tasks.clap import build_partition
+    from flows.train import clap_flow
+    from tasks.train import build_partition
 
     catalog, world = str(args.catalog.resolve()), args.world.resolve()
     cat = Catalog(catalog)

@@ -14,7 +14,7 @@ os.environ.update(
         "PREFECT_RESULTS_LOCAL_STORAGE_PATH": os.path.join(_PREFECT_HOME, "results"),
         "PREFECT_LOGGING_LEVEL": "WARNING",
         # commands run in-process under the test harness or Prefect's ephemeral API, never a shared background
-        # server (tests/test_prefect_server.py starts that one itself)
+        # server (tests/orchestration/test_prefect_server.py starts that one itself)
         "CLAP_PREFECT_SERVER": "ephemeral",
     }
 )

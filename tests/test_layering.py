@@ -126,14 +126,95 @@ def test_the_layer_check_catches_an_upward_import(tmp_path):
     assert "clap.evaluate.predict" in _imported_names(bad, "clap.train.x", REPO)
 
 
-def test_the_product_never_imports_research_or_benchmarks():
-    """research/ keeps how the methods were chosen; the product (clap, tasks, flows) must run without it."""
+# The product from the top down to the library: a package may import the ones below it (the library from anywhere,
+# the data packages from anywhere), never one above; the command line reaches the work through flows only.
+PRODUCT = (
+    ("clap_cli", "the `clap` command: flags to typed records, flows launched, results printed"),
+    ("flows", "Prefect flows: one per stage, and the refresh over them; they compose tasks"),
+    ("orchestration", "Prefect plumbing: the shared server, task runners, task runs, the catalog lease"),
+    ("tasks", "Prefect tasks: thin wrappers with all policy (retries, cache key, timeout) on the decorator"),
+    ("clap", "the library: typed records and plain functions, never Prefect"),
+)
+SKIPS = {("clap_cli", "tasks")}  # a command runs a flow, never a task by itself
+HARNESSES = ("tests", "research", "benchmarks")  # test doubles, the research record, the benchmarks: never the product
+
+
+def _product_files() -> dict[str, list[Path]]:
+    return {top: sorted((REPO / top).rglob("*.py")) for top, _ in PRODUCT}
+
+
+def _product_offences(files: dict[str, list[Path]], root: Path = REPO) -> list[str]:
+    rank = {top: i for i, (top, _) in enumerate(reversed(PRODUCT))}
     offenders = []
-    for path in sorted([*(REPO / "tasks").glob("*.py"), *(REPO / "flows").glob("*.py")]):
-        for line, name in _imports(ast.parse(path.read_text())):
-            if name.split(".")[0] in ("research", "benchmarks"):
-                offenders.append(f"{path.relative_to(REPO)}:{line} imports {name}")
+    for top, paths in files.items():
+        for path in paths:
+            for line, name in _imports(ast.parse(path.read_text())):
+                theirs = name.split(".")[0]
+                where = f"{path.relative_to(root)}:{line} imports {name}"
+                if theirs in HARNESSES:
+                    offenders.append(f"{where} (a harness, not the product)")
+                elif theirs in rank and (rank[theirs] > rank[top] or (top, theirs) in SKIPS):
+                    offenders.append(f"{where} ({theirs} is not below {top})")
+    return offenders
+
+
+def test_product_packages_import_downwards_only_and_never_a_harness():
+    offenders = _product_offences(_product_files())
     assert not offenders, "\n".join(offenders)
+
+
+def test_the_product_check_catches_an_upward_import_a_skipped_layer_and_a_double(tmp_path):
+    bad = {"tasks": "from flows.train import clap_flow\n", "clap_cli": "def f():\n    from tasks.train import commit\n",
+           "flows": "from tests.fakes.editor import FakeEditor\n", "orchestration": "import clap.catalog\n"}
+    files = {}
+    for top, text in bad.items():
+        (tmp_path / top).mkdir()
+        (tmp_path / top / "x.py").write_text(text)
+        files[top] = [tmp_path / top / "x.py"]
+    found = _product_offences(files, tmp_path)
+    assert len(found) == 3 and not any(f.startswith("orchestration") for f in found), found
+
+
+def test_the_product_module_graph_has_no_cycle():
+    from clap.version import _imported_names
+
+    graph = {}
+    for paths in _product_files().values():
+        for path in paths:
+            module = ".".join(path.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
+            graph[module] = _imported_names(path, module, REPO)
+    state: dict[str, int] = {}
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = 1
+        for name in graph.get(module, ()):
+            if name not in graph:
+                continue
+            if state.get(name) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path, module, name]))
+            if name not in state:
+                visit(name, [*path, module])
+        state[module] = 2
+
+    for module in graph:
+        if module not in state:
+            visit(module, [])
+
+
+def layers_picture() -> str:
+    """The layers as docs/design.md shows them, drawn from PRODUCT and LAYERS above (the ones this file enforces)."""
+    lines = [f"{top:<14} {what}" for top, what in PRODUCT]
+    lines += ["  its packages; each imports only the rows below its own, never a package on its row:"]
+    lines += ["    " + "  ".join(layer) for layer in reversed(LAYERS)]
+    return "\n".join(lines)
+
+
+def test_the_design_doc_draws_the_enforced_layers():
+    text = (REPO / "docs" / "design.md").read_text()
+    start, end = "<!-- layers: drawn by tests/test_layering.py -->\n```\n", "\n```\n<!-- /layers -->"
+    assert start in text and end in text, f"docs/design.md lacks the layers block; it reads:\n{layers_picture()}"
+    shown = text.split(start, 1)[1].split(end, 1)[0]
+    assert shown == layers_picture(), f"docs/design.md's layers are out of date; they should read:\n{layers_picture()}"
 
 
 def test_clap_never_imports_prefect_or_upper_layers():

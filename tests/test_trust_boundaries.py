@@ -21,7 +21,7 @@ from clap.augment.store import TABLE, commit_rows, current_rows, stage_rows
 from clap.catalog import Catalog, Lineage
 from clap.errors import ClapError, InputFormatError
 from clap.paths import under_root
-from tests.fake_editor import FakeEditor
+from tests.fakes.editor import FakeEditor
 
 VICTIM = b"precious bytes nobody may overwrite"
 PAYLOAD = b"what an attacker would put there"
@@ -189,7 +189,7 @@ def _test_logs():
 
 
 def test_render_weather_refuses_a_pickle_that_would_run_code(tmp_path):
-    from flows.cli import app
+    from clap_cli.main import app
 
     world = tmp_path / "world"
     _world_json(world)
@@ -234,7 +234,7 @@ def test_render_weather_never_writes_where_a_log_points_outside_the_world(tmp_pa
 # ------------------------------------------------------------------ no test double in the product
 def test_the_fake_editor_is_no_product_editor(tmp_path):
     from clap.augment.factory import EDITOR_KINDS, EditorSpec
-    from flows.cli import app
+    from clap_cli.main import app
 
     assert "fake" not in EDITOR_KINDS
     with pytest.raises(ClapError, match="unknown editor 'fake'; expected one of classical, qwen"):
@@ -255,7 +255,7 @@ def _trusting_config(tmp_path) -> Path:
     before any of them is read)."""
     import yaml
 
-    from tests.test_refresh import write_config
+    from tests.refresh.test_refresh import write_config
 
     world = tmp_path / "world"
     for name in ("maps/roadblocks.geojson", "oracle/labels.parquet", "navsim_logs/test/.keep"):
@@ -268,7 +268,7 @@ def _trusting_config(tmp_path) -> Path:
 
 
 def test_clap_serve_refuses_a_config_that_trusts_pickles(tmp_path):
-    from flows.cli import app
+    from clap_cli.main import app
 
     result = CliRunner().invoke(app, ["serve", "--config", str(_trusting_config(tmp_path))])
     assert result.exit_code == 1, result.output
@@ -300,7 +300,7 @@ def test_clap_rerun_refuses_stored_parameters_that_trust_pickles(tmp_path, monke
     import prefect.client.orchestration as orchestration
 
     from clap.refresh.config import as_parameters, load
-    from flows.cli import app
+    from clap_cli.main import app
 
     run_id = uuid.uuid4()
     stored = types.SimpleNamespace(id=run_id, flow_id=uuid.uuid4(), name="nightly-1", tags=[],

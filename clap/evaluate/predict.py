@@ -47,7 +47,7 @@ def predict_frames(model: Backbone, data: PlannerData, pset: PromptSet | None, l
         prompts = list(pset.prompts) if pset is not None else []
         emb = model.embed(batch)
         # the visual rows never depend on the prompts: one prefix pass serves the prompted forward, the gate's
-        # view and the frozen forward alike (equal to full forwards, tests/test_prefix_cache.py); an adapter
+        # view and the frozen forward alike (equal to full forwards, tests/planner/test_prefix_cache.py); an adapter
         # changes them, so its prefix is its own
         adapted = {} if pset is None or pset.adapter is None else {"adapter": pset.adapter}
         gated = pset is not None and pset.gate is not None

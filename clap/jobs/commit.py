@@ -86,7 +86,7 @@ def commit_runs(catalog: Catalog, results: list[JobResult], planner: PlannerRef,
             if previous is not None and previous.lineage.content_key == key:
                 versions[name] = previous.version
                 continue
-            lineage = Lineage(producer="tasks.clap.commit_runs", code_version=code, config_hash=key,
+            lineage = Lineage(producer="tasks.train.commit_runs", code_version=code, config_hash=key,
                               inputs={"partition": partition_version, "planners": catalog.version("planners")},
                               content_key=key, partition=partition,
                               extra={"backbone_hash": planner.backbone_hash, "n_jobs": len(group)})

@@ -12,7 +12,7 @@ def write_once(catalog: Catalog, table: str, data: pa.Table, key: str, partition
     previous = catalog.latest_commit_for(table, partition)
     if previous is not None and previous.lineage.content_key == key:
         return previous.version
-    lineage = Lineage(producer=producer or f"tasks.clap.{table}", code_version=code, config_hash=key, inputs=inputs,
+    lineage = Lineage(producer=producer or f"tasks.train.{table}", code_version=code, config_hash=key, inputs=inputs,
                       content_key=key, partition=partition)
     if partition:
         return catalog.write_table(table, data, lineage, replace_where=partition)

@@ -229,9 +229,9 @@ class ReferencePlanner(nn.Module):
             adapter: AttentionUpdate | None = None) -> BackboneOutput:
         """See ``Backbone.run``; ``adapter`` as in ``cache_prefix`` (a ``cache`` must come from the same adapter).
         ``dropped_prompts`` leaves prompts out of the sequence but keeps
-        every other row's position id, which must equal masking them (tests/test_planner.py).
+        every other row's position id, which must equal masking them (tests/planner/test_planner.py).
         With ``cache`` (from ``cache_prefix`` of the same frames) only the rows after the
-        prefix are computed; the result equals the full forward (tests/test_prefix_cache.py)."""
+        prefix are computed; the result equals the full forward (tests/planner/test_prefix_cache.py)."""
         self._check_adapter(adapter)
         b = emb.suffix.shape[0]
         n_prefix = emb.prefix.shape[1] if cache is None else cache.length

@@ -6,7 +6,7 @@ configuration's own mini-batch, each configuration's prompt expanded over its ow
 per-configuration losses. A row of the batch never sees another row (attention runs within a sequence), so each loss
 depends on its own configuration's prompt only: its gradient, and Adam's elementwise update, are those of the
 separate run. Each configuration keeps its own generator, drawn in the same order as a run on its own, so its init
-and batch order are the same too (tests/test_batched_training.py).
+and batch order are the same too (tests/train/test_batched_training.py).
 """
 
 from __future__ import annotations

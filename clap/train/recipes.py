@@ -106,7 +106,7 @@ def train_methods(model: Backbone, inputs: RoadblockInputs, settings_list: list[
     """``train_method`` for several configurations at once (e.g. seeds), one batched forward per step.
 
     The configurations must share ``batching.SHARED_FIELDS`` (shapes, epochs, batch size, readout layer); each
-    result equals its own ``train_method`` run within float rounding (tests/test_batched_training.py). Each set's
+    result equals its own ``train_method`` run within float rounding (tests/train/test_batched_training.py). Each set's
     ``seconds`` is its share of the batched wall time.
     """
     if recipe not in RECIPES:

@@ -2,7 +2,7 @@
 
 Readout (research/journal.md): h = mean over the suffix rows (every row after P_B) of the output of block
 ``settings.layer``. "h(P_A) without P_B" is the forward with P_B left out and every position id kept, which equals
-masking P_B's columns (tests/test_planner.py). The frames' visual rows never depend on the prompts, so every step
+masking P_B's columns (tests/planner/test_planner.py). The frames' visual rows never depend on the prompts, so every step
 runs from the roadblock's prefix cache.
 """
 

@@ -8,7 +8,7 @@
 h(P_A) is computed once before the first step (P_A is frozen here). Every step runs from the roadblock's prefix
 cache; with a frozen P_A on a backbone with ``Capability.PREFIX_EXTENSION`` its rows are cached with the prefix
 too, so a step computes only the trained prompt and the suffix (equal to the full forward within float rounding,
-tests/test_batched_training.py). The trained prompt may be conditioned on the frame (a mixture of basis prompts,
+tests/train/test_batched_training.py). The trained prompt may be conditioned on the frame (a mixture of basis prompts,
 clap/prompting/mixture.py), which stage 2 trains with it.
 """
 

@@ -1,0 +1,1 @@
+"""Test doubles, named as such: the fake Messages API and its loopback server, the fake editors, the tiny planners. Only tests, benchmarks and research import them; the product never does (tests/test_layering.py)."""
