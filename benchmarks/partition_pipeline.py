@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> None:
     from clap.methods.settings import ClapSettings
     from clap.navsim.map_context import read_map_context
     from clap.partition.quality import partition_report
-    from clap.planner.pretrain import PlannerSettings
-    from clap.planner.train import TrainSettings
+    from clap.refresh.budgets import QUICK_PROMPTS
+    from clap.refresh.template import TemplateOptions
     from clap.sim.presets import preset
     from flows.train import clap_flow
     from flows.demo import demo_flow
@@ -80,20 +80,17 @@ def main(argv: list[str] | None = None) -> None:
     from tasks.labeling import plan_labeling
 
     methods = tuple(m for m in args.methods.split(",") if m != "frozen")
-    budgets, preset_name = {}, "demo"
-    clap_settings = ClapSettings()
+    preset_name = "demo"
     if args.quick:
         args.workdir = Path(tempfile.mkdtemp(prefix="clap-bench-partition-"))
         args.seeds, preset_name = 1, "tiny"
-        clap_settings = ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)
-        budgets = {"settings": PlannerSettings(pretrain=TrainSettings(epochs=1),
-                                               finetune=TrainSettings(epochs=1, hint_rate=0.0))}
+    options = TemplateOptions(methods=("frozen", *methods), seeds=args.seeds, quick=args.quick, conditions=())
+    clap_settings = QUICK_PROMPTS if args.quick else ClapSettings()
     seeds = tuple(range(args.seeds))
     t0 = time.perf_counter()
     # the world, its planner, the kinematic labels and partition, and the methods trained on the oracle's partition
     # (clear frames only: augmentation answers another question, Table 3's)
-    run = demo_flow(str(args.workdir.resolve()), preset(preset_name), args.seed, methods=("frozen", *methods),
-                    seeds=seeds, clap_settings=clap_settings, show_progress=False, conditions=(), **budgets)
+    run = demo_flow(str(args.workdir.resolve()), preset(preset_name), args.seed, options, show_progress=False)
     catalog, planner = run.catalog, run.planner
     geofence = str(Path(run.world) / "maps" / "roadblocks.geojson")
     oracle = str(Path(run.world) / "oracle" / "labels.parquet")

@@ -66,8 +66,8 @@ def stage_config(world: Path, out: Path, quick: bool, methods: str, conditions: 
     view = link_logs(world, out / "logs", SPLITS, exclude=(held_back,))
     config = out / "refresh.yaml"
     values = yaml.safe_load(world_config(world, config, quick=quick, logs=view, methods=tuple(methods.split(","))))
-    values["augment"] = ({"editor": "none"} if conditions == "none"
-                         else {"editor": "classical", "conditions": conditions.split(",")})
+    values["augment"] = (None if conditions == "none"
+                         else {"editor": {"kind": "classical"}, "settings": {"conditions": conditions.split(",")}})
     config.write_text(yaml.safe_dump(values))
     return view, config, held_back
 

@@ -101,9 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     from clap.catalog import Catalog
     from clap.evaluate.summary import read_evaluation
     from clap.methods.registry import parse_methods
-    from clap.methods.settings import ClapSettings
-    from clap.planner.pretrain import PlannerSettings
-    from clap.planner.train import TrainSettings
+    from clap.refresh.template import TemplateOptions
     from clap.sim.presets import preset
     from flows.demo import demo_flow
 
@@ -111,19 +109,17 @@ def main(argv: list[str] | None = None) -> None:
     if "frozen" not in methods:
         methods.insert(0, "frozen")
     worlds = [int(w) for w in args.worlds.split(",")]
-    budgets, preset_name = {}, "demo"
+    preset_name = "demo"
     if args.quick:
         args.root = Path(tempfile.mkdtemp(prefix="clap-bench-worlds-"))
         worlds, args.seeds, preset_name = [1, 2], 1, "tiny"
-        budgets = {"settings": PlannerSettings(pretrain=TrainSettings(epochs=1),
-                                               finetune=TrainSettings(epochs=1, hint_rate=0.0)),
-                   "clap_settings": ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)}
     per_world, bound, bound_normal, wall = {}, {}, {}, {}
     for w in worlds:
         t0 = time.perf_counter()
         # clear frames only: the table compares worlds; rain and dusk are Table 3's question (augment_table3)
-        run = demo_flow(str((args.root / f"world-{w}").resolve()), preset(preset_name), w, methods=tuple(methods),
-                        seeds=tuple(range(args.seeds)), show_progress=False, conditions=(), **budgets)
+        options = TemplateOptions(methods=tuple(methods), seeds=args.seeds, quick=args.quick, conditions=())
+        run = demo_flow(str((args.root / f"world-{w}").resolve()), preset(preset_name), w, options,
+                        show_progress=False)
         wall[w] = time.perf_counter() - t0
         evaluation = read_evaluation(Catalog(run.catalog), "test", run.planner.backbone_hash)
         per_world[w] = world_ratios(evaluation, methods)

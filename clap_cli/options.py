@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from clap.catalog import DEFAULT_ROOT
-from clap.methods.registry import DEFAULT_METHODS
+from clap.methods.registry import DEMO_METHODS
 
 CatalogOpt = typer.Option(DEFAULT_ROOT, "--catalog", help="Catalog root URI (local path or object-store URI).")
 
@@ -19,13 +19,10 @@ FrontSizeOpt = typer.Option(None, "--front-size", help="VLM input size of CAM_F0
                                                        "Qwen2.5-VL, 256x512 for Qwen3-VL).")
 SideSizeOpt = typer.Option(None, "--side-size", help="VLM input size of CAM_L0/R0/B0 as HxW (default 4 x 8 of them).")
 
-MethodsOpt = typer.Option(",".join(DEFAULT_METHODS), "--methods",
-                          help="Comma-separated methods (clap/methods/registry.py lists them all), or a list: "
-                               "demo, default, all.")
 DemoMethodsOpt = typer.Option("demo", "--methods",
-                              help="Comma-separated methods, or a list: demo (frozen, soft_prompt, clap_paper, clap, "
-                                   "clap_aug), default (clap, its ablations and the main baselines), all (every "
-                                   "registered baseline and ablation: `make paper`).")
+                              help=f"Comma-separated methods, or a list: demo ({', '.join(DEMO_METHODS)}), default "
+                                   "(clap, its ablations and the main baselines), all (every registered baseline and "
+                                   "ablation: `make paper`).")
 
 
 PartitionOpt = typer.Option("oracle", "--partition", help="The partition source prompts train on: oracle (the "

@@ -91,7 +91,7 @@ def print_diagnostics(metrics: dict, backbone: str, as_json: bool = False) -> No
          "planner < CV on normal"),
         ("roadblock probe on pooled visual rows", f"{m['probe_accuracy']:.1%}", ">= 90%"),
         ("fine-tuned upper bound: challenging ADE", "not measured (the backbone's weights are never trained)"
-         if m["finetune_hard_ade"] is None else f"{m['finetune_hard_ade']:.3f} (-{m['finetune_hard_reduction']:.0%})",
+         if m["finetune_hard_ade"] is None else f"{m['finetune_hard_ade']:.3f} ({-m['finetune_hard_reduction']:+.0%})",
          ">= 40% lower"),
     ]
     for r in rows:

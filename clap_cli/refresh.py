@@ -127,8 +127,8 @@ def refresh(ctx: typer.Context,
 def init(world: Path = typer.Option(..., "--world", help="A synthetic world (`clap world generate`)."),
          out_file: Path = typer.Option(..., "--out", help="The refresh.yaml to write (its catalog and report "
                                        "go beside it)."),
-         methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: "
-                                               "frozen, soft_prompt, clap_paper, clap, clap_aug)."),
+         methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods, or a list "
+                                               "(default: demo)."),
          seeds: int = typer.Option(1, "--seeds"),
          quick: bool = typer.Option(False, "--quick", help="Smoke-test budgets: check the wiring, not the "
                                     "method."),
@@ -139,7 +139,9 @@ def init(world: Path = typer.Option(..., "--world", help="A synthetic world (`cl
 
     if out_file.exists() and not force:
         raise ClapError(f"{out_file} exists; pass --force to overwrite it")
-    chosen = tuple(m.strip() for m in methods.split(",") if m.strip()) if methods else None
+    from clap.methods.registry import parse_methods
+
+    chosen = parse_methods(methods) if methods else None
     path = write_world_config(world, out_file, methods=chosen, seeds=seeds, quick=quick)
     out.print(f"wrote {path}; run it with `clap refresh --config {path}`")
 

@@ -93,25 +93,40 @@ def seed_list(n: int) -> tuple[int, ...]:
     return tuple(range(n))
 
 
-def run_settings(path: Path | None, **flags):
-    """ClapSettings from a YAML file (if any) and the command line's flags, each checked with a one-line error."""
-    import yaml
+def prompts_record(path: Path | None, *, methods: str | None = None, seeds: int | None = None,
+                   protocol: str | None = None, eval_views: str | None = None, **settings):
+    """The prompts section a run trains with: a file's (``--settings``: a refresh.yaml, or any YAML with a
+    ``prompts:`` section), or the defaults, with the command line's flags over it; checked as a refresh checks it."""
+    import dataclasses
 
-    from clap.methods.settings import settings_from_dict
+    from clap.refresh.config import Prompts, check_prompts, load_prompts
+    from clap.refresh.records import ConfigError, convert
 
-    settings = settings_from_dict({})
-    if path is not None:
-        if not path.is_file():
-            raise ClapError(f"--settings {path} is not a file")
-        values = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(values, dict):
-            raise ClapError(f"{path}: expected a mapping of setting names to values")
+    record = load_prompts(path) if path is not None else Prompts()
+    changes: dict = {}
+    if methods is not None:
+        changes["methods"] = tuple(m.strip() for m in methods.split(",") if m.strip())
+    if seeds is not None:
+        changes["seeds"] = seeds
+    if protocol is not None:
+        changes["protocol"] = convert(_protocol_type(), protocol, "--protocol")
+    if eval_views is not None:
+        changes["eval_views"] = tuple(v.strip() for v in eval_views.split(",") if v.strip())
+    given = {k: v for k, v in settings.items() if v is not None}
+    if given:
         try:
-            settings = settings_from_dict(values)
-        except ClapError as exc:
-            raise ClapError(f"{path}: {exc}") from None
-    return settings_from_dict({k: v for k, v in flags.items() if v is not None}, settings)
+            changes["settings"] = dataclasses.replace(record.settings, **given)
+        except (ClapError, ValueError) as exc:
+            raise ConfigError(f"{', '.join('--' + k.replace('_', '-') for k in given)}: {exc}") from None
+    return check_prompts(dataclasses.replace(record, **changes), "prompts")
 
+
+def _protocol_type():
+    from typing import get_type_hints
+
+    from clap.refresh.config import Prompts
+
+    return get_type_hints(Prompts)["protocol"]
 
 
 def label_partition_version(catalog: str, *sources: str | None) -> int | None:
@@ -124,3 +139,16 @@ def label_partition_version(catalog: str, *sources: str | None) -> int | None:
                             f"`clap label --labeler {source}` and `clap partition build --labels {source}` first")
         versions.append(commit.version)
     return max(versions) if versions else None
+
+
+def condition_list(text: str, option: str = "--conditions", allow_none: bool = False) -> tuple[str, ...]:
+    """Conditions from a comma-separated flag, each known and named once; ``none`` is no condition where allowed."""
+    from clap.conditions import CONDITIONS
+
+    if allow_none and text.strip().lower() == "none":
+        return ()
+    names = tuple(c.strip() for c in text.split(",") if c.strip())
+    if not names or len(set(names)) != len(names) or any(c not in CONDITIONS for c in names):
+        raise ClapError(f"{option} {text!r}: expected some of {', '.join(CONDITIONS)} (each once)"
+                        + (", or none" if allow_none else ""))
+    return names

@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 from clap_cli.console import cli_errors, out
+from clap_cli.resolve import condition_list
 
 app = typer.Typer(help="The synthetic NAVSIM-format world.", no_args_is_help=True)
 
@@ -29,7 +30,7 @@ def world_generate(preset_name: str = typer.Option("demo", "--preset", help="tin
 
     t0 = time.perf_counter()
     chosen = preset(preset_name, width, height)
-    summary = generate_world(chosen, seed, out_dir, weather=_conditions(weather))
+    summary = generate_world(chosen, seed, out_dir, weather=condition_list(weather, "--weather") if weather.strip() else ())
     record_world(summary, chosen)  # the preset and seed that `clap world render-weather` simulates again
     frames = ", ".join(f"{k} {v:,}" for k, v in summary.frames.items())
     out.print(f"world {preset_name} seed {seed} in {time.perf_counter() - t0:.1f} s under {summary.root}: {frames} frames")
@@ -37,7 +38,7 @@ def world_generate(preset_name: str = typer.Option("demo", "--preset", help="tin
     out.print(f"challenging frames in pretrain by scenario: {share}")
 
 
-def _conditions(text: str) -> tuple[str, ...]:
+def _splits(text: str) -> tuple[str, ...]:
     return tuple(c.strip() for c in text.split(",") if c.strip())
 
 
@@ -55,7 +56,7 @@ def world_render_weather(world: Path = typer.Option(..., "--world", help="A fold
     from clap.sim.weather import render_weather
 
     t0 = time.perf_counter()
-    summary = render_weather(world, _conditions(conditions), _conditions(splits))
+    summary = render_weather(world, condition_list(conditions), _splits(splits))
     frames = ", ".join(f"{k} {v:,}" for k, v in summary.frames.items())
     current = f"; already current: {', '.join(summary.current)}" if summary.current else ""
     out.print(f"weather {', '.join(summary.conditions)} under {summary.root}: {summary.written:,} images written in "

@@ -16,24 +16,18 @@ from prefect import flow
 from prefect.runtime import deployment as run_deployment
 from prefect.runtime import flow_run as run_flow
 
-from clap.augment.factory import EditorSpec
-from clap.augment.settings import AugmentSettings
 from clap.catalog import Catalog
 from clap.errors import ClapError
-from clap.labeling.factory import LabelerSpec
 from clap.lease import hold
-from clap.methods.settings import settings_from_dict
-from clap.navsim.settings import IngestSettings
 from clap.planner.artifacts import PlannerRef
-from clap.planner.pretrain import PlannerSettings
-from clap.promote.rule import PromotionRule
 from clap.refresh.config import RefreshConfig, Runner, parse
 from clap.refresh.summary import StageSummary
 from clap.refresh.trust import refuse_trusted_pickle
-from flows.augment import augment_flow
-from flows.train import clap_flow
-from flows.ingest import ingest_flow
-from flows.label import label_flow, refresh_budget_key
+from clap.navsim.settings import IngestSettings
+from flows.augment import AugmentRun, augment_flow
+from flows.ingest import IngestRun, ingest_flow
+from flows.label import LabelRun, label_flow, refresh_budget_key
+from flows.train import ClapRun, clap_flow
 from flows.partition import partition_flow
 from flows.planner import predict_flow, pretrain_flow, vlm_planner_flow
 from flows.promote import promote_flow
@@ -50,10 +44,20 @@ class StageFailed(ClapError):
 @dataclass(frozen=True, slots=True)
 class RefreshRun:
     stages: tuple[StageSummary, ...]
-    backbone_hash: str | None
+    planner: PlannerRef | None
     report: str | None  # the report's Markdown file
     promoted: tuple[str, ...]  # roadblocks whose current pair changed
     means: dict[str, dict[str, float]]
+    # each stage's own run record, None where the stage did not run (`until`, or no augmentation)
+    ingest_settings: tuple[IngestSettings, ...] = ()
+    ingests: tuple[IngestRun, ...] = ()
+    labeling: LabelRun | None = None
+    augment: AugmentRun | None = None
+    train: ClapRun | None = None
+
+    @property
+    def backbone_hash(self) -> str | None:
+        return None if self.planner is None else self.planner.backbone_hash
 
 
 def _one_line(exc: BaseException) -> str:
@@ -85,10 +89,11 @@ def _split_version(catalog: str, table: str, split: str) -> int | None:
 
 
 @flow(name="refresh", validate_parameters=False)
-def refresh_flow(config: dict, show_progress: bool | None = None) -> RefreshRun:
-    """``config``: a refresh.yaml's values with absolute paths (clap.refresh.config.as_parameters), checked here
-    again, so a deployment's stored parameters are held to the file's rules."""
-    cfg: RefreshConfig = parse(config)
+def refresh_flow(config: RefreshConfig | dict, show_progress: bool | None = None) -> RefreshRun:
+    """``config``: the run record as `clap.refresh.config.load` made it, used as it is; or, where a deployment or a
+    rerun stored the parameters, its plain mapping (clap.refresh.config.as_parameters), held here to the file's
+    rules."""
+    cfg: RefreshConfig = config if isinstance(config, RefreshConfig) else parse(config)
     deployment = run_deployment.id  # set when a schedule or the API started this run, not `clap refresh`
     if deployment:
         refuse_trusted_pickle(cfg, f"a run of deployment {deployment}")
@@ -105,24 +110,22 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
         publish_stage(summary, return_state=True)  # a note on the run: its failure is not the stage's
 
     with _stage("ingest", runner) as clock:
-        runs = [on_runner(ingest_flow, runner)(cfg.sources.navsim_root,
-                            IngestSettings(split=split, strategy=cfg.roadblocks.strategy, geofence=cfg.roadblocks.file,
-                                           trusted_pickle=cfg.sources.trusted_pickle),
-                            catalog, show_progress=show_progress) for split in cfg.sources.splits]
+        runs = [on_runner(ingest_flow, runner)(cfg.sources.navsim_root, settings, catalog, show_progress=show_progress)
+                for settings in cfg.ingest]
         finish(StageSummary("ingest", sum(r.commit.n_raw_frames for r in runs), sum(r.commit.n_samples for r in runs),
                             sum(r.commit.n_quarantined for r in runs), sum(r.commit.n_logs for r in runs),
                             sum(r.cached for r in runs), time.monotonic() - clock["t0"],
                             note=f"{len(runs)} splits; {sum(bool(r.commit.written) for r in runs)} committed"))
     planner: PlannerRef | None = None
+    lab = aug = run = None
     if "planner" in stages:
         with _stage("planner", runner) as clock:
             before = {s: _split_version(catalog, "predictions", s) for s in cfg.sources.splits}
             planners_before = _versions(catalog, "planners")
             if cfg.planner.backbone == "reference":
-                planner = pretrain_flow(catalog, cfg.map_file,
-                                        PlannerSettings(pretrain=cfg.planner.pretrain, finetune=cfg.planner.finetune))
+                planner = pretrain_flow(catalog, cfg.map_file, cfg.planner.settings)
             else:
-                planner = vlm_planner_flow(catalog, cfg.planner.backbone, cfg.planner.model_dir)
+                planner = vlm_planner_flow(catalog, cfg.planner.backbone, cfg.planner.model_dir, cfg.planner.vlm)
             predict_flow(catalog, planner, cfg.sources.splits)
             unchanged = sum(_split_version(catalog, "predictions", s) == before[s] for s in cfg.sources.splits)
             n_samples = sum(r.commit.n_samples for r in runs)
@@ -132,7 +135,7 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
     labeled = [s for s in cfg.sources.splits if s != "pretrain"]
     if "label" in stages:
         with _stage("label", runner) as clock:
-            spec = LabelerSpec(cfg.labeling.labeler, cfg.labeling.settings)
+            spec = cfg.labeling.spec
             # the budget is the first run's and its reruns' together: `clap rerun` tags a rerun with that run's id
             lab = label_flow(catalog, spec, planner.backbone_hash, tuple(labeled), cfg.map_file,
                              cfg.labeling.budget_usd, show_progress=show_progress, budget_key=refresh_budget_key())
@@ -155,12 +158,11 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
                                 build.counts.get("removed_validation", 0) + build.counts.get("removed_coherence", 0),
                                 1, int(not build.rebuilt), time.monotonic() - clock["t0"],
                                 note=f"{cfg.labeling.labeler} v{build.version}; challenging frames out"))
-    if "augment" in stages and cfg.conditions:
+    if "augment" in stages and cfg.augment is not None:
         with _stage("augment", runner) as clock:
-            spec = EditorSpec(cfg.augment.editor, cfg.augment.model_dir, cfg.augment.device)
-            aug = on_runner(augment_flow, runner)(catalog, spec, AugmentSettings(conditions=cfg.conditions),
-                                                  ("trainval", "test"), None, cfg.partition.train_on,
-                                                  show_progress=show_progress)
+            spec = cfg.augment.editor
+            aug = on_runner(augment_flow, runner)(catalog, spec, cfg.augment.settings, ("trainval", "test"), None,
+                                                  cfg.partition.train_on, show_progress=show_progress)
             c = aug.counts
             finish(StageSummary("augment", c.edited + c.cached, c.edited + c.cached - c.rejected, c.rejected,
                                 len(aug.shards), sum(s == "Cached" for s in aug.states),
@@ -174,9 +176,8 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
             oracle = cfg.partition.oracle if cfg.partition.train_on == "oracle" else None
             run = on_runner(clap_flow, runner)(
                 catalog, planner, oracle, cfg.map_file, cfg.prompts.methods, tuple(range(cfg.prompts.seeds)),
-                settings_from_dict(cfg.prompts.settings), cfg.prompts.protocol, show_progress,
-                labels=cfg.partition.train_on, label_partition_version=label_version,
-                eval_views=("clear", *(f"{c}/edited" for c in cfg.conditions)),
+                cfg.prompts.settings, cfg.prompts.protocol, show_progress, labels=cfg.partition.train_on,
+                label_partition_version=label_version, eval_views=cfg.eval_views,
                 drivable_area=cfg.roadblocks.drivable_area)
             jobs = len(run.job_states)
             finish(StageSummary("train", jobs, jobs, 0, jobs, jobs - run.trained, time.monotonic() - clock["t0"],
@@ -187,7 +188,7 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
         with _stage("promote", runner) as clock:
             p = cfg.promotion
             result = promote_flow(catalog, planner, p.method, p.seed, cfg.prompts.protocol, cfg.partition.train_on,
-                                  PromotionRule(p.min_gain, p.normal_tolerance))
+                                  p.rule)
             promoted = tuple(d.roadblock_id for d in result.decisions if d.outcome == "promoted")
             finish(StageSummary("promote", len(result.decisions), len(promoted), len(result.decisions) - len(promoted),
                                 len(result.decisions), 0, time.monotonic() - clock["t0"],
@@ -196,10 +197,10 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
     report, means = None, {}
     if "report" in stages:
         with _stage("report", runner) as clock:
-            figure = cfg.promotion.method if cfg.promotion.method in cfg.prompts.methods else cfg.prompts.methods[-1]
+            figure = cfg.promotion.method if cfg.promotion.method in cfg.prompts.methods else None
             evaluation = evaluation_report(catalog, cfg.report_dir, "test", figure, planner.backbone_hash)
             report, means = str(evaluation.markdown), evaluation.means
             finish(StageSummary("report", len(means), len(evaluation.figures) + 1, 0, 1, 0,
                                 time.monotonic() - clock["t0"], note=report))
             publish_report_link(report, return_state=True)
-    return RefreshRun(tuple(done), planner.backbone_hash if planner else None, report, promoted, means)
+    return RefreshRun(tuple(done), planner, report, promoted, means, cfg.ingest, tuple(runs), lab, aug, run)

@@ -5,13 +5,12 @@ from __future__ import annotations
 from prefect import task
 
 from clap.catalog import Catalog
-from clap.methods.registry import PRODUCT_METHOD
 from clap.evaluate.report import EvaluationReport, write_evaluation_report
 from tasks.policy import retry_on_io_error
 
 
 # Not cached: it only reads the catalog, takes seconds, and its files live outside the catalog.
 @task(retry_condition_fn=retry_on_io_error, retries=2, retry_delay_seconds=2)
-def evaluation_report(catalog_root: str, out: str, split: str = "test", figure_method: str = PRODUCT_METHOD,
+def evaluation_report(catalog_root: str, out: str, split: str = "test", figure_method: str | None = None,
                       backbone_hash: str | None = None) -> EvaluationReport:
     return write_evaluation_report(Catalog(catalog_root), out, split, backbone_hash, figure_method)

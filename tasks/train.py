@@ -13,7 +13,7 @@ from clap.errors import ClapError
 from clap.evaluate.notice import NOTICE_FILE, notice_hints, words_for_roadblocks
 from clap.hashing import file_digest, stable_hash
 from clap.jobs.commit import RunCommit, commit_runs
-from clap.jobs.run import JobResult, PromptJob, check_methods, longest_first, plan_jobs, run_job_at
+from clap.jobs.run import JobResult, PromptJob, check_methods, job_identity, longest_first, plan_jobs, run_job_at
 from clap.methods.settings import ClapSettings
 from clap.partition.frames import (MERGED, EvalProtocol, ingested_only, read_partition, roadblocks_of,
                                    training_frame_counts)
@@ -100,14 +100,13 @@ def job_key(context, parameters) -> str:
     job: PromptJob = parameters["job"]
     # the job's own roadblock's inputs (RunPlan.job_inputs), not the whole catalog's: a new log retrains the
     # roadblocks it drives through, and every other roadblock's job is read from the cache
-    return "clap-job-" + stable_hash(
-        dataclasses.asdict(job), parameters["planner"].backbone_hash, dataclasses.asdict(parameters["settings"]),
-        parameters.get("inputs"), sorted(parameters["roadblocks"]) if job.scope == MERGED else None,
+    return "clap-job-" + job_identity(job, parameters["settings"]).key(
+        parameters["planner"].backbone_hash, parameters.get("inputs"), sorted(parameters["roadblocks"]) if job.scope == MERGED else None,
         parameters["notice"] if job.method == "notice" else None,
         file_digest(NOTICE_FILE) if job.method == "notice" else None, _code(), cat.instance_id(),
         # the map the plans are checked against enters by content (extended only when there is one: the keys of
         # runs without one stay as they were)
-        *([file_digest(parameters["drivable_area"])] if parameters.get("drivable_area") else []), length=32)
+        *([file_digest(parameters["drivable_area"])] if parameters.get("drivable_area") else []))
 
 
 def _reads_edits(job: PromptJob, settings: ClapSettings) -> bool:

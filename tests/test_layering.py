@@ -32,7 +32,7 @@ def _imports(tree: ast.AST) -> list[tuple[int, str]]:
 # trains and then evaluates, sits above both)
 LAYERS = (
     ("clap", "clap.errors", "clap.hashing", "clap.version", "clap.progress", "clap.gcpause", "clap.metrics",
-     "clap.faults"),
+     "clap.faults", "clap.conditions"),
     ("clap.paths", "clap.catalog_spec"),
     ("clap.catalog",),
     ("clap.lease",),  # one writer of a catalog at a time

@@ -10,15 +10,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Literal, Mapping
+from typing import Mapping
 
 import numpy as np
 
+from clap.conditions import CONDITIONS, Condition
 from clap.errors import ClapError
 from clap.hashing import stable_hash
-
-Condition = Literal["rain", "dusk"]
-CONDITIONS: tuple[Condition, ...] = ("rain", "dusk")
 
 
 @dataclass(frozen=True, slots=True)

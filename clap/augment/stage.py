@@ -108,7 +108,7 @@ def local_edit_base(catalog_root: str | Path) -> Path:
     if "://" in str(catalog_root):
         raise ClapError(f"augmentation writes its edited images under <catalog>/{AUGMENTED_ROOT}/ on a local file "
                         f"system, and the catalog at {catalog_root} is on an object store; run augmentation "
-                        "against a local catalog, or leave it out (augment.editor: none)")
+                        "against a local catalog, or leave it out (augment: null in refresh.yaml)")
     return Path(catalog_root) / AUGMENTED_ROOT
 
 

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable
+from typing import Any
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,32 @@ class PromptJob:
     def settings(self, base: ClapSettings) -> ClapSettings:
         """The run's settings with this method's changes and this job's seed."""
         return dataclasses.replace(method(self.method).settings(base), seed=self.seed)
+
+
+@dataclass(frozen=True, slots=True)
+class JobIdentity:
+    """What makes a prompt job the job it is: its record and the settings it trains with (the run's, with its
+    method's changes and its seed). Its cache key, the settings the prompts table stores and their hash all derive
+    from here."""
+
+    job: PromptJob
+    settings: ClapSettings
+
+    @property
+    def settings_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self.settings), sort_keys=True)
+
+    @property
+    def settings_hash(self) -> str:
+        return settings_hash(self.settings_json)
+
+    def key(self, *inputs: Any) -> str:
+        """The job's identity with what it reads (``inputs``: the planner, the roadblock's data keys, the code)."""
+        return stable_hash(dataclasses.asdict(self.job), self.settings_hash, *inputs, length=32)
+
+
+def job_identity(job: PromptJob, run_settings: ClapSettings) -> JobIdentity:
+    return JobIdentity(job, job.settings(run_settings))
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,8 +219,8 @@ def run_recipe(catalog: Catalog, planner: PlannerRef, job: PromptJob, settings: 
     if model.weights_hash() != planner.backbone_hash:
         raise RuntimeError(f"job {job}: the frozen backbone's weights changed")
     ref = store_prompts(catalog, pset) if pset is not None else None
-    return JobResult(job, ref, json.dumps(dataclasses.asdict(settings), sort_keys=True), n_train,
-                     json.dumps(losses), seconds, tuple(rows))
+    return JobResult(job, ref, JobIdentity(job, settings).settings_json, n_train, json.dumps(losses), seconds,
+                     tuple(rows))
 
 
 def training_frames(catalog: Catalog, cameras, job: PromptJob, settings: ClapSettings, partition_version: int,

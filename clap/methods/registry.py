@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Literal
 
+from clap.conditions import CONDITIONS
 from clap.errors import ClapError
 from clap.methods.settings import AdapterSettings, ClapSettings, GateSettings, MixtureSettings, SettingsError
 from clap.planner.capability import Capability
@@ -124,7 +125,7 @@ LORA_CHANGES = MappingProxyType({"lr": 1e-3, "batch_size": 8, "plan_frames": "al
 # event (1.08x; issue 15 round 4). On the report worlds it did not (1.21x; research/journal.md, "The final table")
 LORA_GATED_CHANGES = MappingProxyType({**LORA_CHANGES, "gate": GATE})
 
-AUGMENTED = ("rain", "dusk")
+AUGMENTED = CONDITIONS
 METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in (
     _method("frozen", None, default=True),
     _method("notice", None, default=True),
@@ -192,6 +193,18 @@ def method_order(names: Iterable[str]) -> list[str]:
     """``names`` in the registry's order, unregistered ones (rows of an older registry) after them."""
     present = set(names)
     return [m for m in METHODS if m in present] + sorted(present - set(METHODS))
+
+
+def missing_edits(methods: Iterable[str], conditions: Iterable[str]) -> dict[str, list[str]]:
+    """Method -> the conditions it trains on edits of that ``conditions`` leaves out: an augmentation method must
+    not quietly train on fewer edits than its name says."""
+    given = set(conditions)
+    out = {}
+    for name in methods:
+        missing = [c for c in method(name).changes.get("train_conditions", ()) if c not in given]
+        if missing:
+            out[name] = missing
+    return out
 
 
 def shown_method(trained: Iterable[str], requested: str | None = None) -> str | None:

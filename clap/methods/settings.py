@@ -12,6 +12,7 @@ import difflib
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from clap.conditions import CONDITIONS
 from clap.errors import ClapError
 
 
@@ -132,7 +133,7 @@ class ClapSettings:
             raise SettingsError("an adapter takes no mixture: it changes the planner, not its prompt")
 
 
-TRAIN_CONDITIONS = ("rain", "dusk")  # clap.augment.presets.CONDITIONS (a layer above this one)
+TRAIN_CONDITIONS = CONDITIONS  # the edits a method may train on: every condition an editor makes
 _NESTED = {"gate": GateSettings, "mixture": MixtureSettings, "adapter": AdapterSettings}
 
 

@@ -1,4 +1,5 @@
-"""The refresh's configuration (``refresh.yaml``): one frozen record, read strictly from YAML.
+"""The refresh's configuration (``refresh.yaml``): the run record, read strictly from YAML, every stage's settings
+its own typed record.
 
 Relative paths are read against the config file's folder, so a config and the data beside it move together. Every
 check names the key it is about (``prompts.methods[2]: ...``).
@@ -14,11 +15,20 @@ from typing import Any, Literal
 
 import yaml
 
+from clap.augment.factory import EditorSpec
+from clap.augment.settings import AugmentSettings
+from clap.conditions import CONDITIONS
 from clap.errors import ClapError
-from clap.methods.registry import DEMO_METHODS, PRODUCT_METHOD
+from clap.labeling.factory import LabelerSpec
 from clap.labeling.settings import LabelSettings
+from clap.methods.registry import DEMO_METHODS, PRODUCT_METHOD
+from clap.methods.settings import ClapSettings
+from clap.navsim.settings import IngestSettings
 from clap.partition.settings import PartitionSettings
-from clap.planner.train import TrainSettings
+from clap.planner.data import ImageView
+from clap.planner.pretrain import PlannerSettings
+from clap.planner.qwen_planner import QwenPlannerSettings
+from clap.promote.rule import PromotionRule
 from clap.refresh.records import ConfigError, from_mapping, to_mapping
 
 # The refresh's stages, in order; `until` stops after one of them. Each stage is a flow that also runs alone.
@@ -47,8 +57,9 @@ class Roadblocks:
 class Planner:
     backbone: str = "reference"  # reference (pretrained here), or a frozen VLM family read from model_dir
     model_dir: str | None = None
-    pretrain: TrainSettings = TrainSettings()
-    finetune: TrainSettings = TrainSettings(epochs=30, lr=5e-4, hint_rate=0.0)
+    # the reference planner's pretraining, and the fine-tuning budget of the upper bound the diagnostics measure
+    settings: PlannerSettings = PlannerSettings()
+    vlm: QwenPlannerSettings = QwenPlannerSettings()  # a VLM backbone's input sizes and trajectory decoder
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +68,10 @@ class Labeling:
     budget_usd: float | None = None  # a refresh spends at most this on the labeling API (None: no limit)
     allowed_failures: int = 0  # routes that may fail transiently (an API outage) before the refresh stops
     settings: LabelSettings = LabelSettings()
+    spec: LabelerSpec = field(init=False)  # the labeler the label stage runs: kind and settings, made once here
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "spec", LabelerSpec(self.labeler, self.settings))
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,10 +83,8 @@ class PartitionStage:
 
 @dataclass(frozen=True, slots=True)
 class Augment:
-    editor: Literal["classical", "qwen", "none"] = "classical"
-    model_dir: str | None = None  # qwen: a local diffusers folder of Qwen-Image-Edit
-    device: str = "cpu"
-    conditions: tuple[str, ...] = ("rain", "dusk")
+    editor: EditorSpec = EditorSpec()  # classical (CPU), or qwen with a local Qwen-Image-Edit folder
+    settings: AugmentSettings = AugmentSettings()  # the conditions, the presets' seed, the geometry gate
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,15 +92,17 @@ class Prompts:
     methods: tuple[str, ...] = DEMO_METHODS
     seeds: int = 1
     protocol: Literal["test", "validation"] = "test"
-    settings: dict[str, Any] = field(default_factory=dict)  # ClapSettings overrides (clap prompts train --settings)
+    settings: ClapSettings = ClapSettings()  # every method's changes apply on top (clap/methods/registry.py)
+    # the pixels held-out frames are evaluated in (clap prompts train --eval-views); None: clear, and each
+    # augmentation condition as the editor made it
+    eval_views: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class Promotion:
     method: str = PRODUCT_METHOD  # the pairs of this method (seed `seed`) are the candidates
     seed: int = 0
-    min_gain: float = 0.0
-    normal_tolerance: float = 0.02
+    rule: PromotionRule = PromotionRule()
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +126,9 @@ class Runner:
 
 @dataclass(frozen=True, slots=True)
 class RefreshConfig:
+    """The run record: every stage's own typed settings, built and checked once (``load``/``parse``); the flows
+    receive these records as they are."""
+
     catalog: str  # catalog root: a folder, or an object-store URI
     sources: Sources
     roadblocks: Roadblocks = Roadblocks()
@@ -118,13 +136,23 @@ class RefreshConfig:
     planner: Planner = Planner()
     labeling: Labeling = Labeling()
     partition: PartitionStage = PartitionStage()
-    augment: Augment = Augment()
+    augment: Augment | None = Augment()  # null: no edits (and no _aug method)
     prompts: Prompts = Prompts()
     promotion: Promotion = Promotion()
     schedule: Schedule = Schedule()
     runner: Runner = Runner()
     until: Stage = "report"
     name: str = "refresh"  # the deployment's name under `clap serve`
+    # one ingestion record per split, made from sources and roadblocks (their checks run here)
+    ingest: tuple[IngestSettings, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        try:
+            ingest = tuple(IngestSettings(split=split, strategy=self.roadblocks.strategy, geofence=self.roadblocks.file,
+                                          trusted_pickle=self.sources.trusted_pickle) for split in self.sources.splits)
+        except ClapError as exc:
+            raise ConfigError(f"roadblocks: {exc}") from None
+        object.__setattr__(self, "ingest", ingest)
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -144,7 +172,13 @@ class RefreshConfig:
 
     @property
     def conditions(self) -> tuple[str, ...]:
-        return () if self.augment.editor == "none" else self.augment.conditions
+        return () if self.augment is None else self.augment.settings.conditions
+
+    @property
+    def eval_views(self) -> tuple[str, ...]:
+        if self.prompts.eval_views is not None:
+            return self.prompts.eval_views
+        return ("clear", *(f"{c}/edited" for c in self.conditions))
 
 
 # A refresh config holds about a hundred values. YAML aliases can make a few lines stand for billions of them
@@ -176,7 +210,8 @@ def _resolve(config: RefreshConfig, base: Path) -> RefreshConfig:
                           drivable_area=path("roadblocks.drivable_area", config.roadblocks.drivable_area)),
              planner=r(config.planner, model_dir=path("planner.model_dir", config.planner.model_dir)),
              partition=r(config.partition, oracle=path("partition.oracle", config.partition.oracle)),
-             augment=r(config.augment, model_dir=path("augment.model_dir", config.augment.model_dir)))
+             augment=None if config.augment is None else r(config.augment, editor=r(
+                 config.augment.editor, model_dir=path("augment.editor.model_dir", config.augment.editor.model_dir))))
 
 
 def _non_finite(record: Any, prefix: str = "") -> str | None:
@@ -226,12 +261,9 @@ def _one_line(text: str, limit: int = 500) -> str:
 
 
 def check(config: RefreshConfig) -> RefreshConfig:
-    """The checks across keys, and the files the config names, each refused with the key it is about."""
-    from clap.augment.settings import AugmentSettings
-    from clap.methods.registry import METHODS, parse_methods
-    from clap.methods.settings import settings_from_dict
-    from clap.navsim.settings import IngestSettings
-    from clap.promote.rule import PromotionRule
+    """The checks across keys, and the files the config names, each refused with the key it is about. Each
+    section's own values were checked when its record was made."""
+    from clap.methods.registry import missing_edits
 
     def need(key: str, value: str | None, kind: str) -> None:
         if value is None or _is_uri(value):
@@ -247,11 +279,6 @@ def check(config: RefreshConfig) -> RefreshConfig:
     need("sources.navsim_root", config.sources.navsim_root, "folder")
     if not config.sources.splits:
         raise ConfigError("sources.splits: expected at least one split")
-    try:
-        IngestSettings(split=config.sources.splits[0], strategy=config.roadblocks.strategy,
-                       geofence=config.roadblocks.file)
-    except ClapError as exc:
-        raise ConfigError(f"roadblocks: {exc}") from None
     need("roadblocks.file", config.roadblocks.file, "file")
     need("roadblocks.map", config.roadblocks.map, "file")
     need("roadblocks.drivable_area", config.roadblocks.drivable_area, "file")
@@ -284,44 +311,23 @@ def check(config: RefreshConfig) -> RefreshConfig:
         raise ConfigError("partition.oracle: training on the oracle's partition needs the world's "
                           "oracle/labels.parquet; or set partition.train_on to the labeler")
     need("partition.oracle", config.partition.oracle, "file")
-    if config.augment.editor != "none":
-        try:
-            AugmentSettings(conditions=config.augment.conditions)
-        except ClapError as exc:
-            raise ConfigError(f"augment.conditions: {exc}") from None
-    if config.augment.editor != "none" and _is_uri(config.catalog) and "augment" in stages:
-        raise ConfigError(f"augment.editor: edited images are written under <catalog>/augmented/ on a local file "
-                          f"system, and catalog {config.catalog} is on an object store; set augment.editor: none "
-                          "(and drop the _aug methods), or use a local catalog")
-    if config.augment.editor == "qwen":
-        if config.augment.model_dir is None:
-            raise ConfigError("augment.model_dir: the qwen editor is read from a local diffusers folder")
-        need("augment.model_dir", config.augment.model_dir, "folder")
-    try:
-        methods = parse_methods(config.prompts.methods)
-    except ClapError as exc:
-        raise ConfigError(f"prompts.methods: {exc}") from None
-    for m in methods:  # an augmentation method must not quietly train on fewer edits than its name says
-        missing = [c for c in METHODS[m].changes.get("train_conditions", ()) if c not in config.conditions]
-        if missing:
-            raise ConfigError(f"prompts.methods: {m} trains on {', '.join(missing)} edits, which augment leaves "
-                              f"out; add them to augment.conditions, or drop {m}")
-    if config.prompts.seeds < 1:
-        raise ConfigError(f"prompts.seeds: expected an integer >= 1, got {config.prompts.seeds}")
-    try:
-        settings_from_dict(config.prompts.settings)
-    except ClapError as exc:
-        raise ConfigError(f"prompts.settings: {exc}") from None
+    if config.augment is not None:
+        if _is_uri(config.catalog) and "augment" in stages:
+            raise ConfigError(f"augment: edited images are written under <catalog>/augmented/ on a local file "
+                              f"system, and catalog {config.catalog} is on an object store; set augment: null "
+                              "(and drop the _aug methods), or use a local catalog")
+        need("augment.editor.model_dir", config.augment.editor.model_dir, "folder")
+    prompts = check_prompts(config.prompts)
+    methods = prompts.methods
+    for m, missing in missing_edits(methods, config.conditions).items():
+        raise ConfigError(f"prompts.methods: {m} trains on {', '.join(missing)} edits, which augment leaves "
+                          f"out; add them to augment.settings.conditions, or drop {m}")
     if "promote" in stages:
         if config.promotion.method not in methods or config.promotion.method == "frozen":
             raise ConfigError(f"promotion.method: expected one of the prompt methods trained ("
                               f"{', '.join(m for m in methods if m != 'frozen')}), got {config.promotion.method!r}")
         if config.promotion.seed not in range(config.prompts.seeds):
             raise ConfigError(f"promotion.seed: expected one of the seeds trained (0..{config.prompts.seeds - 1})")
-    try:
-        PromotionRule(config.promotion.min_gain, config.promotion.normal_tolerance)
-    except ClapError as exc:
-        raise ConfigError(f"promotion: {exc}") from None
     if config.runner.kind in ("dask", "ray") and not config.runner.address:
         raise ConfigError(f"runner.address: a {config.runner.kind} runner needs its cluster's address "
                           f"({'tcp://HOST:PORT' if config.runner.kind == 'dask' else 'auto, or ray://HOST:10001'})")
@@ -334,6 +340,49 @@ def check(config: RefreshConfig) -> RefreshConfig:
         _check_cron(config.schedule.cron)
     config.report_dir  # noqa: B018  (raises for an object-store catalog without a report folder)
     return config
+
+
+def check_prompts(prompts: Prompts, where: str = "prompts") -> Prompts:
+    """The prompts section checked, its method list expanded (``demo``, ``all``): for a refresh.yaml's, and for
+    `clap prompts train`'s after its flags apply."""
+    from clap.methods.registry import parse_methods
+
+    try:
+        methods = parse_methods(",".join(prompts.methods))
+    except ClapError as exc:
+        raise ConfigError(f"{where}.methods: {exc}") from None
+    if prompts.seeds < 1:
+        raise ConfigError(f"{where}.seeds: expected an integer >= 1, got {prompts.seeds}")
+    for i, view in enumerate(prompts.eval_views or ()):
+        try:
+            parsed = ImageView.parse(view)
+        except (ClapError, ValueError) as exc:
+            raise ConfigError(f"{where}.eval_views[{i}]: {exc}") from None
+        if parsed.condition != "clear" and parsed.condition not in CONDITIONS:
+            raise ConfigError(f"{where}.eval_views[{i}]: {view!r}: expected clear or one of {', '.join(CONDITIONS)} "
+                              "as the editor made it (/edited) or the world rendered it (/world)")
+    return dataclasses.replace(prompts, methods=methods)
+
+
+def load_prompts(path: str | Path) -> Prompts:
+    """The ``prompts:`` section of a YAML file (a refresh.yaml, or a file holding that section alone), as the
+    record a refresh reads; `clap prompts train --settings` takes it, and its flags override it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--settings {path} is not a file")
+    try:
+        values = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError, RecursionError) as exc:
+        raise ConfigError(f"{path}: not a readable YAML file ({_one_line(' '.join(str(exc).split()))})") from None
+    if not isinstance(values, dict) or "prompts" not in values:
+        raise ConfigError(f"{path}: expected a `prompts:` section, as refresh.yaml has (methods, seeds, protocol, "
+                          "settings, eval_views)")
+    if _too_many_values(values):
+        raise ConfigError(f"{path}: the document expands to more than {MAX_VALUES:,} values (aliases of aliases?)")
+    try:
+        return check_prompts(from_mapping(Prompts, values["prompts"], "prompts"))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {_one_line(str(exc))}") from None
 
 
 def _check_cron(text: str) -> None:

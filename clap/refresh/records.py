@@ -40,6 +40,9 @@ def convert(kind: Any, value: Any, path: str) -> Any:
         options = get_args(kind)
         if value is None and type(None) in options:
             return None
+        present = [o for o in options if o is not type(None)]
+        if len(present) == 1:  # X or null, given a value: X's own error says exactly what is wrong
+            return convert(present[0], value, path)
         errors = []
         for option in (o for o in options if o is not type(None)):
             try:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-CONDITIONS = ("rain", "dusk")  # the world's weather besides the clear day it is recorded in
+from clap.conditions import CONDITIONS  # noqa: F401  (the world's weather besides the clear day it is recorded in)
 BGR = tuple[int, int, int]
 
 

@@ -50,7 +50,7 @@ def test_a_refresh_writes_its_catalog_to_s3_and_reads_it_back(s3, tiny_world, tm
     import boto3
 
     config = write_config(tmp_path, tiny_world, {
-        "catalog": "s3://clap/refresh", "report": "report", "augment": {"editor": "none"},
+        "catalog": "s3://clap/refresh", "report": "report", "augment": None,
         "prompts": {"methods": ["frozen", "clap"]}, "until": "train"})
     runner = CliRunner()
     first = runner.invoke(_app(), ["refresh", "--config", str(config)])

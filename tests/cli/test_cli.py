@@ -178,38 +178,48 @@ def test_prefect_gets_time_to_migrate_a_new_database(monkeypatch):
     assert Settings().server.ephemeral.startup_timeout_seconds == 45  # the user's own setting wins
 
 
-def test_a_settings_file_is_checked_with_one_line_errors(tmp_path):
-    from clap_cli.resolve import run_settings as _run_settings
+def test_a_settings_file_is_the_prompts_section_and_its_errors_are_one_line(tmp_path, tiny_world):
+    """`clap prompts train --settings` reads the `prompts:` section a refresh.yaml holds; its flags override it."""
+    from clap.errors import ClapError
+    from clap.refresh.template import write_world_config
+    from clap_cli.resolve import prompts_record
 
     good = tmp_path / "good.yaml"
-    good.write_text("stage2_epochs: 200\ngate: {threshold: 0.8}\n")
-    settings = _run_settings(good, stage1_epochs=7)
-    assert (settings.stage1_epochs, settings.stage2_epochs, settings.gate.threshold) == (7, 200, 0.8)
-    typo = tmp_path / "typo.yaml"
-    typo.write_text("stage2_epoch: 200\n")
-    result = invoke("prompts", "train", "--world", tmp_path, "--settings", typo)
-    # the world is checked first; a settings file with a typo on a real world:
-    from clap.errors import ClapError
+    good.write_text("prompts:\n  methods: [frozen, clap]\n  seeds: 2\n"
+                    "  settings: {stage2_epochs: 200, gate: {threshold: 0.8}}\n")
+    record = prompts_record(good, stage1_epochs=7)
+    s = record.settings
+    assert (s.stage1_epochs, s.stage2_epochs, s.gate.threshold) == (7, 200, 0.8)
+    assert record.methods == ("frozen", "clap") and record.seeds == 2
+    assert prompts_record(good, methods="demo", seeds=1).methods[-1] == "clap_aug"  # a list name, expanded
+    # a refresh.yaml is such a file: the same record its refresh trains with
+    refresh = write_world_config(tiny_world, tmp_path / "ops" / "refresh.yaml", quick=True)
+    from clap.refresh.config import load
 
-    with pytest.raises(ClapError, match=r"unknown setting 'stage2_epoch'; did you mean 'stage2_epochs'\?"):
-        _run_settings(typo)
+    assert prompts_record(refresh) == load(refresh).prompts
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("prompts:\n  settings: {stage2_epoch: 200}\n")
+    result = invoke("prompts", "train", "--world", tiny_world, "--settings", typo)
     assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+    assert "unknown key 'prompts.settings.stage2_epoch'; did you mean 'prompts.settings.stage2_epochs'?" in \
+        " ".join(result.output.split())
     wrong = tmp_path / "wrong.yaml"
-    wrong.write_text("lr: fast\n")
-    with pytest.raises(ClapError, match="setting 'lr' must be a float"):
-        _run_settings(wrong)
-    with pytest.raises(ClapError, match=r"gate.threshold must lie in \(0, 1\)"):
-        _run_settings(None, **{"gate": {"threshold": 2.0}})
-    for text, expected in (("dir_margin: x\n", "setting 'dir_margin' must be a float"),
-                           ("gate: {threshold: x}\n", "setting 'gate.threshold' must be a float"),
-                           ("mixture: {k: '4'}\n", "setting 'mixture.k' must be a int"),
-                           ("mixture: 4\n", "setting 'mixture' must be a mapping")):
+    for text, expected in (("stage2_epochs: 200\n", "expected a `prompts:` section"),
+                           ("prompts: {settings: {lr: fast}}\n", "prompts.settings.lr: expected a number"),
+                           ("prompts: {settings: {dir_margin: x}}\n", "prompts.settings.dir_margin: expected a number"),
+                           ("prompts: {settings: {gate: {threshold: 2.0}}}\n", r"gate.threshold must lie in \(0, 1\)"),
+                           ("prompts: {settings: {mixture: {k: '4'}}}\n", "prompts.settings.mixture.k: expected an integer"),
+                           ("prompts: {settings: {mixture: 4}}\n", "prompts.settings.mixture: expected a mapping"),
+                           ("prompts: {seeds: 0}\n", "prompts.seeds: expected an integer >= 1"),
+                           ("prompts: {methods: [clap, clap_agu]}\n", "prompts.methods: unknown method 'clap_agu'")):
         wrong.write_text(text)
         with pytest.raises(ClapError, match=expected):
-            _run_settings(wrong)
+            prompts_record(wrong)
     # a bad flag beside a good file names the flag, not the file
-    with pytest.raises(ClapError, match="^m >= 1"):
-        _run_settings(good, m=0)
+    with pytest.raises(ClapError, match="^--m: m >= 1"):
+        prompts_record(good, m=0)
+    with pytest.raises(ClapError, match="--protocol: expected one of 'test', 'validation'"):
+        prompts_record(None, protocol="train")
 
 
 def test_vlm_options_are_refused_for_the_reference_planner(tmp_path):

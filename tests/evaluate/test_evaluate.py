@@ -153,15 +153,15 @@ def test_roadblocks_of_the_validation_protocol_need_both_classes_in_train_and_a_
     assert roadblocks_of(part, roles) == []
 
 
-def test_the_cli_and_the_demo_default_to_clap_with_its_ablations_and_the_soft_prompt_given_its_rule():
-    import inspect
+def test_the_demo_the_refresh_and_prompts_train_share_one_default_list_and_default_names_the_ablations():
+    from clap.methods.registry import DEFAULT_METHODS, DEMO_METHODS, METHOD_LISTS
+    from clap.refresh.config import Prompts
+    from clap.refresh.template import TemplateOptions
+    from clap_cli.options import DemoMethodsOpt
+    from clap_cli.resolve import prompts_record
 
-    from clap.methods.registry import DEFAULT_METHODS
-    from clap_cli.options import MethodsOpt
-    from flows.demo import demo_flow
-
-    assert tuple(MethodsOpt.default.split(",")) == DEFAULT_METHODS
-    assert inspect.signature(demo_flow.fn).parameters["methods"].default == DEFAULT_METHODS
+    assert Prompts().methods == TemplateOptions().methods == prompts_record(None).methods == DEMO_METHODS
+    assert METHOD_LISTS[DemoMethodsOpt.default] == DEMO_METHODS
     assert {"clap", "clap_no_stage1", "clap_random_dir", "soft_prompt", "soft_prompt_mixture", "frozen"} <= set(
         DEFAULT_METHODS) and set(DEFAULT_METHODS) <= set(ALL_METHODS)
 

@@ -10,22 +10,21 @@ from typer.testing import CliRunner
 
 from clap.catalog import Catalog
 from clap.methods.registry import ALL_METHODS as EVAL_METHODS
-from clap.methods.settings import ClapSettings
-from clap.planner.pretrain import PlannerSettings
-from clap.planner.train import TrainSettings
+from clap.refresh.budgets import QUICK_PROMPTS
+from clap.refresh.template import TemplateOptions
 from clap.sim.presets import preset
 
 pytestmark = [pytest.mark.usefixtures("prefect_harness"), pytest.mark.slow]
-FAST = PlannerSettings(pretrain=TrainSettings(epochs=1), finetune=TrainSettings(epochs=1, hint_rate=0.0))
-FAST_CLAP = ClapSettings(m=4, n=4, stage1_epochs=2, stage2_epochs=2)
 SEEDS = (0, 1)
+# Table 3's views: clear, the editor's shifts, the world's own
+DEMO_VIEWS = ("clear", "rain/edited", "dusk/edited", "rain/world", "dusk/world")
 
 
 def _demo(workdir):
     from flows.demo import demo_flow
 
-    return demo_flow(str(workdir), preset("tiny"), 0, FAST, show_progress=False, methods=EVAL_METHODS, seeds=SEEDS,
-                     clap_settings=FAST_CLAP)
+    options = TemplateOptions(methods=EVAL_METHODS, seeds=len(SEEDS), quick=True, world_views=True)
+    return demo_flow(str(workdir), preset("tiny"), 0, options, show_progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +93,8 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
     assert gated_settings["gate"]["threshold"] == 0.9 and paper_settings["gate"] is None
     assert (clap_settings["m"], clap_settings["stage2_epochs"]) == (paper_settings["m"], paper_settings["stage2_epochs"])
     assert (prompts.backbone_hash == run.planner.backbone_hash).all()
-    assert run.clap.trained == len(run.clap.job_states)
-    assert set(run.means) == set(EVAL_METHODS)
+    assert run.refresh.train.trained == len(run.refresh.train.job_states)
+    assert set(run.refresh.means) == set(EVAL_METHODS)
     report = workdir / "report"
     for name in ("report.md", "methods.png", "roadblocks.png", "trajectories.png", "embedding_roadblocks.png",
                  "embedding_challenging.png"):
@@ -106,7 +105,6 @@ def test_every_method_is_trained_per_roadblock_and_seed_and_evaluated_on_test_on
 
 def test_the_demo_augments_and_table_3_compares_the_views(demo_dir):
     from clap.augment.store import current_rows
-    from flows.demo import DEMO_VIEWS
 
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
@@ -114,7 +112,7 @@ def test_the_demo_augments_and_table_3_compares_the_views(demo_dir):
     partition = _oracle_partition(cat)
     assert set(rows.editor) == {"classical"} and set(rows.condition) == {"rain", "dusk"}
     assert set(rows.token) == set(partition[partition.split != "pretrain"].token)  # every partitioned frame, twice
-    assert run.augment.counts.edited == len(rows)
+    assert run.refresh.augment.counts.edited == len(rows)
     ev = cat.read_table("evaluation").to_pandas()
     views = ev.groupby("method").view.agg(set).to_dict()
     # the world's own weather always; an edited view wherever the gate kept an edit of a test frame
@@ -138,10 +136,32 @@ def test_a_rerun_with_nothing_changed_trains_and_commits_nothing(demo_dir):
     second = _demo(workdir)
     assert _state(cat) == before
     assert second.planner == first.planner and second.diagnostics == first.diagnostics
-    assert second.clap.trained == 0 and second.clap.commit.written == ()
-    assert second.means == first.means
-    assert all(run.cached == run.commit.n_logs for run in second.ingests.values()), {s: r.log_states for s, r in second.ingests.items()}
+    assert second.refresh.train.trained == 0 and second.refresh.train.commit.written == ()
+    assert second.refresh.means == first.refresh.means
+    assert all(run.cached == run.commit.n_logs for run in second.refresh.ingests), [r.log_states for r in second.refresh.ingests]
     assert (workdir / "world" / "world.json").stat().st_mtime_ns == marker
+
+
+def test_the_demo_is_its_refresh_yaml_and_running_that_again_executes_nothing(demo_dir):
+    """`clap demo` wrote the refresh.yaml it ran: `clap refresh --config` on it finds every piece of work in the
+    cache (each log, the planner and its predictions, every edit and prompt job) and commits nothing."""
+    import re
+
+    from benchmarks.refresh_incremental import _counts
+    from clap.refresh.config import load
+    from clap_cli.main import app
+
+    workdir, first = demo_dir
+    config = workdir / "refresh.yaml"
+    assert first.config == str(config) and load(config).prompts.methods == tuple(EVAL_METHODS)
+    cat = Catalog(workdir / "catalog")
+    before = _state(cat)
+    result = CliRunner().invoke(app, ["refresh", "--config", str(config)])
+    assert result.exit_code == 0, result.output
+    run_id = re.search(r"^run ([0-9a-f-]{36})$", result.output, re.M).group(1)
+    work = _counts(run_id)["work"]
+    assert work.get("Cached", 0) > 0 and set(work) == {"Cached"}, work
+    assert _state(cat) == before
 
 
 def test_planner_diagnose_json_has_the_documented_keys(demo_dir):
@@ -170,7 +190,7 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
     safety = {"collision_rate", "hard_collision_rate", "nc", "dac", "ep", "ttc", "comfort", "pdm", "n_scored"}
     for name, entry in doc["methods"].items():
         assert set(entry) == {"hard", "normal", "overall"} | safety
-        assert entry["hard"] == pytest.approx(first.means[name]["hard"])
+        assert entry["hard"] == pytest.approx(first.refresh.means[name]["hard"])
         # the world's logs carry anns and its map a drivable area: every method's plans were checked against both
         assert entry["n_scored"] > 0 and 0 <= entry["collision_rate"] <= 1 and 0 < entry["pdm"] <= 1, (name, entry)
         assert 0 <= entry["dac"] <= 1 and 0 <= entry["ep"] <= 1
@@ -194,8 +214,8 @@ def test_prompt_jobs_train_on_trainval_and_never_see_test_frames(demo_dir):
     part = _oracle_partition(cat).set_index("token")
     rb = sorted(part.roadblock_id.unique())[0]
     cameras = reference_config(run.planner.config).cameras
-    train = load_frames(cat, cameras, run.clap.partition_version, [rb], "train", "test")
-    held = load_frames(cat, cameras, run.clap.partition_version, [rb], "eval", "test")
+    train = load_frames(cat, cameras, run.refresh.train.partition_version, [rb], "train", "test")
+    held = load_frames(cat, cameras, run.refresh.train.partition_version, [rb], "eval", "test")
     assert set(part.loc[train.data.tokens, "split"]) == {"trainval"}
     assert set(part.loc[held.data.tokens, "split"]) == {"test"}
     assert train.challenging.tolist() == part.loc[train.data.tokens, "is_challenging"].tolist()
@@ -212,15 +232,15 @@ def test_a_gated_job_stores_its_gate_and_reports_what_it_gated(demo_dir):
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
     rb = sorted(_oracle_partition(cat).roadblock_id.unique())[0]
-    settings = dataclasses.replace(FAST_CLAP, gate=GateSettings(threshold=0.5))
+    settings = dataclasses.replace(QUICK_PROMPTS, gate=GateSettings(threshold=0.5))
     result = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), settings,
-                     run.clap.partition_version, run.clap.validation_version, [rb], {})
+                     run.refresh.train.partition_version, run.refresh.train.validation_version, [rb], {})
     assert load_prompts(cat, result.prompts, "clap_paper").gate is not None
     rows = {r.subset: r.n_frames for r in result.rows}
     gated = rows.get("hard_gated_on", 0) + rows.get("normal_gated_on", 0)
     assert 0 <= rows.get("hard_gated_on", 0) <= rows["hard"] and gated <= rows["hard"] + rows.get("normal", 0)
-    ungated = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), FAST_CLAP,
-                      run.clap.partition_version, run.clap.validation_version, [rb], {})
+    ungated = run_job(cat, run.planner, PromptJob(rb, "clap_paper", 0, "test"), QUICK_PROMPTS,
+                      run.refresh.train.partition_version, run.refresh.train.validation_version, [rb], {})
     assert not {"hard_gated_on", "normal_gated_on"} & {r.subset for r in ungated.rows}
 
 

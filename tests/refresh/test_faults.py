@@ -80,7 +80,7 @@ def api_env(prefect_harness):
 def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it(tiny_world, tmp_path, api_env,
                                                                                  second):
     # the lease is taken before the first stage: ingestion alone shows who runs and who refuses
-    base = {"labeling": {"labeler": "kinematic"}, "augment": {"editor": "none"},
+    base = {"labeling": {"labeler": "kinematic"}, "augment": None,
             "prompts": {"methods": ["frozen"]}, "until": "ingest"}
     first = write_config(tmp_path, tiny_world, base, name="a.yaml")
     other = (first if second == "same config" else
@@ -114,7 +114,8 @@ def test_two_refreshes_started_together_one_runs_and_the_other_refuses_naming_it
 @pytest.mark.skipif(sys.platform != "linux" or os.geteuid() != 0, reason="mounting a tmpfs needs root on Linux")
 @pytest.mark.usefixtures("prefect_harness")
 def test_a_disk_that_fills_during_augmentation_fails_naming_the_path_and_the_rerun_completes(tiny_world, tmp_path):
-    base = {"labeling": {"labeler": "kinematic"}, "augment": {"editor": "classical", "conditions": ["rain"]},
+    base = {"labeling": {"labeler": "kinematic"},
+            "augment": {"editor": {"kind": "classical"}, "settings": {"conditions": ["rain"]}},
             "prompts": {"methods": ["frozen"]}}
     runner = CliRunner()
     before = runner.invoke(_app(), ["refresh", "--config", str(write_config(tmp_path, tiny_world,

@@ -73,9 +73,11 @@ def test_init_writes_a_config_that_loads_with_paths_beside_it(tiny_world, tmp_pa
     ({"labeling": {"labeler": "gpt"}}, "labeling.labeler: expected one of 'kinematic', 'claude', got 'gpt'"),
     ({"labeling": {"settings": {"max_retries": "4"}}}, "labeling.settings.max_retries: expected an integer"),
     ({"until": "evaluate"}, "until: expected one of 'ingest', 'planner'"),
-    ({"augment": {"conditions": ["snow"]}}, "augment.conditions"),
-    ({"augment": {"editor": "none"}}, "prompts.methods: clap_aug trains on rain, dusk edits"),
-    ({"prompts": {"settings": {"mm": 3}}}, "prompts.settings: unknown setting 'mm'; did you mean 'm'?"),
+    ({"augment": {"settings": {"conditions": ["snow"]}}}, r"augment.settings: conditions \['snow'\]: expected"),
+    ({"augment": None}, "prompts.methods: clap_aug trains on rain, dusk edits"),
+    ({"augment": {"editor": {"kind": "qwen"}}}, "augment.editor: the qwen editor needs"),
+    ({"prompts": {"settings": {"mm": 3}}}, "unknown key 'prompts.settings.mm'; did you mean 'prompts.settings.m'?"),
+    ({"prompts": {"eval_views": ["fog/world"]}}, r"prompts.eval_views\[0\]: 'fog/world': expected clear or"),
     ({"sources": {"navsim_root": "nowhere"}}, "sources.navsim_root: .*nowhere is not a folder"),
     ({"promotion": {"method": "frozen"}}, "promotion.method: expected one of the prompt methods trained"),
     ({"schedule": {"cron": "every day"}}, "schedule.cron: expected five fields"),
@@ -212,7 +214,7 @@ def test_a_labeling_outage_fails_the_refresh_at_its_stage_and_the_rerun_redoes_o
     api = FakeMessagesAPI(lambda body: status(529) if outage["on"] else {"segments": []})
     config = write_config(tmp_path, tiny_world, {
         "labeling": {"labeler": "claude", "settings": {"max_retries": 0, "requests_per_minute": 6000.0}},
-        "augment": {"editor": "none"}, "prompts": {"methods": ["frozen", "clap"]}, "until": "train"})
+        "augment": None, "prompts": {"methods": ["frozen", "clap"]}, "until": "train"})
     runner = CliRunner()
     with serve(api) as url:
         monkeypatch.setenv("ANTHROPIC_BASE_URL", url)

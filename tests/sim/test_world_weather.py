@@ -191,4 +191,4 @@ def test_the_command_line_reports_a_current_world_in_one_line(wet_world):
     line = " ".join(result.output.split())
     assert "0 images written" in line and "already current: rain/test, dusk/test" in line
     bad = CliRunner().invoke(app, ["world", "render-weather", "--world", str(root), "--conditions", "fog"])
-    assert bad.exit_code == 1 and "unknown weather condition 'fog'" in bad.output
+    assert bad.exit_code == 1 and "--conditions 'fog': expected some of rain, dusk" in bad.output
