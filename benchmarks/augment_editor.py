@@ -43,10 +43,10 @@ def world_frames(width: int, height: int, n_frames: int) -> list[list]:
 def measure(frames: list[list], conditions: tuple[str, ...] = ("rain", "dusk")) -> dict:
     """Per condition: the editor's and the gate's milliseconds per camera image, and how many edits the gate kept."""
     from clap.augment.classical import ClassicalEditor
-    from clap.augment.gate import GateSettings, check_geometry
+    from clap.augment.geometry_gate import GeometryGateSettings, check_geometry
     from clap.augment.presets import draw_preset
 
-    editor, gate = ClassicalEditor(), GateSettings()
+    editor, gate = ClassicalEditor(), GeometryGateSettings()
     editor.edit(frames[0][:1], draw_preset("rain", "warm-up", SEED), [0])  # first-call costs out of the timing
     out = {}
     for condition in conditions:

@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     import cv2
     import pandas as pd
 
-    from clap.augment.factory import EditorSpec, make_editor
+    from clap.augment.editors import EditorSpec, make_editor
     from clap.augment.presets import draw_preset
     from clap.augment.settings import EDITED_CAMERAS, AugmentSettings
     from clap.augment.sources import edit_sources, roadblocks_with_labels

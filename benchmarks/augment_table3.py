@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None, help="report folder (default: CATALOG/../report_table3)")
     args = parser.parse_args(argv)
 
-    from clap.augment.factory import EditorSpec
+    from clap.augment.editors import EditorSpec
     from clap.augment.settings import AugmentSettings
     from clap.catalog import Catalog
     from clap.evaluate.report import write_evaluation_report

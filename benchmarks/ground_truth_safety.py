@@ -19,7 +19,7 @@ import numpy as np
 from clap.catalog import Catalog
 from clap.evaluate.safety import comfort_exceeded
 from clap.evaluate.frame_safety import SUB_SCORES, SafetyInputs
-from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings

@@ -87,7 +87,7 @@ def phase(name: str, root: Path, work: Path) -> dict:
             frames += ingest_log(path, root, settings, strategy).frames.num_rows
     elif name in ("library", "library_fifth"):
         from clap.catalog import Catalog
-        from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+        from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
         from clap.navsim.discover import discover_logs
         from clap.navsim.roadblocks import make_strategy
         from clap.navsim.settings import IngestSettings

@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from clap.catalog import Catalog
     from clap.evaluate.summary import read_evaluation
-    from clap.labeling.factory import LabelerSpec
+    from clap.labeling.labelers import LabelerSpec
     from tests.fakes.messages_api import FakeMessagesAPI, OracleAnswerer
     from tests.fakes.messages_server import serve
     from clap.labeling.routes import read_route_inputs

@@ -56,7 +56,7 @@ class Lineage:
     code_version: str
     config_hash: str
     inputs: Mapping[str, Any] = field(default_factory=dict)  # dataset name -> version, or source -> fingerprint
-    prompt_hashes: Mapping[str, str] = field(default_factory=dict)
+    instruction_hashes: Mapping[str, str] = field(default_factory=dict)
     content_key: str = ""  # hash of everything that determines the written rows; equal keys mean equal data
     partition: Mapping[str, str] = field(default_factory=dict)  # the partition this commit replaced, if any
     # catalog-relative paths of the staged files (shards) this commit was built from: clap doctor keeps them, and
@@ -69,7 +69,10 @@ class Lineage:
 
     @classmethod
     def from_json(cls, text: str) -> "Lineage":
-        return cls(**json.loads(text))
+        values = json.loads(text)
+        if "prompt_hashes" in values:  # the name commits of clap before 2026-12-24 used for the instruction hashes
+            values["instruction_hashes"] = values.pop("prompt_hashes")
+        return cls(**values)
 
 
 @dataclass(frozen=True, slots=True)

@@ -45,7 +45,7 @@ def augment(ctx: typer.Context, catalog: str = CatalogOpt,
     """Edit every camera of every frame into each condition; cached, gated, atomic."""
     if ctx.invoked_subcommand is not None:
         return
-    from clap.augment.factory import EditorSpec
+    from clap.augment.editors import EditorSpec
     from clap.augment.settings import AugmentSettings
 
     if model_dir is not None and not model_dir.is_dir():
@@ -81,7 +81,7 @@ def export(catalog: str = CatalogOpt,
            editor: str = typer.Option("classical", "--editor", help="Whose edits: classical or qwen.")) -> None:
     """Write a NAVSIM-layout folder in which the kept edits stand in for the original images."""
     from clap.augment.export import export_augmented
-    from clap.augment.factory import EDITOR_KINDS
+    from clap.augment.editors import EDITOR_KINDS
 
     if editor not in EDITOR_KINDS:
         raise ClapError(f"--editor {editor!r}: expected one of {', '.join(EDITOR_KINDS)}")

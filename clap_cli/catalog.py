@@ -58,8 +58,8 @@ def catalog_show(name: str, version: Optional[int] = typer.Option(None, "--versi
         out.print(f"  partition {dict(lineage.partition)}; content key {lineage.content_key[:16]}")
         for key, value in dict(lineage.inputs).items():
             out.print(f"  input {key}: {value}")
-        for key, value in dict(lineage.prompt_hashes).items():
-            out.print(f"  prompt {key}: {value}")
+        for key, value in dict(lineage.instruction_hashes).items():
+            out.print(f"  instructions {key}: {value}")
         for key, value in dict(lineage.extra).items():
             out.print(f"  {key}: {value}")
 

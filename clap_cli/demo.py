@@ -51,7 +51,7 @@ def demo(workdir: Path = typer.Option(Path("demo_data"), "--workdir", help="Writ
     """The whole pipeline as one refresh: world, ingestion, frozen planner, labeling and partition, augmentation,
     CLAP and every baseline, promotion, evaluation report. The refresh.yaml it runs stays in --workdir: edit it and
     `clap refresh --config DIR/refresh.yaml` runs it again."""
-    from clap.labeling.factory import LabelerSpec
+    from clap.labeling.labelers import LabelerSpec
     from clap.methods.registry import missing_edits
     from clap.refresh.template import TemplateOptions
     from clap.sim.presets import preset

@@ -27,7 +27,7 @@ def _label_spec(labeler: str | None, mode: str, model: str | None, image_size: s
                 concurrency: int | None, rpm: float | None):
     import dataclasses
 
-    from clap.labeling.factory import LabelerSpec, default_labeler
+    from clap.labeling.labelers import LabelerSpec, default_labeler
     from clap.labeling.settings import LabelSettings, parse_size
 
     width, height = parse_size(image_size)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from clap_cli import (augment, catalog, demo, doctor, evaluate, ingest, labeling, navsim, planner, promote, prompts,
-                      refresh, runs, server, world)
+from clap_cli import (augment, catalog, demo, doctor, evaluate, ingest, labeling, navsim, planner, promote,
+                      prompts_train, refresh, runs, server, world)
 from clap_cli.console import state
 
 app = typer.Typer(help="CLAP pipeline: NAVSIM ingestion, labeling, prompt training and evaluation.",
@@ -17,9 +17,9 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks and
     state["debug"] = debug
 
 
-prompts.app.add_typer(promote.app)  # promote, rollback, current, history: which pair each roadblock uses
+prompts_train.app.add_typer(promote.app)  # promote, rollback, current, history: which pair each roadblock uses
 for group, name in ((catalog.app, "catalog"), (navsim.app, "navsim"), (world.app, "world"), (planner.app, "planner"),
-                    (prompts.app, "prompts")):
+                    (prompts_train.app, "prompts")):
     app.add_typer(group, name=name)
 for commands in (ingest.app, evaluate.app, demo.app, labeling.app, augment.app, server.app, runs.app, doctor.app,
                  refresh.app):

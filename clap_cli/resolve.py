@@ -42,7 +42,7 @@ def vlm_settings(front_size: str | None, side_size: str | None, epochs: int | No
 
 def check_backbone(backbone: str, model_dir: Path | None) -> str | None:
     """The VLM folder for ``backbone``, checked; None for the reference planner (which takes none)."""
-    from clap.planner.factory import check_kind
+    from clap.planner.loading import check_kind
 
     check_kind(backbone)
     if backbone == "reference":

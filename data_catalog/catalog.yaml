@@ -118,7 +118,7 @@ datasets:
 
   planners:
     kind: table
-    description: Frozen backbones, one row per trained weights file, with what rebuilds each (clap.planner.factory).
+    description: Frozen backbones, one row per trained weights file, with what rebuilds each (clap.planner.loading).
     producer: flows.planner.pretrain_flow / tasks.planner.pretrain; flows.planner.vlm_planner_flow / tasks.vlm.pretrain_vlm
     partition_by: []
     columns:
@@ -190,7 +190,7 @@ datasets:
       - {name: split, type: string, nullable: false}
       - {name: labeler, type: string, nullable: false, doc: "claude or kinematic: the partition source its labels become"}
       - {name: model, type: string, nullable: false, doc: "model id, or the offline rule's version"}
-      - {name: prompt_hash, type: string, nullable: false, doc: "system text and taxonomy (clap.labeling.taxonomy.prompt_hash)"}
+      - {name: instructions_hash, type: string, nullable: false, doc: "system text and taxonomy (clap.labeling.taxonomy.instructions_hash)"}
       - {name: request_key, type: string, nullable: false, doc: "frames, telemetry, map, prompt, taxonomy, model and request settings; equal keys are never sent twice"}
       - {name: outcome, type: string, nullable: false, doc: "labelled; flagged (invalid twice, see label_issues); refused (the API refused it: sent again next run, a refusal costs nothing); failed (a transient API failure: sent again next run); triaged (no frame above the route mean + delta: never sent)"}
       - {name: n_segments, type: int32, nullable: false}
@@ -219,7 +219,7 @@ datasets:
       - {name: reasoning, type: string, nullable: false}
       - {name: labeler, type: string, nullable: false}
       - {name: model, type: string, nullable: false}
-      - {name: prompt_hash, type: string, nullable: false}
+      - {name: instructions_hash, type: string, nullable: false}
       - {name: request_key, type: string, nullable: false}
 
   label_issues:
@@ -318,7 +318,7 @@ datasets:
       - {name: editor, type: string, nullable: false, doc: "classical, qwen (or a test's fake)"}
       - {name: model, type: string, nullable: false, doc: "the weights' digest, or the classical algorithm's version"}
       - {name: editor_fingerprint, type: string, nullable: false, doc: "settings, model and (for an instruction-following editor) the prompt file's digest"}
-      - {name: prompt_hash, type: string, nullable: true, doc: "prompts/augment.yaml's digest when the editor reads it"}
+      - {name: instructions_hash, type: string, nullable: true, doc: "prompts/augment.yaml's digest when the editor reads it"}
       - {name: seed, type: int64, nullable: false, doc: "the augmentation run's seed the presets are drawn from"}
       - {name: edit_key, type: string, nullable: false, doc: "source pixels, condition, seed, editor fingerprint and gate settings: equal keys are never edited twice"}
       - {name: status, type: string, nullable: false, doc: "kept (passed the gate) or rejected (failed it on every attempt; never enters a training set)"}
@@ -372,7 +372,7 @@ datasets:
   prompts:
     kind: table
     description: One trained prompt set per scope (roadblock or merged), method, seed and protocol (the deployable artefact and its metadata).
-    producer: tasks.train.commit (clap.jobs.commit.commit_runs)
+    producer: tasks.train.commit (clap.jobs.commit_runs.commit_runs)
     partition_by: [protocol, method, partition_source]
     columns:
       - {name: roadblock_id, type: string, nullable: false, doc: "the roadblock, or __merged__ for one prompt over every roadblock"}
@@ -401,7 +401,7 @@ datasets:
   evaluation:
     kind: table
     description: ADE@4s / FDE@4s and safety sub-scores per method, roadblock, frame subset and seed on held-out frames (prompts never see them).
-    producer: tasks.train.commit (clap.jobs.commit.commit_runs)
+    producer: tasks.train.commit (clap.jobs.commit_runs.commit_runs)
     partition_by: [split, method, partition_source, eval_partition_source]
     columns:
       - {name: method, type: string, nullable: false}

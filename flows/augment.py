@@ -8,7 +8,7 @@ from prefect import flow
 from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from clap.augment.factory import EditorSpec
+from clap.augment.editors import EditorSpec
 from clap.augment.settings import AugmentSettings
 from clap.augment.stage import StageCounts
 from clap.augment.sources import roadblocks_with_labels

@@ -9,7 +9,7 @@ from prefect.futures import as_completed, wait
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from clap.catalog import Catalog
-from clap.navsim.commit import IngestCommit
+from clap.navsim.staging import IngestCommit
 from clap.navsim.settings import IngestSettings
 from clap.progress import progress
 from orchestration.catalog_lease import holds_catalog

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from prefect import flow
 
 from clap.errors import ClapError
-from clap.labeling.factory import LabelerSpec
+from clap.labeling.labelers import LabelerSpec
 from clap.labeling.journal import Recovered
 from clap.progress import progress
 from orchestration.catalog_lease import holds_catalog

@@ -10,7 +10,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from clap.catalog import Catalog
 from clap.errors import ClapError
-from clap.jobs.commit import RunCommit
+from clap.jobs.commit_runs import RunCommit
 from clap.methods.registry import ALL_METHODS
 from clap.methods.settings import ClapSettings
 from clap.partition.frames import EvalProtocol

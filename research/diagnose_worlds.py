@@ -49,7 +49,7 @@ def _job(args):
     from clap.methods.registry import METHODS
     from clap.methods.settings import ClapSettings
     from clap.partition.frames import load_frames
-    from clap.planner.factory import load_backbone
+    from clap.planner.loading import load_backbone
     from clap.train.batching import prepare
     from clap.train.recipes import train_method
 

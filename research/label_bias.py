@@ -49,7 +49,7 @@ def _ratios(ade: dict[str, pd.Series], partition: pd.DataFrame) -> dict[str, dic
 
 def run_world(workdir: Path, preset: str, seed: int, twins: list[int]) -> dict:
     from clap.catalog import Catalog
-    from clap.labeling.factory import LabelerSpec
+    from clap.labeling.labelers import LabelerSpec
     from clap.navsim.settings import IngestSettings
     from clap.partition.build import label_partition_from_catalog
     from clap.partition.settings import PartitionSettings

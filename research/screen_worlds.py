@@ -41,7 +41,7 @@ def fine_tuned_rows(args):
     from clap.metrics import ade, fde
     from clap.partition.frames import concat_frames, load_frames
     from clap.planner.data import scene_words
-    from clap.planner.factory import load_backbone
+    from clap.planner.loading import load_backbone
     from clap.planner.predict import predict
     from clap.planner.pretrain import PlannerSettings
     from clap.planner.train import train

@@ -30,7 +30,7 @@ def _one_roadblock(args):
     from clap.evaluate.predict import predict_frames
     from clap.methods.registry import METHODS
     from clap.partition.frames import load_frames
-    from clap.planner.factory import load_backbone
+    from clap.planner.loading import load_backbone
     from clap.train.batching import prepare
     from research.engine import ResearchSettings, train_variant
 

@@ -54,7 +54,7 @@ def _one_roadblock(args):
     from clap.evaluate.predict import predict_frames
     from clap.methods.settings import ClapSettings
     from clap.partition.frames import load_frames
-    from clap.planner.factory import load_backbone
+    from clap.planner.loading import load_backbone
 
     catalog_root, planner, rb, lrs, epochs, fit_epochs, seed, pv, vv = args
     catalog = Catalog(catalog_root)

@@ -11,7 +11,7 @@ from pathlib import Path
 class ValidationSetup:
     catalog: object  # clap.catalog.Catalog
     planner: object  # clap.planner.artifacts.PlannerRef
-    model: object  # the frozen backbone (clap.planner.factory)
+    model: object  # the frozen backbone (clap.planner.loading)
     partition_version: int
     validation_version: int
     roadblocks: list[str]
@@ -50,7 +50,7 @@ def validation_setup(workdir: Path) -> ValidationSetup:
     from clap.partition.frames import read_partition, roadblocks_of
     from clap.partition.oracle import write_oracle_partition, write_validation_split
     from clap.planner.artifacts import latest_planner
-    from clap.planner.factory import load_backbone
+    from clap.planner.loading import load_backbone
 
     catalog = Catalog(workdir / "catalog")
     planner = latest_planner(catalog)

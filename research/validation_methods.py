@@ -223,7 +223,7 @@ def _run(args):
     from clap.catalog import Catalog
     from clap.jobs.run import PromptJob, run_recipe
     from clap.planner.backbone import require
-    from clap.planner.factory import capabilities
+    from clap.planner.loading import capabilities
     from research.engine import ResearchSettings, train_variant
 
     catalog_root, planner, rb, name, seed, pv, vv, roadblocks = args

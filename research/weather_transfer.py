@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     from clap.partition.frames import load_frames, read_partition, roadblocks_of
     from clap.planner.artifacts import latest_planner
     from clap.planner.data import ImageView, NoImagesError
-    from clap.planner.factory import load_backbone
+    from clap.planner.loading import load_backbone
     from clap.sim.weather import render_weather
     from flows.train import clap_flow
     from tasks.train import build_partition

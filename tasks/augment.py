@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from prefect import task
 
-from clap.augment.factory import EditorSpec, make_editor
+from clap.augment.editors import EditorSpec, make_editor
 from clap.augment.instructions import AUGMENT_FILE
 from clap.augment.settings import AugmentSettings
 from clap.augment.sources import edit_sources

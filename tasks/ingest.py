@@ -8,7 +8,7 @@ from prefect import task
 
 from clap.catalog import Catalog
 from clap.hashing import stable_hash
-from clap.navsim.commit import IngestCommit, StagedLog, commit_ingest, ingest_config_hash, stage_log
+from clap.navsim.staging import IngestCommit, StagedLog, commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import LogRef, discover_logs
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings

@@ -11,7 +11,7 @@ from prefect import task
 from clap.catalog import Catalog, FileRef
 from clap.errors import ClapError
 from clap.labeling.base import Budget, LabelOutcome
-from clap.labeling.factory import LabelerSpec, load_prompt, make_labeler
+from clap.labeling.labelers import LabelerSpec, load_instructions, make_labeler
 from clap.labeling.journal import AnswerJournal, Recovered, commit_journal, journaling
 from clap.labeling.plan import CostEstimate, LabelPlan, estimate_cost, plan_labels
 from clap.labeling.routes import RouteInput, read_route_inputs
@@ -31,7 +31,7 @@ def _code() -> str:
 class LabelingPlan:
     plan: LabelPlan
     model: str
-    prompt_hash: str
+    instructions_hash: str
     triage: TriageMark
     to_send: CostEstimate  # what the routes to send cost
     saved_by_triage: CostEstimate  # what sending the triaged routes would have cost
@@ -56,13 +56,13 @@ def _measured_output_tokens(catalog: Catalog, labeler: str) -> float | None:
 class _ClaudeKeys:
     """The Claude labeler's request keys without building a client (a dry run needs no API key)."""
 
-    def __init__(self, spec: LabelerSpec, prompt) -> None:
-        self.spec, self.prompt = spec, prompt
+    def __init__(self, spec: LabelerSpec, instructions) -> None:
+        self.spec, self.instructions = spec, instructions
 
     def request_key(self, route: RouteInput) -> str:
         from clap.labeling.request import request_key
 
-        return request_key(route, self.spec.settings, self.prompt)
+        return request_key(route, self.spec.settings, self.instructions)
 
 
 @task(retries=2, retry_delay_seconds=2, retry_condition_fn=retry_on_io_error)
@@ -72,18 +72,18 @@ def plan_labeling(catalog_root: str, spec: LabelerSpec, splits: tuple[str, ...],
     cat = Catalog(catalog_root)
     routes = _routes(cat, splits, map_file)
     labeler = make_labeler(spec) if spec.kind == "kinematic" else None
-    prompt = load_prompt(spec)
-    keyer = labeler if labeler is not None else _ClaudeKeys(spec, prompt)
+    instructions = load_instructions(spec)
+    keyer = labeler if labeler is not None else _ClaudeKeys(spec, instructions)
     delta = spec.settings.triage_delta
     plan = plan_labels(routes, keyer, frozen_ade(cat, backbone_hash, splits), delta, request_history(cat, spec.kind))
     by_id = {r.route_id: r for r in routes}
     out_tokens = _measured_output_tokens(cat, spec.kind)
 
     def cost(ids) -> CostEstimate:
-        return estimate_cost([by_id[i] for i in ids], prompt, spec.settings, out_tokens)
+        return estimate_cost([by_id[i] for i in ids], instructions, spec.settings, out_tokens)
 
     model = labeler.model if labeler is not None else spec.settings.model
-    return LabelingPlan(plan, model, prompt.hash, TriageMark(delta, backbone_hash), cost(plan.send),
+    return LabelingPlan(plan, model, instructions.hash, TriageMark(delta, backbone_hash), cost(plan.send),
                         cost(plan.triaged), cost(plan.cached), len(routes))
 
 
@@ -131,7 +131,7 @@ def label_chunk(catalog_root: str, spec: LabelerSpec, route_ids: tuple[str, ...]
     try:
         # a paying labeler's every answer is durable before its worker sends anything else
         keep = finished.append if spec.kind != "claude" else journaling(
-            AnswerJournal(cat, spec.kind), labeler.model, labeler.prompt.hash, budget_key, finished.append)
+            AnswerJournal(cat, spec.kind), labeler.model, labeler.instructions.hash, budget_key, finished.append)
         labeler.label(routes, Budget(budget_left_usd), on_outcome=keep)
     except ClapError as exc:
         return _summarise(cat, finished, labeler.model, error=str(exc))
@@ -207,7 +207,7 @@ def commit_labels(catalog_root: str, spec: LabelerSpec, result: ChunkResult | No
     # may append again, which say the same thing
     commit_key = result.staged.digest if result is not None and result.staged is not None else ""
     versions = commit_outcomes(cat, routes, outcomes, [by_id[i] for i in triaged], spec.kind, plan.model,
-                               plan.prompt_hash, _code(), keys=plan.plan.keys, triage=plan.triage,
+                               plan.instructions_hash, _code(), keys=plan.plan.keys, triage=plan.triage,
                                restored=[(by_id[r], outcome, n) for r, outcome, n in restored],
                                commit_key=commit_key, budget_key=budget_key,
                                staged=(result.staged.path,) if commit_key else ())

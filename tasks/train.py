@@ -12,7 +12,7 @@ from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.evaluate.notice import NOTICE_FILE, notice_hints, words_for_roadblocks
 from clap.hashing import file_digest, stable_hash
-from clap.jobs.commit import RunCommit, commit_runs
+from clap.jobs.commit_runs import RunCommit, commit_runs
 from clap.jobs.run import JobResult, PromptJob, check_methods, job_identity, longest_first, plan_jobs, run_job_at
 from clap.methods.settings import ClapSettings
 from clap.partition.frames import (MERGED, EvalProtocol, ingested_only, read_partition, roadblocks_of,

@@ -96,8 +96,8 @@ def test_library_packages_import_downwards_only():
     assert not offenders, "\n".join(offenders)
 
 
-def test_the_module_graph_has_no_cycle():
-    graph = _library_graph()
+def _assert_acyclic(graph: dict[str, set[str]]) -> None:
+    """A depth-first walk of ``graph`` (module -> the first-party modules it imports) that fails on the first cycle."""
     state: dict[str, int] = {}
 
     def visit(module: str, path: list[str]) -> None:
@@ -114,6 +114,10 @@ def test_the_module_graph_has_no_cycle():
     for module in graph:
         if module not in state:
             visit(module, [])
+
+
+def test_the_module_graph_has_no_cycle():
+    _assert_acyclic(_library_graph())
 
 
 def test_the_layer_check_catches_an_upward_import(tmp_path):
@@ -183,22 +187,7 @@ def test_the_product_module_graph_has_no_cycle():
         for path in paths:
             module = ".".join(path.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
             graph[module] = _imported_names(path, module, REPO)
-    state: dict[str, int] = {}
-
-    def visit(module: str, path: list[str]) -> None:
-        state[module] = 1
-        for name in graph.get(module, ()):
-            if name not in graph:
-                continue
-            if state.get(name) == 1:
-                raise AssertionError("import cycle: " + " -> ".join([*path, module, name]))
-            if name not in state:
-                visit(name, [*path, module])
-        state[module] = 2
-
-    for module in graph:
-        if module not in state:
-            visit(module, [])
+    _assert_acyclic(graph)
 
 
 def layers_picture() -> str:

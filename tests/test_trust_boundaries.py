@@ -45,7 +45,7 @@ def test_a_path_under_its_root_is_joined_as_it_is(tmp_path):
 def ingested(tmp_path_factory):
     """The NAVSIM sample ingested into a catalog, its data set under <tmp>/data/ (one level deeper than the
     export below, so a '../' path from the data set and from the export lead to different files)."""
-    from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+    from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
     from clap.navsim.discover import discover_logs
     from clap.navsim.roadblocks import make_strategy
     from clap.navsim.sample import write_sample
@@ -233,7 +233,7 @@ def test_render_weather_never_writes_where_a_log_points_outside_the_world(tmp_pa
 
 # ------------------------------------------------------------------ no test double in the product
 def test_the_fake_editor_is_no_product_editor(tmp_path):
-    from clap.augment.factory import EDITOR_KINDS, EditorSpec
+    from clap.augment.editors import EDITOR_KINDS, EditorSpec
     from clap_cli.main import app
 
     assert "fake" not in EDITOR_KINDS

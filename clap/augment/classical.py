@@ -2,7 +2,7 @@
 
 Every step changes colour only: no warp, no shift, no resampling of the picture itself (the overlays are drawn at a
 reduced resolution and added on top), so the camera geometry a planner was trained on survives by construction. The
-geometry gate (clap/augment/gate.py) checks that anyway.
+geometry gate (clap/augment/geometry_gate.py) checks that anyway.
 
 Speed (design.md "Classical augmentation and geometry"): one core must edit >= 25 frames per second at 1920x1080
 averaged over rain and dusk. So the full-size work is a handful of single-pass OpenCV calls (a LUT, one row-banded
@@ -59,8 +59,8 @@ class ClassicalEditor:
 
     name = "classical"
     model = f"opencv-{ALGORITHM_VERSION}"
-    uses_prompts = False
-    prompt_digest = None  # it reads no instruction file
+    reads_instructions = False
+    instructions_digest = None  # it reads no instruction file
 
     def __init__(self, settings: ClassicalSettings | None = None) -> None:
         self.settings = settings or ClassicalSettings()

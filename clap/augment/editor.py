@@ -27,12 +27,12 @@ class ImageEditor(Protocol):
         """What produced the pixels: a model folder's weights digest, or the classical code's version."""
 
     @property
-    def uses_prompts(self) -> bool:
+    def reads_instructions(self) -> bool:
         """Whether ``prompts/augment.yaml`` steers it (then its hash is part of every cache key of its edits)."""
 
     @property
-    def prompt_digest(self) -> str | None:
-        """The instruction file's digest when ``uses_prompts`` (recorded beside every edit), else None."""
+    def instructions_digest(self) -> str | None:
+        """The instruction file's digest when ``reads_instructions`` (recorded beside every edit), else None."""
 
     def fingerprint(self) -> str:
         """Everything besides the preset that decides the output (settings, model, prompt hash when used)."""

@@ -129,7 +129,7 @@ def export_augmented(catalog: Catalog, condition: str, split: str, out: str | Pa
                 counts[entry["status"]] += 1
             manifest += entries
             advance()
-    editors = rows[["editor", "model", "editor_fingerprint", "prompt_hash", "edit_root"]].drop_duplicates()
+    editors = rows[["editor", "model", "editor_fingerprint", "instructions_hash", "edit_root"]].drop_duplicates()
     doc = {"condition": condition, "split": split, "catalog": str(catalog.root),
            "augmented_frames_version": catalog.version("augmented_frames"),
            "editor": json.loads(editors.to_json(orient="records")), "counts": counts, "frames": manifest}

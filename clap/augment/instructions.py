@@ -18,7 +18,7 @@ AUGMENT_FILE = Path(prompts.__file__).resolve().parent / "augment.yaml"
 
 
 @dataclass(frozen=True, slots=True)
-class Instructions:
+class EditInstructions:
     by_condition: Mapping[str, str]
     negative: str
     digest: str  # of the file's bytes: in the cache key of every edit an instruction-following editor makes
@@ -31,7 +31,7 @@ class Instructions:
                             f"{', '.join(self.by_condition)}") from None
 
 
-def load_instructions(path: str | Path = AUGMENT_FILE) -> Instructions:
+def load_instructions(path: str | Path = AUGMENT_FILE) -> EditInstructions:
     path = Path(path)
     try:
         doc = yaml.safe_load(path.read_text())
@@ -52,4 +52,4 @@ def load_instructions(path: str | Path = AUGMENT_FILE) -> Instructions:
     if not isinstance(negative, str):
         raise ClapError(f"{path}: 'negative' must be a string")
     # true CFG needs a negative prompt even when it says nothing (design.md): never pass an empty one
-    return Instructions(MappingProxyType(out), " ".join(negative.split()) or " ", file_digest(path))
+    return EditInstructions(MappingProxyType(out), " ".join(negative.split()) or " ", file_digest(path))

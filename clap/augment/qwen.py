@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from clap.augment.instructions import Instructions, load_instructions
+from clap.augment.instructions import EditInstructions, load_instructions
 from clap.augment.presets import Preset
 from clap.errors import ClapError
 from clap.hashing import file_digest, stable_hash
@@ -219,28 +219,28 @@ class QwenImageEditor:
     """
 
     name = "qwen"
-    uses_prompts = True
+    reads_instructions = True
 
     @property
-    def prompt_digest(self) -> str:
+    def instructions_digest(self) -> str:
         return self.instructions.digest
 
     def __init__(self, pipeline, *, model: str, settings: QwenEditSettings = QwenEditSettings(),
-                 lora: str | None = None, instructions: Instructions | None = None):
+                 lora: str | None = None, instructions: EditInstructions | None = None):
         self.pipeline = pipeline
         self._model = model
         self.settings = settings
         self.lora = lora
         self.instructions = instructions if instructions is not None else load_instructions()
         pipeline.set_progress_bar_config(disable=True)  # scheduled runs' logs stay clean
-        # one editor serves every roadblock task of a process (clap.augment.factory), and a diffusers pipeline
+        # one editor serves every roadblock task of a process (clap.augment.editors), and a diffusers pipeline
         # keeps per-call state (the scheduler's timesteps, the current step) on itself: one call at a time
         self._lock = threading.Lock()
 
     @classmethod
     def from_pretrained(cls, model_dir: str | Path, *, device: str, dtype=None, steps: int | None = None,
                         true_cfg_scale: float | None = None, lora: str | Path | None = None,
-                        instructions: Instructions | None = None) -> "QwenImageEditor":
+                        instructions: EditInstructions | None = None) -> "QwenImageEditor":
         """The editor over a local Qwen-Image-Edit folder on ``device`` ("cuda" or "cpu"; bf16 on a GPU, float32
         on the CPU unless ``dtype`` says otherwise). Steps and CFG default to the model card's 50 and 4, or to
         Lightning's 8 and 1 when ``lora`` names a Lightning LoRA file."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from clap.augment.gate import GateSettings
+from clap.augment.geometry_gate import GeometryGateSettings
 from clap.augment.presets import CONDITIONS
 from clap.errors import ClapError
 
@@ -19,7 +19,7 @@ class AugmentSettings:
     # an edit that fails the gate is tried again with a fresh preset this many times, then recorded as rejected
     retries: int = 1
     jpeg_quality: int = 95
-    gate: GateSettings = field(default_factory=GateSettings)
+    gate: GeometryGateSettings = field(default_factory=GeometryGateSettings)
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.conditions if c not in CONDITIONS]

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from clap.augment.editor import ImageEditor
-from clap.augment.gate import GateScores, check_against, reference
+from clap.augment.geometry_gate import GateScores, check_against, reference
 from clap.augment.presets import draw_preset
 from clap.augment.settings import EDITED_CAMERAS, AugmentSettings
 from clap.augment.sources import FRAME_FIELDS, LABEL_FIELDS, SAMPLE_FIELDS
@@ -121,7 +121,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
     base = local_edit_base(catalog_root)
     root = edit_root(editor, settings)
     known = {} if previous.empty else {k: r for k, r in zip(previous.edit_key, previous.itertuples(index=False))}
-    prompt_hash = editor.prompt_digest if editor.uses_prompts else None
+    instructions_hash = editor.instructions_digest if editor.reads_instructions else None
     rows: list[dict] = []
     counts = StageCounts()
     for src in sources.itertuples(index=False):
@@ -179,7 +179,7 @@ def augment_frames(catalog_root: str | Path, sources: pd.DataFrame, editor: Imag
             rows.append({
                 **inherited, "condition": condition, "preset_json": preset.to_json(), "attempt": attempt,
                 "editor": editor.name, "model": editor.model, "editor_fingerprint": editor.fingerprint(),
-                "prompt_hash": prompt_hash, "seed": settings.seed, "edit_key": key,
+                "instructions_hash": instructions_hash, "seed": settings.seed, "edit_key": key,
                 "status": "kept" if kept else "rejected", "corner_shift_px": shift, "min_tile_edge_recall": recall,
                 "gate_reason": "" if kept else reason, "edit_root": root, **rel, **written,
                 **{f"source_{c}": getattr(src, c) for c in EDITED_CAMERAS}, "edit_seconds": seconds,

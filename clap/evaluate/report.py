@@ -22,7 +22,7 @@ from clap.evaluate.summary import (condition_means, coverage_warnings, gate_rate
 from clap.methods.registry import ablation_groups, augmentation_pairs, method_order, scope_pairs, shown_method
 from clap.partition.frames import MERGED, load_frames
 from clap.planner.artifacts import latest_planner
-from clap.planner.factory import load_backbone
+from clap.planner.loading import load_backbone
 from clap.prompting.features import stage1_view
 from clap.prompting.prompt_set import load_prompts
 

@@ -29,7 +29,7 @@ from clap.partition.frames import (MERGED, EvalProtocol, LabelledFrames, assert_
 from clap.planner.artifacts import PlannerRef
 from clap.planner.backbone import Backbone, require
 from clap.planner.data import ImageView, NoImagesError
-from clap.planner.factory import capabilities, load_backbone
+from clap.planner.loading import capabilities, load_backbone
 from clap.prompting.prompt_set import PromptSet, store_prompts
 from clap.train.batching import RoadblockInputs, prepare
 from clap.train.recipes import train_method

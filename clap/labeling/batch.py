@@ -46,7 +46,7 @@ from clap.labeling.claude import (budget_outcome, client_from_environment, crede
                                   reask_turns, response_usage, validate_message)
 from clap.labeling.cost import Usage, prices_for
 from clap.labeling.plan import estimate_dollars
-from clap.labeling.request import Prompt, request_key, request_params
+from clap.labeling.request import LabelingInstructions, request_key, request_params
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import LabelValidationError
 from clap.labeling.settings import LabelSettings
@@ -122,14 +122,14 @@ class BatchLabeler:
 
     name = "claude"
 
-    def __init__(self, settings: LabelSettings, prompt: Prompt, client: anthropic.Anthropic | None = None,
+    def __init__(self, settings: LabelSettings, instructions: LabelingInstructions, client: anthropic.Anthropic | None = None,
                  store: BatchStore | None = None, sleep: Callable[[float], None] = time.sleep,
                  max_resubmits: int = 2, output_tokens: float | None = None) -> None:
         prices_for(settings.model)
         if max_resubmits < 0:
             raise ClapError(f"max_resubmits must be >= 0, not {max_resubmits}")
         self.settings = settings
-        self.prompt = prompt
+        self.instructions = instructions
         self.model = settings.model
         self.client = client if client is not None else client_from_environment(settings)
         self.store: BatchStore = store if store is not None else MemoryBatchStore()
@@ -141,7 +141,7 @@ class BatchLabeler:
         self._created_any = False
 
     def request_key(self, route: RouteInput) -> str:
-        return request_key(route, self.settings, self.prompt)
+        return request_key(route, self.settings, self.instructions)
 
     def run_key(self, routes: Sequence[RouteInput]) -> str:
         return run_key_for(self.request_key(r) for r in routes)
@@ -264,7 +264,7 @@ class BatchLabeler:
     # -- submit ----------------------------------------------------------------------------------------------------
 
     def _reserve(self, item: _Route, budget: Budget) -> bool:
-        cost = estimate_dollars(item.route, self.prompt, self.settings, self.output_tokens, item.history,
+        cost = estimate_dollars(item.route, self.instructions, self.settings, self.output_tokens, item.history,
                                 first=not self._reserved_any)
         if not budget.reserve(cost):
             return False
@@ -302,7 +302,7 @@ class BatchLabeler:
                 continue
             cid = custom_id_for(item.key, item.reask)
             try:
-                params = request_params(item.route, s, self.prompt, item.history)
+                params = request_params(item.route, s, self.instructions, item.history)
             except InputFormatError as exc:  # this route's image: its issue, the others go on
                 self._unreserve(item, budget)
                 emit(LabelOutcome(item.route.route_id, item.key, (), issue=str(exc), issue_kind="invalid_input",
@@ -448,7 +448,7 @@ class BatchLabeler:
             budget.settle(item.reserved, used.dollars(self.model, batch=True))  # the real cost replaces the estimate
             item.reserved = 0.0
             try:
-                segments = validate_message(message, route, self.prompt.taxonomy, self.settings.structured)
+                segments = validate_message(message, route, self.instructions.taxonomy, self.settings.structured)
             except LabelValidationError as exc:
                 if was_reask:
                     first = f"{item.first_error}; after the re-ask: " if item.first_error else "after the re-ask: "

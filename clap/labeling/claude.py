@@ -32,7 +32,7 @@ from clap.errors import ClapError, InputFormatError
 from clap.labeling.base import Budget, LabelOutcome
 from clap.labeling.cost import Usage, prices_for
 from clap.labeling.ratelimit import RateLimiter
-from clap.labeling.request import Prompt, request_key, request_params
+from clap.labeling.request import LabelingInstructions, request_key, request_params
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import TOOL_NAME, LabelValidationError, Segment, parse_segments
 from clap.labeling.settings import LabelSettings
@@ -192,17 +192,17 @@ class ClaudeLabeler:
 
     name = "claude"
 
-    def __init__(self, settings: LabelSettings, prompt: Prompt, client: anthropic.Anthropic | None = None,
+    def __init__(self, settings: LabelSettings, instructions: LabelingInstructions, client: anthropic.Anthropic | None = None,
                  limiter: RateLimiter | None = None) -> None:
         prices_for(settings.model)  # an unknown model fails here, before anything is sent
         self.settings = settings
-        self.prompt = prompt
+        self.instructions = instructions
         self.model = settings.model
         self.client = client if client is not None else client_from_environment(settings)
         self.limiter = limiter if limiter is not None else RateLimiter(settings.requests_per_minute)
 
     def request_key(self, route: RouteInput) -> str:
-        return request_key(route, self.settings, self.prompt)
+        return request_key(route, self.settings, self.instructions)
 
     def label(self, routes: Sequence[RouteInput], budget: Budget,
               on_outcome: Callable[[LabelOutcome], None] | None = None) -> list[LabelOutcome]:
@@ -277,7 +277,7 @@ class ClaudeLabeler:
                 return budget_outcome(route, key, budget, usage, reask=attempt > 0)
             if params is None:
                 try:
-                    params = request_params(route, s, self.prompt)
+                    params = request_params(route, s, self.instructions)
                 except InputFormatError as exc:  # this route's image: its issue, the others go on
                     return LabelOutcome(route.route_id, key, (), issue=str(exc), issue_kind="invalid_input")
             try:
@@ -293,7 +293,7 @@ class ClaudeLabeler:
             usage.append(used)
             budget.charge(used.dollars(self.model, batch=False))
             try:
-                segments = validate_message(message, route, self.prompt.taxonomy, s.structured)
+                segments = validate_message(message, route, self.instructions.taxonomy, s.structured)
             except LabelValidationError as exc:
                 errors.append(str(exc))
                 # the same request (its images encoded once) with the rejected turn and the error appended,

@@ -38,7 +38,7 @@ class JournalEntry:
 
     outcome: LabelOutcome  # its answer_id names the entry
     model: str
-    prompt_hash: str
+    instructions_hash: str
     budget_key: str | None  # label_usage.budget_key of its usage rows
 
     def __post_init__(self) -> None:
@@ -69,7 +69,7 @@ class AnswerJournal:
 
     def write(self, entry: JournalEntry) -> None:
         data = json.dumps({"outcome": outcome_to_json(entry.outcome), "model": entry.model,
-                           "prompt_hash": entry.prompt_hash, "budget_key": entry.budget_key},
+                           "instructions_hash": entry.instructions_hash, "budget_key": entry.budget_key},
                           sort_keys=True).encode()
         final = self._path(entry.outcome.answer_id)
         self._fs.create_dir(self.folder, recursive=True)
@@ -89,7 +89,8 @@ class AnswerJournal:
         for info in found:
             with self._fs.open_input_stream(info.path) as stream:
                 raw = json.loads(stream.read())
-            out.append(JournalEntry(outcome_from_json(raw["outcome"]), raw["model"], raw["prompt_hash"],
+            out.append(JournalEntry(outcome_from_json(raw["outcome"]), raw["model"],
+                                    raw.get("instructions_hash", raw.get("prompt_hash")),
                                     raw["budget_key"]))
         return out
 
@@ -106,7 +107,7 @@ class AnswerJournal:
             commit_point(f"files:{DATASET}:discarded")
 
 
-def journaling(journal: AnswerJournal, model: str, prompt_hash: str, budget_key: str | None,
+def journaling(journal: AnswerJournal, model: str, instructions_hash: str, budget_key: str | None,
                keep: Callable[[LabelOutcome], None]) -> Callable[[LabelOutcome], None]:
     """A labeler's ``on_outcome`` that journals the outcome of every request sent (a budget stop with nothing paid
     was never sent), under a new answer id, before it hands the outcome to ``keep``."""
@@ -114,7 +115,7 @@ def journaling(journal: AnswerJournal, model: str, prompt_hash: str, budget_key:
     def record(outcome: LabelOutcome) -> None:
         if outcome.issue_kind != "budget" or outcome.usage:
             outcome = dataclasses.replace(outcome, answer_id=new_answer_id())
-            journal.write(JournalEntry(outcome, model, prompt_hash, budget_key))
+            journal.write(JournalEntry(outcome, model, instructions_hash, budget_key))
         keep(outcome)
 
     return record
@@ -142,9 +143,9 @@ def commit_journal(catalog: Catalog, labeler: str, read_routes: Callable[[set[st
                     len(entries) - len(known))
     groups: dict[tuple[str, str, str | None], list[LabelOutcome]] = {}
     for e in known:
-        groups.setdefault((e.model, e.prompt_hash, e.budget_key), []).append(e.outcome)
-    for (model, prompt_hash, budget_key), outcomes in groups.items():
-        commit_outcomes(catalog, [by_id[o.route_id] for o in outcomes], outcomes, [], labeler, model, prompt_hash,
+        groups.setdefault((e.model, e.instructions_hash, e.budget_key), []).append(e.outcome)
+    for (model, instructions_hash, budget_key), outcomes in groups.items():
+        commit_outcomes(catalog, [by_id[o.route_id] for o in outcomes], outcomes, [], labeler, model, instructions_hash,
                         code, budget_key=budget_key)
     journal.discard(e.outcome.answer_id for e in known)
     dollars = sum(u.dollars(e.model, e.outcome.batch) for e in known for u in e.outcome.usage)

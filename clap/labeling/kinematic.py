@@ -20,7 +20,7 @@ from clap.errors import ClapError
 from clap.hashing import stable_hash
 from clap.version import code_version
 from clap.labeling.base import Budget, LabelOutcome
-from clap.labeling.request import Prompt
+from clap.labeling.request import LabelingInstructions
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import Segment
 
@@ -123,20 +123,20 @@ class KinematicLabeler:
 
     name = "kinematic"
 
-    def __init__(self, settings: KinematicSettings, prompt: Prompt) -> None:
+    def __init__(self, settings: KinematicSettings, instructions: LabelingInstructions) -> None:
         self.settings = settings
-        self.prompt = prompt
+        self.instructions = instructions
         # the rule's version: its settings and its code, so an edit of the rule labels every route again
         self.model = "kinematic-ctrv-" + stable_hash(settings, code_version("clap.labeling.kinematic"), length=8)
 
     def request_key(self, route: RouteInput) -> str:
         # the taxonomy is in the key too: the labels must be its values, and a new taxonomy rebuilds every source
-        return stable_hash(route.fingerprint(), self.model, self.prompt.hash, length=32)
+        return stable_hash(route.fingerprint(), self.model, self.instructions.hash, length=32)
 
     def segments(self, route: RouteInput) -> tuple[Segment, ...]:
         motion = frame_motion(route, self.settings)
         flags = [m is not None and m.deviation > self.settings.deviation_m for m in motion]
-        allowed = {axis: set(self.prompt.taxonomy.allowed(axis)) for axis in ("longitudinal", "lateral", "component")}
+        allowed = {axis: set(self.instructions.taxonomy.allowed(axis)) for axis in ("longitudinal", "lateral", "component")}
         out = []
         for a, b in _runs(flags, self.settings.merge_gap, self.settings.min_frames):
             judged = [m for m in motion[a:b + 1] if m is not None]
@@ -144,7 +144,7 @@ class KinematicLabeler:
             for axis, value in (("longitudinal", longitudinal), ("lateral", lateral), ("component", component)):
                 if value not in allowed[axis]:
                     raise ClapError(f"the kinematic labeler's {axis} label {value!r} is not in the taxonomy "
-                                    f"{self.prompt.taxonomy.digest[:12]}; add it to prompts/taxonomy.yaml")
+                                    f"{self.instructions.taxonomy.digest[:12]}; add it to prompts/taxonomy.yaml")
             peak = max(m.deviation for m in judged)
             out.append(Segment(a, b, longitudinal, lateral, component, "high",
                                f"kinematic rule: the next {HORIZON * FRAME_DT:.0f} s leave a constant speed and "

@@ -10,7 +10,7 @@ import pandas as pd
 
 from clap.labeling.base import SegmentLabeler
 from clap.labeling.cost import RequestEstimate, image_tokens, text_tokens
-from clap.labeling.request import Prompt, map_text
+from clap.labeling.request import LabelingInstructions, map_text
 from clap.labeling.routes import RouteInput
 from clap.labeling.segments import tool_definition
 from clap.labeling.settings import LabelSettings
@@ -60,27 +60,27 @@ def plan_labels(routes: Sequence[RouteInput], labeler: SegmentLabeler, ade: Mapp
     return LabelPlan(keys, tuple(send), tuple(cached), tuple(triaged), tuple(newly), tuple(restored))
 
 
-def prefix_tokens(prompt: Prompt, settings: LabelSettings) -> int:
-    text = prompt.system + "\n\n" + prompt.taxonomy.as_text()
+def prefix_tokens(instructions: LabelingInstructions, settings: LabelSettings) -> int:
+    text = instructions.system + "\n\n" + instructions.taxonomy.as_text()
     if settings.structured == "tool":
-        return text_tokens(text) + text_tokens(json.dumps(tool_definition(prompt.taxonomy))) + TOOL_OVERHEAD_TOKENS
+        return text_tokens(text) + text_tokens(json.dumps(tool_definition(instructions.taxonomy))) + TOOL_OVERHEAD_TOKENS
     return text_tokens(text)
 
 
-def estimate_request(route: RouteInput, prompt: Prompt, settings: LabelSettings,
+def estimate_request(route: RouteInput, instructions: LabelingInstructions, settings: LabelSettings,
                      output_tokens: float | None = None) -> RequestEstimate:
     per_image = image_tokens(settings.image_width, settings.image_height)
     text = text_tokens(map_text(route)) + sum(text_tokens(route.telemetry_line(i)) for i in range(len(route.frames)))
-    return RequestEstimate(prefix_tokens(prompt, settings), text + per_image * len(route.frames),
+    return RequestEstimate(prefix_tokens(instructions, settings), text + per_image * len(route.frames),
                            round(output_tokens if output_tokens is not None else settings.expected_output_tokens))
 
 
-def estimate_dollars(route: RouteInput, prompt: Prompt, settings: LabelSettings, output_tokens: float | None = None,
+def estimate_dollars(route: RouteInput, instructions: LabelingInstructions, settings: LabelSettings, output_tokens: float | None = None,
                      history: Sequence[dict] = (), first: bool = False) -> float:
     """One request's dollars as the dry run prices it (in the settings' mode, the prefix cached when it is long
     enough to be, written by the ``first`` request); ``history``: a re-ask's turns, priced as their text. A batch
     run reserves this from its budget before the request joins a batch."""
-    e = estimate_request(route, prompt, settings, output_tokens)
+    e = estimate_request(route, instructions, settings, output_tokens)
     if history:
         e = RequestEstimate(e.prefix_tokens, e.route_tokens + text_tokens(json.dumps(list(history))), e.output_tokens)
     return e.dollars(settings.model, settings.mode == "batch", cached=e.prefix_tokens >= MIN_CACHEABLE_TOKENS,
@@ -97,11 +97,11 @@ class CostEstimate:
     prefix_cached: bool
 
 
-def estimate_cost(routes: Sequence[RouteInput], prompt: Prompt, settings: LabelSettings,
+def estimate_cost(routes: Sequence[RouteInput], instructions: LabelingInstructions, settings: LabelSettings,
                   output_tokens: float | None = None) -> CostEstimate:
     batch = settings.mode == "batch"
-    estimates = [estimate_request(r, prompt, settings, output_tokens) for r in routes]
-    cacheable = prefix_tokens(prompt, settings) >= MIN_CACHEABLE_TOKENS
+    estimates = [estimate_request(r, instructions, settings, output_tokens) for r in routes]
+    cacheable = prefix_tokens(instructions, settings) >= MIN_CACHEABLE_TOKENS
     return CostEstimate(
         requests=len(estimates),
         input_tokens=sum(e.prefix_tokens + e.route_tokens for e in estimates),

@@ -18,7 +18,7 @@ from clap.labeling.taxonomy import Taxonomy
 
 
 @dataclass(frozen=True, slots=True)
-class Prompt:
+class LabelingInstructions:
     """The versioned text every request shares, and its hash."""
 
     system: str
@@ -26,9 +26,9 @@ class Prompt:
     hash: str
 
 
-def request_key(route: RouteInput, settings: LabelSettings, prompt: Prompt) -> str:
+def request_key(route: RouteInput, settings: LabelSettings, instructions: LabelingInstructions) -> str:
     """Equal keys mean the same request: a route with an equal key is never sent again."""
-    return stable_hash(route.fingerprint(), settings.request_shape(), prompt.hash, length=32)
+    return stable_hash(route.fingerprint(), settings.request_shape(), instructions.hash, length=32)
 
 
 def encode_frame(path: str, width: int, height: int, quality: int) -> bytes:
@@ -60,7 +60,7 @@ def user_content(route: RouteInput, settings: LabelSettings) -> list[dict]:
     return content
 
 
-def request_params(route: RouteInput, settings: LabelSettings, prompt: Prompt,
+def request_params(route: RouteInput, settings: LabelSettings, instructions: LabelingInstructions,
                    history: list[dict] | None = None) -> dict:
     """Keyword arguments of ``messages.create`` (and a batch request's ``params``).
 
@@ -69,13 +69,13 @@ def request_params(route: RouteInput, settings: LabelSettings, prompt: Prompt,
     path sends it through ``extra_body`` and a batch request puts it into its ``params``.
     """
     # the cache breakpoint closes the prefix every route shares: tools, then the system text with the taxonomy
-    system = [{"type": "text", "text": prompt.system + "\n\n" + prompt.taxonomy.as_text(),
+    system = [{"type": "text", "text": instructions.system + "\n\n" + instructions.taxonomy.as_text(),
                "cache_control": {"type": "ephemeral"}}]
     params: dict = {"model": settings.model, "max_tokens": settings.max_tokens, "system": system,
                     "messages": [{"role": "user", "content": user_content(route, settings)}, *(history or [])]}
     if settings.structured == "tool":
-        params["tools"] = [tool_definition(prompt.taxonomy)]
+        params["tools"] = [tool_definition(instructions.taxonomy)]
         params["tool_choice"] = {"type": "tool", "name": TOOL_NAME}
     else:
-        params["output_config"] = {"format": {"type": "json_schema", "schema": tool_schema(prompt.taxonomy)}}
+        params["output_config"] = {"format": {"type": "json_schema", "schema": tool_schema(instructions.taxonomy)}}
     return params

@@ -109,7 +109,7 @@ class TriageMark:
 
 
 def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Sequence[LabelOutcome],
-                    triaged: Sequence[RouteInput], labeler: str, model: str, prompt_hash: str, code: str,
+                    triaged: Sequence[RouteInput], labeler: str, model: str, instructions_hash: str, code: str,
                     keys: dict[str, str] | None = None, triage: TriageMark | None = None,
                     restored: Sequence[tuple[RouteInput, str, int]] = (), commit_key: str = "",
                     budget_key: str | None = None, staged: tuple[str, ...] = ()) -> dict[str, int]:
@@ -146,22 +146,22 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
                                    "end_token": route.tokens[s.end_frame], "longitudinal": s.longitudinal,
                                    "lateral": s.lateral, "component": s.component, "uncertainty": s.uncertainty,
                                    "reasoning": s.reasoning, "labeler": labeler, "model": model,
-                                   "prompt_hash": prompt_hash, "request_key": o.request_key}))
+                                   "instructions_hash": instructions_hash, "request_key": o.request_key}))
         if o.issue is not None:
             issue_rows.append((aid, {"route_id": route.route_id, "roadblock_id": route.roadblock_id,
                                      "split": route.split, "labeler": labeler, "model": model,
                                      "request_key": o.request_key, "kind": o.issue_kind or "api_error",
                                      "transient": o.transient, "reason": o.issue, "recorded_at": at}))
-        request_rows.append((aid, _request_row(route, labeler, model, prompt_hash, o.request_key, outcome_state(o),
+        request_rows.append((aid, _request_row(route, labeler, model, instructions_hash, o.request_key, outcome_state(o),
                                                len(o.segments), at)))
     for route in triaged:
-        row = _request_row(route, labeler, model, prompt_hash, (keys or {}).get(route.route_id, ""), "triaged", 0,
+        row = _request_row(route, labeler, model, instructions_hash, (keys or {}).get(route.route_id, ""), "triaged", 0,
                            at)
         if triage is not None:
             row.update(triage_delta=triage.delta, backbone_hash=triage.backbone_hash)
         request_rows.append(("", row))
     for route, outcome, n_segments in restored:
-        request_rows.append(("", _request_row(route, labeler, model, prompt_hash, (keys or {})[route.route_id],
+        request_rows.append(("", _request_row(route, labeler, model, instructions_hash, (keys or {})[route.route_id],
                                               outcome, n_segments, at)))
     journaled = any(o.answer_id for o in outcomes)
     versions = {}
@@ -177,8 +177,8 @@ def commit_outcomes(catalog: Catalog, routes: Iterable[RouteInput], outcomes: Se
         if not tagged:
             continue  # every answer was written by an earlier commit that a kill stopped before the journal's discard
         answers = sorted({aid for aid, _ in tagged if aid})
-        lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=prompt_hash,
-                          prompt_hashes={"labeling": prompt_hash}, content_key=key, staged=staged,
+        lineage = Lineage(producer="tasks.labeling.commit_labels", code_version=code, config_hash=instructions_hash,
+                          instruction_hashes={"labeling": instructions_hash}, content_key=key, staged=staged,
                           extra={"labeler": labeler, "model": model, **({"answers": answers} if answers else {})})
         versions[table] = catalog.write_table(table, pa.Table.from_pylist([row for _, row in tagged]), lineage,
                                               mode="append")
@@ -197,9 +197,9 @@ def _written(catalog: Catalog, table: str) -> tuple[set[str], set[str]]:
     return keys, answers
 
 
-def _request_row(route: RouteInput, labeler: str, model: str, prompt_hash: str, key: str, outcome: str,
+def _request_row(route: RouteInput, labeler: str, model: str, instructions_hash: str, key: str, outcome: str,
                  n_segments: int, at: str) -> dict:
     return {"route_id": route.route_id, "roadblock_id": route.roadblock_id, "split": route.split,
-            "labeler": labeler, "model": model, "prompt_hash": prompt_hash, "request_key": key,
+            "labeler": labeler, "model": model, "instructions_hash": instructions_hash, "request_key": key,
             "outcome": outcome, "n_segments": n_segments, "triage_delta": None, "backbone_hash": None,
             "recorded_at": at}

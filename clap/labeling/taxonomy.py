@@ -81,6 +81,6 @@ def system_text(path: str | Path = SYSTEM_FILE) -> str:
     return path.read_text()
 
 
-def prompt_hash(taxonomy: Taxonomy, system_path: str | Path = SYSTEM_FILE) -> str:
+def instructions_hash(taxonomy: Taxonomy, system_path: str | Path = SYSTEM_FILE) -> str:
     """The hash every labeling row and cache key carries: the system text and the taxonomy together."""
     return stable_hash(file_digest(system_path), taxonomy.digest, length=16)

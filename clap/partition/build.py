@@ -11,7 +11,7 @@ from clap.errors import ClapError
 from clap.hashing import stable_hash
 from clap.labeling.store import current_requests, current_segments
 from clap.labeling.triage import frozen_ade
-from clap.partition.commit import write_once
+from clap.partition.write_once import write_once
 from clap.partition.labels import LabelPartition, build_label_partition
 from clap.partition.settings import PartitionSettings
 from clap.version import code_version

@@ -16,7 +16,7 @@ import pyarrow.dataset as pads
 from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.hashing import file_digest, stable_hash
-from clap.partition.commit import write_once
+from clap.partition.write_once import write_once
 from clap.version import code_version
 
 

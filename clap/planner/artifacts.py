@@ -3,7 +3,7 @@
 A row records what rebuilds its backbone: the registered kind, its config, the weights the catalog holds (the whole
 reference planner; for a VLM, the trajectory decoder trained on its frozen features) and, for a VLM, the local
 folder its frozen weights are read from. The backbone hash covers every weight, so a prompt file trained against
-one row is only ever applied to those weights (clap.planner.factory checks it on every load).
+one row is only ever applied to those weights (clap.planner.loading checks it on every load).
 """
 
 from __future__ import annotations

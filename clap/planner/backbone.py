@@ -65,7 +65,7 @@ class AttentionUpdate(Protocol):
 
 
 class Backbone(Protocol):
-    kind: str  # the registered kind that rebuilds it (clap.planner.factory)
+    kind: str  # the registered kind that rebuilds it (clap.planner.loading)
     d_model: int
     n_layers: int
     capabilities: frozenset[Capability]

@@ -1,7 +1,7 @@
 """The frozen planner over the catalog: predict every sample of a split, and diagnose it as a target for CLAP.
 
 Each function takes references (catalog, planner ref, settings) and writes one catalog commit, so the Prefect tasks
-around them stay thin. Both read any backbone through ``clap.planner.factory``.
+around them stay thin. Both read any backbone through ``clap.planner.loading``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from clap.metrics import ade, constant_velocity, fde
 from clap.navsim.ingest import nested_list_array
 from clap.planner.artifacts import PlannerRef
 from clap.planner.data import PlannerData, load_split, scene_words
-from clap.planner.factory import load_backbone
+from clap.planner.loading import load_backbone
 from clap.planner.predict import predict
 from clap.planner.pretrain import PlannerSettings, lineage_of
 from clap.planner.probe import fit_probe, probe_predict

@@ -4,7 +4,7 @@ its frozen features (or one a user provides), stored as a ``planners`` row that 
 The VLM never trains: ``train_decoder`` reads every ``pretrain`` frame once through the frozen model (its own image
 processor and tokenizer, clap.planner.qwen_inputs) and fits only the decoder on the query rows' final hidden
 states. The row records the folder, the template, the prompt-slot and query token ids and the decoder's config;
-``load_qwen_planner`` rebuilds the same backbone, and clap.planner.factory checks its weights hash.
+``load_qwen_planner`` rebuilds the same backbone, and clap.planner.loading checks its weights hash.
 """
 
 from __future__ import annotations

@@ -217,7 +217,7 @@ class QwenVLBackbone(nn.Module):
     def _encoder(self):
         if self.encoder is None:
             raise ClapError("this QwenVLBackbone has no frame encoder, so it cannot read the world's cameras; load "
-                            "it with clap.planner.factory.load_backbone (or pass encoder=)")
+                            "it with clap.planner.loading.load_backbone (or pass encoder=)")
         return self.encoder
 
     def weights_hash(self) -> str:

@@ -11,7 +11,7 @@ from clap.evaluate.frame_safety import FrameSafety, SafetyInputs
 from clap.evaluate.predict import predict_frames
 from clap.partition.frames import EvalProtocol, load_frames
 from clap.planner.artifacts import PlannerRef
-from clap.planner.factory import load_backbone
+from clap.planner.loading import load_backbone
 from clap.promote.registry import Pair
 from clap.promote.rule import Scores
 from clap.prompting.prompt_set import load_prompts

@@ -1,5 +1,5 @@
 """A roadblock's trained prompts as one record, and as a catalog artefact: safetensors bytes at a content address
-(their ``prompts`` table rows are written by the run's commit, clap.jobs.commit).
+(their ``prompts`` table rows are written by the run's commit, clap.jobs.commit_runs).
 
 The file holds what a vehicle needs to apply them: the prompts in splice order, d*, the gate and the mixture when
 the method has them, and stage 1's own P_A when stage 2 trained it on; for the low-rank adapter method, the adapter

@@ -15,11 +15,11 @@ from typing import Any, Literal
 
 import yaml
 
-from clap.augment.factory import EditorSpec
+from clap.augment.editors import EditorSpec
 from clap.augment.settings import AugmentSettings
 from clap.conditions import CONDITIONS
 from clap.errors import ClapError
-from clap.labeling.factory import LabelerSpec
+from clap.labeling.labelers import LabelerSpec
 from clap.labeling.settings import LabelSettings
 from clap.methods.registry import DEMO_METHODS, PRODUCT_METHOD
 from clap.methods.settings import ClapSettings
@@ -291,7 +291,7 @@ def check(config: RefreshConfig) -> RefreshConfig:
         if "planner" in stages and "pretrain" not in config.sources.splits:
             raise ConfigError("sources.splits: the reference planner pretrains on the pretrain split; add it")
     else:
-        from clap.planner.factory import VLM_KINDS
+        from clap.planner.loading import VLM_KINDS
 
         if config.planner.backbone not in VLM_KINDS:
             raise ConfigError(f"planner.backbone: expected reference or one of {', '.join(VLM_KINDS)}, got "

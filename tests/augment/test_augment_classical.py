@@ -11,7 +11,7 @@ import pytest
 
 from clap.augment.classical import ALGORITHM_VERSION, ClassicalEditor, ClassicalSettings
 from clap.augment.editor import ImageEditor
-from clap.augment.gate import GateSettings, check_geometry
+from clap.augment.geometry_gate import GeometryGateSettings, check_geometry
 from clap.augment.presets import draw_preset
 from clap.errors import ClapError
 from clap.sim.presets import preset
@@ -46,7 +46,7 @@ def _edit(editor, images, condition, token, seed_offset=0):
 def test_the_editor_is_an_image_editor_and_names_its_algorithm():
     editor = ClassicalEditor()
     assert isinstance(editor, ImageEditor)
-    assert (editor.name, editor.model, editor.uses_prompts) == ("classical", f"opencv-{ALGORITHM_VERSION}", False)
+    assert (editor.name, editor.model, editor.reads_instructions) == ("classical", f"opencv-{ALGORITHM_VERSION}", False)
     assert editor.fingerprint() == ClassicalEditor(ClassicalSettings()).fingerprint()
     assert editor.fingerprint() != ClassicalEditor(ClassicalSettings(horizon_frac=0.45)).fingerprint()
 
@@ -128,7 +128,7 @@ def test_the_horizon_row_follows_the_setting(full):
 def test_the_gate_keeps_honest_rain_and_dusk_edits(size, request):
     """Ten presets per condition on the four cameras of a world frame: every edit passes the geometry gate."""
     images = request.getfixturevalue(size)
-    editor, settings = ClassicalEditor(), GateSettings()
+    editor, settings = ClassicalEditor(), GeometryGateSettings()
     failures, worst_recall, worst_shift = [], 1.0, 0.0
     for condition in ("rain", "dusk"):
         for token in TOKENS:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from clap.augment.classical import ClassicalEditor
-from clap.augment.gate import GateScores, GateSettings, check_against, check_geometry, reference, source_tile_edges
+from clap.augment.geometry_gate import GateScores, GeometryGateSettings, check_against, check_geometry, reference, source_tile_edges
 from clap.augment.presets import draw_preset
 from clap.errors import ClapError
 from clap.sim.presets import preset
@@ -115,7 +115,7 @@ def test_the_identity_and_a_brightness_change_pass(images):
             assert scores.passed, scores.reason
             assert scores.reason == ""
             assert scores.min_tile_edge_recall > 0.9
-            assert scores.n_inliers >= GateSettings().min_matches
+            assert scores.n_inliers >= GeometryGateSettings().min_matches
 
 
 @pytest.mark.parametrize("name, edit", [
@@ -156,7 +156,7 @@ def test_motion_is_reported_in_source_pixels(images):
 def test_erased_or_invented_content_fails_on_edge_recall(name, edit, images):
     for scores in _scores(images, edit):
         assert not scores.passed, name
-        assert scores.min_tile_edge_recall < GateSettings().min_tile_edge_recall
+        assert scores.min_tile_edge_recall < GeometryGateSettings().min_tile_edge_recall
         assert "tile kept" in scores.reason
 
 
@@ -225,12 +225,12 @@ def test_bad_input_and_bad_settings_are_refused(images):
     with pytest.raises(ValueError, match="BGR uint8"):
         check_geometry(images[0].astype(np.float32), images[0].astype(np.float32))
     with pytest.raises(ClapError, match="min_tile_edge_recall"):
-        GateSettings(min_tile_edge_recall=1.5)
+        GeometryGateSettings(min_tile_edge_recall=1.5)
     with pytest.raises(ClapError, match="tiles"):
-        GateSettings(tiles=(0, 4))
+        GeometryGateSettings(tiles=(0, 4))
 
 
 def test_the_corner_limit_is_the_smaller_of_pixels_and_a_share_of_the_diagonal():
-    settings = GateSettings()
+    settings = GeometryGateSettings()
     assert settings.corner_limit(1920, 1080) == settings.max_corner_shift_px
     assert settings.corner_limit(128, 72) == pytest.approx(settings.max_corner_shift_frac * np.hypot(128, 72))

@@ -75,7 +75,7 @@ def second_camera_alone(pipeline, cameras):
 def test_the_editor_implements_the_protocol(pipeline):
     editor, _ = editor_over(pipeline)
     assert isinstance(editor, ImageEditor)
-    assert (editor.name, editor.model, editor.uses_prompts) == ("qwen", "tiny-random", True)
+    assert (editor.name, editor.model, editor.reads_instructions) == ("qwen", "tiny-random", True)
 
 
 def test_the_four_cameras_go_through_one_batched_call(rain_edits, cameras):
@@ -183,8 +183,8 @@ def test_the_fingerprint_sees_model_settings_lora_and_instruction_text(pipeline,
               fingerprint(settings=QwenEditSettings(true_cfg_scale=1.0)), fingerprint(lora="lora-digest"),
               fingerprint(instructions=load_instructions(changed))]
     assert len({base, *others}) == 6
-    # the digest recorded beside every edit (augmented_frames.prompt_hash) is the instruction file's
-    assert QwenImageEditor(pipeline, model="m", instructions=load_instructions(changed)).prompt_digest == \
+    # the digest recorded beside every edit (augmented_frames.instructions_hash) is the instruction file's
+    assert QwenImageEditor(pipeline, model="m", instructions=load_instructions(changed)).instructions_digest == \
         load_instructions(changed).digest != load_instructions().digest
 
 

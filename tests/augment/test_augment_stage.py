@@ -138,20 +138,20 @@ def test_a_rerun_edits_nothing_and_commits_nothing(world_catalog, roadblock, tmp
 def test_a_changed_prompt_file_re_edits_only_the_editor_that_reads_it(world_catalog, roadblock, tmp_path):
     cat = _fresh(world_catalog, tmp_path)
     _run(cat, ClassicalEditor(), AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
-    _run(cat, FakeEditor(prompt_digest="prompt-v1"), AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
+    _run(cat, FakeEditor(instructions_digest="prompt-v1"), AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
     before = current_rows(cat)
     classical = ClassicalEditor()  # it never reads prompts/augment.yaml: a new digest changes nothing of it
-    assert not classical.uses_prompts
+    assert not classical.reads_instructions
     _, counts, _, _ = _run(cat, classical, AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
     assert counts.edited == 0
-    reader = FakeEditor(prompt_digest="prompt-v2")
+    reader = FakeEditor(instructions_digest="prompt-v2")
     _, counts, _, _ = _run(cat, reader, AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
     assert reader.calls == counts.edited == len(_sources(cat, "trainval", [roadblock]))
     after = current_rows(cat)
     keys = lambda df, e: set(df[df.editor == e].edit_key)  # noqa: E731
     assert keys(after, "classical") == keys(before, "classical")  # untouched
     assert keys(after, "fake").isdisjoint(keys(before, "fake"))
-    assert set(after[after.editor == "fake"].prompt_hash) == {"prompt-v2"}
+    assert set(after[after.editor == "fake"].instructions_hash) == {"prompt-v2"}
     # the old edits keep their files: the table's earlier version still points at real pixels
     old_root, new_root = set(before[before.editor == "fake"].edit_root), set(after[after.editor == "fake"].edit_root)
     assert old_root != new_root
@@ -240,7 +240,7 @@ def test_export_is_a_navsim_folder_that_ingests_back_to_the_same_samples(world_c
 
     shutil.copytree(tiny_world_128 / "maps", tmp_path / "export" / "maps")
     back = Catalog(tmp_path / "back")
-    from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+    from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
     from clap.navsim.discover import discover_logs
     from clap.navsim.roadblocks import make_strategy
     from clap.navsim.settings import IngestSettings

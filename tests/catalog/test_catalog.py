@@ -86,10 +86,10 @@ def test_reads_return_the_declared_schema(cat):
 
 
 def test_lineage_is_recorded_per_version_and_shown_in_history(cat):
-    cat.write_table("events", rows("a", range(3)), lineage(config_hash="first", prompt_hashes={"labeling": "p1"}))
+    cat.write_table("events", rows("a", range(3)), lineage(config_hash="first", instruction_hashes={"labeling": "p1"}))
     cat.write_table("events", rows("a", range(3)), lineage(config_hash="second", inputs={"frames": 4}))
     assert cat.lineage("events", 0).config_hash == "first"
-    assert cat.lineage("events", 0).prompt_hashes == {"labeling": "p1"}
+    assert cat.lineage("events", 0).instruction_hashes == {"labeling": "p1"}
     assert cat.lineage("events").inputs == {"frames": 4}
     history = cat.history("events")
     assert [h.version for h in history] == [1, 0]

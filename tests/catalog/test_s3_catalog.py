@@ -88,7 +88,7 @@ def test_a_refresh_writes_its_catalog_to_s3_and_reads_it_back(s3, tiny_world, tm
 
 def test_augmentation_is_refused_on_an_object_store_catalog(tiny_world, tmp_path):
     config = write_config(tmp_path, tiny_world, {"catalog": "s3://clap/x", "report": "report"})
-    with pytest.raises(ClapError, match="augment.editor: edited images are written under <catalog>/augmented/"):
+    with pytest.raises(ClapError, match="augment: edited images are written under <catalog>/augmented/"):
         load(config)
     from clap.augment.stage import local_edit_base
 

@@ -24,7 +24,7 @@ class FakeEditor:
     fingerprint, as the Qwen editor's does.
     """
 
-    prompt_digest: str | None = None
+    instructions_digest: str | None = None
     calls: int = 0
     images: int = 0
     name: str = "fake"
@@ -32,11 +32,11 @@ class FakeEditor:
     log: list = field(default_factory=list)
 
     @property
-    def uses_prompts(self) -> bool:
-        return self.prompt_digest is not None
+    def reads_instructions(self) -> bool:
+        return self.instructions_digest is not None
 
     def fingerprint(self) -> str:
-        return stable_hash(self.name, self.model, self.prompt_digest, length=16)
+        return stable_hash(self.name, self.model, self.instructions_digest, length=16)
 
     def edit(self, images: Sequence[np.ndarray], preset: Preset, seeds: Sequence[int]) -> list[np.ndarray]:
         if len(images) != len(seeds):

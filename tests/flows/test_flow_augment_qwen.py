@@ -23,8 +23,8 @@ import torch
 from shapely.geometry import MultiPoint, mapping, shape
 from typer.testing import CliRunner
 
-from clap.augment.factory import EditorSpec
-from clap.augment.gate import GateSettings, check_against, reference
+from clap.augment.editors import EditorSpec
+from clap.augment.geometry_gate import GeometryGateSettings, check_against, reference
 from clap.augment.instructions import AUGMENT_FILE
 from clap.augment.presets import draw_preset
 from clap.augment.qwen import QwenEditSettings, QwenImageEditor, model_digest
@@ -32,7 +32,7 @@ from clap.augment.settings import EDITED_CAMERAS, AugmentSettings
 from clap.augment.store import current_rows
 from clap.catalog import Catalog
 from clap.hashing import file_digest
-from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings
@@ -132,7 +132,7 @@ def _check_rows(catalog: Catalog, rows, model: Path, instructions: Path = AUGMEN
     assert len(rows) == FRAMES and set(rows.token) <= set(frames.index)
     assert set(rows.editor) == {"qwen"} and set(rows.condition) == {"rain"} and set(rows.split) == {SPLIT}
     assert set(rows.model) == {model_digest(model)}  # the weights' digest, not a name
-    assert set(rows.prompt_hash) == {file_digest(instructions)}
+    assert set(rows.instructions_hash) == {file_digest(instructions)}
     assert rows.edit_key.is_unique and rows.editor_fingerprint.nunique() == 1
     (root,) = set(rows.edit_root)
     assert root.startswith("qwen-")
@@ -161,7 +161,7 @@ def _check_rows(catalog: Catalog, rows, model: Path, instructions: Path = AUGMEN
 
 def _gate_agrees(catalog: Catalog, row) -> None:
     """The recorded status is the gate's verdict on the stored pixels (far from its thresholds, JPEG aside)."""
-    gate = GateSettings()
+    gate = GeometryGateSettings()
     frames = catalog.read_table("frames").to_pandas().set_index("token")
     frame = frames.loc[row.token]
     verdicts = [check_against(reference(_read(Path(frame.sensor_root) / getattr(frame, c)), gate),

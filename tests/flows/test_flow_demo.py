@@ -207,7 +207,7 @@ def test_evaluate_json_prints_the_mean_over_seeds_per_method(demo_dir):
 
 def test_prompt_jobs_train_on_trainval_and_never_see_test_frames(demo_dir):
     from clap.partition.frames import load_frames
-    from clap.planner.factory import reference_config
+    from clap.planner.loading import reference_config
 
     workdir, run = demo_dir
     cat = Catalog(workdir / "catalog")
@@ -254,6 +254,9 @@ def test_promotion_scores_pairs_as_the_evaluation_did_and_rollback_restores_the_
     workdir, _ = demo_dir
     catalog = tmp_path / "catalog"
     shutil.copytree(workdir / "catalog", catalog)  # the module's catalog stays as the other tests expect it
+    # the demo's refresh promoted its product method's pairs; this test starts from a registry that names none
+    assert Catalog(catalog).version("prompt_registry") is not None
+    shutil.rmtree(catalog / "tables" / "prompt_registry")
     invoke = lambda *a: CliRunner().invoke(app, [str(x) for x in a])  # noqa: E731
     dry = invoke("prompts", "promote", "--catalog", catalog, "--method", "clap", "--dry-run")
     assert dry.exit_code == 0, dry.output

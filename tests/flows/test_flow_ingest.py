@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-import clap.navsim.commit as commit_module
+import clap.navsim.staging as commit_module
 from clap.catalog import Catalog
 from clap.navsim.settings import IngestSettings
 

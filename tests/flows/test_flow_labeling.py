@@ -23,7 +23,7 @@ import yaml
 from typer.testing import CliRunner
 
 from clap.catalog import Catalog
-from clap.labeling.factory import LabelerSpec
+from clap.labeling.labelers import LabelerSpec
 from tests.fakes.messages_api import FakeMessagesAPI, OracleAnswerer
 from tests.fakes.messages_server import serve
 from clap.labeling.routes import read_route_inputs
@@ -296,13 +296,13 @@ def test_the_dry_run_prints_dollars_and_sends_nothing(world, claude_env):
 def _usage_as_estimated(world, spec, output_tokens: int):
     """An answer_fn answering no segment, whose usage is the dry run's estimate of the route's input (the prefix
     written once, then read) with ``output_tokens``."""
-    from clap.labeling.factory import load_prompt
+    from clap.labeling.labelers import load_instructions
     from tests.fakes.messages_api import answer, route_id_of
     from clap.labeling.plan import estimate_request
 
     routes = {r.route_id: r for r in read_route_inputs(Catalog(world["catalog"]), SPLITS,
                                                       read_map_context(world["geofence"]))}
-    prompt, written = load_prompt(spec), []
+    prompt, written = load_instructions(spec), []
 
     def answer_fn(body):
         e = estimate_request(routes[route_id_of(body)[0]], prompt, spec.settings)

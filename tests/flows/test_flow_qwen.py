@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from clap.catalog import Catalog
 from clap.planner.artifacts import latest_planner
-from clap.planner.factory import load_backbone
+from clap.planner.loading import load_backbone
 from clap_cli.main import app
 from tests.fakes.planners import ingested_world, write_tiny_vlm
 

@@ -42,10 +42,10 @@ from clap.labeling.cost import Usage  # noqa: E402
 from tests.fakes.messages_api import (FAKE_BASE_URL, FakeMessagesAPI, OracleAnswerer, answer, disconnect,  # noqa: E402
                                     make_client, refusal, route_id_of, segment, status, text_reply, truncated)
 from clap.labeling.ratelimit import RateLimiter  # noqa: E402
-from clap.labeling.request import Prompt, request_key, request_params  # noqa: E402
+from clap.labeling.request import LabelingInstructions, request_key, request_params  # noqa: E402
 from clap.labeling.routes import RouteFrame, RouteInput  # noqa: E402
 from clap.labeling.settings import LabelSettings  # noqa: E402
-from clap.labeling.taxonomy import load_taxonomy, prompt_hash, system_text  # noqa: E402
+from clap.labeling.taxonomy import load_taxonomy, instructions_hash, system_text  # noqa: E402
 
 N_FRAMES = 6
 CONES = "speed_adapt__nudge_out__odd_construction__low"
@@ -70,9 +70,9 @@ def api():
 
 
 @pytest.fixture(scope="module")
-def prompt() -> Prompt:
+def instructions() -> LabelingInstructions:
     taxonomy = load_taxonomy()
-    return Prompt(system_text(), taxonomy, prompt_hash(taxonomy))
+    return LabelingInstructions(system_text(), taxonomy, instructions_hash(taxonomy))
 
 
 @pytest.fixture(scope="module")
@@ -119,47 +119,47 @@ def want(route_id: str) -> list[tuple[int, int, str]]:
                                                                         "uncertainty"))) for s in expected(route_id)]
 
 
-def sync_labeler(api, prompt, max_retries=2, **kw) -> ClaudeLabeler:
+def sync_labeler(api, instructions, max_retries=2, **kw) -> ClaudeLabeler:
     client = make_client(api, max_retries=max_retries)
     assert str(client.base_url).startswith(FAKE_BASE_URL)
-    return ClaudeLabeler(settings(**kw), prompt, client=client)
+    return ClaudeLabeler(settings(**kw), instructions, client=client)
 
 
 # -- sync: retries and errors ----------------------------------------------------------------------------------------
 
-def test_overloaded_then_rate_limited_is_retried_by_the_sdk(api, prompt, routes):
+def test_overloaded_then_rate_limited_is_retried_by_the_sdk(api, instructions, routes):
     api.script([status(529), status(429), answer(expected(routes[0].route_id))])
     seen = []
-    [outcome] = sync_labeler(api, prompt).label(routes[:1], Budget(None), on_outcome=seen.append)
+    [outcome] = sync_labeler(api, instructions).label(routes[:1], Budget(None), on_outcome=seen.append)
     assert outcome.labelled and spans(outcome) == want(routes[0].route_id)
     assert seen == [outcome]
     assert len(api.message_requests) == 3
     assert [r.headers["x-stainless-retry-count"] for r in api.requests] == ["0", "1", "2"]
     # one response, one usage, with the prompt cache's counts
     assert outcome.usage == (Usage(6200, 320, cache_creation_input_tokens=2100, cache_read_input_tokens=0),)
-    assert outcome.request_key == request_key(routes[0], settings(), prompt)
+    assert outcome.request_key == request_key(routes[0], settings(), instructions)
     body = api.message_requests[0]
     assert body["temperature"] == 0.0 and body["tool_choice"] == {"type": "tool", "name": "report_segments"}
     assert body["system"][0]["cache_control"] == {"type": "ephemeral"}
     assert body["messages"][0]["content"][2]["type"] == "image"
 
 
-def test_retries_exhausted_is_a_transient_api_error(api, prompt, routes):
+def test_retries_exhausted_is_a_transient_api_error(api, instructions, routes):
     api.script([status(529)] * 3)
-    [outcome] = sync_labeler(api, prompt).label(routes[:1], Budget(None))
+    [outcome] = sync_labeler(api, instructions).label(routes[:1], Budget(None))
     assert outcome.issue_kind == "api_error" and outcome.transient and outcome.segments == ()
     assert "529" in outcome.issue and "overloaded_error" in outcome.issue and "2 retries" in outcome.issue
     assert len(api.message_requests) == 3
 
 
-def test_connection_failure_is_transient(api, prompt, routes):
+def test_connection_failure_is_transient(api, instructions, routes):
     api.script([disconnect()])
-    [outcome] = sync_labeler(api, prompt, max_retries=0).label(routes[:1], Budget(None))
+    [outcome] = sync_labeler(api, instructions, max_retries=0).label(routes[:1], Budget(None))
     assert outcome.issue_kind == "api_error" and outcome.transient and "APIConnectionError" in outcome.issue
 
 
 @pytest.mark.parametrize("code", [400, 403, 404, 413])
-def test_client_errors_are_not_retried_and_stop_only_their_route(api, prompt, routes, code):
+def test_client_errors_are_not_retried_and_stop_only_their_route(api, instructions, routes, code):
     bad = routes[1].route_id
 
     def answer_fn(body):
@@ -168,7 +168,7 @@ def test_client_errors_are_not_retried_and_stop_only_their_route(api, prompt, ro
         return by_route(body)
 
     api.answer_fn = answer_fn
-    outcomes = {o.route_id: o for o in sync_labeler(api, prompt, max_concurrency=3).label(routes, Budget(None))}
+    outcomes = {o.route_id: o for o in sync_labeler(api, instructions, max_concurrency=3).label(routes, Budget(None))}
     assert len(api.message_requests) == 3  # the failing route was sent once
     issue = outcomes[bad]
     assert issue.issue_kind == "api_error" and not issue.transient and issue.segments == ()
@@ -177,20 +177,20 @@ def test_client_errors_are_not_retried_and_stop_only_their_route(api, prompt, ro
         assert outcomes[route.route_id].labelled and spans(outcomes[route.route_id]) == want(route.route_id)
 
 
-def test_authentication_error_stops_the_run(api, prompt, routes):
+def test_authentication_error_stops_the_run(api, instructions, routes):
     api.script([status(401, message="invalid x-api-key")])
     with pytest.raises(CredentialsRejected, match="401 authentication_error: invalid x-api-key"):
-        sync_labeler(api, prompt).label(routes, Budget(None))
+        sync_labeler(api, instructions).label(routes, Budget(None))
     assert len(api.message_requests) == 1  # not retried, and no other route sent after it
 
 
 # -- sync: validation and re-asks ------------------------------------------------------------------------------------
 
-def test_unknown_label_is_reasked_with_the_error_and_fixed(api, prompt, routes):
+def test_unknown_label_is_reasked_with_the_error_and_fixed(api, instructions, routes):
     wrong = segment(1, 2, CONES)
     wrong["component"] = "traffic_cone"
     api.script([answer([wrong]), answer(expected(routes[0].route_id))])
-    [outcome] = sync_labeler(api, prompt).label(routes[:1], Budget(None))
+    [outcome] = sync_labeler(api, instructions).label(routes[:1], Budget(None))
     assert outcome.labelled and spans(outcome) == want(routes[0].route_id)
     assert len(api.message_requests) == 2 and len(outcome.usage) == 2
     first, second = api.message_requests
@@ -205,9 +205,9 @@ def test_unknown_label_is_reasked_with_the_error_and_fixed(api, prompt, routes):
     assert "segments.0.component" in result["content"] and "traffic_cone" in result["content"]
 
 
-def test_out_of_range_twice_is_invalid_output(api, prompt, routes):
+def test_out_of_range_twice_is_invalid_output(api, instructions, routes):
     api.script([answer([segment(2, 99)]), answer([segment(3, 42)])])
-    [outcome] = sync_labeler(api, prompt).label(routes[:1], Budget(None))
+    [outcome] = sync_labeler(api, instructions).label(routes[:1], Budget(None))
     assert outcome.issue_kind == "invalid_output" and not outcome.transient and outcome.segments == ()
     assert "2..99" in outcome.issue and "3..42" in outcome.issue and "0..5" in outcome.issue
     assert len(api.message_requests) == 2 and len(outcome.usage) == 2
@@ -219,9 +219,9 @@ def test_out_of_range_twice_is_invalid_output(api, prompt, routes):
     (refusal(), "refusal", "text"),
     (text_reply("The route has a work zone."), "no report_segments tool call", "text"),
 ])
-def test_incomplete_answers_are_reasked(api, prompt, routes, first, said, turn):
+def test_incomplete_answers_are_reasked(api, instructions, routes, first, said, turn):
     api.script([first, answer(expected(routes[0].route_id))])
-    [outcome] = sync_labeler(api, prompt).label(routes[:1], Budget(None))
+    [outcome] = sync_labeler(api, instructions).label(routes[:1], Budget(None))
     assert outcome.labelled and spans(outcome) == want(routes[0].route_id)
     assert len(api.message_requests) == 2
     user = api.message_requests[1]["messages"][-1]
@@ -232,10 +232,10 @@ def test_incomplete_answers_are_reasked(api, prompt, routes, first, said, turn):
 
 # -- sync: budget and rate limit -------------------------------------------------------------------------------------
 
-def test_budget_stops_sending(api, prompt, routes):
+def test_budget_stops_sending(api, instructions, routes):
     one = Usage(6200, 320, cache_creation_input_tokens=2100).dollars("claude-sonnet-4-6", batch=False)
     budget = Budget(one * 0.9)  # the first answer spends it
-    outcomes = sync_labeler(api, prompt).label(routes, budget)
+    outcomes = sync_labeler(api, instructions).label(routes, budget)
     assert len(api.message_requests) == 1
     assert budget.spent == pytest.approx(one)
     assert sorted(o.issue_kind or "labelled" for o in outcomes) == ["budget", "budget", "labelled"]
@@ -244,9 +244,9 @@ def test_budget_stops_sending(api, prompt, routes):
             assert o.transient and o.segments == () and o.usage == () and "budget" in o.issue
 
 
-def test_budget_stops_a_reask(api, prompt, routes):
+def test_budget_stops_a_reask(api, instructions, routes):
     api.script([answer([segment(0, 99)])])
-    [outcome] = sync_labeler(api, prompt).label(routes[:1], Budget(0.001))
+    [outcome] = sync_labeler(api, instructions).label(routes[:1], Budget(0.001))
     assert outcome.issue_kind == "budget" and outcome.transient and len(outcome.usage) == 1
     assert "re-ask" in outcome.issue and len(api.message_requests) == 1
 
@@ -267,11 +267,11 @@ class FakeClock:
             self.t += seconds
 
 
-def test_rate_limiter_spaces_requests(prompt, routes):
+def test_rate_limiter_spaces_requests(instructions, routes):
     clock = FakeClock()
     api = FakeMessagesAPI(answer_fn=by_route, clock=clock.now)
     limiter = RateLimiter(30, clock=clock.now, sleep=clock.sleep)  # one request per 2 s
-    labeler = ClaudeLabeler(settings(), prompt, client=make_client(api), limiter=limiter)
+    labeler = ClaudeLabeler(settings(), instructions, client=make_client(api), limiter=limiter)
     assert all(o.labelled for o in labeler.label(routes, Budget(None)))
     assert [r.t for r in api.requests] == [0.0, 2.0, 4.0]
 
@@ -293,9 +293,9 @@ def test_rate_limiter_burst_and_threads():
         RateLimiter(0)
 
 
-def test_many_routes_concurrently(api, prompt, tmp_path):
+def test_many_routes_concurrently(api, instructions, tmp_path):
     many = [make_route(tmp_path, f"log1__rb__{k}", seed=k, n=12) for k in range(8)]
-    outcomes = sync_labeler(api, prompt, max_concurrency=4).label(many, Budget(None))
+    outcomes = sync_labeler(api, instructions, max_concurrency=4).label(many, Budget(None))
     assert sorted(o.route_id for o in outcomes) == sorted(r.route_id for r in many)
     assert all(spans(o) == want(o.route_id) for o in outcomes)
     assert len(api.message_requests) == 8
@@ -303,9 +303,9 @@ def test_many_routes_concurrently(api, prompt, tmp_path):
 
 # -- structured output through output_config -------------------------------------------------------------------------
 
-def test_output_config_parses_the_json_text(api, prompt, routes):
+def test_output_config_parses_the_json_text(api, instructions, routes):
     api.script([text_reply("Here it is: segments"), answer(expected(routes[0].route_id))])
-    [outcome] = sync_labeler(api, prompt, structured="output_config").label(routes[:1], Budget(None))
+    [outcome] = sync_labeler(api, instructions, structured="output_config").label(routes[:1], Budget(None))
     assert outcome.labelled and spans(outcome) == want(routes[0].route_id)
     first, second = api.message_requests
     assert "tools" not in first and first["output_config"]["format"]["type"] == "json_schema"
@@ -315,7 +315,7 @@ def test_output_config_parses_the_json_text(api, prompt, routes):
 
 # -- construction ----------------------------------------------------------------------------------------------------
 
-def test_client_from_the_environment(monkeypatch, tmp_path, prompt):
+def test_client_from_the_environment(monkeypatch, tmp_path, instructions):
     for name in ("ANTHROPIC_API_KEY", "ANTHROPIC_AUTH_TOKEN", "ANTHROPIC_PROFILE", "ANTHROPIC_IDENTITY_TOKEN",
                  "ANTHROPIC_IDENTITY_TOKEN_FILE", "ANTHROPIC_FEDERATION_RULE_ID", "ANTHROPIC_ORGANIZATION_ID",
                  "ANTHROPIC_BASE_URL"):
@@ -323,39 +323,39 @@ def test_client_from_the_environment(monkeypatch, tmp_path, prompt):
     monkeypatch.delenv("ANTHROPIC_CONFIG_DIR", raising=False)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no profile on disk either
     with pytest.raises(ClapError, match="ANTHROPIC_API_KEY"):
-        ClaudeLabeler(settings(), prompt)
+        ClaudeLabeler(settings(), instructions)
     monkeypatch.setenv("ANTHROPIC_CONFIG_DIR", str(tmp_path / "no-config"))  # a named config dir without a profile
     with pytest.raises(ClapError, match="Config file not found"):
-        BatchLabeler(settings(), prompt)
+        BatchLabeler(settings(), instructions)
     monkeypatch.delenv("ANTHROPIC_CONFIG_DIR")
     monkeypatch.setenv("ANTHROPIC_API_KEY", "sk-test")
     monkeypatch.setenv("ANTHROPIC_BASE_URL", "http://gateway.invalid")
-    labeler = ClaudeLabeler(settings(max_retries=5, timeout_s=33.0), prompt)
+    labeler = ClaudeLabeler(settings(max_retries=5, timeout_s=33.0), instructions)
     assert str(labeler.client.base_url).startswith("http://gateway.invalid")
     assert labeler.client.max_retries == 5 and labeler.client.timeout == 33.0
     assert labeler.name == "claude" and labeler.model == "claude-sonnet-4-6"
     labeler.client.close()
     with pytest.raises(ClapError, match="no price"):
-        ClaudeLabeler(settings(model="gpt-9"), prompt, client=make_client(FakeMessagesAPI()))
+        ClaudeLabeler(settings(model="gpt-9"), instructions, client=make_client(FakeMessagesAPI()))
 
 
 # -- batches ---------------------------------------------------------------------------------------------------------
 
-def batch_labeler(api, prompt, store=None, sleep=None, **kw) -> tuple[BatchLabeler, list[float]]:
+def batch_labeler(api, instructions, store=None, sleep=None, **kw) -> tuple[BatchLabeler, list[float]]:
     slept: list[float] = []
     max_resubmits = kw.pop("max_resubmits", 2)
-    labeler = BatchLabeler(settings(mode="batch", **kw), prompt, client=make_client(api),
+    labeler = BatchLabeler(settings(mode="batch", **kw), instructions, client=make_client(api),
                            store=store if store is not None else MemoryBatchStore(),
                            sleep=sleep or slept.append, max_resubmits=max_resubmits)
     return labeler, slept
 
 
-def test_batch_round_trip_with_an_overloaded_request_resubmitted(api, prompt, routes):
+def test_batch_round_trip_with_an_overloaded_request_resubmitted(api, instructions, routes):
     s = settings(mode="batch")
-    cids = [custom_id_for(request_key(r, s, prompt)) for r in routes]
+    cids = [custom_id_for(request_key(r, s, instructions)) for r in routes]
     api.error_in_batch_once([cids[1]], "overloaded_error")
     store = MemoryBatchStore()
-    labeler, slept = batch_labeler(api, prompt, store)
+    labeler, slept = batch_labeler(api, instructions, store)
     budget = Budget(None)
     seen = []
     outcomes = labeler.label(routes, budget, on_outcome=seen.append)
@@ -380,7 +380,7 @@ def test_batch_round_trip_with_an_overloaded_request_resubmitted(api, prompt, ro
     assert api.message_requests == []
 
 
-def test_batch_reasks_an_invalid_answer_with_its_conversation(api, prompt, routes):
+def test_batch_reasks_an_invalid_answer_with_its_conversation(api, instructions, routes):
     def answer_fn(body):
         if len(body["messages"]) == 1 and route_id_of(body)[0] == routes[0].route_id:
             return {"segments": [segment(0, 50)]}
@@ -388,13 +388,13 @@ def test_batch_reasks_an_invalid_answer_with_its_conversation(api, prompt, route
 
     api.answer_fn = answer_fn
     s = settings(mode="batch")
-    bad_cid = custom_id_for(request_key(routes[2], s, prompt))
+    bad_cid = custom_id_for(request_key(routes[2], s, instructions))
     api.error_in_batch_once([bad_cid], "invalid_request_error")
-    labeler, _ = batch_labeler(api, prompt)
+    labeler, _ = batch_labeler(api, instructions)
     outcomes = {o.route_id: o for o in labeler.label(routes, Budget(None))}
     assert [len(b["requests"]) for b in api.batch_creates] == [3, 1]
     [reask] = api.batch_creates[1]["requests"]
-    assert parse_custom_id(reask["custom_id"]) == (request_key(routes[0], s, prompt), True)
+    assert parse_custom_id(reask["custom_id"]) == (request_key(routes[0], s, instructions), True)
     messages = reask["params"]["messages"]
     assert len(messages) == 3 and messages[2]["content"][0]["is_error"] is True
     assert "0..50" in messages[2]["content"][0]["content"]
@@ -404,12 +404,12 @@ def test_batch_reasks_an_invalid_answer_with_its_conversation(api, prompt, route
     assert outcomes[routes[1].route_id].labelled
 
 
-def test_batch_expired_requests_are_resubmitted_a_bounded_number_of_times(api, prompt, routes):
+def test_batch_expired_requests_are_resubmitted_a_bounded_number_of_times(api, instructions, routes):
     s = settings(mode="batch")
-    cid = custom_id_for(request_key(routes[0], s, prompt))
+    cid = custom_id_for(request_key(routes[0], s, instructions))
     api.error_in_batch_once([cid], "expired")
     api.error_in_batch_once([cid], "canceled")  # in the second batch too: no third round
-    labeler, _ = batch_labeler(api, prompt, max_resubmits=1)
+    labeler, _ = batch_labeler(api, instructions, max_resubmits=1)
     outcomes = {o.route_id: o for o in labeler.label(routes, Budget(None))}
     assert [len(b["requests"]) for b in api.batch_creates] == [3, 1]
     failed = outcomes[routes[0].route_id]
@@ -421,20 +421,20 @@ class Crash(Exception):
     pass
 
 
-def test_batch_resumes_after_a_crash_between_create_and_poll(api, prompt, routes):
+def test_batch_resumes_after_a_crash_between_create_and_poll(api, instructions, routes):
     store = MemoryBatchStore()
 
     def crash(seconds):
         raise Crash
 
-    first, _ = batch_labeler(api, prompt, store, sleep=crash)
+    first, _ = batch_labeler(api, instructions, store, sleep=crash)
     with pytest.raises(Crash):
         first.label(routes, Budget(None))
     run_key = first.run_key(routes)
-    assert run_key == run_key_for(reversed([request_key(r, first.settings, prompt) for r in routes]))
+    assert run_key == run_key_for(reversed([request_key(r, first.settings, instructions) for r in routes]))
     assert store.pending(run_key) == list(api.batches) and len(api.batch_creates) == 1
 
-    second, slept = batch_labeler(api, prompt, store)
+    second, slept = batch_labeler(api, instructions, store)
     outcomes = second.label(list(reversed(routes)), Budget(None))
     assert len(api.batch_creates) == 1  # collected, not created again
     assert sorted(o.route_id for o in outcomes) == sorted(r.route_id for r in routes)
@@ -442,11 +442,11 @@ def test_batch_resumes_after_a_crash_between_create_and_poll(api, prompt, routes
     assert store.pending(run_key) == [] and slept == []  # the batch had ended meanwhile
 
 
-def test_batch_chunks_under_the_byte_and_request_limits(api, prompt, routes):
+def test_batch_chunks_under_the_byte_and_request_limits(api, instructions, routes):
     s = settings(mode="batch")
-    sizes = [request_bytes({"custom_id": custom_id_for(request_key(r, s, prompt)),
-                            "params": {**request_params(r, s, prompt), "temperature": 0.0}}) for r in routes]
-    labeler, _ = batch_labeler(api, prompt, batch_max_bytes=int(max(sizes) * 1.5) + 64)
+    sizes = [request_bytes({"custom_id": custom_id_for(request_key(r, s, instructions)),
+                            "params": {**request_params(r, s, instructions), "temperature": 0.0}}) for r in routes]
+    labeler, _ = batch_labeler(api, instructions, batch_max_bytes=int(max(sizes) * 1.5) + 64)
     assert all(o.labelled for o in labeler.label(routes, Budget(None)))
     assert [len(b["requests"]) for b in api.batch_creates] == [1, 1, 1]
     # the limit is on the body the SDK sends
@@ -454,19 +454,19 @@ def test_batch_chunks_under_the_byte_and_request_limits(api, prompt, routes):
     assert max(body_sizes) <= int(max(sizes) * 1.5) + 64
 
     api2 = FakeMessagesAPI(answer_fn=by_route)
-    labeler, _ = batch_labeler(api2, prompt, batch_max_requests=2)
+    labeler, _ = batch_labeler(api2, instructions, batch_max_requests=2)
     assert all(o.labelled for o in labeler.label(routes, Budget(None)))
     assert [len(b["requests"]) for b in api2.batch_creates] == [2, 1]
 
     api3 = FakeMessagesAPI(answer_fn=by_route)
-    labeler, _ = batch_labeler(api3, prompt, batch_max_bytes=100)
+    labeler, _ = batch_labeler(api3, instructions, batch_max_bytes=100)
     outcomes = labeler.label(routes, Budget(None))
     assert api3.batch_creates == [] and all(o.issue_kind == "api_error" and "batch_max_bytes" in o.issue
                                             for o in outcomes)
 
 
-def test_batch_output_config_and_budget(api, prompt, routes):
-    labeler, _ = batch_labeler(api, prompt, structured="output_config")
+def test_batch_output_config_and_budget(api, instructions, routes):
+    labeler, _ = batch_labeler(api, instructions, structured="output_config")
     [outcome] = labeler.label(routes[:1], Budget(None))
     assert outcome.labelled and spans(outcome) == want(routes[0].route_id)
     assert "output_config" in api.batch_creates[0]["requests"][0]["params"]
@@ -475,10 +475,10 @@ def test_batch_output_config_and_budget(api, prompt, routes):
     assert len(api.batch_creates) == 1 and all(o.issue_kind == "budget" and o.transient for o in outcomes)
 
 
-def test_batch_create_rejected(api, prompt, routes):
+def test_batch_create_rejected(api, instructions, routes):
     api.script_creates([status(401, message="invalid x-api-key"), status(413, message="Request exceeds the maximum "
                                                                          "size"), status(529), status(529)])
-    labeler, _ = batch_labeler(api, prompt)
+    labeler, _ = batch_labeler(api, instructions)
     with pytest.raises(CredentialsRejected, match="invalid x-api-key"):
         labeler.label(routes, Budget(None))
     outcomes = labeler.label(routes, Budget(None))
@@ -510,18 +510,18 @@ def test_custom_ids_follow_the_api_rule():
 
 # -- the oracle answerer ---------------------------------------------------------------------------------------------
 
-def test_oracle_answerer_noise_free_is_the_truth(api, prompt, tmp_path):
+def test_oracle_answerer_noise_free_is_the_truth(api, instructions, tmp_path):
     route = make_route(tmp_path, "log2__rb__0", seed=0, n=12)
     truth = [(False, None)] * 2 + [(True, CONES)] * 3 + [(True, STOP)] * 2 + [(False, None)] * 3 + \
         [(True, None)] * 2
     exact = OracleAnswerer({route.route_id: truth}, p_shift=0, p_drop=0, p_spurious=0)
     assert exact.truth(route.route_id) == [(2, 4, CONES), (5, 6, STOP), (10, 11, exact.default_label)]
     api.answer_fn = exact
-    [outcome] = sync_labeler(api, prompt).label([route], Budget(None))
+    [outcome] = sync_labeler(api, instructions).label([route], Budget(None))
     assert spans(outcome) == exact.truth(route.route_id)
 
 
-def test_oracle_answerer_noise_is_seeded_and_valid(prompt):
+def test_oracle_answerer_noise_is_seeded_and_valid(instructions):
     from clap.labeling.segments import parse_segments
 
     rng = np.random.default_rng(0)
@@ -536,7 +536,7 @@ def test_oracle_answerer_noise_is_seeded_and_valid(prompt):
     assert answers == {r: again.segments_for(r) for r in frames}
     assert answers != {r: other.segments_for(r) for r in frames}
     for r, segs in answers.items():
-        parse_segments({"segments": segs}, 14, prompt.taxonomy)  # never an invalid answer
+        parse_segments({"segments": segs}, 14, instructions.taxonomy)  # never an invalid answer
     exact = OracleAnswerer(frames, p_shift=0, p_drop=0, p_spurious=0)
     changed = sum(answers[r] != exact.segments_for(r) for r in frames)
     assert 0.2 * len(frames) < changed < 0.9 * len(frames)

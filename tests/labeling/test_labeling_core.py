@@ -11,7 +11,7 @@ import pytest
 
 from clap.errors import ClapError
 from clap.labeling.cost import Usage, image_tokens
-from clap.labeling.factory import LabelerSpec, load_prompt
+from clap.labeling.labelers import LabelerSpec, load_instructions
 from clap.labeling.kinematic import KinematicLabeler, KinematicSettings
 from clap.labeling.plan import estimate_cost
 from clap.labeling.request import request_key, request_params
@@ -23,7 +23,7 @@ from clap.labeling.triage import worth_sending
 from clap.navsim.map_context import MapContext
 from clap.partition.validation import LabeledSegment, validate_route
 
-PROMPT = load_prompt(LabelerSpec("claude"))
+PROMPT = load_instructions(LabelerSpec("claude"))
 TAXONOMY = PROMPT.taxonomy
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from clap.catalog import Catalog
-from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
 from clap.navsim.reader import read_log
 from clap.navsim.roadblocks import make_strategy

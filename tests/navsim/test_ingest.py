@@ -14,7 +14,7 @@ import pytest
 
 from clap.catalog import Catalog
 from clap.navsim import CAMERAS
-from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
 from clap.navsim.ingest import ingest_log
 from clap.navsim.roadblocks import make_strategy

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from clap.catalog import Catalog
 from clap.errors import ClapError, InputFormatError
-from clap.navsim.commit import commit_ingest, ingest_config_hash, stage_log
+from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
 from clap.navsim.discover import discover_logs
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings

@@ -9,9 +9,9 @@ from typing import Literal
 from clap.errors import ClapError
 from clap.labeling.base import SegmentLabeler
 from clap.labeling.kinematic import KinematicLabeler, KinematicSettings
-from clap.labeling.request import Prompt
+from clap.labeling.request import LabelingInstructions
 from clap.labeling.settings import LabelSettings
-from clap.labeling.taxonomy import SYSTEM_FILE, TAXONOMY_FILE, load_taxonomy, prompt_hash, system_text
+from clap.labeling.taxonomy import SYSTEM_FILE, TAXONOMY_FILE, load_taxonomy, instructions_hash, system_text
 
 LabelerKind = Literal["claude", "kinematic"]
 LABELERS: tuple[LabelerKind, ...] = ("claude", "kinematic")
@@ -35,19 +35,19 @@ def default_labeler() -> LabelerKind:
     return "claude" if os.environ.get("ANTHROPIC_API_KEY") else "kinematic"
 
 
-def load_prompt(spec: LabelerSpec) -> Prompt:
+def load_instructions(spec: LabelerSpec) -> LabelingInstructions:
     taxonomy = load_taxonomy(spec.taxonomy_file)
-    return Prompt(system_text(spec.system_file), taxonomy, prompt_hash(taxonomy, spec.system_file))
+    return LabelingInstructions(system_text(spec.system_file), taxonomy, instructions_hash(taxonomy, spec.system_file))
 
 
 def make_labeler(spec: LabelerSpec, client=None) -> SegmentLabeler:
     """``client``: an ``anthropic.Anthropic`` to use (default: one from ANTHROPIC_API_KEY / ANTHROPIC_BASE_URL)."""
     if spec.kind == "kinematic":
-        return KinematicLabeler(spec.kinematic, load_prompt(spec))
+        return KinematicLabeler(spec.kinematic, load_instructions(spec))
     if spec.settings.mode == "batch":
         from clap.labeling.batch import BatchLabeler
 
-        return BatchLabeler(spec.settings, load_prompt(spec), client=client)
+        return BatchLabeler(spec.settings, load_instructions(spec), client=client)
     from clap.labeling.claude import ClaudeLabeler
 
-    return ClaudeLabeler(spec.settings, load_prompt(spec), client=client)
+    return ClaudeLabeler(spec.settings, load_instructions(spec), client=client)

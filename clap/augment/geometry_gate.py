@@ -26,7 +26,7 @@ from clap.errors import ClapError
 
 
 @dataclass(frozen=True, slots=True)
-class GateSettings:
+class GeometryGateSettings:
     """The gate's thresholds and working sizes (they enter the cache key of every gated edit)."""
 
     max_corner_shift_px: float = 4.0  # source pixels a corner may move under the fitted similarity ...
@@ -101,7 +101,7 @@ class Prepared:
     scale: float  # working pixels per source pixel
 
 
-def prepare(bgr: np.ndarray, settings: GateSettings) -> Prepared:
+def prepare(bgr: np.ndarray, settings: GeometryGateSettings) -> Prepared:
     """The working and edge images of one BGR uint8 (H, W, 3) image.
 
     Working image: a render smaller than ``work_long_side`` is upscaled to it, so its corners get ORB's 31-pixel
@@ -140,7 +140,7 @@ def _disc(diameter: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
 
 
-def feature_image(work: np.ndarray, settings: GateSettings) -> np.ndarray:
+def feature_image(work: np.ndarray, settings: GeometryGateSettings) -> np.ndarray:
     """A working image (``Prepared.work``), stretched to full range, less its smooth shading: what ORB sees.
 
     ORB's binary tests compare pixel pairs across a 31-pixel patch; on the flat faces of a render most pairs differ by
@@ -164,7 +164,7 @@ class Features:
     diagonal: float  # of the feature image, working pixels
 
 
-def orb_features(image: np.ndarray, settings: GateSettings) -> Features:
+def orb_features(image: np.ndarray, settings: GeometryGateSettings) -> Features:
     """The ORB features of a feature image (``feature_image``)."""
     orb = cv2.ORB_create(nfeatures=settings.orb_features, fastThreshold=settings.orb_fast_threshold)
     keypoints, descriptors = orb.detectAndCompute(image, None)
@@ -172,7 +172,7 @@ def orb_features(image: np.ndarray, settings: GateSettings) -> Features:
     return Features(points, descriptors, float(np.hypot(*image.shape)))
 
 
-def fit_similarity(src: Features, dst: Features, scale: float, settings: GateSettings
+def fit_similarity(src: Features, dst: Features, scale: float, settings: GeometryGateSettings
                    ) -> tuple[np.ndarray | None, int, int]:
     """(2x3 similarity from working source to working edit pixels or None, matches, RANSAC inliers) of two images'
     features; ``scale`` is working pixels per source pixel (the RANSAC threshold is partly in source pixels)."""
@@ -214,7 +214,7 @@ def corner_shift(matrix: np.ndarray, width: int, height: int, scale: float) -> f
     return float(np.linalg.norm(moved - corners, axis=1).max() / scale)
 
 
-def edge_map(image: np.ndarray, settings: GateSettings, contrast: float = 1.0) -> np.ndarray:
+def edge_map(image: np.ndarray, settings: GeometryGateSettings, contrast: float = 1.0) -> np.ndarray:
     """(h, w) int8 Canny edges of a ``Prepared.edges`` image, lightly blurred: each edge pixel holds its gradient's
     orientation bin (0 .. ``orientation_bins`` - 1 over 180 degrees, from the strongest channel), others -1.
     ``contrast`` scales the thresholds."""
@@ -231,7 +231,7 @@ def edge_map(image: np.ndarray, settings: GateSettings, contrast: float = 1.0) -
     return out
 
 
-def _tiles(shape: tuple[int, int], settings: GateSettings) -> list[tuple[slice, slice]]:
+def _tiles(shape: tuple[int, int], settings: GeometryGateSettings) -> list[tuple[slice, slice]]:
     """(rows, columns) slices of the recall grid's tiles, row-major."""
     h, w = shape
     cols, rows = settings.tiles
@@ -240,15 +240,15 @@ def _tiles(shape: tuple[int, int], settings: GateSettings) -> list[tuple[slice, 
     return [(slice(y0, y1), slice(x0, x1)) for y0, y1 in zip(ys[:-1], ys[1:]) for x0, x1 in zip(xs[:-1], xs[1:])]
 
 
-def source_tile_edges(source_bgr: np.ndarray, settings: GateSettings | None = None) -> np.ndarray:
+def source_tile_edges(source_bgr: np.ndarray, settings: GeometryGateSettings | None = None) -> np.ndarray:
     """(rows, columns) int: the source edge pixels the recall check counts in each tile."""
-    settings = settings or GateSettings()
+    settings = settings or GeometryGateSettings()
     edges = edge_map(prepare(source_bgr, settings).edges, settings)
     counts = [int((edges[tile] >= 0).sum()) for tile in _tiles(edges.shape, settings)]
     return np.array(counts).reshape(settings.tiles[1], settings.tiles[0])
 
 
-def tile_recalls(source_edges: np.ndarray, edited_edges: np.ndarray, settings: GateSettings) -> list[float]:
+def tile_recalls(source_edges: np.ndarray, edited_edges: np.ndarray, settings: GeometryGateSettings) -> list[float]:
     """Recall of each tile that holds enough source edges, row-major (both maps from ``edge_map``).
 
     A source edge pixel is kept when the edit has an edge within ``edge_radius_px`` running the same way (its
@@ -281,17 +281,17 @@ class GateReference:
     edges: np.ndarray  # ``edge_map`` of the source's edge image
 
 
-def reference(source_bgr: np.ndarray, settings: GateSettings | None = None) -> GateReference:
+def reference(source_bgr: np.ndarray, settings: GeometryGateSettings | None = None) -> GateReference:
     """The gate's view of one source image (BGR uint8 (H, W, 3)), for ``check_against``."""
-    settings = settings or GateSettings()
+    settings = settings or GeometryGateSettings()
     src = prepare(source_bgr, settings)
     return GateReference(source_bgr.shape, src.scale, orb_features(feature_image(src.work, settings), settings),
                          edge_map(src.edges, settings))
 
 
-def check_against(ref: GateReference, edited_bgr: np.ndarray, settings: GateSettings | None = None) -> GateScores:
+def check_against(ref: GateReference, edited_bgr: np.ndarray, settings: GeometryGateSettings | None = None) -> GateScores:
     """Whether ``edited_bgr`` keeps the geometry of the source ``ref`` was made from (the same size)."""
-    settings = settings or GateSettings()
+    settings = settings or GeometryGateSettings()
     if ref.shape != edited_bgr.shape:
         raise ValueError(f"the edit is {edited_bgr.shape[1::-1]} but the source is {ref.shape[1::-1]}; an "
                          "editor must return images of the source's size")
@@ -316,6 +316,6 @@ def check_against(ref: GateReference, edited_bgr: np.ndarray, settings: GateSett
     return GateScores(shift, recall, n_matches, n_inliers, not reasons, "; ".join(reasons))
 
 
-def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: GateSettings | None = None) -> GateScores:
+def check_geometry(source_bgr: np.ndarray, edited_bgr: np.ndarray, settings: GeometryGateSettings | None = None) -> GateScores:
     """Whether ``edited_bgr`` keeps the geometry of ``source_bgr`` (both BGR uint8 (H, W, 3), the same size)."""
     return check_against(reference(source_bgr, settings), edited_bgr, settings)
