@@ -21,6 +21,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from clap.methods.settings import ClapSettings
 from clap.planner.backbone import Backbone, BackboneOutput, Capability, Embedded
 from clap.prompting.mixture import mixed_prompt
 from clap.train.batching import (Config, RoadblockInputs, adam, check_batchable, frozen_outputs, joint_batches, per_row,
@@ -43,6 +44,14 @@ class Stage2Config:
     h_ref: torch.Tensor | None = None
     mask: torch.Tensor | None = None  # (N,) the training frames the terms average over (None: all)
     mixture_features: torch.Tensor | None = None  # (N, d_f) what a frame-conditioned prompt reads (None: constant)
+
+    @property
+    def settings(self) -> ClapSettings:
+        return self.config.settings
+
+    @property
+    def generator(self) -> torch.Generator:
+        return self.config.generator
 
 
 @dataclass(frozen=True)
@@ -99,14 +108,14 @@ def term_frames(inputs: RoadblockInputs, idx: torch.Tensor, config: Stage2Config
     ch = inputs.challenging[idx]
     keep = torch.ones_like(ch) if config.mask is None else config.mask[idx]
     hard, normal = ch & keep, ~ch & keep
-    return (keep if config.config.settings.plan_frames == "all" else hard), hard, normal
+    return (keep if config.settings.plan_frames == "all" else hard), hard, normal
 
 
 def stage2_terms(trajectory: torch.Tensor, h: torch.Tensor, h_ref: torch.Tensor, idx: torch.Tensor,
                  inputs: RoadblockInputs, config: Stage2Config) -> Stage2Terms:
     """One configuration's terms on its own mini-batch ``idx`` (its rows of the batched forward): every mean runs
     over that configuration's frames only."""
-    settings = config.config.settings
+    settings = config.settings
     planned, hard, normal = term_frames(inputs, idx, config)
     ade = trajectory_ade(trajectory, inputs.future[idx])
     l_plan = ade[planned].mean() if planned.any() else ade.sum() * 0
@@ -139,7 +148,7 @@ def stage2_forward(model: Backbone, inputs: RoadblockInputs, state: Stage2State,
     idx = stacked(idx_per_config)
     trained = trained_rows(state, idx_per_config)
     p_as = [c.p_a for c in configs]
-    layer = configs[0].config.settings.layer
+    layer = configs[0].settings.layer
     if use_cache and p_as[0] is not None and state.through_p_a is not None:
         n = len(inputs)
         cached_rows = stacked([c * n + i for c, i in enumerate(idx_per_config)])
@@ -181,7 +190,7 @@ def stage2_state(model: Backbone, inputs: RoadblockInputs, configs: list[Stage2C
     each configuration's ``init``; with a mixture, its weights at zero (each frame starts with the constant prompt)
     and K basis prompts drawn from the configuration's generator; the h(P_A) references. Also returns each
     configuration's feature standardisation (mean, std)."""
-    shared = configs[0].config.settings
+    shared = configs[0].settings
     p_as = [c.p_a for c in configs]
     if any((p is None) != (p_as[0] is None) for p in p_as):
         raise ValueError("configurations trained in one batch must all have a frozen P_A, or none")
@@ -204,8 +213,8 @@ def stage2_state(model: Backbone, inputs: RoadblockInputs, configs: list[Stage2C
         z = [(c.mixture_features.float() - mean) / std for c, (mean, std) in zip(configs, stats)]
         k = shared.mixture.k
         mixtures = [(torch.nn.Parameter(torch.zeros(c.mixture_features.shape[1], k, device=p.device)),
-                     torch.nn.Parameter(torch.randn(k, *p.shape[1:], generator=c.config.generator).to(p.device)
-                                        * c.config.settings.init_scale))
+                     torch.nn.Parameter(torch.randn(k, *p.shape[1:], generator=c.generator).to(p.device)
+                                        * c.settings.init_scale))
                     for c, p in zip(configs, prompts)]
     return Stage2State(prompts, mixtures, z, h_refs, through_p_a), stats
 
@@ -215,8 +224,8 @@ def train_stage2(model: Backbone, inputs: RoadblockInputs, configs: list[Stage2C
                  ) -> tuple[list[torch.Tensor], list[Stage2Losses], list[TrainedMixture | None]]:
     """Train each configuration's prompt (and mixture) from its ``init``, one batched forward per step. Returns the
     trained prompts, each configuration's per-epoch losses and its trained mixture (None for a constant prompt)."""
-    check_batchable([c.config.settings for c in configs])
-    shared = configs[0].config.settings
+    check_batchable([c.settings for c in configs])
+    shared = configs[0].settings
     state, stats = stage2_state(model, inputs, configs)
     params = state.prompts if state.mixtures is None else [[p, *mix] for p, mix in zip(state.prompts, state.mixtures)]
     opt = adam(params, [c.config for c in configs])
