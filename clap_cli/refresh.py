@@ -23,9 +23,9 @@ def print_stages(out, summaries) -> None:
     out.print(table)
 
 
-def _run(out, parameters: dict, run_name: str | None = None, tags: tuple[str, ...] = ()) -> str:
-    """Run the refresh in this process; its flow run id. A failed run raises one line naming the stage and the
-    command that reruns it."""
+def _run(out, config, run_name: str | None = None, tags: tuple[str, ...] = ()) -> str:
+    """Run the refresh in this process on ``config`` (the record `load` made, or a stored run's mapping); its flow
+    run id. A failed run raises one line naming the stage and the command that reruns it."""
     from prefect import tags as prefect_tags
 
     from clap.errors import ClapError
@@ -33,7 +33,7 @@ def _run(out, parameters: dict, run_name: str | None = None, tags: tuple[str, ..
 
     flow = refresh_flow.with_options(flow_run_name=run_name) if run_name else refresh_flow
     with prefect_tags("clap", "refresh", *tags):
-        state = flow(parameters, return_state=True)
+        state = flow(config, return_state=True)
     run_id = str(state.state_details.flow_run_id)
     if not state.is_completed():
         exc = state.result(raise_on_failure=False)
@@ -85,7 +85,7 @@ def refresh(ctx: typer.Context,
     import dataclasses
 
     from clap.errors import ClapError
-    from clap.refresh.config import as_parameters, check, load
+    from clap.refresh.config import check, load
 
     if config is None:
         raise ClapError("clap refresh needs --config FILE (`clap refresh init --world DIR --out FILE` writes one)")
@@ -119,7 +119,7 @@ def refresh(ctx: typer.Context,
         refuse_if_held(Catalog(cfg.catalog), f"refresh {config}")
     out.print(f"refresh {config}: stages {', '.join(cfg.stages)}; catalog {cfg.catalog}{where}")
     quiet_prefect()
-    run_id = _run(out, as_parameters(cfg))
+    run_id = _run(out, cfg)
     _print_tasks(out, run_id)
 
 @refresh_app.command("init")

@@ -117,6 +117,26 @@ def from_mapping(cls: type, data: Any, path: str = "") -> Any:
         raise ConfigError(f"{where}: {exc}") from None
 
 
+def without_derived(cls: type, data: Any) -> Any:
+    """``data`` less the fields ``cls`` makes itself (``init=False``, at any depth): a record's dump, as Prefect stores
+    a flow's record parameters, holds them, and reading it back must not take them for a user's unknown keys."""
+    if not dataclasses.is_dataclass(cls) or not isinstance(data, dict):
+        return data
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for key, value in data.items():
+        f = fields.get(key)
+        if f is not None and not f.init:
+            continue
+        kind = hints.get(key)
+        options = [a for a in get_args(kind) if a is not type(None)] if get_origin(kind) in (typing.Union,
+                                                                                             types.UnionType) else [kind]
+        nested = next((o for o in options if dataclasses.is_dataclass(o)), None)
+        out[key] = without_derived(nested, value) if nested is not None else value
+    return out
+
+
 def to_mapping(record: Any) -> Any:
     """A record as plain YAML-ready values (tuples as lists), the inverse of ``from_mapping``."""
     if dataclasses.is_dataclass(record):

@@ -26,7 +26,3 @@ class StageSummary:
         out["dollars"] = round(self.dollars, 4)
         return out
 
-
-def markdown_table(summaries: list[StageSummary] | tuple[StageSummary, ...]) -> str:
-    head = "| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS) + "\n"
-    return head + "".join("| " + " | ".join(str(s.row()[c]) for c in COLUMNS) + " |\n" for s in summaries)

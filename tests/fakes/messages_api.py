@@ -37,7 +37,6 @@ import httpx2
 from clap.labeling.segments import TOOL_NAME
 
 FAKE_BASE_URL = "http://fake"
-FAKE_HOST = "fake"
 ERROR_TYPES = {400: "invalid_request_error", 401: "authentication_error", 402: "billing_error",
                403: "permission_error", 404: "not_found_error", 413: "request_too_large", 429: "rate_limit_error",
                500: "api_error", 504: "timeout_error", 529: "overloaded_error"}
@@ -94,11 +93,6 @@ def truncated(tool_input: object = None) -> Reply:
     if tool_input is None:
         return text_reply('{"segments": [{"start_frame": 2, "end_fr', stop_reason="max_tokens")
     return answer(tool_input, stop_reason="max_tokens")
-
-
-def raw_message(message: Mapping[str, Any]) -> Reply:
-    """A message JSON sent as given."""
-    return Reply("message", message=message)
 
 
 def disconnect() -> Reply:
@@ -174,7 +168,7 @@ class FakeMessagesAPI:
                  seed: int = 0, input_tokens: int = 6200, output_tokens: int = 320, prefix_tokens: int = 2100,
                  clock: Callable[[], float] | None = None, now: Callable[[], datetime] = _utc_now) -> None:
         self.answer_fn = answer_fn or _empty_answer
-        # where the fake lives: the transport's pretend host, or the loopback address fake_server.serve gives it
+        # where the fake lives: the transport's pretend host, or the loopback address messages_server.serve gives it
         self.base_url = FAKE_BASE_URL
         self.in_progress_polls = in_progress_polls
         self.input_tokens, self.output_tokens, self.prefix_tokens = input_tokens, output_tokens, prefix_tokens

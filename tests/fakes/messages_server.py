@@ -1,4 +1,4 @@
-"""A fake Messages API on a real loopback socket: any ``httpx2`` handler (``fake_api.FakeMessagesAPI``) served
+"""A fake Messages API on a real loopback socket: any ``httpx2`` handler (``tests.fakes.messages_api.FakeMessagesAPI``) served
 over HTTP, so a whole flow (its worker threads, the SDK it builds from ANTHROPIC_BASE_URL) talks to it exactly as
 it would to the API or a gateway. Listens on 127.0.0.1 only."""
 

@@ -66,6 +66,23 @@ def test_init_writes_a_config_that_loads_with_paths_beside_it(tiny_world, tmp_pa
     assert short["promotion"]["method"] == "clap"
 
 
+def test_a_record_stored_as_a_flow_parameter_reads_back_as_the_same_config(tiny_world, tmp_path):
+    """A flow run's stored parameters hold the record's every field, the ones it makes itself (each split's
+    IngestSettings, the labeler spec) included: `clap rerun` reads them back, where a file with such a key is refused."""
+    import dataclasses
+    import json
+
+    from clap.refresh.config import RefreshConfig
+    from clap.refresh.records import without_derived
+
+    cfg = load(write_world_config(tiny_world, tmp_path / "refresh.yaml", quick=True))
+    stored = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    assert "ingest" in stored and "spec" in stored["labeling"]
+    assert parse(without_derived(RefreshConfig, stored)) == cfg
+    with pytest.raises(ClapError, match="unknown key 'ingest'"):
+        parse(stored)
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"prompts": {"seeds": "two"}}, "prompts.seeds: expected an integer, got 'two'"),
     ({"prompts": {"methods": ["clap", "clap_agu"]}}, "prompts.methods: unknown method 'clap_agu'"),
