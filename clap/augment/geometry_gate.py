@@ -37,19 +37,13 @@ class GeometryGateSettings:
     min_tile_edges: float = 1.0  # a tile counts when its source edges are at least one tile width long: a shorter
     #                              run (a sliver of kerb) makes the worst tile's recall a coin toss
     work_long_side: int = 768  # the working image's longer side is at least this (pixels): see ``prepare``
-    # a render smaller than that is upscaled to this long side instead, and the sizes below that are given in working
-    # pixels (streak width, shading blur, ORB patch) shrink by the same factor: they cover the same source pixels
-    # on a quarter of the pixels (re-derived against tests/augment/test_augment_gate.py's attacks, issue 29)
-    upscale_long_side: int = 384
     streak_width_px: int = 5  # bright lines thinner than this (working pixels) are opened away first
     log_offset: float = 4.0  # grey levels: the working image is log(1 + grey / offset), where a dusk's gamma and
     #                           light level scale and shift contrast instead of crushing it; the offset bounds how
     #                           far the darkest levels (and their noise) are stretched
     shading_sigma_px: float = 4.0  # working pixels: shading smoother than this is removed before ORB
     detail_gain: float = 2.0  # and the detail left is amplified this much around mid-grey
-    orb_features: int = 1000  # ORB's feature budget at the working size (an upscaled render's shrinks with its unit)
-    orb_levels: int = 8  # ORB's scale pyramid (factor 1.2 a level)
-    orb_patch: int = 31  # ORB's patch (and border), working pixels
+    orb_features: int = 1000
     orb_fast_threshold: int = 5  # FAST corner contrast on the detail image
     search_frac: float = 0.05  # a match is searched within this share of the working diagonal, across and down
     ratio: float = 0.9  # Lowe's ratio test on the two nearest Hamming neighbours within that window
@@ -74,8 +68,6 @@ class GeometryGateSettings:
             raise ClapError(f"tiles must be (columns, rows) >= 1, got {self.tiles!r}")
         if self.min_matches < 3 or self.work_long_side < 64 or self.streak_width_px < 1:
             raise ClapError("min_matches must be >= 3, work_long_side >= 64 and streak_width_px >= 1")
-        if not 64 <= self.upscale_long_side <= self.work_long_side:
-            raise ClapError(f"upscale_long_side {self.upscale_long_side} must lie in 64..work_long_side")
         if not 0.0 < self.edit_contrast <= 1.0:
             raise ClapError(f"edit_contrast {self.edit_contrast} is outside (0, 1]")
 
@@ -107,18 +99,6 @@ class Prepared:
     work: np.ndarray  # (h, w) uint8 log-grey at the working size: what ORB's feature image is made from
     edges: np.ndarray  # (h', w', 3) uint8 log-BGR at the edge size: what the recall check finds edges in
     scale: float  # working pixels per source pixel
-    unit: float = 1.0  # the settings' working-pixel sizes are multiplied by this (upscale_long_side / work_long_side
-    #                    for an upscaled render)
-
-    def streak(self, settings: "GeometryGateSettings") -> int:
-        return max(1, int(np.ceil(settings.streak_width_px * self.unit)))
-
-    def patch(self, settings: "GeometryGateSettings") -> int:
-        return max(7, int(settings.orb_patch * self.unit))
-
-    def n_features(self, settings: "GeometryGateSettings") -> int:
-        # half the budget at half the side kept as many honest edits of 96 world cameras (89) as the full one
-        return max(50, int(settings.orb_features * self.unit))
 
 
 def prepare(bgr: np.ndarray, settings: GeometryGateSettings) -> Prepared:
@@ -144,26 +124,23 @@ def prepare(bgr: np.ndarray, settings: GeometryGateSettings) -> Prepared:
             colour = cv2.resize(colour, (colour.shape[1] // 2, colour.shape[0] // 2), interpolation=cv2.INTER_AREA)
         scale = colour.shape[1] / w
         grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
-        unit = 1.0
     else:
-        scale = settings.upscale_long_side / max(h, w)
+        scale = settings.work_long_side / max(h, w)
         size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
         grey = cv2.resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), size, interpolation=cv2.INTER_CUBIC)
-        unit = settings.upscale_long_side / settings.work_long_side
-    streak = Prepared(grey, grey, scale, unit).streak(settings)
-    grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, _disc(streak))
-    k = streak if colour.shape[:2] == grey.shape else int(round(
-        streak * max(colour.shape[:2]) / max(grey.shape)))  # the same width in source pixels
+    grey = cv2.morphologyEx(grey, cv2.MORPH_OPEN, _disc(settings.streak_width_px))
+    k = settings.streak_width_px if colour.shape[:2] == grey.shape else int(round(
+        settings.streak_width_px * max(colour.shape[:2]) / max(grey.shape)))  # the same width in source pixels
     if k >= 3:
         colour = cv2.morphologyEx(colour, cv2.MORPH_OPEN, _disc(k))
-    return Prepared(cv2.LUT(grey, lut), cv2.LUT(colour, lut), scale, unit)
+    return Prepared(cv2.LUT(grey, lut), cv2.LUT(colour, lut), scale)
 
 
 def _disc(diameter: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
 
 
-def feature_image(work: np.ndarray, settings: GeometryGateSettings, unit: float = 1.0) -> np.ndarray:
+def feature_image(work: np.ndarray, settings: GeometryGateSettings) -> np.ndarray:
     """A working image (``Prepared.work``), stretched to full range, less its smooth shading: what ORB sees.
 
     ORB's binary tests compare pixel pairs across a 31-pixel patch; on the flat faces of a render most pairs differ by
@@ -174,7 +151,7 @@ def feature_image(work: np.ndarray, settings: GeometryGateSettings, unit: float 
     at 1920x1080: classical rain edits left with under 12 inliers fell from 42% to 6%, dusk from 24% to 4%.
     """
     f = cv2.normalize(work, None, 0, 255, cv2.NORM_MINMAX).astype(np.float32)
-    detail = f - cv2.GaussianBlur(f, (0, 0), settings.shading_sigma_px * unit)
+    detail = f - cv2.GaussianBlur(f, (0, 0), settings.shading_sigma_px)
     return cv2.convertScaleAbs(detail, alpha=settings.detail_gain, beta=128.0)
 
 
@@ -187,13 +164,9 @@ class Features:
     diagonal: float  # of the feature image, working pixels
 
 
-def orb_features(image: np.ndarray, settings: GeometryGateSettings, prepared: Prepared | None = None) -> Features:
-    """The ORB features of a feature image (``feature_image``); ``prepared``: the image it was made from, whose unit
-    sizes ORB's patch and feature budget (default: the settings' own)."""
-    patch = settings.orb_patch if prepared is None else prepared.patch(settings)
-    budget = settings.orb_features if prepared is None else prepared.n_features(settings)
-    orb = cv2.ORB_create(nfeatures=budget, fastThreshold=settings.orb_fast_threshold,
-                         nlevels=settings.orb_levels, patchSize=patch, edgeThreshold=patch)
+def orb_features(image: np.ndarray, settings: GeometryGateSettings) -> Features:
+    """The ORB features of a feature image (``feature_image``)."""
+    orb = cv2.ORB_create(nfeatures=settings.orb_features, fastThreshold=settings.orb_fast_threshold)
     keypoints, descriptors = orb.detectAndCompute(image, None)
     points = np.float32([k.pt for k in keypoints]).reshape(-1, 2)
     return Features(points, descriptors, float(np.hypot(*image.shape)))
@@ -334,8 +307,7 @@ def reference(source_bgr: np.ndarray, settings: GeometryGateSettings | None = No
     """The gate's view of one source image (BGR uint8 (H, W, 3)), for ``check_against``."""
     settings = settings or GeometryGateSettings()
     src = prepare(source_bgr, settings)
-    return GateReference(source_bgr.shape, src.scale,
-                         orb_features(feature_image(src.work, settings, src.unit), settings, src),
+    return GateReference(source_bgr.shape, src.scale, orb_features(feature_image(src.work, settings), settings),
                          edge_map(src.edges, settings))
 
 
@@ -347,8 +319,8 @@ def check_against(ref: GateReference, edited_bgr: np.ndarray, settings: Geometry
                          "editor must return images of the source's size")
     h, w = ref.shape[:2]
     dst = prepare(edited_bgr, settings)
-    edit_features = orb_features(feature_image(dst.work, settings, dst.unit), settings, dst)
-    matrix, n_matches, n_inliers = fit_similarity(ref.features, edit_features, ref.scale, settings)
+    matrix, n_matches, n_inliers = fit_similarity(ref.features, orb_features(feature_image(dst.work, settings),
+                                                                             settings), ref.scale, settings)
     shift = corner_shift(matrix, w, h, ref.scale) if matrix is not None else float("inf")
     recalls = tile_recalls(ref.edges, edge_map(dst.edges, settings, settings.edit_contrast), settings)
     recall = min(recalls) if recalls else 1.0

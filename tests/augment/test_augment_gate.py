@@ -193,16 +193,13 @@ def test_one_reference_judges_every_edit_of_its_source_as_a_fresh_check_would(im
             check_against(ref, image[:-2])
 
 
-# The scores the gate gave for CAM_F0 of FRAME, (corner shift px, worst tile recall, matches, inliers): at 1920x1080
-# the gate of commit 1f3c8c4 (before a source's side was shared by its edits); at 128x72 the gate of issue 29, which
-# works an upscaled render at 384 px instead of 768, with half the features (the 768-px scores were (0.0444, 0.674, 549, 484) for rain,
-# (0.0623, 0.913, 385, 310) dusk, (6.006, 0.0, 872, 862) the shift, (0.0080, 0.0, 452, 396) the blank). The shared
-# reference must reproduce them exactly; a change of OpenCV may move the floats in their last digits, never the
-# integers.
+# The scores the gate of commit 1f3c8c4 gave (before a source's side was shared by its edits), for CAM_F0 of FRAME:
+# (corner shift px, worst tile recall, matches, inliers). The shared reference must reproduce them exactly; a change
+# of OpenCV may move the floats in their last digits, never the integers.
 GOLDEN = {
-    "128x72": {"rain": (0.05048211627340848, 0.6739130434782609, 267, 226),
-               "dusk": (0.09182109925130093, 0.9130434782608695, 202, 146),
-               "shift": (6.025458659134412, 0.0, 356, 341), "blank": (0.016294851220613124, 0.0, 280, 249)},
+    "128x72": {"rain": (0.04440189601920469, 0.6739130434782609, 549, 484),
+               "dusk": (0.062270271294931956, 0.9130434782608695, 385, 310),
+               "shift": (6.006301361914075, 0.0, 872, 862), "blank": (0.00800880304839956, 0.0, 452, 396)},
     "1920x1080": {"rain": (0.15375843312642823, 1.0, 447, 307), "dusk": (0.32953006313482797, 0.9931640625, 439, 263),
                   "shift": (6.383094265856145, 0.0, 669, 514), "blank": (0.019937820802237567, 0.0, 665, 627)},
 }
