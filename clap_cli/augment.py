@@ -20,10 +20,12 @@ from clap_cli.options import CatalogOpt
 def _csv(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
 
+
 app = typer.Typer()
 
 augment_app = typer.Typer(help="Rain and dusk augmentation of the camera frames.", invoke_without_command=True)
 app.add_typer(augment_app, name="augment")
+
 
 @augment_app.callback()
 @cli_errors
@@ -70,6 +72,7 @@ def augment(ctx: typer.Context, catalog: str = CatalogOpt,
               f"4-camera timestamp, stage {c.seconds:.1f} s; augmented_frames v{run.version}"
               + ("" if run.committed else " (unchanged)")
               + f": {kept:,} kept and {rejected:,} rejected edits of the {editor} editor")
+
 
 @augment_app.command("export")
 @cli_errors

@@ -12,6 +12,7 @@ from rich.console import Console
 
 from clap.errors import ClapError
 
+
 class _LazyConsole:
     """A rich console made at first use, so it sees the streams of the moment.
 

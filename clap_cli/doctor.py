@@ -20,7 +20,9 @@ HEALTHY, DAMAGED, ORPHANS_ONLY = 0, 1, 3
 def _exit_code(report: Report) -> int:
     return DAMAGED if report.damage else ORPHANS_ONLY if report.orphans else HEALTHY
 
+
 app = typer.Typer()
+
 
 @app.command("doctor")
 @cli_errors

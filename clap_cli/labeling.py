@@ -63,11 +63,13 @@ def print_plan(out, plan, spec, dry_run: bool) -> None:
     if dry_run:
         out.print("dry run: nothing was sent")
 
+
 app = typer.Typer()
 
 partition_app = typer.Typer(help="Build the challenging/normal partition from a labeler's segments.",
                             no_args_is_help=True)
 app.add_typer(partition_app, name="partition")
+
 
 @app.command("label")
 @cli_errors
@@ -120,6 +122,7 @@ def label(catalog: str = CatalogOpt,
         out.print(f"[yellow]budget reached[/yellow]: {run.budget_stopped:,} of {len(p.send):,} routes to send were "
                   f"not sent (--budget-usd {budget_usd}); rerun with a larger budget to go on")
 
+
 @partition_app.command("build")
 @cli_errors
 def partition_build(catalog: str = CatalogOpt,
@@ -149,6 +152,7 @@ def partition_build(catalog: str = CatalogOpt,
         out.print(f"[yellow]{c['unlabelled_routes']:,} routes have no labels yet[/yellow] (flagged, refused, "
                   f"failed or not sent): their frames are left out of the partition; `clap label --labeler "
                   f"{labels}` sends what can be sent")
+
 
 @partition_app.command("report")
 @cli_errors

@@ -21,6 +21,7 @@ def _fmt(x) -> str:
     except TypeError:
         return "-"
 
+
 app = typer.Typer()
 
 
@@ -69,6 +70,7 @@ def promote(catalog: str = CatalogOpt,
              f"prompt_registry v{run.version}" if run.version is not None else "nothing to decide")
     out.print(f"{promoted} promoted, {len(run.decisions) - promoted} kept their current pair; {where}")
 
+
 @app.command("rollback")
 @cli_errors
 def rollback_cmd(roadblock: str = typer.Option(..., "--roadblock", help="The roadblock to roll back."),
@@ -84,6 +86,7 @@ def rollback_cmd(roadblock: str = typer.Option(..., "--roadblock", help="The roa
 
     run = rollback_flow(catalog, planner.backbone_hash, roadblock)
     out.print(f"{roadblock}: {run.decisions[0].reason}; prompt_registry v{run.version}")
+
 
 @app.command("current")
 @cli_errors
@@ -110,6 +113,7 @@ def current(catalog: str = CatalogOpt,
         table.add_row(r.roadblock_id, r.backbone_hash, r.current, str(r.since), r.by, _fmt(r.hard_ade),
                       str(r.decisions))
     out.print(table)
+
 
 @app.command("history")
 @cli_errors

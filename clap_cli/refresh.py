@@ -63,11 +63,13 @@ def _print_tasks(out, run_id: str) -> None:
               + "; ".join(f"{f} " + ", ".join(f"{n} {s.lower()}" for s, n in sorted(c.items()))
                           for f, c in by_flow.items()))
 
+
 app = typer.Typer()
 
 refresh_app = typer.Typer(help="Every stage as one run: ingest, planner, label, partition, augment, train, "
                                "promote, report.", invoke_without_command=True)
 app.add_typer(refresh_app, name="refresh")
+
 
 @refresh_app.callback()
 @cli_errors
@@ -122,6 +124,7 @@ def refresh(ctx: typer.Context,
     run_id = _run(out, cfg)
     _print_tasks(out, run_id)
 
+
 @refresh_app.command("init")
 @cli_errors
 def init(world: Path = typer.Option(..., "--world", help="A synthetic world (`clap world generate`)."),
@@ -144,6 +147,7 @@ def init(world: Path = typer.Option(..., "--world", help="A synthetic world (`cl
     chosen = parse_methods(methods) if methods else None
     path = write_world_config(world, out_file, methods=chosen, seeds=seeds, quick=quick)
     out.print(f"wrote {path}; run it with `clap refresh --config {path}`")
+
 
 @app.command("rerun")
 @cli_errors
@@ -187,6 +191,7 @@ def rerun(run_id: str = typer.Argument(..., help="A failed refresh's flow run id
     new_id = _run(out, flow_run.parameters["config"], f"{flow_run.name}-rerun",
                   (f"rerun-of-{run_id}", BUDGET_TAG + first_run_id(run_id, flow_run.tags or ())))
     _print_tasks(out, new_id)
+
 
 @app.command("serve")
 @cli_errors

@@ -8,13 +8,13 @@ from pathlib import Path
 from clap.catalog import Catalog
 from clap.errors import ClapError
 
+
 def world_files(world: Path) -> tuple[str, str]:
     geofence, oracle = world / "maps" / "roadblocks.geojson", world / "oracle" / "labels.parquet"
     for path in (geofence, oracle):
         if not path.exists():
             raise ClapError(f"{path} does not exist; --world must be a folder written by `clap world generate`")
     return str(geofence), str(oracle)
-
 
 
 def parse_size(text: str | None, option: str) -> tuple[int, int] | None:
@@ -80,6 +80,7 @@ def planner_of(catalog: str, backbone_hash: str | None, backbone: str | None, mo
 
         ref = dataclasses.replace(ref, model_dir=str(check_model_dir(model_dir, ref.kind)))
     return ref
+
 
 def method_list(text: str) -> tuple[str, ...]:
     from clap.methods.registry import parse_methods

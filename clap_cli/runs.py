@@ -56,6 +56,7 @@ def run_rows(limit: int = 20, state: str | None = None, include_subflows: bool =
                         "message": next(iter((run.state.message or "").splitlines()), "")[:300] if run.state else ""})
     return out
 
+
 app = typer.Typer()
 
 

@@ -11,6 +11,7 @@ server_app = typer.Typer(help="The Prefect server every clap command shares (sta
                          no_args_is_help=True)
 app.add_typer(server_app, name="server")
 
+
 @server_app.command("status")
 @cli_errors
 def status() -> None:
@@ -32,6 +33,7 @@ def status() -> None:
     out.print(f"running: {info.ui} (API {info.url}), pid {info.pid}, since {info.started}; log {info.log}; "
               f"the UI asks for the auth string in {prefect_home() / AUTH_FILE}")
 
+
 @server_app.command("start")
 @cli_errors
 def start() -> None:
@@ -42,6 +44,7 @@ def start() -> None:
     info = ensure_server()
     out.print(f"{'already running' if info.reused else 'started'}: {info.ui}, pid {info.pid}; log {info.log}; "
               f"auth string in {prefect_home() / AUTH_FILE} (the UI asks for it)")
+
 
 @server_app.command("stop")
 @cli_errors

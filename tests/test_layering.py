@@ -33,7 +33,7 @@ def _imports(tree: ast.AST) -> list[tuple[int, str]]:
 LAYERS = (
     ("clap", "clap.errors", "clap.hashing", "clap.version", "clap.progress", "clap.gcpause", "clap.metrics",
      "clap.faults", "clap.conditions"),
-    ("clap.paths", "clap.catalog_spec"),
+    ("clap.paths", "clap.catalog_spec", "clap.documents"),
     ("clap.catalog",),
     ("clap.lease",),  # one writer of a catalog at a time
 

@@ -7,10 +7,10 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
 
-import yaml
 
 import prompts
 from clap.augment.presets import CONDITIONS
+from clap.documents import read_yaml
 from clap.errors import ClapError
 from clap.hashing import file_digest
 
@@ -33,12 +33,7 @@ class EditInstructions:
 
 def load_instructions(path: str | Path = AUGMENT_FILE) -> EditInstructions:
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ClapError(f"edit instruction file {path} does not exist") from None
-    except yaml.YAMLError as exc:
-        raise ClapError(f"{path}: not valid YAML ({exc})") from None
+    doc = read_yaml(path, "edit instruction file")
     conditions = (doc or {}).get("conditions") if isinstance(doc, dict) else None
     if not isinstance(conditions, dict):
         raise ClapError(f"{path}: expected a mapping with a 'conditions' mapping ({', '.join(CONDITIONS)})")

@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
 
 import prompts
+from clap.documents import read_yaml
 from clap.errors import ClapError
 from clap.hashing import file_digest, stable_hash
 
@@ -48,12 +48,7 @@ class Taxonomy:
 
 def load_taxonomy(path: str | Path = TAXONOMY_FILE) -> Taxonomy:
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ClapError(f"taxonomy file {path} does not exist") from None
-    except yaml.YAMLError as exc:
-        raise ClapError(f"{path}: not valid YAML ({exc})") from None
+    doc = read_yaml(path, "taxonomy file")
     if not isinstance(doc, dict):
         raise ClapError(f"{path}: expected a mapping with keys {', '.join(AXES)}")
     values: dict[str, dict[str, str]] = {}
