@@ -180,15 +180,16 @@ def rerun(run_id: str = typer.Argument(..., help="A failed refresh's flow run id
     if state not in ("FAILED", "CRASHED", "CANCELLED") and not force:
         raise ClapError(f"run {run_id} is {flow_run.state.name if flow_run.state else state}, not failed; "
                         "pass --force to run it again anyway")
-    from clap.refresh.config import parse
+    from clap.refresh.config import parse_stored
     from clap.refresh.trust import refuse_trusted_pickle
 
-    refuse_trusted_pickle(parse(flow_run.parameters["config"]), f"`clap rerun {run_id}`")
+    config = parse_stored(flow_run.parameters["config"])
+    refuse_trusted_pickle(config, f"`clap rerun {run_id}`")
     out.print(f"rerunning {flow_run.name} ({run_id}, {flow_run.state.name if flow_run.state else state})")
     from flows.label import BUDGET_TAG, first_run_id
 
     # every rerun spends the first run's labeling budget: the tag names that run, however many reruns deep
-    new_id = _run(out, flow_run.parameters["config"], f"{flow_run.name}-rerun",
+    new_id = _run(out, config, f"{flow_run.name}-rerun",
                   (f"rerun-of-{run_id}", BUDGET_TAG + first_run_id(run_id, flow_run.tags or ())))
     _print_tasks(out, new_id)
 

@@ -20,8 +20,7 @@ from clap.catalog import Catalog
 from clap.errors import ClapError
 from clap.lease import hold
 from clap.planner.artifacts import PlannerRef
-from clap.refresh.config import RefreshConfig, Runner, parse
-from clap.refresh.records import without_derived
+from clap.refresh.config import RefreshConfig, Runner, parse_stored
 from clap.refresh.summary import StageSummary
 from clap.refresh.trust import refuse_trusted_pickle
 from clap.navsim.settings import IngestSettings
@@ -94,7 +93,7 @@ def refresh_flow(config: RefreshConfig | dict, show_progress: bool | None = None
     """``config``: the run record as `clap.refresh.config.load` made it, used as it is; or, where a deployment or a
     rerun stored the parameters, its plain mapping (clap.refresh.config.as_parameters), held here to the file's
     rules."""
-    cfg: RefreshConfig = config if isinstance(config, RefreshConfig) else parse(without_derived(RefreshConfig, config))
+    cfg: RefreshConfig = config if isinstance(config, RefreshConfig) else parse_stored(config)
     deployment = run_deployment.id  # set when a schedule or the API started this run, not `clap refresh`
     if deployment:
         refuse_trusted_pickle(cfg, f"a run of deployment {deployment}")

@@ -29,7 +29,7 @@ from clap.planner.data import ImageView
 from clap.planner.pretrain import PlannerSettings
 from clap.planner.qwen_planner import QwenPlannerSettings
 from clap.promote.rule import PromotionRule
-from clap.refresh.records import ConfigError, from_mapping, to_mapping
+from clap.refresh.records import ConfigError, from_mapping, to_mapping, without_derived
 
 # The refresh's stages, in order; `until` stops after one of them. Each stage is a flow that also runs alone.
 STAGES = ("ingest", "planner", "label", "partition", "augment", "train", "promote", "report")
@@ -402,6 +402,12 @@ def parse(values: Any, base: Path | None = None, where: str = "the config") -> R
         return check(config)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {_one_line(str(exc))}") from None
+
+
+def parse_stored(values: Any) -> RefreshConfig:
+    """A flow run's stored ``config`` parameter read back as its record: a deployment's mapping, or the dump of a
+    record that also holds the fields the record makes itself (each split's IngestSettings, the labeler spec)."""
+    return parse(without_derived(RefreshConfig, values))
 
 
 def load(path: str | Path) -> RefreshConfig:

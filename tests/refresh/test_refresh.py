@@ -72,13 +72,12 @@ def test_a_record_stored_as_a_flow_parameter_reads_back_as_the_same_config(tiny_
     import dataclasses
     import json
 
-    from clap.refresh.config import RefreshConfig
-    from clap.refresh.records import without_derived
+    from clap.refresh.config import parse_stored
 
     cfg = load(write_world_config(tiny_world, tmp_path / "refresh.yaml", quick=True))
     stored = json.loads(json.dumps(dataclasses.asdict(cfg)))
     assert "ingest" in stored and "spec" in stored["labeling"]
-    assert parse(without_derived(RefreshConfig, stored)) == cfg
+    assert parse_stored(stored) == cfg == parse_stored(as_parameters(cfg))
     with pytest.raises(ClapError, match="unknown key 'ingest'"):
         parse(stored)
 
