@@ -100,10 +100,10 @@ def prompts_record(path: Path | None, *, methods: str | None = None, seeds: int 
     ``prompts:`` section), or the defaults, with the command line's flags over it; checked as a refresh checks it."""
     import dataclasses
 
-    from clap.refresh.config import Prompts, check_prompts, load_prompts
+    from clap.refresh.config import Prompts, check_prompts, load_prompts_section
     from clap.refresh.records import ConfigError, convert
 
-    record = load_prompts(path) if path is not None else Prompts()
+    record = load_prompts_section(path) if path is not None else Prompts()
     changes: dict = {}
     if methods is not None:
         changes["methods"] = tuple(m.strip() for m in methods.split(",") if m.strip())

@@ -27,9 +27,12 @@ class DemoRun:
     catalog: str
     config: str  # the refresh.yaml the demo wrote and ran: edit it and `clap refresh --config` it again
     refresh: RefreshRun
-    planner: PlannerRef
     diagnostics: dict  # the frozen planner as a target (clap planner diagnose)
     partition: dict  # the labeler's partition against the oracle's (clap partition report --json)
+
+    @property
+    def planner(self) -> PlannerRef:
+        return self.refresh.planner
 
 
 @flow(name="demo", validate_parameters=False)
@@ -48,4 +51,4 @@ def demo_flow(workdir: str, preset: WorldPreset, seed: int = 0, options: Templat
     oracle, geofence = config.partition.oracle, config.map_file
     diagnostics = diagnose_flow(config.catalog, run.planner, oracle, geofence, config.planner.settings)
     quality = partition_report(config.catalog, config.labeling.labeler)
-    return DemoRun(world, config.catalog, path, run, run.planner, diagnostics, quality)
+    return DemoRun(world, config.catalog, path, run, diagnostics, quality)

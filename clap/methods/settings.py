@@ -7,10 +7,8 @@ did not keep live in research/ beside the rounds that tried them (research/journ
 
 from __future__ import annotations
 
-import dataclasses
-import difflib
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 from clap.conditions import CONDITIONS
 from clap.errors import ClapError
@@ -135,50 +133,3 @@ class ClapSettings:
 
 TRAIN_CONDITIONS = CONDITIONS  # the edits a method may train on: every condition an editor makes
 _NESTED = {"gate": GateSettings, "mixture": MixtureSettings, "adapter": AdapterSettings}
-
-
-def settings_from_dict(values: dict[str, Any], base: ClapSettings = ClapSettings(),
-                       cls: type = ClapSettings) -> ClapSettings:
-    """``base`` with ``values`` applied, as read from a config file or command line: nested records as mappings
-    (``{"gate": {"threshold": 0.9}}``; ``None`` switches one off), unknown keys refused with a suggestion, and
-    values of the wrong type refused, all as one-line ``SettingsError``\\ s."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    changes = {}
-    for key, value in values.items():
-        if key not in fields:
-            close = difflib.get_close_matches(key, list(fields), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise SettingsError(f"unknown setting {key!r}{hint}")
-        if key in _NESTED and isinstance(value, dict):
-            nested = _NESTED[key]
-            current = getattr(base, key) or nested()
-            known = {f.name: getattr(nested(), f.name) for f in dataclasses.fields(nested)}
-            unknown = sorted(set(value) - set(known))
-            if unknown:
-                raise SettingsError(f"unknown setting {key}.{unknown[0]}; {key} has {sorted(known)}")
-            for name, v in value.items():
-                _check_type(f"{key}.{name}", v, known[name])
-            value = dataclasses.replace(current, **value)
-        elif key in _NESTED and value is not None and not isinstance(value, _NESTED[key]):
-            raise SettingsError(f"setting {key!r} must be a mapping of its fields or null, got {value!r}")
-        else:
-            _check_type(key, value, _OPTIONAL_NUMBERS.get(key, getattr(base, key)))
-        changes[key] = value
-    return dataclasses.replace(base, **changes)
-
-
-# fields whose default is None but whose value, when given, is a number
-_OPTIONAL_NUMBERS = {"dir_margin": 0.0}
-
-
-def _check_type(key: str, value: Any, default: Any) -> None:
-    if default is None or value is None:
-        return
-    if isinstance(default, bool) or isinstance(value, bool):
-        ok = isinstance(value, bool) and isinstance(default, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, (int, float))
-    else:
-        ok = isinstance(value, type(default))
-    if not ok:
-        raise SettingsError(f"setting {key!r} must be a {type(default).__name__}, got {value!r}")

@@ -364,21 +364,14 @@ def check_prompts(prompts: Prompts, where: str = "prompts") -> Prompts:
     return dataclasses.replace(prompts, methods=methods)
 
 
-def load_prompts(path: str | Path) -> Prompts:
+def load_prompts_section(path: str | Path) -> Prompts:
     """The ``prompts:`` section of a YAML file (a refresh.yaml, or a file holding that section alone), as the
     record a refresh reads; `clap prompts train --settings` takes it, and its flags override it."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"--settings {path} is not a file")
-    try:
-        values = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError, RecursionError) as exc:
-        raise ConfigError(f"{path}: not a readable YAML file ({_one_line(' '.join(str(exc).split()))})") from None
+    values = _read_document(path, "not a file (--settings takes a YAML file with a `prompts:` section)")
     if not isinstance(values, dict) or "prompts" not in values:
         raise ConfigError(f"{path}: expected a `prompts:` section, as refresh.yaml has (methods, seeds, protocol, "
                           "settings, eval_views)")
-    if _too_many_values(values):
-        raise ConfigError(f"{path}: the document expands to more than {MAX_VALUES:,} values (aliases of aliases?)")
     try:
         return check_prompts(from_mapping(Prompts, values["prompts"], "prompts"))
     except ConfigError as exc:
@@ -410,10 +403,11 @@ def parse_stored(values: Any) -> RefreshConfig:
     return parse(without_derived(RefreshConfig, values))
 
 
-def load(path: str | Path) -> RefreshConfig:
-    path = Path(path)
+def _read_document(path: Path, missing: str) -> Any:
+    """The YAML document in ``path``, refused in one line when it is not a file (``missing`` says what to do), not
+    UTF-8, not YAML, or larger than a config once its aliases are expanded."""
     if not path.is_file():
-        raise ConfigError(f"{path}: no such config file (`clap refresh init` writes one)")
+        raise ConfigError(f"{path}: {missing}")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
@@ -427,6 +421,12 @@ def load(path: str | Path) -> RefreshConfig:
     if _too_many_values(values):
         raise ConfigError(f"{path}: the document expands to more than {MAX_VALUES:,} values (aliases of aliases?); "
                           "a refresh config holds about a hundred")
+    return values
+
+
+def load(path: str | Path) -> RefreshConfig:
+    path = Path(path)
+    values = _read_document(path, "no such config file (`clap refresh init` writes one)")
     return parse(values, path.resolve().parent, str(path))
 
 

@@ -10,8 +10,7 @@ import torch
 from clap.catalog import Catalog
 from clap.evaluate.predict import predict_frames
 from clap.methods.registry import METHODS
-from clap.methods.settings import (AdapterSettings, ClapSettings, GateSettings, MixtureSettings, SettingsError,
-                                   settings_from_dict)
+from clap.methods.settings import AdapterSettings, ClapSettings, GateSettings, MixtureSettings, SettingsError
 from clap.planner.backbone import Capability, CapabilityError, require
 from clap.prompting.adapter import LowRankAdapter
 from clap.prompting.prompt_set import PromptSet, load_prompts, store_prompts
@@ -86,7 +85,7 @@ def test_an_adapter_round_trips_through_the_catalog_and_predicts_the_same(tmp_pa
 def test_adapter_settings_and_refusals():
     model = random_planner(frozen=True)
     assert "adapter" in {f.name for f in dataclasses.fields(ClapSettings)}
-    lora = settings_from_dict({"adapter": {"rank": 2}}, METHODS["lora"].settings(ClapSettings()))
+    lora = dataclasses.replace(METHODS["lora"].settings(ClapSettings()), adapter=AdapterSettings(rank=2))
     assert lora.adapter == AdapterSettings(rank=2)
     with pytest.raises(SettingsError, match="adapter.rank must be >= 1"):
         AdapterSettings(rank=0)
