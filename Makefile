@@ -7,6 +7,12 @@ STAMP  := $(VENV)/.clap-installed
 
 .PHONY: demo paper test test-fast test-faults bench clean
 
+# Bytecode is written once, under the venv, and read by every later process: where PYTHONDONTWRITEBYTECODE is set
+# each interpreter would compile torch, transformers and prefect again (8 s against 12-16 s for their imports, on
+# two cores), and the tests start dozens (workers, servers, subprocesses).
+export PYTHONDONTWRITEBYTECODE :=
+export PYTHONPYCACHEPREFIX := $(CURDIR)/$(VENV)/pycache
+
 TEST_STAMP := $(VENV)/.clap-test-installed
 
 $(STAMP): pyproject.toml
@@ -34,10 +40,15 @@ demo: $(STAMP)
 paper: $(STAMP)
 	PREFECT_HOME=$(CURDIR)/.prefect $(VENV)/bin/clap demo --preset demo --methods all --seeds 3 --workdir paper_data
 
+# Two worker processes (pytest-xdist), each test file on one of them (its module fixtures are built once), torch at
+# one thread in each: two workers of two threads on two cores lose more to contention than they gain.
+WORKERS ?= 2
+PARALLEL := OMP_NUM_THREADS=1 $(PY) -m pytest -n $(WORKERS)
+
 # Every test but the long fault runs, the slow ones (flows through Prefect, demo runs) included; CI runs this.
 # pytest exits 5 when it collected nothing: say so, and fail. The slowest 25 are listed: where the time goes.
 test: $(TEST_STAMP)
-	@$(PY) -m pytest -q -m "not faults" --durations=25; rc=$$?; \
+	@$(PARALLEL) --dist loadfile -q -m "not faults" --durations=25; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
 
 # The long fault runs (SIGKILLs at commit points, two refreshes at once, a full disk, clusters sharing nothing):
@@ -46,9 +57,10 @@ test-faults: $(TEST_STAMP)
 	@$(PY) -m pytest -q -m faults --durations=0; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-faults: pytest collected no tests" >&2; fi; exit $$rc
 
-# The edit loop: everything but the tests marked slow (about 1.5 min on 2 cores).
+# The edit loop: everything but the tests marked slow (about 1.5 min on 2 cores); a worker takes the next test as
+# it frees up, the files here having no costly module fixtures.
 test-fast: $(TEST_STAMP)
-	@$(PY) -m pytest -q -m "not slow and not faults"; rc=$$?; \
+	@$(PARALLEL) --dist worksteal -q -m "not slow and not faults"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 bench: $(STAMP)

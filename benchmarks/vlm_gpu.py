@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     from benchmarks.prefix_cache import synthetic_roadblock
     from benchmarks.steps import step_variants, time_steps
     from clap.methods.settings import ClapSettings
-    from clap.planner.qwen_inputs import QwenTemplate
+    from clap.planner.qwen_settings import QwenTemplate
 
     if args.quick:
         spec, device, dtype = TINY, "cpu", torch.float32

@@ -21,7 +21,7 @@ def pretrain_flow(catalog_root: str, geofence: str, settings: PlannerSettings = 
 @holds_catalog()
 def vlm_planner_flow(catalog_root: str, family: str, model_dir: str, settings=None,
                      decoder: str | None = None) -> PlannerRef:
-    from clap.planner.qwen_planner import QwenPlannerSettings
+    from clap.planner.qwen_settings import QwenPlannerSettings
     from tasks.vlm import pretrain_vlm
 
     return pretrain_vlm(catalog_root, family, model_dir, settings or QwenPlannerSettings(), decoder)

@@ -11,7 +11,8 @@ from clap.catalog import Catalog
 from clap.evaluate.notice import hint_words, notice_hints
 from clap.hashing import file_digest, stable_hash
 from clap.planner.artifacts import PlannerRef
-from clap.planner.qwen_planner import QwenPlannerSettings, check_model_dir, train_decoder
+from clap.planner.qwen_planner import check_model_dir, train_decoder
+from clap.planner.qwen_settings import QwenPlannerSettings
 from clap.version import code_version
 from tasks.cache import CatalogCache, partition_content
 

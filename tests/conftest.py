@@ -48,8 +48,8 @@ def tiny_world(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_world_128(tmp_path_factory) -> Path:
-    """The tiny preset's world (seed 3) at the demo's camera size, 128x72: where the geometry gate is specified to
-    work (tiny's 64x36 is below it); generated once; do not modify."""
+    """The tiny preset's world (seed 3) at the demo's camera size, 128x72, the size the augmentation tests are
+    written for (the gate's own tests cover 64x36 too); generated once; do not modify."""
     from clap.sim.presets import preset
     from clap.sim.world import generate_world
 

@@ -14,57 +14,17 @@ slot is padded to a fixed number of tokens, so every frame has the same length a
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import asdict, dataclass
-
 import numpy as np
 import torch
 
 from clap.errors import ClapError
-from clap.planner.data import CameraSizes, PlannerData
+from clap.planner.data import PlannerData
+from clap.planner.qwen_settings import QwenTemplate
 from clap.planner.qwen_vl import PromptTokens
 
 CAMERA_NAMES = ("front", "left", "right", "back")  # CAM_F0, then PlannerData.side's CAM_L0, CAM_R0, CAM_B0
 COMMANDS = ("turn left", "go straight", "turn right", "unknown")  # NAVSIM's driving_command 0..3
 SLOT_TOKEN, QUERY_TOKEN = "<|clap_prompt|>", "<|traj_query|>"
-
-
-@dataclass(frozen=True, slots=True)
-class QwenTemplate:
-    """How a frame becomes tokens and pixels; recorded in the planners row, so a load rebuilds the same inputs."""
-
-    # camera sizes in pixels; None: sized from the model's patch x merge when the decoder is trained (``resolved``)
-    front_hw: tuple[int, int] | None = None
-    side_hw: tuple[int, int] | None = None
-    system: str = "You drive the ego vehicle. Plan its path for the next 4 seconds."
-    # text after the slot, padded to this many tokens (the notice included); None: sized when the decoder is trained,
-    # from the longest text of the pretraining frames with the longest notice
-    suffix_tokens: int | None = None
-    n_queries: int = 8
-
-    def __post_init__(self) -> None:
-        if (self.suffix_tokens is not None and self.suffix_tokens < 1) or self.n_queries < 1:
-            raise ClapError("the template needs suffix_tokens >= 1 (or None) and n_queries >= 1")
-
-    def resolved(self, unit: int) -> "QwenTemplate":
-        """The template with its camera sizes filled in from the vision tower's ``unit`` (patch x merge) pixels, and
-        checked to be multiples of it (the processor would resize anything else)."""
-        front = tuple(self.front_hw) if self.front_hw is not None else (8 * unit, 16 * unit)
-        side = tuple(self.side_hw) if self.side_hw is not None else (4 * unit, 8 * unit)
-        for name, (h, w) in (("front", front), ("side", side)):
-            if h % unit or w % unit:
-                raise ClapError(f"the {name} camera size {h}x{w} is not a multiple of this model's {unit}-pixel "
-                                f"patch x merge; its image processor would resize it (use e.g. {8 * unit}x{16 * unit})")
-        return dataclasses.replace(self, front_hw=front, side_hw=side)
-
-    @property
-    def cameras(self) -> CameraSizes:
-        if self.front_hw is None or self.side_hw is None:
-            raise ClapError("the template's camera sizes are not set yet (the decoder's training sets them)")
-        return CameraSizes(tuple(self.front_hw), tuple(self.side_hw))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def notice_text(words: list[str] | None) -> str:

@@ -14,7 +14,6 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -26,32 +25,18 @@ from clap.hashing import stable_hash
 from clap.planner.artifacts import PlannerRef, save_planner
 from clap.planner.data import load_split
 from clap.planner.pretrain import lineage_of, training_machine
-from clap.planner.qwen_inputs import QUERY_TOKEN, SLOT_TOKEN, QwenFrameEncoder, QwenTemplate
-from clap.planner.qwen_vl import LinearTrajectoryDecoder, MLPTrajectoryDecoder, PromptTokens, QwenVLBackbone
+from clap.planner.qwen_inputs import QUERY_TOKEN, SLOT_TOKEN, QwenFrameEncoder
+from clap.planner.qwen_settings import QwenPlannerSettings, QwenTemplate
+from clap.planner.qwen_vl import (
+    LinearTrajectoryDecoder,
+    MLPTrajectoryDecoder,
+    PromptTokens,
+    QwenVLBackbone,
+)
 from clap.planner.train import trajectory_loss
 from clap.progress import progress
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-
-
-@dataclass(frozen=True, slots=True)
-class QwenPlannerSettings:
-    template: QwenTemplate = QwenTemplate()
-    decoder_hidden: int = 256  # 0: one linear map from the query rows
-    epochs: int = 30
-    batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    heading_weight: float = 0.5
-    seed: int = 0
-    dtype: Literal["float32", "bfloat16"] = "float32"  # the VLM's weights; the decoder stays float32
-    feature_batch: int = 16  # frames per forward of the frozen VLM when reading features
-
-    def __post_init__(self) -> None:
-        if self.dtype not in _DTYPES:
-            raise ClapError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
-        if self.decoder_hidden < 0 or self.epochs < 0 or self.batch_size < 1 or self.feature_batch < 1:
-            raise ClapError("decoder_hidden, epochs >= 0 and batch_size, feature_batch >= 1 are required")
 
 
 def check_model_dir(model_dir: str | Path, family: str) -> Path:

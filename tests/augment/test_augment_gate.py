@@ -1,6 +1,6 @@
-"""The geometry gate on the synthetic world's renders at 128x72 and 1920x1080: it keeps the identity and a change of
-brightness, rejects shifts, zooms, turns, perspective warps, pasted objects and erased tiles, and reports its motion
-in source pixels."""
+"""The geometry gate on the synthetic world's renders at 128x72 (corners tracked) and 1920x1080 (ORB matched): it keeps
+the identity and a change of brightness, rejects shifts, zooms, turns, perspective warps, pasted objects and erased
+tiles, and reports its motion in source pixels."""
 
 from __future__ import annotations
 
@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 
 from clap.augment.classical import ClassicalEditor
-from clap.augment.geometry_gate import GateScores, GeometryGateSettings, check_against, check_geometry, reference, source_tile_edges
+from clap.augment.geometry_gate import (
+    GateScores,
+    GeometryGateSettings,
+    check_against,
+    check_geometry,
+    reference,
+    source_tile_edges,
+)
 from clap.augment.presets import draw_preset
 from clap.errors import ClapError
 from clap.sim.presets import preset
@@ -28,7 +35,7 @@ def world_cameras(width: int, height: int, log: int, frame: int) -> dict[str, np
     world_preset = preset("demo", width, height)
     return frame_cameras(world_preset, SEED, plan_logs(world_preset, SEED, _world(world_preset, SEED))[log], frame)
 
-@pytest.fixture(scope="module", params=["128x72", "1920x1080"])
+@pytest.fixture(scope="module", params=["64x36", "128x72", "1920x1080"])
 def images(request) -> list[np.ndarray]:
     width, height = map(int, request.param.split("x"))
     cameras = world_cameras(width, height, *FRAME)
@@ -131,25 +138,24 @@ def test_moving_the_picture_fails(name, edit, images):
 
 
 def test_a_keystone_warp_fails(images):
-    """The top corners pulled in: by 4% of the width on the camera (77 px), by 6% on the render (8 px). The
+    """The top corners pulled in: by 4% of the width on the camera (77 px), by 6% on a render (8 px at 128x72). The
     similarity fit absorbs part of a keystone, and on a 128x72 render a 2-4% one (3-5 px) can stay inside the
-    1.5 px limit once absorbed, so the render is held to the larger warp."""
+    1.5 px limit once absorbed, so a render is held to the larger warp."""
     frac = 0.04 if images[0].shape[1] >= 1920 else 0.06
     for scores in _scores(images, lambda x: keystoned(x, frac)):
         assert not scores.passed
 
 
 def test_motion_is_reported_in_source_pixels(images):
-    """A 2 px shift reads about 2 px at either size, though the fit runs on a resized working image: 128x72 is
-    upscaled six times (a working pixel is a sixth of a source pixel), 1920x1080 halved (a working pixel is two), so
-    the reading is good to a quarter of a pixel on the render and to one pixel on the camera."""
-    full_size = images[0].shape[1] >= 1920
-    tolerance = 1.0 if full_size else 0.25
-    for scores in _scores(images, lambda x: shifted(x, 2.0)):
-        assert scores.corner_shift_px == pytest.approx(2.0, abs=tolerance)
-    if full_size:  # on the render 8 px is 6% of the width, outside the matching window: no fit, which fails anyway
-        for scores in _scores(images, lambda x: shifted(x, 8.0)):
-            assert scores.corner_shift_px == pytest.approx(8.0, abs=tolerance)
+    """Shifts of 2 px and 8 px (on a render, 6% of its width: 8 px at 128x72) read as such at every size, though the
+    fit runs on a resized working image. A render is upscaled twice and its corners tracked, which reads a shift to
+    a tenth of a pixel, and the tracker's pyramid follows the larger one; 1920x1080 is halved (a working pixel is two
+    source pixels) and matched by ORB, good to one pixel."""
+    width = images[0].shape[1]
+    camera = width >= 1920
+    for dx in (2.0, 8.0 if camera else float(round(0.06 * width))):
+        for scores in _scores(images, lambda x, dx=dx: shifted(x, dx)):
+            assert scores.corner_shift_px == pytest.approx(dx, abs=1.0 if camera else 0.1)
 
 
 @pytest.mark.parametrize("name, edit", [("blanked", blanked), ("pasted", pasted)])
@@ -193,20 +199,21 @@ def test_one_reference_judges_every_edit_of_its_source_as_a_fresh_check_would(im
             check_against(ref, image[:-2])
 
 
-# The scores the gate of commit 1f3c8c4 gave (before a source's side was shared by its edits), for CAM_F0 of FRAME:
-# (corner shift px, worst tile recall, matches, inliers). The shared reference must reproduce them exactly; a change
-# of OpenCV may move the floats in their last digits, never the integers.
+# Recorded scores for CAM_F0 of FRAME: (corner shift px, worst tile recall, matches, inliers). 128x72: the tracking
+# gate's when it replaced ORB on renders (issue 29); the recalls are those ORB's gate gave, the edges being unchanged.
+# 1920x1080: ORB's, those of commit 1f3c8c4. A shared reference must reproduce them exactly; a change of OpenCV may
+# move the floats in their last digits, never the integers.
 GOLDEN = {
-    "128x72": {"rain": (0.04440189601920469, 0.6739130434782609, 549, 484),
-               "dusk": (0.062270271294931956, 0.9130434782608695, 385, 310),
-               "shift": (6.006301361914075, 0.0, 872, 862), "blank": (0.00800880304839956, 0.0, 452, 396)},
+    "128x72": {"rain": (0.05615228033142656, 0.6739130434782609, 163, 158),
+               "dusk": (0.03935022704213978, 0.9130434782608695, 162, 162),
+               "shift": (6.011752066933639, 0.0, 106, 99), "blank": (0.010257890355489786, 0.0, 127, 127)},
     "1920x1080": {"rain": (0.15375843312642823, 1.0, 447, 307), "dusk": (0.32953006313482797, 0.9931640625, 439, 263),
                   "shift": (6.383094265856145, 0.0, 669, 514), "blank": (0.019937820802237567, 0.0, 665, 627)},
 }
 
 
 @pytest.mark.parametrize("size", sorted(GOLDEN))
-def test_the_shared_reference_scores_as_the_gate_did_before_it(size):
+def test_a_shared_reference_scores_as_recorded(size):
     image = world_cameras(*map(int, size.split("x")), *FRAME)["CAM_F0"]
     editor = ClassicalEditor()
     edits = {c: editor.edit([image], draw_preset(c, "frame-0", SEED, 0), [1])[0] for c in ("rain", "dusk")}
@@ -228,6 +235,8 @@ def test_bad_input_and_bad_settings_are_refused(images):
         GeometryGateSettings(min_tile_edge_recall=1.5)
     with pytest.raises(ClapError, match="tiles"):
         GeometryGateSettings(tiles=(0, 4))
+    with pytest.raises(ClapError, match="track_window_px"):
+        GeometryGateSettings(track_window_px=20)
 
 
 def test_the_corner_limit_is_the_smaller_of_pixels_and_a_share_of_the_diagonal():

@@ -125,7 +125,7 @@ def write_tiny_vlm(family: str, out: Path, seed: int = 0) -> Path:
 
 def tiny_template(**changes):
     """The Qwen template for the tiny models: cameras of a few patches, room for the byte-level tokenizer's text."""
-    from clap.planner.qwen_inputs import QwenTemplate
+    from clap.planner.qwen_settings import QwenTemplate
 
     return QwenTemplate(**{"front_hw": (32, 64), "side_hw": (16, 32), "suffix_tokens": 256, "n_queries": 4,
                            **changes})

@@ -140,7 +140,7 @@ def test_a_users_decoder_loads_by_its_tensors_and_a_wrong_one_is_one_line(tmp_pa
 
 def test_camera_sizes_default_to_the_models_patch_grid_and_others_are_refused():
     from clap.errors import ClapError
-    from clap.planner.qwen_inputs import QwenTemplate
+    from clap.planner.qwen_settings import QwenTemplate
 
     assert QwenTemplate().resolved(28).cameras == CameraSizes((224, 448), (112, 224))  # Qwen2.5-VL's 14 x 2
     assert QwenTemplate().resolved(32).cameras == CameraSizes((256, 512), (128, 256))  # Qwen3-VL's 16 x 2
