@@ -62,15 +62,18 @@ class Holder:
 
     def gone(self) -> bool:
         """Its process is known to have ended: it ran on this host and no such process lives."""
-        if self.host != socket.gethostname():
-            return False
-        try:
-            os.kill(self.pid, 0)
-        except ProcessLookupError:
-            return True
-        except PermissionError:
-            return False
+        return self.host == socket.gethostname() and process_gone(self.pid)
+
+
+def process_gone(pid: int) -> bool:
+    """No process ``pid`` lives on this host (another user's process counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
         return False
+    return False
 
 
 @contextlib.contextmanager

@@ -4,8 +4,24 @@ from __future__ import annotations
 
 import typer
 
-from clap_cli import (augment, catalog, demo, doctor, evaluate, ingest, labeling, navsim, planner, promote,
-                      prompts_train, refresh, runs, server, world)
+from clap_cli import (
+    augment,
+    catalog,
+    demo,
+    doctor,
+    evaluate,
+    ingest,
+    labeling,
+    navsim,
+    planner,
+    promote,
+    prompts_train,
+    refresh,
+    runs,
+    server,
+    v2x,
+    world,
+)
 from clap_cli.console import state
 
 app = typer.Typer(help="CLAP pipeline: NAVSIM ingestion, labeling, prompt training and evaluation.",
@@ -22,7 +38,7 @@ for group, name in ((catalog.app, "catalog"), (navsim.app, "navsim"), (world.app
                     (prompts_train.app, "prompts")):
     app.add_typer(group, name=name)
 for commands in (ingest.app, evaluate.app, demo.app, labeling.app, augment.app, server.app, runs.app, doctor.app,
-                 refresh.app):
+                 refresh.app, v2x.app):
     app.add_typer(commands)
 
 

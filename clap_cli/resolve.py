@@ -31,7 +31,7 @@ def vlm_settings(front_size: str | None, side_size: str | None, epochs: int | No
     """The VLM planner's settings with the sizes and decoder epochs the command line gives."""
     import dataclasses
 
-    from clap.planner.qwen_planner import QwenPlannerSettings
+    from clap.planner.qwen_settings import QwenPlannerSettings
 
     settings = QwenPlannerSettings()
     sizes = {k: v for k, v in (("front_hw", parse_size(front_size, "--front-size")),

@@ -1,4 +1,5 @@
-"""NAVSIM ingestion flow: one cached task per log file, then one commit of the split's tables."""
+"""NAVSIM ingestion flow: one cached task per log file (the sources' and an inbox's of uploads), then one commit
+of the split's tables."""
 
 from __future__ import annotations
 
@@ -31,8 +32,9 @@ class IngestRun:
 @flow(name="ingest", task_runner=ThreadPoolTaskRunner(max_workers=2), validate_parameters=False)
 @holds_catalog()
 def ingest_flow(navsim_root: str, settings: IngestSettings, catalog_root: str = "./data",
-                show_progress: bool | None = None) -> IngestRun:
-    logs = find_logs(navsim_root, settings.split)
+                show_progress: bool | None = None, inbox: str | None = None) -> IngestRun:
+    found = find_logs(navsim_root, settings.split, inbox)
+    logs = list(found.logs)
     futures = ingest_log.map(logs, settings=unmapped(settings), catalog_root=unmapped(catalog_root))
     with progress(f"ingest {settings.split}", len(logs), show_progress) as advance:
         for _ in as_completed(futures):
@@ -50,4 +52,5 @@ def ingest_flow(navsim_root: str, settings: IngestSettings, catalog_root: str = 
     staged = results_whole(futures, lambda s: not all(catalog.has_file(ref) for _, ref in s.shards),
                            lambda i: ingest_log.with_options(refresh_cache=True).submit(logs[i], settings,
                                                                                         catalog_root))
-    return IngestRun(commit=commit(staged, settings, catalog_root, navsim_root), log_states=states)
+    return IngestRun(commit=commit(staged, settings, catalog_root, navsim_root, inbox, found.shadowed),
+                     log_states=states)

@@ -110,7 +110,8 @@ def _run_stages(cfg: RefreshConfig, show_progress: bool | None) -> RefreshRun:
         publish_stage(summary, return_state=True)  # a note on the run: its failure is not the stage's
 
     with _stage("ingest", runner) as clock:
-        runs = [on_runner(ingest_flow, runner)(cfg.sources.navsim_root, settings, catalog, show_progress=show_progress)
+        runs = [on_runner(ingest_flow, runner)(cfg.sources.navsim_root, settings, catalog, show_progress=show_progress,
+                                               inbox=cfg.sources.inbox)
                 for settings in cfg.ingest]
         finish(StageSummary("ingest", sum(r.commit.n_raw_frames for r in runs), sum(r.commit.n_samples for r in runs),
                             sum(r.commit.n_quarantined for r in runs), sum(r.commit.n_logs for r in runs),

@@ -20,7 +20,6 @@ harness) is always used as it is.
 from __future__ import annotations
 
 import base64
-import fcntl
 import json
 import os
 import secrets
@@ -32,12 +31,12 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 from clap.errors import ClapError
+from clap.file_lock import exclusive
 
 MODES = ("reuse", "ephemeral")
 _DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
@@ -194,15 +193,8 @@ def find_server(home: Path | None = None, patience_s: float = 0.0) -> ServerInfo
     return ServerInfo(info.url, info.pid, info.log, info.started, reused=True)
 
 
-@contextmanager
 def _locked(home: Path):
-    home.mkdir(parents=True, exist_ok=True)
-    with open(home / "clap-server.lock", "a+") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    return exclusive(home / "clap-server.lock")
 
 
 def _free_port() -> int:

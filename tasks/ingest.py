@@ -9,7 +9,7 @@ from prefect import task
 from clap.catalog import Catalog
 from clap.hashing import stable_hash
 from clap.navsim.staging import IngestCommit, StagedLog, commit_ingest, ingest_config_hash, stage_log
-from clap.navsim.discover import LogRef, discover_logs
+from clap.navsim.discover import LogRef, SplitLogs, discover_split
 from clap.navsim.roadblocks import make_strategy
 from clap.navsim.settings import IngestSettings
 from clap.version import code_version
@@ -42,8 +42,8 @@ def log_cache_key(context, parameters) -> str:
 
 
 @task(retries=2, retry_delay_seconds=[1, 4], retry_condition_fn=retry_on_io_error)
-def find_logs(navsim_root: str, split: str) -> list[LogRef]:
-    return discover_logs(navsim_root, split)
+def find_logs(navsim_root: str, split: str, inbox: str | None = None) -> SplitLogs:
+    return discover_split(navsim_root, split, inbox)
 
 
 @task(
@@ -59,7 +59,8 @@ def ingest_log(log: LogRef, settings: IngestSettings, catalog_root: str) -> Stag
 
 
 @task(retries=2, retry_delay_seconds=[2, 8], retry_condition_fn=retry_on_io_error)
-def commit(staged: list[StagedLog], settings: IngestSettings, catalog_root: str, navsim_root: str) -> IngestCommit:
+def commit(staged: list[StagedLog], settings: IngestSettings, catalog_root: str, navsim_root: str,
+           inbox: str | None = None, shadowed: tuple = ()) -> IngestCommit:
     # Not cached by Prefect: the commit itself is idempotent on its content key,
     # which survives a lost result store and sees the catalog's real state.
     return commit_ingest(
@@ -67,4 +68,6 @@ def commit(staged: list[StagedLog], settings: IngestSettings, catalog_root: str,
         config_hash=ingest_config_hash(settings, _strategy(settings)),
         code_version=_code(),
         navsim_root=str(Path(navsim_root).resolve()),
+        inbox=None if inbox is None else str(Path(inbox).resolve()),
+        shadowed=tuple(shadowed),
     )

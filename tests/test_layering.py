@@ -9,6 +9,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 LIB_FILES = sorted((REPO / "clap").rglob("*.py"))
 FORBIDDEN_IMPORTS = ("prefect", "tasks", "flows", "research", "benchmarks")
@@ -32,7 +34,7 @@ def _imports(tree: ast.AST) -> list[tuple[int, str]]:
 # trains and then evaluates, sits above both)
 LAYERS = (
     ("clap", "clap.errors", "clap.hashing", "clap.version", "clap.progress", "clap.gcpause", "clap.metrics",
-     "clap.faults", "clap.conditions"),
+     "clap.faults", "clap.conditions", "clap.file_lock"),
     ("clap.paths", "clap.catalog_spec", "clap.documents"),
     ("clap.catalog",),
     ("clap.lease",),  # one writer of a catalog at a time
@@ -50,6 +52,7 @@ LAYERS = (
     # the refresh's config and stage records: it names every stage, so it sits above them all; the doctor checks
     # what every stage wrote
     ("clap.refresh", "clap.doctor"),
+    ("clap.v2x",),  # the service vehicles reach and its client: a front door over the registry and the inbox
 )
 DATA_PACKAGES = ("data_catalog", "prompts")  # declarations and prompt text any layer may read
 
@@ -248,6 +251,7 @@ def test_the_source_check_catches_a_module_level_read():
     assert _module_level_env_reads(bad) == [2]
 
 
+@pytest.mark.slow  # fresh interpreters importing the whole tree: seconds each, not the edit loop's
 def test_importing_every_library_module_reads_no_environment():
     # Import third-party dependencies first (they may read the environment),
     # then record every environment access made while clap's modules import.

@@ -18,6 +18,7 @@ from pathlib import Path
 from clap.errors import ClapError
 from clap.hashing import combine, file_digest
 from clap.navsim import CAMERAS
+from clap.navsim.reader import QuarantineEntry
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,3 +76,36 @@ def discover_logs(navsim_root: str | Path, split: str) -> list[LogRef]:
         LogRef(str(root), split, p.stem, fingerprint_log(root, split, p.stem))
         for p in log_paths(root, split)
     ]
+
+
+@dataclass(frozen=True, slots=True)
+class SplitLogs:
+    """A split's logs from the sources and an inbox of uploads, ingested together in one commit."""
+
+    logs: tuple[LogRef, ...]
+    # inbox logs whose name a source log already has: not ingested (a log name is one log in the catalog), but
+    # recorded in the quarantine table, so an upload that lost to a source log is seen, not silently dropped
+    shadowed: tuple[QuarantineEntry, ...] = ()
+
+
+def discover_split(navsim_root: str | Path, split: str, inbox: str | Path | None = None) -> SplitLogs:
+    """The split's logs under ``navsim_root``, then the inbox's: an inbox without the split, or with no log in it
+    yet, adds nothing (uploads arrive one by one); the sources must hold the split."""
+    logs = discover_logs(navsim_root, split)
+    if inbox is None:
+        return SplitLogs(tuple(logs))
+    root = Path(inbox).expanduser().resolve()
+    if not (root / "navsim_logs" / split).is_dir() or not any((root / "navsim_logs" / split).glob("*.pkl")):
+        return SplitLogs(tuple(logs))
+    taken = {log.log_name: log for log in logs}
+    shadowed = []
+    for log in discover_logs(root, split):
+        first = taken.get(log.log_name)
+        if first is None:
+            logs.append(log)
+            continue
+        shadowed.append(QuarantineEntry(
+            source=log.source, action="dropped_file", log_name=log.log_name,
+            reason=f"{log.path}: an upload named like the source log {first.path}, which is the one ingested (a log "
+                   "name is one log in the catalog); upload it again under a name of its own"))
+    return SplitLogs(tuple(logs), tuple(shadowed))

@@ -13,6 +13,7 @@ commits is mended by the next run, which writes only the tables still behind.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +24,8 @@ import pyarrow.parquet as pq
 from clap.catalog import Catalog, FileRef, Lineage
 from clap.hashing import combine, stable_hash
 from clap.navsim.discover import LogRef
-from clap.navsim.ingest import LogTables, ingest_log
+from clap.navsim.ingest import LogTables, ingest_log, quarantine_table
+from clap.navsim.reader import QuarantineEntry
 from clap.navsim.roadblocks import RoadblockStrategy
 from clap.navsim.settings import IngestSettings
 
@@ -115,10 +117,16 @@ def commit_ingest(
     config_hash: str,
     code_version: str,
     navsim_root: str,
+    inbox: str | None = None,
+    shadowed: tuple[QuarantineEntry, ...] = (),
 ) -> IngestCommit:
+    """Commit the split's staged logs (the sources' and an inbox's) as one version of each ingest table;
+    ``shadowed`` are inbox logs left out for a name clash, recorded as quarantine rows of their own."""
     staged = sorted(staged, key=lambda s: s.log_name)
+    shadowed_rows = quarantine_table(list(shadowed), settings.split)
     content_key = combine(
         [config_hash, code_version] + [f"{s.log_name}:{d.digest}" for s in staged for _, d in s.shards]
+        + [f"shadowed:{e.source}:{e.reason}" for e in shadowed]
     )
     inputs = {f"navsim_logs/{settings.split}": combine(f"{s.log_name}:{s.fingerprint}" for s in staged)}
     counts = dict(
@@ -127,7 +135,7 @@ def commit_ingest(
         n_frames=sum(s.n_frames for s in staged),
         n_samples=sum(s.n_samples for s in staged),
         n_routes=sum(s.n_routes for s in staged),
-        n_quarantined=sum(s.n_quarantined for s in staged),
+        n_quarantined=sum(s.n_quarantined for s in staged) + len(shadowed),
     )
     versions, written = {}, []
     for table in INGEST_TABLES:
@@ -148,11 +156,15 @@ def commit_ingest(
             staged=tuple(d.path for s in staged for _, d in s.shards),
             # each log's own key: what a roadblock's content key is made of (clap/partition/inputs.py), so a new
             # log changes the keys of the roadblocks it drives through and no other
-            extra={"navsim_root": navsim_root, "strategy": settings.strategy, **counts,
+            extra={"navsim_root": navsim_root, **({"inbox": inbox} if inbox else {}), "strategy": settings.strategy,
+                   **counts,
                    "log_keys": {s.log_name: combine(d.digest for _, d in s.shards) for s in staged}},
         )
         schema = _shard_schema(catalog.spec.get(table).schema)
-        reader = pa.RecordBatchReader.from_batches(schema, _shard_batches(catalog, staged, table, schema))
+        batches = _shard_batches(catalog, staged, table, schema)
+        if table == "quarantine" and shadowed:
+            batches = itertools.chain(batches, shadowed_rows.select(schema.names).cast(schema).to_batches())
+        reader = pa.RecordBatchReader.from_batches(schema, batches)
         versions[table] = catalog.write_table(
             table, reader, lineage, replace_where=partition,
             target_file_size=COMMIT_FILE_BYTES, max_row_group_rows=COMMIT_ROW_GROUP_ROWS,

@@ -160,14 +160,22 @@ def load_split(catalog: Catalog, split: str, cameras: CameraSizes, roadblocks: s
     if samples.empty:
         raise NoImagesError(f"no samples of split {split!r} have {view.label} images in the catalog at "
                             f"{catalog.root}")
+    label = "" if view.source == "original" else f" ({view.label})"
+    return planner_data(samples, frames, paths, cameras, f"decode {split} images{label}", show_progress)
+
+
+def planner_data(samples: pd.DataFrame, frames: pd.DataFrame, paths: pd.DataFrame, cameras: CameraSizes,
+                 what: str = "decode images", show_progress: bool | None = None) -> PlannerData:
+    """The planner's inputs of ``samples`` (rows of the ``samples`` table), with ``frames`` (the ``frames`` table
+    indexed by token) and ``paths`` (per token, each camera's image file): in log and time order. A vehicle builds
+    the same inputs from its own logs (clap.v2x.drive), so what it predicts is what the evaluation scored."""
     samples = samples.sort_values(["log_name", "timestamp_us"]).reset_index(drop=True)
     f = frames.loc[samples.token]
     p = paths.loc[samples.token]
     n = len(samples)
     front = np.empty((n, 3, *cameras.front_hw), np.uint8)
     side = np.empty((n, 3, 3, *cameras.side_hw), np.uint8)
-    label = "" if view.source == "original" else f" ({view.label})"
-    with progress(f"decode {split} images{label}", n, show_progress) as advance:
+    with progress(what, n, show_progress) as advance:
         for i, row in enumerate(p.itertuples(index=False)):
             front[i] = _load_image(Path(row.cam_f0), cameras.front_hw)
             for k, cam in enumerate(SIDE_CAMERAS):

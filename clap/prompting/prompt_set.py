@@ -87,7 +87,11 @@ def store_prompts(catalog: Catalog, pset: PromptSet) -> FileRef:
 
 
 def load_prompts(catalog: Catalog, ref: FileRef, method: str) -> PromptSet:
-    data = catalog.read_file(ref)
+    return prompts_from_bytes(catalog.read_file(ref), method)
+
+
+def prompts_from_bytes(data: bytes, method: str) -> PromptSet:
+    """The prompt set a file's bytes hold (``prompt_bytes`` made them): what a vehicle applies."""
     tensors = st_load(data)
     adapter = None
     if "adapter_scale" in _metadata(data):

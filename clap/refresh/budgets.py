@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from clap.methods.settings import ClapSettings
 from clap.planner.pretrain import PlannerSettings
-from clap.planner.qwen_planner import QwenPlannerSettings
+from clap.planner.qwen_settings import QwenPlannerSettings
 from clap.planner.train import TrainSettings
 
 QUICK_PLANNER = PlannerSettings(pretrain=TrainSettings(epochs=1), finetune=TrainSettings(epochs=1, hint_rate=0.0))

@@ -27,7 +27,7 @@ from clap.navsim.settings import IngestSettings
 from clap.partition.settings import PartitionSettings
 from clap.planner.data import ImageView
 from clap.planner.pretrain import PlannerSettings
-from clap.planner.qwen_planner import QwenPlannerSettings
+from clap.planner.qwen_settings import QwenPlannerSettings
 from clap.promote.rule import PromotionRule
 from clap.refresh.records import ConfigError, from_mapping, to_mapping, without_derived
 
@@ -40,6 +40,10 @@ Stage = Literal["ingest", "planner", "label", "partition", "augment", "train", "
 class Sources:
     navsim_root: str  # a NAVSIM-format folder: navsim_logs/<split>/*.pkl and sensor_blobs/<split>/<log>/
     splits: tuple[str, ...] = ("pretrain", "trainval", "test")
+    # the V2X service's inbox of vehicles' uploads (`clap v2x serve --inbox`), a NAVSIM folder too: its logs of
+    # each split join the sources' in the split's one commit, each log its own cached task (so only new uploads
+    # are read); a name the sources have already is not ingested twice (a quarantine row says so)
+    inbox: str | None = None
     trusted_pickle: bool = False  # allow arbitrary globals in log pickles (only for files you made)
 
 
@@ -204,7 +208,8 @@ def _resolve(config: RefreshConfig, base: Path) -> RefreshConfig:
 
     r = dataclasses.replace
     return r(config, catalog=path("catalog", config.catalog), report=path("report", config.report),
-             sources=r(config.sources, navsim_root=path("sources.navsim_root", config.sources.navsim_root)),
+             sources=r(config.sources, navsim_root=path("sources.navsim_root", config.sources.navsim_root),
+                       inbox=path("sources.inbox", config.sources.inbox)),
              roadblocks=r(config.roadblocks, file=path("roadblocks.file", config.roadblocks.file),
                           map=path("roadblocks.map", config.roadblocks.map),
                           drivable_area=path("roadblocks.drivable_area", config.roadblocks.drivable_area)),
@@ -277,6 +282,15 @@ def check(config: RefreshConfig) -> RefreshConfig:
     if problem:
         raise ConfigError(problem)
     need("sources.navsim_root", config.sources.navsim_root, "folder")
+    inbox, navsim_root = config.sources.inbox, config.sources.navsim_root
+    if inbox is not None and _is_uri(inbox):
+        raise ConfigError(f"sources.inbox: {inbox}: expected a local folder (the service moves uploads in by renames; "
+                          "an inbox on an object store is not built)")
+    need("sources.inbox", inbox, "folder")
+    if inbox is not None and navsim_root is not None and not _is_uri(navsim_root) and \
+            Path(inbox).resolve() == Path(navsim_root).resolve():
+        raise ConfigError(f"sources.inbox: {inbox} is sources.navsim_root itself; expected the service's own folder "
+                          "(each log would shadow itself)")
     if not config.sources.splits:
         raise ConfigError("sources.splits: expected at least one split")
     need("roadblocks.file", config.roadblocks.file, "file")

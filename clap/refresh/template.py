@@ -15,7 +15,7 @@ from clap.conditions import CONDITIONS
 from clap.errors import ClapError
 from clap.methods.settings import ClapSettings
 from clap.planner.pretrain import PlannerSettings
-from clap.planner.qwen_planner import QwenPlannerSettings
+from clap.planner.qwen_settings import QwenPlannerSettings
 from clap.refresh.budgets import QUICK_PLANNER, QUICK_PROMPTS, QUICK_VLM
 from clap.refresh.config import STAGES, Prompts, load
 
@@ -30,6 +30,7 @@ report: {report}            # the evaluation report's folder
 sources:
   navsim_root: {world}      # NAVSIM-format logs: navsim_logs/<split>/*.pkl, sensor_blobs/<split>/<log>/
   splits: [pretrain, trainval, test]
+  # inbox: ../inbox         # vehicles' uploads (`clap v2x serve --inbox`): their logs join the sources' each refresh
 
 roadblocks:
   strategy: geofence        # geofence | navsim-route | trace-cluster

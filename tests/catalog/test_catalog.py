@@ -323,6 +323,7 @@ def test_a_table_written_under_another_declaration_is_refused_with_a_reason(tmp_
                         mode="append")
 
 
+@pytest.mark.slow  # fresh interpreters importing the whole tree: seconds each, not the edit loop's
 def test_safetensors_bytes_do_not_depend_on_the_process(tmp_path):
     """The same tensors and metadata give the same file bytes (so the same content address) in every process: the
     library writes its metadata in hash-map order, which changes between processes."""

@@ -107,37 +107,38 @@ def test_ingest_exits_non_zero_only_when_nothing_could_be_ingested(sample, tmp_p
     assert "error: nothing could be ingested" in nothing.output
 
 
-@pytest.mark.slow
-@pytest.mark.usefixtures("prefect_harness")
-def test_demo_runs_the_main_job(tmp_path):
+def test_demo_hands_its_flags_to_the_pipeline_as_the_refresh_config_it_writes(tmp_path, tiny_world, monkeypatch):
+    """`clap demo`'s flags become the TemplateOptions its pipeline writes refresh.yaml from; the run itself, and what
+    the command prints after it, are tests/flows/test_flow_demo.py's (which reruns `clap demo` on its world)."""
+    from clap.errors import ClapError
+    from clap.methods.registry import parse_methods
+    from clap.refresh.config import load
+    from clap.refresh.template import write_world_config
+
     # the demo's own methods include clap_aug, which trains on both conditions: rain alone is refused up front
     refused = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--conditions", "rain")
     assert refused.exit_code == 1 and "clap_aug trains on dusk edits" in refused.output
     assert not (tmp_path / "demo").exists()
-    # rain alone keeps the test short (test_flow_demo runs both conditions); the paper table's methods
+    handed = {}
+
+    def pipeline(workdir, world_preset, seed, options, show_progress=True):
+        handed.update(workdir=workdir, preset=world_preset.name, seed=seed, options=options)
+        raise ClapError("stopped before any work")
+
+    monkeypatch.setattr("flows.demo.demo_flow", pipeline)
     result = invoke("demo", "--workdir", tmp_path / "demo", "--preset", "tiny", "--seed", 1, "--quick",
                     "--conditions", "rain", "--methods", "default", "--stage2-epochs", 3)
-    assert result.exit_code == 0, result.output
-    # the budget given on the command line is the one every job trained with (the quick one's other fields kept)
-    import json
-
-    from clap.catalog import Catalog
-
-    trained = [json.loads(j) for j in Catalog(tmp_path / "demo" / "catalog").read_table("prompts").to_pandas()
-               .settings_json]
-    assert trained and {(t["stage1_epochs"], t["stage2_epochs"], t["m"]) for t in trained} == {(2, 3, 4)}
-    assert "augmented (classical editor; rain):" in result.output and "dusk" not in result.output
-    assert "ingested test" in result.output and "roadblock probe" in result.output
-    assert "clap_random_dir" in result.output and "report: " in result.output
-    # the partition pipeline ran offline, and its partition was measured against the oracle's
-    assert "labeled routes (kinematic)" in result.output and "$0.00" in result.output
-    assert "partition kinematic against the oracle's: precision" in result.output
-    # which world the figures are from, at the start and in the table's title
+    assert result.exit_code == 1 and "stopped before any work" in result.output
+    options = handed["options"]
+    assert (handed["workdir"], handed["preset"], handed["seed"]) == (str((tmp_path / "demo").resolve()), "tiny", 1)
+    assert options.methods == parse_methods("default") and options.conditions == ("rain",) and options.world_views
+    # which world the figures will be from, said first; seed 1 is not the world the presets were chosen on
     assert "world: preset 'tiny' seed 1" in result.output and "chosen on" not in result.output
-    assert "of world 'tiny' seed 1" in " ".join(result.output.split())
-    assert (tmp_path / "demo" / "report" / "report.md").exists()
-    assert (tmp_path / "demo" / "catalog" / "tables" / "predictions").is_dir()
-    assert (tmp_path / "demo" / "world" / "oracle" / "labels.parquet").exists()
+    # the budget given on the command line is the one the config trains with, the quick one's other fields kept
+    config = load(write_world_config(tiny_world, tmp_path / "refresh.yaml", options))
+    s = config.prompts.settings
+    assert (s.stage1_epochs, s.stage2_epochs, s.m) == (2, 3, 4)
+    assert config.prompts.methods == parse_methods("default") and config.conditions == ("rain",)
 
 
 @pytest.mark.parametrize("conditions", ["snow", "rain,rain", ","])

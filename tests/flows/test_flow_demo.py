@@ -1,5 +1,5 @@
-"""The whole pipeline on the tiny world under Prefect, every CLAP method included: a rerun with nothing
-changed retrains nothing."""
+"""The whole pipeline on the tiny world under Prefect, every CLAP method included, run once and read by every test
+here: `clap demo` again and `clap refresh` on its refresh.yaml retrain nothing."""
 
 from __future__ import annotations
 
@@ -20,17 +20,14 @@ SEEDS = (0, 1)
 DEMO_VIEWS = ("clear", "rain/edited", "dusk/edited", "rain/world", "dusk/world")
 
 
-def _demo(workdir):
-    from flows.demo import demo_flow
-
-    options = TemplateOptions(methods=EVAL_METHODS, seeds=len(SEEDS), quick=True, world_views=True)
-    return demo_flow(str(workdir), preset("tiny"), 0, options, show_progress=False)
-
-
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory):
+    """One demo run that every test here reads (and `clap demo` reruns with the same choices)."""
+    from flows.demo import demo_flow
+
     workdir = tmp_path_factory.mktemp("demo")
-    return workdir, _demo(workdir)
+    options = TemplateOptions(methods=EVAL_METHODS, seeds=len(SEEDS), quick=True, world_views=True)
+    return workdir, demo_flow(str(workdir), preset("tiny"), 0, options, show_progress=False)
 
 
 def _oracle_partition(catalog: Catalog):
@@ -128,18 +125,36 @@ def test_the_demo_augments_and_table_3_compares_the_views(demo_dir):
     assert (workdir / "report" / "augmentation.jpg").stat().st_size > 0
 
 
-def test_a_rerun_with_nothing_changed_trains_and_commits_nothing(demo_dir):
+def test_clap_demo_again_trains_and_commits_nothing_and_says_what_each_stage_did(demo_dir):
+    """`clap demo` with the fixture's choices on its workdir: the world is reused, every stage is cached and nothing
+    is committed; its lines name each stage's figures."""
+    import re
+
+    from clap_cli.main import app
+
     workdir, first = demo_dir
     cat = Catalog(workdir / "catalog")
     before = _state(cat)
     marker = (workdir / "world" / "world.json").stat().st_mtime_ns
-    second = _demo(workdir)
+    result = CliRunner().invoke(app, ["demo", "--workdir", str(workdir), "--preset", "tiny", "--seed", "0", "--quick",
+                                      "--methods", ",".join(EVAL_METHODS), "--seeds", str(len(SEEDS))])
+    assert result.exit_code == 0, result.output
     assert _state(cat) == before
-    assert second.planner == first.planner and second.diagnostics == first.diagnostics
-    assert second.refresh.train.trained == 0 and second.refresh.train.commit.written == ()
-    assert second.refresh.means == first.refresh.means
-    assert all(run.cached == run.commit.n_logs for run in second.refresh.ingests), [r.log_states for r in second.refresh.ingests]
     assert (workdir / "world" / "world.json").stat().st_mtime_ns == marker
+    text = " ".join(result.output.split())
+    jobs = re.search(r"prompt jobs: (\d+) \((\d+) trained\)", text)
+    assert jobs and int(jobs.group(1)) == len(first.refresh.train.job_states) and jobs.group(2) == "0", text
+    ingested = re.findall(r"ingested (\w+): .*? \((\d+) of (\d+) logs cached\)", text)
+    assert {split for split, _, _ in ingested} == {"pretrain", "trainval", "test"}, text
+    assert all(cached == logs for _, cached, logs in ingested), text
+    # which world the figures are from (seed 0 is the one the presets were chosen on: the command says so)
+    assert "world: preset 'tiny' seed 0" in text and "of world 'tiny' seed 0" in text
+    assert f"refresh config: {first.config}" in text and "roadblock probe" in text
+    assert "labeled routes (kinematic)" in text and "$0.00" in text
+    assert "partition kinematic against the oracle's: precision" in text
+    edits = re.search(r"augmented \(classical editor; rain, dusk\): ([\d,]+) frame edits \(([\d,]+) cached\)", text)
+    assert edits and edits.group(1) == edits.group(2) != "0", text
+    assert "clap_random_dir" in text and "report: " in text
 
 
 def test_the_demo_is_its_refresh_yaml_and_running_that_again_executes_nothing(demo_dir):
@@ -302,3 +317,47 @@ def test_promotion_scores_pairs_as_the_evaluation_did_and_rollback_restores_the_
     assert history.exit_code == 0 and "rolled_back" in history.output and "promoted" in history.output
     refused = invoke("prompts", "rollback", "--catalog", catalog, "--roadblock", promoted[0])
     assert refused.exit_code == 1 and "nothing to roll back" in refused.output
+
+
+def test_a_vehicle_driving_the_test_split_through_the_service_scores_what_the_evaluation_did(demo_dir, tmp_path):
+    """The V2X loop's proof: a vehicle replays the test logs through lookup -> fetch -> apply -> predict against a
+    real service over the demo's registry; on every roadblock its ADE over the frames the evaluation scored equals
+    the evaluation's row for the pair the registry names (and the frozen planner's where it names none)."""
+    from clap.navsim.roadblocks import make_strategy
+    from clap.partition.frames import read_partition
+    from clap.planner.loading import load_backbone
+    from clap.promote.registry import current_pairs
+    from clap.v2x.client import V2XClient
+    from clap.v2x.drive import drive_split
+    from clap.v2x.service import build_app
+    from clap.v2x.tokens import TokenStore
+    from tests.fixtures.v2x_server import serving
+
+    workdir, run = demo_dir
+    cat = Catalog(workdir / "catalog")
+    backbone = run.planner.backbone_hash
+    store = TokenStore(tmp_path / "tokens.json")
+    _, token = store.create("car-1", ["prompts:read"])
+    app = build_app(cat, make_strategy("geofence", workdir / "world" / "maps" / "roadblocks.geojson"), store)
+    with serving(app) as url, V2XClient(url, token, backbone, tmp_path / "cache") as car:
+        driven, summary = drive_split(workdir / "world", "test", car, load_backbone(cat, run.planner),
+                                      show_progress=False)
+    pairs = {rb: p for rb, p in current_pairs(cat, backbone).items() if not p.frozen}
+    assert pairs and summary.with_pair > 0 and summary.bare == {"frozen": summary.frames - summary.with_pair}
+    driven = driven.set_index("token")
+    ev = cat.read_table("evaluation").to_pandas()
+    ev = ev[(ev.split == "test") & (ev.view == "clear") & ev.subset.isin(["hard", "normal"])]
+    checked = 0
+    for rb in sorted(set(ev.roadblock_id) - {"__merged__"}):
+        pair = pairs.get(rb)
+        rows = ev[(ev.roadblock_id == rb) & (ev.prompts_path == pair.path)] if pair else ev[
+            (ev.roadblock_id == rb) & (ev.method == "frozen")]
+        for row in rows.itertuples(index=False):
+            part = read_partition(cat, int(row.partition_version), row.eval_partition_source)
+            held = part[(part.split == "test") & (part.roadblock_id == rb)
+                        & (part.is_challenging == (row.subset == "hard"))]
+            mine = driven.loc[held.token]
+            assert (mine.drove == (pair.method if pair else "frozen")).all(), rb
+            assert len(mine) == row.n_frames and abs(mine.ade.mean() - row.ade) <= 1e-6, (rb, row.subset)
+            checked += 1
+    assert checked >= 2 * len(pairs)

@@ -88,3 +88,56 @@ def test_a_transient_io_error_is_retried(sample, tmp_path, monkeypatch):
     result = run(sample, tmp_path / "cat")
     assert calls["failed"] == 1 and calls["n"] == 4
     assert set(result.log_states.values()) == {"Completed"}
+
+
+
+def _place_log(root: Path, split: str, name: str, to: Path, copy: bool = False) -> None:
+    """Move (or copy) one log, its pickle and its sensor folder, from one NAVSIM folder to another."""
+    import shutil
+
+    for kind, suffix in (("navsim_logs", ".pkl"), ("sensor_blobs", "")):
+        src, dst = root / kind / split / f"{name}{suffix}", to / kind / split / f"{name}{suffix}"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if not copy:
+            shutil.move(src, dst)
+        elif suffix:
+            shutil.copy2(src, dst)
+        else:
+            shutil.copytree(src, dst)
+
+
+def test_an_inbox_of_uploads_joins_the_sources_in_one_commit_and_a_name_clash_is_quarantined(sample, tmp_path):
+    """`sources.inbox`: the inbox's logs are ingested beside the sources' (one commit of the split, each log read
+    from its own root), an empty inbox adds nothing, a new upload reruns only itself, and an upload named like a
+    source log is left out with a quarantine row saying why."""
+    from flows.ingest import ingest_flow
+
+    root, split = Path(sample.root), sample.split
+    inbox, held, cat = tmp_path / "inbox", tmp_path / "held", tmp_path / "cat"
+    inbox.mkdir()
+    go = lambda: ingest_flow(str(root), settings_for(sample), str(cat), show_progress=False,  # noqa: E731
+                             inbox=str(inbox))
+    everything = run(sample, tmp_path / "all").commit.n_frames
+    uploaded = sample.log_names[2]
+    _place_log(root, split, uploaded, held)
+    first = go()  # nothing uploaded yet
+    assert uploaded not in first.log_states and first.commit.n_frames < everything
+
+    _place_log(held, split, uploaded, inbox)
+    second = go()
+    assert second.log_states[uploaded] == "Completed"
+    assert {s for name, s in second.log_states.items() if name != uploaded} == {"Cached"}
+    assert second.commit.n_frames == everything and second.commit.n_logs == 3
+    frames = Catalog(cat).read_table("frames").to_pandas()
+    roots = frames.groupby("log_name").sensor_root.first()
+    assert roots[uploaded] == str((inbox / "sensor_blobs" / split).resolve())
+    assert roots.drop(uploaded).map(lambda r: r.startswith(str(root.resolve()))).all()
+
+    clash = sample.log_names[0]
+    _place_log(root, split, clash, inbox, copy=True)
+    third = go()
+    assert third.commit.n_frames == everything and third.commit.n_quarantined == second.commit.n_quarantined + 1
+    q = Catalog(cat).read_table("quarantine").to_pandas()
+    row = q[(q.log_name == clash) & q.reason.str.contains("upload named like the source log")]
+    assert len(row) == 1 and str(inbox.resolve()) in row.reason.iloc[0] and row.action.iloc[0] == "dropped_file"
+    assert go().commit.written == ()  # the same clash again: nothing new to commit

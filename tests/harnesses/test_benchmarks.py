@@ -79,3 +79,12 @@ def test_partition_pipeline(capsys):
     out = capsys.readouterr().out
     assert "per 1,000 routes sent" in out and "| kinematic |" in out and "| claude |" in out
     assert "| clap | kinematic |" in out and "| clap | claude |" in out
+
+
+def test_v2x(capsys):
+    from benchmarks.v2x import main
+
+    doc = main(["--quick"])  # the service as its own process, simulated vehicles on loopback
+    out = capsys.readouterr().out
+    assert "| lookup |" in out and "| revalidate |" in out and "| upload |" in out and "goal: no error" in out
+    assert all(e["requests"] > 0 and e["errors"] == 0 for e in doc["endpoints"].values()), doc["endpoints"]

@@ -95,6 +95,8 @@ def test_a_record_stored_as_a_flow_parameter_reads_back_as_the_same_config(tiny_
     ({"prompts": {"settings": {"mm": 3}}}, "unknown key 'prompts.settings.mm'; did you mean 'prompts.settings.m'?"),
     ({"prompts": {"eval_views": ["fog/world"]}}, r"prompts.eval_views\[0\]: 'fog/world': expected clear or"),
     ({"sources": {"navsim_root": "nowhere"}}, "sources.navsim_root: .*nowhere is not a folder"),
+    ({"sources": {"inbox": "no-inbox"}}, "sources.inbox: .*no-inbox is not a folder"),
+    ({"sources": {"inbox": "s3://fleet/inbox"}}, "sources.inbox: s3://fleet/inbox: expected a local folder"),
     ({"promotion": {"method": "frozen"}}, "promotion.method: expected one of the prompt methods trained"),
     ({"schedule": {"cron": "every day"}}, "schedule.cron: expected five fields"),
     ({"partition": {"train_on": "claude"}}, "partition.train_on: expected oracle or the labeler"),
@@ -107,6 +109,12 @@ def test_every_bad_key_is_named(tiny_world, tmp_path, changes, message):
     with pytest.raises(ClapError, match=message) as info:
         load(path)
     assert str(path) in str(info.value)
+
+
+def test_an_inbox_that_is_the_sources_folder_is_refused(tiny_world, tmp_path):
+    path = write_config(tmp_path, tiny_world, {"sources": {"inbox": str(tiny_world)}})
+    with pytest.raises(ClapError, match="sources.inbox: .* is sources.navsim_root itself"):
+        load(path)
 
 
 def test_the_runner_flags_are_checked_before_any_work(tiny_world, tmp_path):
@@ -329,3 +337,83 @@ def test_on_a_dask_cluster_ingestion_edits_and_prompts_equal_the_local_run_and_n
         assert len(a) == len(b) > 0, table
         pandas.testing.assert_frame_equal(a.drop(columns=drop), b.drop(columns=drop), check_exact=table != "evaluation",
                                         rtol=1e-9)
+
+
+def test_the_v2x_loop_a_vehicle_uploads_a_log_the_refresh_learns_from_it_and_the_next_fetch_shows_the_decision(
+        staged, tmp_path):
+    """The paper's loop over loopback HTTP, after the refreshes above (a real uvicorn server, the real client, a
+    real refresh and promotion): a vehicle uploads a new traversal of one long-tail roadblock into the service's
+    inbox; `clap refresh` with `sources.inbox` ingests it beside the sources, retrains that roadblock's jobs alone
+    and decides its promotion; the vehicle's next fetch sees a new ETag where the pair was promoted, the same answer
+    where it was kept, and every other roadblock's answer unchanged. Placed last: it adds a log to the catalog that
+    the tests above read."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from clap.navsim.roadblocks import make_strategy
+    from clap.promote.registry import read_rows
+    from clap.sim.presets import preset
+    from clap.sim.world import ORACLE_SCHEMA, LogPlan, build_world, generate_log, plan_logs
+    from clap.v2x.client import V2XClient
+    from clap.v2x.pack import pack_log
+    from clap.v2x.service import build_app
+    from clap.v2x.tokens import TokenStore
+    from tests.fixtures.v2x_server import serving
+
+    root, view, config, doc = staged
+    world = Path(doc["world"])
+    cat = Catalog(root / "catalog")
+    backbone = read_rows(cat).backbone_hash.iloc[-1]
+    tiny = preset("tiny")  # the tiny_world fixture's preset and seed
+    first = next(p for p in plan_logs(tiny, 3, build_world(tiny, 3)) if p.split == "trainval")
+    new = LogPlan("trainval", 900, first.road, first.first, first.last)  # an index the world never drew: a new drive
+    oracle = generate_log(tiny, 3, new, str(tmp_path / "car"))
+    roadblock = next(r["roadblock_id"] for r in oracle if r["scenario"] != "ordinary")
+    # the labels a labeler would give the upload: the world's oracle, which the simulation that drove it knows
+    labels = pa.concat_tables([pq.read_table(world / "oracle" / "labels.parquet"),
+                               pa.Table.from_pylist(oracle, schema=ORACLE_SCHEMA)])
+    pq.write_table(labels, root / "oracle-v2x.parquet")
+    values = yaml.safe_load(config.read_text())
+    inbox = root / "inbox"
+    inbox.mkdir()
+    values["sources"]["inbox"] = "inbox"
+    values["partition"]["oracle"] = "oracle-v2x.parquet"
+    loop_config = root / "refresh-v2x.yaml"
+    loop_config.write_text(yaml.safe_dump(values))
+
+    store = TokenStore(tmp_path / "tokens.json")
+    _, token = store.create("car-7", ["prompts:read", "traces:write"])
+    app = build_app(cat, make_strategy("geofence", world / "maps" / "roadblocks.geojson"), store, inbox=inbox)
+    trained = sorted(set(cat.read_table("prompt_registry").to_pandas().roadblock_id))
+    assert roadblock in trained
+    answer = lambda out: out.pair.etag if out.pair else out.reason  # noqa: E731
+    with serving(app) as url, V2XClient(url, token, backbone, tmp_path / "cache") as car:
+        before = {rb: answer(car.fetch(rb)) for rb in trained}
+        accepted = car.upload(pack_log(tmp_path / "car", "trainval", new.log_name))
+        assert accepted["log_name"] == new.log_name
+        decided = len(read_rows(cat, backbone))
+
+        result = CliRunner().invoke(_app(), ["refresh", "--config", str(loop_config)])
+        assert result.exit_code == 0, result.output
+        run = _run_id(result.output)
+        after = {rb: answer(car.fetch(rb)) for rb in trained}
+
+    logs = _work(run, r"ingest-.*")
+    assert logs[f"ingest-{new.log_name}"] == "Completed"
+    assert all(s == "Cached" for name, s in logs.items() if name != f"ingest-{new.log_name}"), logs
+    frames = cat.read_table("frames").to_pandas()
+    assert (frames[frames.log_name == new.log_name].sensor_root == str(inbox / "sensor_blobs" / "trainval")).all()
+    jobs = {n.split("-", 1)[1].rsplit("-seed", 1)[0]: s for n, s in _work(run, r"clap-.*-seed0").items()}
+    assert {rb for rb, s in jobs.items() if s == "Completed"} == {roadblock}, jobs
+    assert {rb for rb, s in jobs.items() if s == "Cached"} == set(jobs) - {roadblock}, jobs
+
+    new_rows = read_rows(cat, backbone).iloc[decided:]  # the decisions this refresh made (rows in sequence)
+    assert set(new_rows.roadblock_id) == {roadblock}, new_rows[["roadblock_id", "outcome"]]
+    outcome = new_rows.outcome.iloc[-1]
+    assert outcome in ("promoted", "kept"), new_rows
+    if outcome == "promoted":
+        assert after[roadblock] != before[roadblock] and after[roadblock].startswith('"'), (before, after)
+    else:
+        assert after[roadblock] == before[roadblock], (before, after)
+    assert {rb: a for rb, a in after.items() if rb != roadblock} == \
+        {rb: b for rb, b in before.items() if rb != roadblock}

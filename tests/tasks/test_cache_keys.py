@@ -10,6 +10,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from clap.version import code_files, code_version, module_closure
 
 REPO = Path(__file__).resolve().parents[2]
@@ -63,6 +65,7 @@ def _reachable(graph: dict[str, set[str]], root: str) -> set[str]:
     return seen
 
 
+@pytest.mark.slow  # fresh interpreters importing the whole tree: seconds each, not the edit loop's
 def test_every_module_a_task_imports_is_in_its_code_version():
     graph = _runtime_edges(TASK_MODULES, REPO, ("clap", "data_catalog", "prompts", "tasks", "flows"))
     for task in TASK_MODULES:
