@@ -230,6 +230,7 @@ def test_an_upload_is_checked_by_the_reader_then_lands_whole_in_the_inbox_and_a_
 
 
 
+@pytest.mark.slow  # spawns checker processes, each a fresh interpreter importing clap
 def test_uploads_checked_in_a_process_of_their_own_answer_as_they_do_in_a_thread(service):
     """`clap v2x serve` checks uploads in a separate process (a check in a thread stalls the worker's other
     requests): a refusal comes back with its status and reason, an accepted log lands whole, a checker that dies
@@ -285,6 +286,7 @@ def _dies_on_poison(data: bytes, inbox: str, settings):
     return uploads.accept_upload(data, inbox, settings)
 
 
+@pytest.mark.slow  # spawns checker processes, each a fresh interpreter importing clap
 def test_an_upload_that_kills_its_checker_twice_is_refused_and_what_the_dead_checker_staged_is_swept(service):
     write = _auth(service["tokens"]["traces:write"])
     sample = service["sample"]
@@ -398,6 +400,7 @@ def test_sensor_files_an_upload_killed_between_its_renames_left_are_replaced_by_
         _listing(sample.root / "sensor_blobs" / sample.split / log)
 
 
+@pytest.mark.slow  # spawns checker processes, each a fresh interpreter importing clap
 def test_an_upload_checker_leaves_when_its_worker_is_killed_outright(tmp_path):
     """A worker SIGKILLed never shuts its pool down; its checker process must not outlive it."""
     import os
