@@ -14,6 +14,9 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 GT, FROZEN, CLAP = "#2ca02c", "#d62728", "#1f77b4"
+# Legends sit at a named place, never loc="best": its search over every drawn point can take over a second on a
+# loaded machine, and matplotlib then warns (an error under the tests' filters). Beside the axes they hide nothing.
+OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}
 
 
 def _save(fig, path: Path) -> Path:
@@ -38,7 +41,7 @@ def method_bars(means: dict[str, dict[str, float]], path: Path) -> Path:
     ax.set_xticks(x, methods, rotation=25, ha="right")
     ax.set_ylabel("ADE@4s (m)")
     ax.set_title("Hard and normal held-out frames; dashed / dotted: frozen")
-    ax.legend()
+    ax.legend(**OUTSIDE)
     return _save(fig, path)
 
 
@@ -107,7 +110,7 @@ def embedding_by_roadblock(h: np.ndarray, roadblocks: list[str], path: Path, tit
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("PC 1")
     ax.set_ylabel("PC 2")
-    ax.legend(fontsize=7, markerscale=2)
+    ax.legend(fontsize=7, markerscale=2, **OUTSIDE)
     return _save(fig, path)
 
 
@@ -127,5 +130,5 @@ def embedding_by_label(views: dict[str, list[tuple[str, np.ndarray, np.ndarray]]
             ax.scatter(z[hard, 0], z[hard, 1], s=7, color="#d62728", label="challenging")
             ax.set_title(f"{rb}\n{name}", fontsize=7)
             ax.tick_params(labelsize=6)
-    axes[0, 0].legend(fontsize=6)
+    axes[0, 0].legend(fontsize=6, loc="upper right")
     return _save(fig, path)
