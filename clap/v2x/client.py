@@ -75,11 +75,14 @@ class V2XClient:
         files = self._cache_files(roadblock_id)
         if files is None or not files[0].is_file() or not files[1].is_file():
             return None
-        meta, data = json.loads(files[0].read_text()), files[1].read_bytes()
-        if meta.get("roadblock_id") != roadblock_id or f'"{hashlib.sha256(data).hexdigest()}"' != meta.get("etag"):
-            return None  # damaged or another roadblock's: fetched again
-        pair = FetchedPair(roadblock_id, meta["etag"], meta["method"], int(meta["layer"]), int(meta["version"]),
-                           data, False)
+        try:
+            meta, data = json.loads(files[0].read_text()), files[1].read_bytes()
+            if meta.get("roadblock_id") != roadblock_id or f'"{hashlib.sha256(data).hexdigest()}"' != meta.get("etag"):
+                return None  # another roadblock's, or bytes that changed on disk: fetched again
+            pair = FetchedPair(roadblock_id, meta["etag"], str(meta["method"]), int(meta["layer"]),
+                               int(meta["version"]), data, False)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return None  # a record cut short (power lost mid-write) or not one of ours: fetched again
         self._memory[roadblock_id] = pair
         return pair
 

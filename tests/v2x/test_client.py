@@ -52,3 +52,17 @@ def test_damaged_bytes_and_a_refused_token_leave_the_bare_planner_driving(servic
             assert vehicle.fetch(service["first"]).reason == "refused-403"
         with V2XClient(url, service["tokens"]["prompts:read"], OTHER) as other:
             assert other.fetch(service["second"]).pair is not None  # the pair trained for its backbone
+
+
+def test_a_damaged_disk_cache_is_fetched_again(service, tmp_path):
+    token = service["tokens"]["prompts:read"]
+    with serving(_app(service)) as url:
+        with V2XClient(url, token, BACKBONE, tmp_path / "cache") as vehicle:
+            assert vehicle.fetch(service["first"]).pair is not None
+        [meta] = (tmp_path / "cache").glob("*.json")
+        for damaged in ("{\"roadblock_id\": ", "[1, 2]", '{"roadblock_id": "%s"}' % service["first"]):
+            meta.write_text(damaged)
+            with V2XClient(url, token, BACKBONE, tmp_path / "cache") as restarted:
+                assert restarted.cached(service["first"]) is None
+                outcome = restarted.fetch(service["first"])
+                assert outcome.pair is not None and not outcome.pair.revalidated  # a 200, the cache written again
