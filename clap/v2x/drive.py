@@ -1,7 +1,7 @@
 """A vehicle's replay of a split: its own logs read by ingestion's reader, each frame's roadblock looked up from its
 pose, the roadblock's pair fetched on entering it (revalidated by ETag), applied to the frozen planner, and every
 frame predicted. The per-frame table it writes is what proves the loop: its ADE on a roadblock's test frames is the
-evaluation's for the pair the registry names (tests/v2x/test_drive.py).
+evaluation's for the pair the registry names (the vehicle-drive test in tests/flows/test_flow_demo.py).
 
 The inputs are built from the logs with ``clap.planner.data.planner_data``, the function the catalog's loader uses,
 so the planner sees on the vehicle what it saw when the pair was scored.
