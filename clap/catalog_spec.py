@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import difflib
 import re
+import types
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Mapping
 
 import pyarrow as pa
 import yaml
@@ -110,7 +112,11 @@ _COLUMN_KEYS = {"name", "type", "nullable", "doc", "file", "digest"}
 
 @dataclass(frozen=True, slots=True)
 class CatalogSpec:
-    datasets: dict[str, DatasetSpec]
+    datasets: Mapping[str, DatasetSpec]
+
+    def __reduce__(self):
+        # a read-only mapping does not pickle; a catalog sent to another process carries a plain copy
+        return (CatalogSpec, (dict(self.datasets),))
 
     def get(self, name: str) -> DatasetSpec:
         try:
@@ -120,36 +126,47 @@ class CatalogSpec:
 
     @classmethod
     def load(cls, path: str | Path) -> "CatalogSpec":
-        text = Path(path).read_text()
-        raw = yaml.safe_load(text)
-        if not isinstance(raw, dict) or not isinstance(raw.get("datasets"), dict):
-            raise CatalogError(f"{path}: expected a mapping with a 'datasets' mapping")
-        datasets = {}
-        for name, body in raw["datasets"].items():
-            if not isinstance(body, dict):
-                raise CatalogError(f"{path}: dataset {name!r} must be a mapping")
-            extra = set(body) - _DATASET_KEYS
-            if extra:
-                raise CatalogError(f"{path}: dataset {name!r} has unknown keys {sorted(extra)}; allowed {sorted(_DATASET_KEYS)}")
-            columns = []
-            for col in body.get("columns", []) or []:
-                if not isinstance(col, dict) or set(col) - _COLUMN_KEYS or "name" not in col or "type" not in col:
-                    raise CatalogError(f"{path}: dataset {name!r}: bad column entry {col!r}; expected keys {sorted(_COLUMN_KEYS)}")
-                columns.append(ColumnSpec(**col))
-            for col in columns:
-                if col.digest not in (None, "name") and col.digest not in {c.name for c in columns}:
-                    raise CatalogError(f"{path}: dataset {name!r}: column {col.name!r} takes its digest from "
-                                       f"{col.digest!r}, which is not a column")
-            datasets[name] = DatasetSpec(
-                name=name,
-                kind=body.get("kind", ""),
-                description=str(body.get("description", "")),
-                producer=str(body.get("producer", "")),
-                columns=tuple(columns),
-                partition_by=tuple(body.get("partition_by", []) or []),
-                pending=body.get("pending", False) is True,
-            )
-        return cls(datasets=datasets)
+        """The spec the file at ``path`` holds. Every Catalog reads it, hundreds of times in one refresh: a text
+        seen before is parsed once per process (the pure-Python YAML parser took 65 ms of each)."""
+        return _parse(str(path), Path(path).read_text())
+
+
+# YAML's C parser where PyYAML was built with it: the same documents, a tenth of the time
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+@lru_cache(maxsize=8)
+def _parse(path: str, text: str) -> CatalogSpec:
+    raw = yaml.load(text, Loader=_YAML_LOADER)  # noqa: S506 - a safe loader, C or Python
+    if not isinstance(raw, dict) or not isinstance(raw.get("datasets"), dict):
+        raise CatalogError(f"{path}: expected a mapping with a 'datasets' mapping")
+    datasets = {}
+    for name, body in raw["datasets"].items():
+        if not isinstance(body, dict):
+            raise CatalogError(f"{path}: dataset {name!r} must be a mapping")
+        extra = set(body) - _DATASET_KEYS
+        if extra:
+            raise CatalogError(f"{path}: dataset {name!r} has unknown keys {sorted(extra)}; allowed {sorted(_DATASET_KEYS)}")
+        columns = []
+        for col in body.get("columns", []) or []:
+            if not isinstance(col, dict) or set(col) - _COLUMN_KEYS or "name" not in col or "type" not in col:
+                raise CatalogError(f"{path}: dataset {name!r}: bad column entry {col!r}; expected keys {sorted(_COLUMN_KEYS)}")
+            columns.append(ColumnSpec(**col))
+        for col in columns:
+            if col.digest not in (None, "name") and col.digest not in {c.name for c in columns}:
+                raise CatalogError(f"{path}: dataset {name!r}: column {col.name!r} takes its digest from "
+                                   f"{col.digest!r}, which is not a column")
+        datasets[name] = DatasetSpec(
+            name=name,
+            kind=body.get("kind", ""),
+            description=str(body.get("description", "")),
+            producer=str(body.get("producer", "")),
+            columns=tuple(columns),
+            partition_by=tuple(body.get("partition_by", []) or []),
+            pending=body.get("pending", False) is True,
+        )
+    # one parsed spec is shared by every catalog of the process: read-only, so no caller can change another's
+    return CatalogSpec(datasets=types.MappingProxyType(datasets))
 
 
 def unknown_name_message(what: str, name: str, known) -> str:

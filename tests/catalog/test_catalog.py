@@ -267,6 +267,22 @@ def test_spec_parsing_rejects_bad_declarations(tmp_path):
     assert arrow_type("list<list<float64>>") == pa.list_(pa.list_(pa.float64()))
 
 
+def test_a_spec_is_parsed_once_per_text_shared_read_only_and_read_again_when_the_file_changes(tmp_path, spec_path):
+    import pickle
+
+    first, again = CatalogSpec.load(spec_path), CatalogSpec.load(spec_path)
+    assert again is first  # every Catalog of a process shares one parse of an unchanged file
+    with pytest.raises(TypeError):
+        first.datasets["events"] = first.datasets["blobs"]  # one catalog cannot change another's spec
+    assert pickle.loads(pickle.dumps(first)).get("events") == first.get("events")  # a catalog sent to a worker
+    spec_path.write_text(SPEC_YAML.replace("description: toy files", "description: other files"))
+    changed = CatalogSpec.load(spec_path)
+    assert changed is not first and changed.get("blobs").description == "other files"
+    spec_path.write_text("datasets: [not a mapping]\n")
+    with pytest.raises(CatalogError, match="expected a mapping"):
+        CatalogSpec.load(spec_path)  # a bad edit is refused, not answered from the cache
+
+
 def test_the_shipped_catalog_declares_the_ingestion_tables():
     import data_catalog
 
