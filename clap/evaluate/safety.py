@@ -143,13 +143,27 @@ def score(traj: np.ndarray, gt: np.ndarray, scene: Scene,
     if len(scene.tracks[0]):
         already = {t for t, hit in zip(scene.tracks[0], overlaps(feet[0][None], scene.corners[0])) if hit}
 
+    # every overlap test of the frame in two array calls (collisions, then time to collision), the per-object
+    # rules below then read them in step order: scoring ran one small call per step and horizon, and the calls'
+    # fixed cost was most of an evaluation's time
+    steps = [k for k in range(1, len(poses)) if len(scene.corners[k])]
+    hits = _split(overlaps(np.concatenate([np.repeat(feet[k][None], len(scene.corners[k]), 0) for k in steps])
+                           if steps else np.zeros((0, 4, 2)),
+                           np.concatenate([scene.corners[k] for k in steps]) if steps else np.zeros((0, 4, 2))),
+                  [len(scene.corners[k]) for k in steps])
+    moving = [k for k in steps if speed[k] >= STOPPED_SPEED]
+    ahead = [(k, h) for k in moving for h in TTC_HORIZONS_S]
+    moved = [scene.corners[k] + (scene.velocities[k] * h)[:, None, :] for k, h in ahead]
+    close = _split(overlaps(np.concatenate([np.repeat((feet[k] + vel[k] * h)[None], len(scene.corners[k]), 0)
+                                            for k, h in ahead]),
+                            np.concatenate(moved)) if ahead else np.zeros(0, dtype=bool),
+                   [len(m) for m in moved])
+    ttc_of = {kh: (m, c) for kh, m, c in zip(ahead, moved, close)}
+
     nc, first = 1.0, None
     ttc = 1.0
-    for k in range(1, len(poses)):
+    for k, hit in zip(steps, hits):
         corners = scene.corners[k]
-        if not len(corners):
-            continue
-        hit = overlaps(feet[k][None], corners)
         for j in np.flatnonzero(hit):
             track, name = scene.tracks[k][j], scene.names[k][j]
             if track in already or speed[k] < STOPPED_SPEED or _from_behind(poses[k], corners[j], ego):
@@ -161,11 +175,9 @@ def score(traj: np.ndarray, gt: np.ndarray, scene: Scene,
                 nc, first = penalty, name
         if ttc and speed[k] >= STOPPED_SPEED:
             for horizon in TTC_HORIZONS_S:
-                ahead = feet[k] + vel[k] * horizon
-                moved = corners + (scene.velocities[k] * horizon)[:, None, :]
-                close = overlaps(ahead[None], moved)
-                front = [j for j in np.flatnonzero(close) if scene.tracks[k][j] not in already
-                         and not _from_behind(poses[k], moved[j], ego)]
+                moved_k, close_k = ttc_of[(k, horizon)]
+                front = [j for j in np.flatnonzero(close_k) if scene.tracks[k][j] not in already
+                         and not _from_behind(poses[k], moved_k[j], ego)]
                 if front:
                     ttc = 0.0
                     break
@@ -174,6 +186,10 @@ def score(traj: np.ndarray, gt: np.ndarray, scene: Scene,
     if on_drivable is not None:
         dac = float(np.all(on_drivable(feet[1:].reshape(-1, 2))))
     return SafetyScore(nc=nc, dac=dac, ep=progress(traj, gt), ttc=ttc, comfort=comfort(traj), collided_with=first)
+
+
+def _split(values: np.ndarray, sizes: list[int]) -> list[np.ndarray]:
+    return np.split(values, np.cumsum(sizes)[:-1]) if sizes else []
 
 
 def _from_behind(pose: np.ndarray, corners: np.ndarray, ego: EgoShape) -> bool:
