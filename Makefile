@@ -46,9 +46,11 @@ WORKERS ?= 2
 PARALLEL := OMP_NUM_THREADS=1 $(PY) -m pytest -n $(WORKERS)
 
 # Every test but the long fault runs, the slow ones (flows through Prefect, demo runs) included; CI runs this.
+# Files go to the workers in collection order, the heaviest first (tests/conftest.py, HEAVY_FIRST), not xdist's
+# default of the most tests first, which left the long flow files for last and one worker idle at the end.
 # pytest exits 5 when it collected nothing: say so, and fail. The slowest 25 are listed: where the time goes.
 test: $(TEST_STAMP)
-	@$(PARALLEL) --dist loadfile -q -m "not faults" --durations=25; rc=$$?; \
+	@$(PARALLEL) --dist loadfile --no-loadscope-reorder -q -m "not faults" --durations=25; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
 
 # The long fault runs (SIGKILLs at commit points, two refreshes at once, a full disk, clusters sharing nothing):

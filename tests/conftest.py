@@ -70,8 +70,29 @@ def sample(tmp_path: Path) -> SampleDataset:
     return write_sample(tmp_path / "navsim")
 
 
+# The files whose tests take longest (seconds per file in `make test`, docs/benchmarks.md), heaviest first. Each
+# `make test` worker takes whole files in collection order as it frees up (the Makefile turns off xdist's reorder
+# by test count, which put these last: one worker ran the last of them while the other idled, 30-40 s of a run).
+HEAVY_FIRST = (
+    "tests/flows/test_flow_demo.py",
+    "tests/harnesses/test_benchmarks.py",
+    "tests/refresh/test_refresh.py",
+    "tests/flows/test_flow_qwen.py",
+    "tests/catalog/test_s3_catalog.py",
+    "tests/flows/test_flow_labeling.py",
+    "tests/refresh/test_serve.py",
+    "tests/orchestration/test_prefect_server.py",
+    "tests/partition/test_validation_protocol.py",
+    "tests/cli/test_cli.py",
+)
+
+
 def pytest_collection_modifyitems(config, items):
-    """A test that starts the Prefect test server is slow: the server alone takes seconds to start."""
+    """A test that starts the Prefect test server is slow: the server alone takes seconds to start. The heaviest
+    files run first (HEAVY_FIRST), the rest in collection order; each file's tests stay together and in order."""
     for item in items:
         if "prefect_harness" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.slow)
+    rank = {path: i for i, path in enumerate(HEAVY_FIRST)}
+    root = Path(str(config.rootpath))
+    items.sort(key=lambda item: rank.get(Path(str(item.path)).relative_to(root).as_posix(), len(rank)))

@@ -36,3 +36,10 @@ def test_no_library_module_name_comes_three_times():
 def test_no_module_is_named_like_a_top_level_package():
     clash = [str(p.relative_to(REPO)) for top in PRODUCT for p in _modules(top) if p.stem in TOP_LEVEL]
     assert not clash, clash
+
+
+def test_every_file_the_suite_runs_first_exists():
+    """A renamed heavy test file would silently fall back to folder order and lengthen `make test`."""
+    from tests.conftest import HEAVY_FIRST
+
+    assert [p for p in HEAVY_FIRST if not (REPO / p).is_file()] == []
