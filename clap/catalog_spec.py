@@ -137,7 +137,7 @@ _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 @lru_cache(maxsize=8)
 def _parse(path: str, text: str) -> CatalogSpec:
-    raw = yaml.load(text, Loader=_YAML_LOADER)  # noqa: S506 - a safe loader, C or Python
+    raw = yaml.load(text, Loader=_YAML_LOADER)  # a safe loader, C or Python: no object construction
     if not isinstance(raw, dict) or not isinstance(raw.get("datasets"), dict):
         raise CatalogError(f"{path}: expected a mapping with a 'datasets' mapping")
     datasets = {}
