@@ -147,17 +147,10 @@ def score(traj: np.ndarray, gt: np.ndarray, scene: Scene,
     # rules below then read them in step order: scoring ran one small call per step and horizon, and the calls'
     # fixed cost was most of an evaluation's time
     steps = [k for k in range(1, len(poses)) if len(scene.corners[k])]
-    hits = _split(overlaps(np.concatenate([np.repeat(feet[k][None], len(scene.corners[k]), 0) for k in steps])
-                           if steps else np.zeros((0, 4, 2)),
-                           np.concatenate([scene.corners[k] for k in steps]) if steps else np.zeros((0, 4, 2))),
-                  [len(scene.corners[k]) for k in steps])
-    moving = [k for k in steps if speed[k] >= STOPPED_SPEED]
-    ahead = [(k, h) for k in moving for h in TTC_HORIZONS_S]
+    hits = _each_overlaps([(feet[k], scene.corners[k]) for k in steps])
+    ahead = [(k, h) for k in steps if speed[k] >= STOPPED_SPEED for h in TTC_HORIZONS_S]
     moved = [scene.corners[k] + (scene.velocities[k] * h)[:, None, :] for k, h in ahead]
-    close = _split(overlaps(np.concatenate([np.repeat((feet[k] + vel[k] * h)[None], len(scene.corners[k]), 0)
-                                            for k, h in ahead]),
-                            np.concatenate(moved)) if ahead else np.zeros(0, dtype=bool),
-                   [len(m) for m in moved])
+    close = _each_overlaps([(feet[k] + vel[k] * h, m) for (k, h), m in zip(ahead, moved)])
     ttc_of = {kh: (m, c) for kh, m, c in zip(ahead, moved, close)}
 
     nc, first = 1.0, None
@@ -188,8 +181,14 @@ def score(traj: np.ndarray, gt: np.ndarray, scene: Scene,
     return SafetyScore(nc=nc, dac=dac, ep=progress(traj, gt), ttc=ttc, comfort=comfort(traj), collided_with=first)
 
 
-def _split(values: np.ndarray, sizes: list[int]) -> list[np.ndarray]:
-    return np.split(values, np.cumsum(sizes)[:-1]) if sizes else []
+def _each_overlaps(pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """For each (quadrilateral (4, 2), quadrilaterals (M, 4, 2)) pair: whether the one overlaps each of the M, every
+    pair in one call of ``overlaps``."""
+    if not pairs:
+        return []
+    a = np.concatenate([np.repeat(one[None], len(many), 0) for one, many in pairs])
+    b = np.concatenate([many for _, many in pairs])
+    return np.split(overlaps(a, b), np.cumsum([len(many) for _, many in pairs])[:-1])
 
 
 def _from_behind(pose: np.ndarray, corners: np.ndarray, ego: EgoShape) -> bool:
