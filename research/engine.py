@@ -139,7 +139,8 @@ def _frame_rows(model: Backbone, emb, cache, layer: int, parts: tuple[str, ...])
 def stage1_prompt_rows(model: Backbone, emb, p_a: torch.Tensor, n_reserved: int, layer: int, cache=None):
     """(B, d) h(P_A) read from P_A's own rows (which attend to the visual rows), P_B's rows left out."""
     slot = torch.zeros(1, n_reserved, p_a.shape[-1], device=p_a.device, dtype=p_a.dtype)
-    out = model.run(emb, [p_a, slot], layer=layer, dropped_prompts=(1,), cache=cache, readout_only=True)
+    out = model.run(emb, [p_a, slot], layer=layer, dropped_prompts=(1,), cache=cache, readout_only=True,
+                    prompt_readout=True)
     return out.prompt_readout
 
 
@@ -202,7 +203,7 @@ def research_stage1_step(frozen: _FrozenTrajectories):
         rows = len(idx_per_config[0])
         slot_b = torch.zeros(1, shared.n, model.d_model, device=device_of(model))
         out = run_on(model, inputs, stacked(idx_per_config), [per_row(p_as, rows), slot_b], shared.layer,
-                     dropped=(1,), readout_only=not keep)
+                     dropped=(1,), readout_only=not keep, prompt_readout=prompt_rows)
         h = out.prompt_readout if prompt_rows else out.readout
         losses = [supcon_loss(h_c, inputs.challenging[idx], inputs.labels[idx], c.settings.tau,
                               c.settings.supcon_lambda)

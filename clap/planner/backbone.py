@@ -49,8 +49,8 @@ class BackboneOutput:
     readout: torch.Tensor  # (B, d) mean over the suffix rows at the chosen layer, fp32
     visual: torch.Tensor  # (B, d) mean over the visual rows at the chosen layer (probes, ablations)
     # (B, d) mean over the rows of the first prompt in the sequence at the chosen layer: those rows attend to the
-    # visual rows, so unlike the prefix they are frame-dependent; None when no prompt is in the sequence or the
-    # backbone lacks Capability.PROMPT_ROW_READOUT
+    # visual rows, so unlike the prefix they are frame-dependent; None unless run was asked for it, when no prompt is
+    # in the sequence, or when the backbone lacks Capability.PROMPT_ROW_READOUT
     prompt_readout: torch.Tensor | None = None
 
 
@@ -91,7 +91,7 @@ class Backbone(Protocol):
 
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
-            cache: Any = None, readout_only: bool = False) -> BackboneOutput:
+            cache: Any = None, readout_only: bool = False, prompt_readout: bool = False) -> BackboneOutput:
         """Forward with ``prompts`` (each (B or 1, r, d)) spliced in order between prefix and suffix. With
         ``Capability.DEEP_PROMPTS`` a prompt may also be (B or 1, n_layers, r, d): rows of its own at the input of
         every block; a backbone without it refuses them with a ValueError.
@@ -103,7 +103,9 @@ class Backbone(Protocol):
         masked for every query while all position ids stay those of the full
         sequence: the same as dropping them with unchanged positions
         (``dropped_prompts``). With ``cache`` from ``cache_prefix`` only the rows
-        after the prefix are computed.
+        after the prefix are computed. ``prompt_readout`` asks for ``BackboneOutput.prompt_readout`` too
+        (``Capability.PROMPT_ROW_READOUT``): a backbone may skip the prompt rows' outputs at the last block it runs
+        when nobody reads them.
         """
         ...
 

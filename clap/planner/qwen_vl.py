@@ -298,7 +298,8 @@ class QwenVLBackbone(nn.Module):
 
     def run(self, emb: QwenVLEmbedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
-            cache: QwenVLPrefixCache | None = None, readout_only: bool = False) -> BackboneOutput:
+            cache: QwenVLPrefixCache | None = None, readout_only: bool = False,
+            prompt_readout: bool = False) -> BackboneOutput:
         """See ``Backbone.run``; the steps are in the module docstring. ``readout_only`` is accepted and the whole
         model still runs (Hugging Face's decoder has no early exit); the trajectory is then computed anyway."""
         layout = self._layout(emb, cache)
@@ -358,13 +359,13 @@ class QwenVLBackbone(nn.Module):
         hidden = out.hidden_states[layer + 1]
         readout = hidden[:, -n_suffix:].float().mean(dim=1)
         visual = cache.visual[layer] if cache is not None else self._visual_mean(hidden, layout)
-        prompt_readout = None
-        if kept_prompts:
+        prompt_rows = None
+        if prompt_readout and kept_prompts:
             first_row = n_prefix - first  # the first kept prompt starts right after the prefix
-            prompt_readout = hidden[:, first_row:first_row + kept_prompts[0].shape[1]].float().mean(dim=1)
+            prompt_rows = hidden[:, first_row:first_row + kept_prompts[0].shape[1]].float().mean(dim=1)
         trajectory = self._decode(out.last_hidden_state[:, -emb.n_queries:])
         return BackboneOutput(trajectory=trajectory.float() + emb.base, readout=readout, visual=visual,
-                              prompt_readout=prompt_readout)
+                              prompt_readout=prompt_rows)
 
     def _decode(self, query_rows: torch.Tensor) -> torch.Tensor:
         weight = next(self.decoder.parameters())

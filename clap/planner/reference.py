@@ -69,6 +69,21 @@ def _rotate(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch
     return out.flatten(-2)
 
 
+# PyTorch's CPU attention kernel takes the query rows in blocks of 32 while there are fewer than 192 (larger blocks
+# above), and its backward sums the key and value gradients block by block. Rows dropped from the front in whole
+# blocks leave every remaining block, and so every sum, as it was: the trimmed forward and its gradients are bitwise
+# those of the full one (tests/planner/test_trimmed_rows.py checks it on the shapes training uses).
+_QUERY_BLOCK, _QUERY_BLOCKS_GROW_AT = 32, 192
+
+
+def _trim_start(first_needed: int, rows: int) -> int:
+    """The first row a block computes when only rows ``first_needed`` on are read: that row rounded down to a
+    whole query block of the attention kernel (0 where its blocks are larger, which is never trimmed)."""
+    if rows >= _QUERY_BLOCKS_GROW_AT:
+        return 0
+    return first_needed // _QUERY_BLOCK * _QUERY_BLOCK
+
+
 class Block(nn.Module):
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
@@ -81,22 +96,26 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
                 past: tuple[torch.Tensor, torch.Tensor] | None = None,
-                delta: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, tuple]:
+                delta: tuple[torch.Tensor, torch.Tensor] | None = None,
+                rows_from: int = 0) -> tuple[torch.Tensor, tuple]:
         """x: (B, T, d) rows with rotary tables ``rope`` of their positions; ``past``: cached (k, v) of earlier rows, each
         (B or 1, H, P, hd); mask: (T, P + T) bool, True = may attend; ``delta``: additive updates of the qkv and proj
-        weights (a low-rank adapter's), the frozen weights untouched. Returns the rows and their (k, v)."""
+        weights (a low-rank adapter's), the frozen weights untouched. ``rows_from``: the output rows start at row
+        ``rows_from`` of x (every row's keys and values are still computed: the later rows attend to them).
+        Returns the output rows and the (k, v) of all of x."""
         b, t, d = x.shape
         qkv_w, proj_w = (self.qkv.weight, self.proj.weight) if delta is None else \
             (self.qkv.weight + delta[0], self.proj.weight + delta[1])
         q, k, v = F.linear(self.ln1(x), qkv_w, self.qkv.bias).view(b, t, 3, self.n_heads, d // self.n_heads) \
             .permute(2, 0, 3, 1, 4)
-        q, k = _rotate(q, rope), _rotate(k, rope)
+        cos, sin = rope
+        q, k = _rotate(q[:, :, rows_from:], (cos[rows_from:], sin[rows_from:])), _rotate(k, rope)
         keys, values = k, v
         if past is not None:
             keys = torch.cat([past[0].expand(b, -1, -1, -1), k], dim=2)
             values = torch.cat([past[1].expand(b, -1, -1, -1), v], dim=2)
-        att = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
-        x = x + F.linear(att.transpose(1, 2).reshape(b, t, d), proj_w, self.proj.bias)
+        att = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask[rows_from:])
+        x = x[:, rows_from:] + F.linear(att.transpose(1, 2).reshape(b, t - rows_from, d), proj_w, self.proj.bias)
         return x + self.mlp(self.ln2(x)), (k, v)
 
 
@@ -226,7 +245,7 @@ class ReferencePlanner(nn.Module):
     def run(self, emb: Embedded, prompts: list[torch.Tensor] | None = None, layer: int | None = None,
             masked_prompts: tuple[int, ...] = (), dropped_prompts: tuple[int, ...] = (),
             cache: PrefixCache | None = None, readout_only: bool = False,
-            adapter: AttentionUpdate | None = None) -> BackboneOutput:
+            adapter: AttentionUpdate | None = None, prompt_readout: bool = False) -> BackboneOutput:
         """See ``Backbone.run``; ``adapter`` as in ``cache_prefix`` (a ``cache`` must come from the same adapter).
         ``dropped_prompts`` leaves prompts out of the sequence but keeps
         every other row's position id, which must equal masking them (tests/planner/test_planner.py).
@@ -275,24 +294,35 @@ class ReferencePlanner(nn.Module):
             idx = torch.arange(c0, c1)
             mask[idx - first, idx] = True  # each masked row still sees itself, so no softmax row is empty
         n_suffix = emb.suffix.shape[1]
-        readout = visual = prompt_readout = None
+        read_prompt = prompt_readout and first_prompt is not None
+        last = layer if readout_only else self.n_layers - 1
+        # The last block computed outputs only the rows read from it (every row's keys and values still enter its
+        # attention): the suffix at the readout block, the visual rows there on the uncached path, the first
+        # prompt's rows when asked for, the queries at the final block. Stage 1 reads block `layer` from the suffix
+        # alone: the prompt rows' own outputs there are never used.
+        needed = [t_new - emb.n_queries] if last == self.n_layers - 1 else []
+        if last == layer:
+            needed += [t_new - n_suffix, *([0] if cache is None else []),
+                       *([first_prompt[0] - first] if read_prompt else [])]
+        readout = visual = prompt_rows = None
         for k, block in enumerate(self.blocks):
             for c0, c1, p in deep if k else ():  # the rows block k - 1 wrote there are replaced by the prompt's own
                 x = torch.cat([x[:, :c0 - first], p[:, k], x[:, c1 - first:]], dim=1)
+            rows_from = _trim_start(min(needed), x.shape[1]) if k == last else 0
             x, _ = block(x, rope, mask, None if cache is None else cache.kv[k],
-                         None if adapter is None else adapter.deltas(k))
-            if k == layer:
-                readout = x[:, t_new - n_suffix:].float().mean(dim=1)
+                         None if adapter is None else adapter.deltas(k), rows_from=rows_from)
+            if k == layer:  # x's rows from rows_from on; the suffix is its last n_suffix rows
+                readout = x[:, x.shape[1] - n_suffix:].float().mean(dim=1)
                 visual = x[:, 1:n_prefix].float().mean(dim=1) if cache is None else cache.visual[k]
-                if first_prompt is not None:
-                    prompt_readout = x[:, first_prompt[0] - first:first_prompt[1] - first].float().mean(dim=1)
+                if read_prompt:
+                    prompt_rows = x[:, first_prompt[0] - first - rows_from:first_prompt[1] - first - rows_from] \
+                        .float().mean(dim=1)
                 if readout_only:  # the later blocks cannot change this layer's rows
-                    return BackboneOutput(trajectory=None, readout=readout, visual=visual,
-                                          prompt_readout=prompt_readout)
-        q = self.norm(x[:, t_new - emb.n_queries:])
+                    return BackboneOutput(trajectory=None, readout=readout, visual=visual, prompt_readout=prompt_rows)
+        q = self.norm(x[:, x.shape[1] - emb.n_queries:])
         # the head predicts a scaled residual over constant velocity
         trajectory = self.head(q) * torch.tensor([4.0, 2.0, 0.3]) + emb.base
-        return BackboneOutput(trajectory=trajectory, readout=readout, visual=visual, prompt_readout=prompt_readout)
+        return BackboneOutput(trajectory=trajectory, readout=readout, visual=visual, prompt_readout=prompt_rows)
 
     def _check_adapter(self, adapter: AttentionUpdate | None) -> None:
         if adapter is not None and adapter.n_blocks != self.n_layers:

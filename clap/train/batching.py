@@ -121,12 +121,13 @@ def summed(losses: list[torch.Tensor]) -> torch.Tensor:
 
 
 def run_on(model: Backbone, inputs: RoadblockInputs, idx: torch.Tensor, prompts: list[torch.Tensor], layer: int,
-           dropped: tuple[int, ...] = (), use_cache: bool = True, readout_only: bool = False) -> BackboneOutput:
+           dropped: tuple[int, ...] = (), use_cache: bool = True, readout_only: bool = False,
+           prompt_readout: bool = False) -> BackboneOutput:
     """The backbone on training frames ``idx`` with ``prompts``, from their cached prefix (or, with
     ``use_cache=False``, the full sequence: tests compare the two)."""
     emb, cache = inputs.take(idx)
     return model.run(emb, prompts, layer=layer, dropped_prompts=dropped, cache=cache if use_cache else None,
-                     readout_only=readout_only)
+                     readout_only=readout_only, prompt_readout=prompt_readout)
 
 
 def trajectory_ade(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:

@@ -46,8 +46,9 @@ def test_readout_only_stops_early_with_the_same_readouts(model, use_cache):
     cache = model.cache_prefix(emb) if use_cache else None
     p_a, p_b = torch.randn(1, 3, CFG.d_model), torch.randn(1, 2, CFG.d_model)
     for layer in range(CFG.n_layers):
-        full = model.run(emb, [p_a, p_b], layer=layer, dropped_prompts=(1,), cache=cache)
-        short = model.run(emb, [p_a, p_b], layer=layer, dropped_prompts=(1,), cache=cache, readout_only=True)
+        full = model.run(emb, [p_a, p_b], layer=layer, dropped_prompts=(1,), cache=cache, prompt_readout=True)
+        short = model.run(emb, [p_a, p_b], layer=layer, dropped_prompts=(1,), cache=cache, readout_only=True,
+                          prompt_readout=True)
         assert short.trajectory is None
         torch.testing.assert_close(short.readout, full.readout)
         torch.testing.assert_close(short.prompt_readout, full.prompt_readout)
@@ -57,9 +58,10 @@ def test_prompt_rows_readout_is_frame_dependent_and_cache_independent(model):
     emb = model.embed(fake_data().batch(np.arange(4)))
     cache = model.cache_prefix(emb)
     p_a = torch.randn(1, 3, CFG.d_model)
-    full = model.run(emb, [p_a], layer=0)
-    fast = model.run(emb, [p_a], layer=0, cache=cache)
+    full = model.run(emb, [p_a], layer=0, prompt_readout=True)
+    fast = model.run(emb, [p_a], layer=0, cache=cache, prompt_readout=True)
     torch.testing.assert_close(fast.prompt_readout, full.prompt_readout, rtol=1e-5, atol=1e-5)
     # P_A's rows attend to each frame's visual rows, so frames differ
     assert (full.prompt_readout[0] - full.prompt_readout[1]).abs().max() > 1e-4
-    assert model.run(emb, [], layer=0).prompt_readout is None
+    assert model.run(emb, [], layer=0, prompt_readout=True).prompt_readout is None
+    assert model.run(emb, [p_a], layer=0).prompt_readout is None  # not asked for

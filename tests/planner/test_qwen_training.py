@@ -44,9 +44,10 @@ def _spy_on_runs(model, monkeypatch):
     calls = []
     run = model.run
 
-    def spy(emb, prompts=None, layer=None, masked_prompts=(), dropped_prompts=(), cache=None, readout_only=False):
+    def spy(emb, prompts=None, layer=None, masked_prompts=(), dropped_prompts=(), cache=None, readout_only=False,
+            prompt_readout=False):
         calls.append(cache is not None)
-        return run(emb, prompts, layer, masked_prompts, dropped_prompts, cache, readout_only)
+        return run(emb, prompts, layer, masked_prompts, dropped_prompts, cache, readout_only, prompt_readout)
 
     monkeypatch.setattr(model, "run", spy)
     return calls
@@ -83,10 +84,12 @@ def test_prompt_row_readout_is_the_same_with_the_prefix_cache(setup):
     model, _, inputs = setup
     emb, cache = inputs.take(torch.arange(4))
     p_a = torch.randn(1, 3, D)
-    full, fast = model.run(emb, [p_a], layer=0), model.run(emb, [p_a], layer=0, cache=cache)
+    full = model.run(emb, [p_a], layer=0, prompt_readout=True)
+    fast = model.run(emb, [p_a], layer=0, cache=cache, prompt_readout=True)
     torch.testing.assert_close(fast.prompt_readout, full.prompt_readout, rtol=1e-5, atol=1e-5)
     assert (full.prompt_readout[0] - full.prompt_readout[1]).abs().max() > 1e-5  # frame-dependent
-    assert model.run(emb, [], layer=0).prompt_readout is None
+    assert model.run(emb, [], layer=0, prompt_readout=True).prompt_readout is None
+    assert model.run(emb, [p_a], layer=0).prompt_readout is None  # not asked for
 
 
 def test_a_method_needing_what_the_backbone_lacks_is_refused_naming_all_three(setup):
