@@ -71,8 +71,9 @@ def _rotate(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch
 
 # PyTorch's CPU attention kernel takes the query rows in blocks of 32 while there are fewer than 192 (larger blocks
 # above), and its backward sums the key and value gradients block by block. Rows dropped from the front in whole
-# blocks leave every remaining block, and so every sum, as it was: the trimmed forward and its gradients are bitwise
-# those of the full one (tests/planner/test_trimmed_rows.py checks it on the shapes training uses).
+# blocks leave every remaining block, and so every sum, as it was: the trimmed forward and its gradients with respect
+# to the inputs (the prompts) are bitwise those of the full one (tests/planner/test_trimmed_rows.py checks it on the
+# shapes training uses).
 _QUERY_BLOCK, _QUERY_BLOCKS_GROW_AT = 32, 192
 
 
@@ -304,11 +305,14 @@ class ReferencePlanner(nn.Module):
         if last == layer:
             needed += [t_new - n_suffix, *([0] if cache is None else []),
                        *([first_prompt[0] - first] if read_prompt else [])]
+        # Only where no weight trains: a weight's gradient sums over every row of the batch, and rows trimmed away
+        # regroup that sum (pretraining, fine-tuning and an adapter are not trimmed; prompts and predictions are)
+        trim = adapter is None and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
         readout = visual = prompt_rows = None
         for k, block in enumerate(self.blocks):
             for c0, c1, p in deep if k else ():  # the rows block k - 1 wrote there are replaced by the prompt's own
                 x = torch.cat([x[:, :c0 - first], p[:, k], x[:, c1 - first:]], dim=1)
-            rows_from = _trim_start(min(needed), x.shape[1]) if k == last else 0
+            rows_from = _trim_start(min(needed), x.shape[1]) if trim and k == last else 0
             x, _ = block(x, rope, mask, None if cache is None else cache.kv[k],
                          None if adapter is None else adapter.deltas(k), rows_from=rows_from)
             if k == layer:  # x's rows from rows_from on; the suffix is its last n_suffix rows

@@ -82,22 +82,29 @@ def test_trimmed_forward_and_gradients_are_bitwise_the_full_ones(case, monkeypat
             assert torch.equal(a, b)
 
 
-def test_pretraining_weight_gradients_are_bitwise_the_full_ones(monkeypatch):
-    """Pretraining trains every weight through the same forward (filler rows in the prompt slot): the weights'
-    gradients sum over rows, so they too must not see the trimming."""
+def _last_block_rows(model) -> list[int]:
+    rows = []
+    model.blocks[-1].register_forward_hook(lambda mod, args, out: rows.append(out[0].shape[1]))
+    return rows
+
+
+def test_a_planner_whose_weights_train_is_not_trimmed_and_without_gradients_it_is(monkeypatch):
+    """A weight's gradient sums over every row of the batch, and trimmed rows regroup that sum (a low-rank
+    adapter's gradients moved in the last digits): where weights train, every row is computed. The same planner
+    without gradients is trimmed, with bitwise the same trajectories. (Pretraining's own forward reads the visual
+    rows at the last block, so it computes every row anyway.)"""
     model = _planner(trainable=True)
-    batch = fake_data(32, cfg=CFG).batch(np.arange(32))
-
-    def grads():
-        model.zero_grad(set_to_none=True)
-        out = model(batch, [model.filler_rows(CFG.max_filler, 32, torch.Generator().manual_seed(1))])
-        out.trajectory.square().sum().backward()
-        return [p.grad.clone() for p in model.parameters()]
-
-    trimmed = grads()
-    _untrimmed(monkeypatch)
-    for a, b in zip(trimmed, grads()):
-        assert torch.equal(a, b)
+    rows = _last_block_rows(model)
+    emb = model.embed(fake_data(32, cfg=CFG).batch(np.arange(32)))
+    filler = [model.filler_rows(CFG.max_filler, 32, torch.Generator().manual_seed(1)).detach()]
+    t = emb.prefix.shape[1] + CFG.max_filler + emb.suffix.shape[1]  # 89 rows, the queries from row 81
+    model.run(emb, filler, layer=0).trajectory.square().sum().backward()
+    assert rows == [t]
+    with torch.no_grad():
+        trimmed = model.run(emb, filler, layer=0).trajectory
+        _untrimmed(monkeypatch)
+        full = model.run(emb, filler, layer=0).trajectory
+    assert rows == [t, t - 64, t] and torch.equal(trimmed, full)
 
 
 def test_the_last_block_computes_fewer_rows_than_it_reads():
@@ -113,3 +120,22 @@ def test_the_last_block_computes_fewer_rows_than_it_reads():
     t = 100 + emb.suffix.shape[1]  # 116 rows after the cached prefix
     assert rows[:2] == [(t, t), (t, t)]
     assert rows[2] == (t, t - 96)  # the queries' 8 rows, rounded down to a 32-row block: 96 rows never computed
+
+
+def test_a_low_rank_adapter_is_not_trimmed():
+    """An adapter trains updates of every block's projections: their gradients sum over rows, so even its uncached
+    forward (73 rows, which a frozen planner computes from row 64) runs every row."""
+    from clap.prompting.adapter import LowRankAdapter
+
+    model = _planner()
+    rows = _last_block_rows(model)
+    emb = model.embed(fake_data(B, cfg=CFG).batch(np.arange(B)))
+    d, rank = CFG.d_model, 4
+    g = torch.Generator().manual_seed(2)
+    pairs = [tuple(torch.nn.Parameter(torch.randn(*shape, generator=g) * 0.05)
+                   for shape in ((rank, d), (rank, d), (3 * d, rank), (d, rank))) for _ in range(CFG.n_layers)]
+    adapter = LowRankAdapter(tuple(p[:2] for p in pairs), tuple(p[2:] for p in pairs))
+    model.run(emb, [], layer=0, adapter=adapter).trajectory.sum().backward()
+    model.run(emb, [], layer=0)
+    t = emb.prefix.shape[1] + emb.suffix.shape[1]
+    assert rows == [t, t - 64]
