@@ -32,10 +32,10 @@ def fake_data(n: int = 24, seed: int = 0, cfg: PlannerConfig = CFG) -> PlannerDa
     )
 
 
-def random_planner(seed: int = 0, frozen: bool = False) -> ReferencePlanner:
-    """A tiny planner with every matrix random: the zero-initialised head would hide gradient paths."""
+def random_planner(seed: int = 0, frozen: bool = False, cfg: PlannerConfig = CFG) -> ReferencePlanner:
+    """A planner (tiny by default) with every matrix random: the zero-initialised head would hide gradient paths."""
     torch.manual_seed(seed)
-    m = ReferencePlanner(CFG)
+    m = ReferencePlanner(cfg)
     for p in m.parameters():
         if p.dim() > 1:
             torch.nn.init.normal_(p, std=0.05)

@@ -9,20 +9,14 @@ import torch
 
 from clap.planner import reference
 from clap.planner.reference import PlannerConfig, ReferencePlanner
-from tests.fakes.planners import fake_data
+from tests.fakes.planners import fake_data, random_planner
 
 CFG = PlannerConfig()  # the shipped shapes: the trimming follows the attention kernel's blocks of query rows
 B = 8  # the shipped methods' batch size
 
 
 def _planner(trainable: bool = False) -> ReferencePlanner:
-    torch.manual_seed(3)
-    m = ReferencePlanner(CFG)
-    for p in m.parameters():
-        if p.dim() > 1:
-            torch.nn.init.normal_(p, std=0.05)
-        p.requires_grad_(trainable)
-    return m.eval()
+    return random_planner(3, frozen=not trainable, cfg=CFG)
 
 
 def _untrimmed(monkeypatch) -> None:
