@@ -50,7 +50,7 @@ PARALLEL := OMP_NUM_THREADS=1 $(PY) -m pytest -n $(WORKERS)
 # default of the most tests first, which left the long flow files for last and one worker idle at the end.
 # pytest exits 5 when it collected nothing: say so, and fail. The slowest 25 are listed: where the time goes.
 test: $(TEST_STAMP)
-	@$(PARALLEL) --dist loadfile --no-loadscope-reorder -q -m "not faults" --durations=25; rc=$$?; \
+	@env -u CLAP_FUZZ_EXAMPLES $(PARALLEL) --dist loadfile --no-loadscope-reorder -q -m "not faults" --durations=25; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
 
 # The long fault runs (SIGKILLs at commit points, two refreshes at once, a full disk, clusters sharing nothing):
@@ -59,10 +59,10 @@ test-faults: $(TEST_STAMP)
 	@$(PY) -m pytest -q -m faults --durations=0; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-faults: pytest collected no tests" >&2; fi; exit $$rc
 
-# The edit loop: everything but the tests marked slow (about 1.5 min on 2 cores); a worker takes the next test as
-# it frees up, the files here having no costly module fixtures.
+# The edit loop: everything but the tests marked slow, each fuzz property on 50 cases (make test: 200); a worker
+# takes the next test as it frees up, the files here having no costly module fixtures.
 test-fast: $(TEST_STAMP)
-	@$(PARALLEL) --dist worksteal -q -m "not slow and not faults"; rc=$$?; \
+	@CLAP_FUZZ_EXAMPLES=50 $(PARALLEL) --dist worksteal -q -m "not slow and not faults"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 bench: $(STAMP)

@@ -36,37 +36,26 @@ def prefect_harness():
         yield
 
 
-def _run_wide_world(tmp_path_factory, name: str, width: int | None = None, height: int | None = None) -> Path:
-    """The tiny preset's world (seed 3) in a folder every pytest-xdist worker of this run shares: the first worker to
-    ask generates it under a lock, the others wait for it and read the same files (a world is fixed by its preset
-    and seed, so one generation serves them all; each run has a folder of its own)."""
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """tests/fixtures/tiny_world.py's world (the tiny preset at 128x72, seed 3), generated once a run for every test
+    module that reads it; do not modify. It lies in a folder every pytest-xdist worker of the run shares: the first
+    worker to ask generates it under a lock, the others wait for it and read the same files (a world is fixed by its
+    preset and seed, so one generation serves them all; each run has a folder of its own)."""
     from clap.file_lock import exclusive
-    from clap.sim.presets import preset
     from clap.sim.world import generate_world
+    from tests.fixtures.tiny_world import SEED, TINY
 
     base = tmp_path_factory.getbasetemp()
     shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    root, done = shared / name / "world", shared / name / "complete"
-    with exclusive(shared / f"{name}.lock"):
+    root, done = shared / "tiny-world" / "world", shared / "tiny-world" / "complete"
+    with exclusive(shared / "tiny-world.lock"):
         if not done.exists():
             if root.exists():  # a worker killed while generating it
                 shutil.rmtree(root)
-            generate_world(preset("tiny", width, height), 3, root, workers=2, show_progress=False)
+            generate_world(TINY, SEED, root, workers=2, show_progress=False)
             done.touch()
     return root
-
-
-@pytest.fixture(scope="session")
-def tiny_world(tmp_path_factory) -> Path:
-    """The tiny preset's world (seed 3), generated once a run for every test module that reads it; do not modify."""
-    return _run_wide_world(tmp_path_factory, "tiny-world")
-
-
-@pytest.fixture(scope="session")
-def tiny_world_128(tmp_path_factory) -> Path:
-    """The tiny preset's world (seed 3) at the demo's camera size, 128x72, the size the augmentation tests are
-    written for (the gate's own tests cover 64x36 too); generated once a run; do not modify."""
-    return _run_wide_world(tmp_path_factory, "tiny-world-128", 128, 72)
 
 
 @pytest.fixture(scope="session")

@@ -4,6 +4,7 @@ only, and it reads no environment at import time."""
 from __future__ import annotations
 
 import ast
+import functools
 import subprocess
 import sys
 import textwrap
@@ -57,19 +58,26 @@ LAYERS = (
 DATA_PACKAGES = ("data_catalog", "prompts")  # declarations and prompt text any layer may read
 
 
+@functools.cache
+def _tree(path: Path) -> ast.Module:
+    """A source file parsed once for every check of this file that reads it (the tree is only read)."""
+    return ast.parse(path.read_text(), str(path))
+
+
 def _unit(module: str) -> str:
     """The layered unit a module belongs to: its subpackage of clap (clap.train), or the module (clap.catalog)."""
     parts = module.split(".")
     return ".".join(parts[:2]) if len(parts) > 2 or (REPO / "clap" / parts[-1]).is_dir() else module
 
 
-def _library_graph() -> dict[str, set[str]]:
+@functools.cache
+def _library_graph() -> dict[str, frozenset[str]]:
     from clap.version import _imported_names
 
     graph = {}
     for path in LIB_FILES:
         module = ".".join(path.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
-        graph[module] = _imported_names(path, module, REPO)
+        graph[module] = frozenset(_imported_names(path, module, REPO))
     return graph
 
 
@@ -155,7 +163,7 @@ def _product_offences(files: dict[str, list[Path]], root: Path = REPO) -> list[s
     offenders = []
     for top, paths in files.items():
         for path in paths:
-            for line, name in _imports(ast.parse(path.read_text())):
+            for line, name in _imports(_tree(path)):
                 theirs = name.split(".")[0]
                 where = f"{path.relative_to(root)}:{line} imports {name}"
                 if theirs in HARNESSES:
@@ -212,7 +220,7 @@ def test_the_design_doc_draws_the_enforced_layers():
 def test_clap_never_imports_prefect_or_upper_layers():
     offenders = []
     for path in LIB_FILES:
-        for line, name in _imports(ast.parse(path.read_text())):
+        for line, name in _imports(_tree(path)):
             if name.split(".")[0] in FORBIDDEN_IMPORTS:
                 offenders.append(f"{path.relative_to(REPO)}:{line} imports {name}")
     assert not offenders, "\n".join(offenders)
@@ -241,7 +249,7 @@ def test_no_environment_reads_at_module_level_in_source():
     offenders = [
         f"{path.relative_to(REPO)}:{line}"
         for path in LIB_FILES
-        for line in _module_level_env_reads(ast.parse(path.read_text()))
+        for line in _module_level_env_reads(_tree(path))
     ]
     assert not offenders, "environment read at import time: " + ", ".join(offenders)
 

@@ -124,7 +124,7 @@ def test_the_horizon_row_follows_the_setting(full):
     assert _luma(higher)[band].mean() < _luma(centre)[band].mean() - 3.0
 
 
-@pytest.mark.parametrize("size", ["small", "full"])
+@pytest.mark.parametrize("size", ["small", pytest.param("full", marks=pytest.mark.slow)])  # full: 80 gate checks at 1080p
 def test_the_gate_keeps_honest_rain_and_dusk_edits(size, request):
     """Ten presets per condition on the four cameras of a world frame: every edit passes the geometry gate."""
     images = request.getfixturevalue(size)

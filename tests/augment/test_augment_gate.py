@@ -35,7 +35,8 @@ def world_cameras(width: int, height: int, log: int, frame: int) -> dict[str, np
     world_preset = preset("demo", width, height)
     return frame_cameras(world_preset, SEED, plan_logs(world_preset, SEED, _world(world_preset, SEED))[log], frame)
 
-@pytest.fixture(scope="module", params=["64x36", "128x72", "1920x1080"])
+# the synthetic world's sizes in the edit loop; NAVSIM's own 1920x1080 (seconds a file) in make test
+@pytest.fixture(scope="module", params=["64x36", "128x72", pytest.param("1920x1080", marks=pytest.mark.slow)])
 def images(request) -> list[np.ndarray]:
     width, height = map(int, request.param.split("x"))
     cameras = world_cameras(width, height, *FRAME)

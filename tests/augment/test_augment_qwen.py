@@ -144,6 +144,7 @@ def test_without_cfg_no_negative_prompt_is_sent_and_the_instruction_file_is_read
     assert "a light drizzle" in call["prompt"][0] and call["prompt"] == [instructions.instruction("rain")]
 
 
+@pytest.mark.slow  # the tiny pipeline run at its full one-megapixel working size: seconds
 def test_the_pipelines_one_megapixel_output_is_resized_back(pipeline, cameras):
     editor, recorder = editor_over(pipeline, steps=1, true_cfg_scale=1.0)
     edit = editor.edit(cameras[:1], RAIN, SEEDS[:1])[0]

@@ -26,15 +26,13 @@ from clap.partition.frames import assert_no_test_frames, load_frames
 from clap.partition.oracle import write_oracle_partition
 from clap.planner.data import AUGMENTED_ROOT, CameraSizes, ImageView, load_split
 from clap.sim.catalog import ingest_world
-from tests.conftest import tiny_world_128  # noqa: F401  (the session fixture)
 from tests.fakes.editor import FakeEditor, ShiftingEditor
 
 CAMERAS = CameraSizes((64, 128), (32, 64))
 
 
 @pytest.fixture(scope="module")
-def world_catalog(tiny_world_128, tmp_path_factory):  # noqa: F811
-    tiny_world = tiny_world_128
+def world_catalog(tiny_world, tmp_path_factory):
     cat = ingest_world(tiny_world, Catalog(tmp_path_factory.mktemp("augment-catalog")), "tests")
     write_oracle_partition(cat, tiny_world / "oracle" / "labels.parquet", "tests")
     return cat
@@ -220,7 +218,7 @@ def torch_equal(a, b) -> bool:
     return bool((a == b).all())
 
 
-def test_export_is_a_navsim_folder_that_ingests_back_to_the_same_samples(world_catalog, tiny_world_128, roadblock,  # noqa: F811
+def test_export_is_a_navsim_folder_that_ingests_back_to_the_same_samples(world_catalog, tiny_world, roadblock,
                                                                        tmp_path):
     cat = _fresh(world_catalog, tmp_path)
     _run(cat, FakeEditor(), AugmentSettings(conditions=("rain",)), roadblocks=[roadblock])
@@ -238,7 +236,7 @@ def test_export_is_a_navsim_folder_that_ingests_back_to_the_same_samples(world_c
     # ingested back (only the exported logs, trainval only): the same samples, token for token
     import shutil
 
-    shutil.copytree(tiny_world_128 / "maps", tmp_path / "export" / "maps")
+    shutil.copytree(tiny_world / "maps", tmp_path / "export" / "maps")
     back = Catalog(tmp_path / "back")
     from clap.navsim.staging import commit_ingest, ingest_config_hash, stage_log
     from clap.navsim.discover import discover_logs

@@ -155,6 +155,7 @@ def test_demo_refuses_an_augmentation_method_without_its_conditions(tmp_path):
     assert not (tmp_path / "demo").exists()
 
 
+@pytest.mark.slow  # generates a world of its own: seconds
 def test_world_generate_writes_a_world(tmp_path):
     result = invoke("world", "generate", "--preset", "tiny", "--seed", 2, "--out", tmp_path / "w")
     assert result.exit_code == 0, result.output

@@ -13,14 +13,12 @@ from clap.augment.store import current_rows
 from clap.catalog import Catalog
 from clap.partition.oracle import write_oracle_partition
 from clap.sim.catalog import ingest_world
-from tests.conftest import tiny_world_128  # noqa: F401  (the session fixture)
 
 pytestmark = [pytest.mark.usefixtures("prefect_harness"), pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
-def catalog(tiny_world_128, tmp_path_factory):  # noqa: F811
-    tiny_world = tiny_world_128
+def catalog(tiny_world, tmp_path_factory):
     cat = ingest_world(tiny_world, Catalog(tmp_path_factory.mktemp("flow-augment")), "tests")
     write_oracle_partition(cat, tiny_world / "oracle" / "labels.parquet", "tests")
     return cat

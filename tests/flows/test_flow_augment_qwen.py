@@ -39,7 +39,6 @@ from clap.navsim.settings import IngestSettings
 from clap.partition.oracle import write_oracle_partition
 from clap.sim.catalog import ingest_world
 from clap.sim.world import SPLITS
-from tests.conftest import tiny_world_128  # noqa: F401  (the session fixture)
 from tests.fixtures.qwen_edit_models import small_working_area, tiny_edit_pipeline
 
 pytestmark = [pytest.mark.usefixtures("prefect_harness"), pytest.mark.slow]
@@ -62,10 +61,10 @@ def _ingest(world: Path, catalog: Catalog, geofence: Path) -> Catalog:
 
 
 @pytest.fixture(scope="module")
-def catalog(tiny_world_128, tmp_path_factory):  # noqa: F811
+def catalog(tiny_world, tmp_path_factory):
     """The tiny world ingested with a geofence whose ROADBLOCK holds only its first FRAMES trainval samples: the
     flow edits a whole roadblock, and each edit through the pipeline costs a second here."""
-    world, tmp = tiny_world_128, tmp_path_factory.mktemp("flow-augment-qwen")
+    world, tmp = tiny_world, tmp_path_factory.mktemp("flow-augment-qwen")
     full = ingest_world(world, Catalog(tmp / "full"), "tests")
     frames = full.read_table("frames", filter=pads.field("split") == SPLIT).to_pandas()
     samples = set(full.read_table("samples", filter=pads.field("split") == SPLIT, columns=["token"]).to_pandas().token)

@@ -352,19 +352,19 @@ def test_the_v2x_loop_a_vehicle_uploads_a_log_the_refresh_learns_from_it_and_the
 
     from clap.navsim.roadblocks import make_strategy
     from clap.promote.registry import read_rows
-    from clap.sim.presets import preset
     from clap.sim.world import ORACLE_SCHEMA, LogPlan, build_world, generate_log, plan_logs
     from clap.v2x.client import V2XClient
     from clap.v2x.pack import pack_log
     from clap.v2x.service import build_app
     from clap.v2x.tokens import TokenStore
+    from tests.fixtures.tiny_world import TINY
     from tests.fixtures.v2x_server import serving
 
     root, view, config, doc = staged
     world = Path(doc["world"])
     cat = Catalog(root / "catalog")
     backbone = read_rows(cat).backbone_hash.iloc[-1]
-    tiny = preset("tiny")  # the tiny_world fixture's preset and seed
+    tiny = TINY  # the tiny_world fixture's preset (seed 3)
     first = next(p for p in plan_logs(tiny, 3, build_world(tiny, 3)) if p.split == "trainval")
     new = LogPlan("trainval", 900, first.road, first.first, first.last)  # an index the world never drew: a new drive
     oracle = generate_log(tiny, 3, new, str(tmp_path / "car"))

@@ -19,8 +19,8 @@ from clap.sim.drive import EGO_FRONT
 from clap.sim.presets import preset
 from clap.sim.render import box_quads, render, rig
 from clap.sim.world import SPLITS, _trace, _world, generate_world, oracle_rows, plan_logs
+from tests.fixtures.tiny_world import TINY  # the tiny_world fixture's preset
 
-TINY = preset("tiny")
 
 
 def _digests(root: Path) -> dict[str, str]:

@@ -16,12 +16,11 @@ from clap.errors import ClapError
 from clap.navsim import CAMERAS
 from clap.sim import weather_marker
 from clap.sim.atmosphere import LOOKS, lamp_faces
-from clap.sim.presets import preset
 from clap.sim.render import box_quads, render, rig
 from clap.sim.weather import render_weather
 from clap.sim.world import RENDERED, _world, generate_log, plan_logs, weather_path
+from tests.fixtures.tiny_world import TINY  # the tiny_world fixture's preset
 
-TINY = preset("tiny")
 
 
 @pytest.fixture(scope="module")

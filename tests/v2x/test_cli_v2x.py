@@ -11,6 +11,7 @@ import sys
 import time
 
 import httpx
+import pytest
 from typer.testing import CliRunner
 
 from clap.catalog import Catalog
@@ -57,6 +58,7 @@ def test_serve_refuses_what_it_cannot_serve_in_one_line(tmp_path, sample_readonl
     assert no_map.exit_code == 1 and "--roadblocks FILE" in no_map.output
 
 
+@pytest.mark.slow  # a fresh interpreter importing the service: seconds
 def test_clap_v2x_serve_runs_as_a_process_over_tls_and_sees_a_revocation(tmp_path, sample_readonly):
     catalog_dir = tmp_path / "catalog"
     catalog = Catalog(catalog_dir)
