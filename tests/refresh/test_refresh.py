@@ -357,17 +357,17 @@ def test_the_v2x_loop_a_vehicle_uploads_a_log_the_refresh_learns_from_it_and_the
     from clap.v2x.pack import pack_log
     from clap.v2x.service import build_app
     from clap.v2x.tokens import TokenStore
-    from tests.fixtures.tiny_world import TINY
+    from tests.fixtures.tiny_world import SEED, TINY
     from tests.fixtures.v2x_server import serving
 
     root, view, config, doc = staged
     world = Path(doc["world"])
     cat = Catalog(root / "catalog")
     backbone = read_rows(cat).backbone_hash.iloc[-1]
-    tiny = TINY  # the tiny_world fixture's preset (seed 3)
-    first = next(p for p in plan_logs(tiny, 3, build_world(tiny, 3)) if p.split == "trainval")
+    # a drive of the tiny_world fixture's world (its preset and seed)
+    first = next(p for p in plan_logs(TINY, SEED, build_world(TINY, SEED)) if p.split == "trainval")
     new = LogPlan("trainval", 900, first.road, first.first, first.last)  # an index the world never drew: a new drive
-    oracle = generate_log(tiny, 3, new, str(tmp_path / "car"))
+    oracle = generate_log(TINY, SEED, new, str(tmp_path / "car"))
     roadblock = next(r["roadblock_id"] for r in oracle if r["scenario"] != "ordinary")
     # the labels a labeler would give the upload: the world's oracle, which the simulation that drove it knows
     labels = pa.concat_tables([pq.read_table(world / "oracle" / "labels.parquet"),
